@@ -1,1 +1,49 @@
-fn main() {}
+//! `scvd`: the scv-stereo daemon and its offline commands.
+//!
+//! Subcommands live in their own modules: `infer` (offline pair -> disparity),
+//! `serve` (the shared-memory service), `demo` (daemon plus a synthetic
+//! camera), and `telemetry` (Rerun logging shared by all three).
+
+mod demo;
+mod infer;
+mod serve;
+mod telemetry;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Low-latency SCV-Stereo depth service over iceoryx2 shared memory.
+#[derive(Debug, Parser)]
+#[command(name = "scvd", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Compute the disparity of one rectified stereo pair from image files.
+    Infer(infer::InferArgs),
+    /// Serve stereo streams over iceoryx2 shared memory.
+    Serve(serve::ServeArgs),
+    /// Start the daemon with the shipped model and a synthetic moving stereo
+    /// camera, and print live per-frame latency and error.
+    Demo(demo::DemoArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Infer(args) => infer::run(args),
+        Command::Serve(args) => serve::run(args),
+        Command::Demo(args) => demo::run(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("scvd: error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
