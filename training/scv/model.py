@@ -40,14 +40,12 @@ def pad_to_multiple(x: torch.Tensor, multiple: int = 8) -> torch.Tensor:
     return F.pad(x, (0, pw, 0, ph), mode="replicate")
 
 
-def normalise_input(img: torch.Tensor) -> torch.Tensor:
-    """``[B, H, W, 3]`` RGB 0..255 (uint8 or float) -> ``[B, 3, H, W]`` float, ``2*(v/255)-1``."""
+def normalise_input(img: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """``[B, H, W, 3]`` RGB 0..255 (uint8 or float) -> ``[B, 3, H, W]`` ``dtype``, ``2*(v/255)-1``."""
     if img.dim() != 4 or img.shape[-1] != 3:
         raise ValueError(f"expected an image tensor [B, H, W, 3] (RGB), got shape {tuple(img.shape)}")
-    if img.dtype == torch.uint8:
-        x = img.float()
-    elif img.is_floating_point():
-        x = img
+    if img.dtype == torch.uint8 or img.is_floating_point():
+        x = img.to(dtype)
     else:
         raise TypeError(f"image dtype must be uint8 or floating point 0..255, got {img.dtype}")
     return (2.0 * (x / 255.0) - 1.0).permute(0, 3, 1, 2).contiguous()
@@ -299,8 +297,8 @@ class ScvStereo(nn.Module):
             upsample_all = self.training
         B, H, W, _ = left.shape
         dtype = self.cost.log_scale.dtype
-        xl = pad_to_multiple(normalise_input(left).to(dtype))
-        xr = pad_to_multiple(normalise_input(right).to(dtype))
+        xl = pad_to_multiple(normalise_input(left, dtype))
+        xr = pad_to_multiple(normalise_input(right, dtype))
         h_q, w_q = xl.shape[2] // 4, xl.shape[3] // 4
 
         feats, trunk = self.enc(torch.cat([xl, xr], 0))

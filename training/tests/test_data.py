@@ -1,0 +1,77 @@
+"""Procedural data: determinism, held-out split, ground-truth consistency."""
+import cv2
+import numpy as np
+
+from scv import data as sd
+
+
+def test_deterministic_by_seed():
+    a = sd.make_sample(123, 64, 128)
+    b = sd.make_sample(123, 64, 128)
+    c = sd.make_sample(124, 64, 128)
+    for k in ("left", "right", "disp", "nonocc"):
+        assert a[k].tobytes() == b[k].tobytes()
+    assert a["left"].tobytes() != c["left"].tobytes()
+    s1 = sd.render_sequence(7, 4, 48, 96)
+    s2 = sd.render_sequence(7, 4, 48, 96)
+    assert all(f1["left"].tobytes() == f2["left"].tobytes() and f1["reset"] == f2["reset"]
+               for f1, f2 in zip(s1, s2))
+    assert s1[0]["reset"]
+
+
+def test_split_is_disjoint():
+    assert all(sd.train_seed(i) < sd.VAL_SEED_BASE for i in range(0, 10_000_000, 9973))
+    assert sd.val_seed(0) == sd.VAL_SEED_BASE
+
+
+def test_formats_and_range():
+    s = sd.make_sample(5, 64, 128)
+    assert s["left"].dtype == np.uint8 and s["left"].shape == (64, 128, 3)
+    assert s["disp"].dtype == np.float32 and s["disp"].shape == (64, 128)
+    mx = [np.nanmax(sd.make_sample(sd.train_seed(i), 64, 256)["disp"]) for i in range(24)]
+    mn = [np.nanmin(sd.make_sample(sd.train_seed(i), 64, 256)["disp"]) for i in range(24)]
+    assert min(mn) < 2.0 and max(mx) > 60.0  # disparities span small to large
+    assert all(np.nanmax(d) < 192 for d in mx)
+
+
+def warp_right_to_left(right, disp):
+    H, W = disp.shape
+    X, Y = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    return cv2.remap(right, X - np.nan_to_num(disp), Y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def test_ground_truth_matches_rendered_views():
+    """Warp the clean right view by the GT onto the left: it must agree where visible,
+    and a 2-px-wrong disparity must not."""
+    errs, errs_bad, n = [], [], 0
+    for i in range(6):
+        s = sd.make_sample(sd.train_seed(1000 + i), 96, 192, photometric=False, clean=True)
+        L, R, d = s["left_clean"], s["right_clean"], s["disp"]
+        vis = s["nonocc"].copy()
+        # away from depth edges (interpolation there mixes surfaces)
+        edge = cv2.dilate((np.abs(cv2.Sobel(np.nan_to_num(d), cv2.CV_32F, 1, 0)) > 1).astype(np.uint8),
+                          np.ones((3, 5), np.uint8)) > 0
+        vis &= ~edge
+        vis[:, :2] = False
+        n += vis.sum()
+        errs.append(np.abs(warp_right_to_left(R, d) - L).mean(2)[vis])
+        errs_bad.append(np.abs(warp_right_to_left(R, d + 2.0) - L).mean(2)[vis])
+    e = np.concatenate(errs)
+    eb = np.concatenate(errs_bad)
+    assert n > 20000
+    assert np.median(e) < 0.01 and np.mean(e) < 0.03, (np.median(e), np.mean(e))
+    assert np.mean(eb) > 2.5 * np.mean(e)
+
+
+def test_photometric_views_differ_but_match():
+    s = sd.make_sample(sd.train_seed(77), 96, 192, photometric=True, clean=True)
+    L = s["left"].astype(np.float32) / 255
+    assert np.abs(L - s["left_clean"]).mean() > 0.002  # changes were applied
+
+
+def test_motorcycle_pair_available():
+    m = sd.motorcycle()
+    assert m["left"].shape == m["right"].shape == (500, 741, 3)
+    assert m["disp"].shape == (500, 741)
+    assert 0.8 < m["valid"].mean() < 1.0
+    assert 0 < np.nanmin(m["disp"]) and np.nanmax(m["disp"]) < 100
