@@ -272,7 +272,7 @@ def main(argv=None):
         if step % args.log_every == 0:
             log({"type": "train", "step": step, "hours": hours, "loss": run_loss / run_n, "lr": lr,
                  "grad_norm": float(gn), "kind": batch["kind"],
-                 "scale": float(model.cost.log_scale.exp()), **{k: v / len(frames) for k, v in parts.items()}})
+                 "scale": float(model.cost.log_scale.detach().exp()), **{k: v / len(frames) for k, v in parts.items()}})
             run_loss, run_n = 0.0, 0
         if now - last_val >= args.val_minutes * 60:
             last_val_res = run_val()

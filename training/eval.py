@@ -1,0 +1,448 @@
+#!/usr/bin/env python3
+"""Evaluate exported SCV-Stereo models against OpenCV StereoSGBM; write docs/accuracy.md.
+
+    VENV=$(.ci/venv.sh)
+    $VENV/bin/python training/eval.py                       # models/fast.safetensors
+    $VENV/bin/python training/eval.py --models models/fast.safetensors --quick
+
+Measures, in one run and on the same data for the model(s) and SGBM:
+
+* held-out synthetic stills (seeds ``val_seed(1000 + i)``, never used in training
+  nor for checkpoint selection): EPE, bad-1/2/3, KITTI D1, cold ``iters`` iterations,
+  and the error after each of 1..``--max-iters`` iterations (plot);
+* held-out sequences (``val_seed(2000 + i)``): cold 8 iterations on every frame vs.
+  warm start with 1, 2, 4 iterations carrying ``(D, hidden)`` from the previous
+  frame (reset on the first frame and at scene cuts); frames after the first;
+* the real Middlebury "Motorcycle" pair from scikit-image (500x741, GT with holes);
+* GFLOP per 1248x384 frame (counted from the layer shapes) and parameters for
+  every preset (the candidates table), plus the learning curve from
+  ``training/runs/<name>/log.jsonl``.
+
+SGBM: ``StereoSGBM_create(blockSize=5, P1=8*3*25, P2=32*3*25, uniquenessRatio=10,
+speckleWindowSize=100, speckleRange=2, disp12MaxDiff=1, mode=SGBM_3WAY)`` with
+``numDisparities`` = 192 on synthetic data (the model's range) and 64 on the
+motorcycle pair (its GT lies in 7..60 px); its invalid pixels are filled along the
+scanline as the KITTI devkit's ``interpolateBackground`` does (each hole takes
+the smaller of its two bordering valid disparities; holes at a row's ends take
+the nearest valid one), so both methods are scored densely.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from scv import data as sdata  # noqa: E402
+from scv.config import PRESETS, ScvConfig  # noqa: E402
+from scv.export import load_model  # noqa: E402
+from scv.metrics import accumulate, disparity_metrics  # noqa: E402
+from scv.model import count_params, ScvStereo  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------------------
+# FLOPs
+# ---------------------------------------------------------------------------
+
+def gflops(cfg: ScvConfig, H: int = 384, W: int = 1248, iters: int | None = None) -> dict:
+    """Counted GFLOP (2 per multiply-add) of one frame, from docs/model.md's shapes.
+
+    Convolutions (with bias adds ignored), the dense cost volume ``h*w*Dq*F``, the
+    per-iteration update block, and one convex upsampling (mask head + 9-tap
+    combination) after the last iteration. Elementwise ops, the top-K selection and
+    the splat are left out (they are O(h*w*K*L), under 1% here).
+    """
+    N = cfg.iters if iters is None else iters
+    Hp, Wp = math.ceil(H / 8) * 8, math.ceil(W / 8) * 8
+    h2, w2, h, w = Hp // 2, Wp // 2, Hp // 4, Wp // 4
+    c0, c1, Fc = cfg.stem_channels, cfg.trunk_channels, cfg.feature_channels
+    Hc, Cc, M, g = cfg.hidden_channels, cfg.context_channels, cfg.motion_channels, cfg.gru_kernel
+
+    def conv(n, cout, cin, k):
+        return 2.0 * n * cout * cin * k * k
+
+    enc = conv(h2 * w2, c0, 3, 3) + conv(h * w, c1, c0, 3) + cfg.res_blocks * 2 * conv(h * w, c1, c1, 3) \
+        + conv(h * w, Fc, c1, 1)
+    ctx = conv(h * w, Hc + Cc, c1, 1)
+    cost = 2.0 * h * w * cfg.num_candidates * Fc
+    it = (conv(h * w, M, cfg.corr_channels, 1) + conv(h * w, M - 1, M + 1, 3)
+          + 3 * conv(h * w, Hc, Hc + M + Cc, g) + conv(h * w, cfg.head_channels, Hc, 3)
+          + conv(h * w, 1, cfg.head_channels, 3))
+    up = conv(h * w, cfg.upsample_channels, Hc, 3) + conv(h * w, 144, cfg.upsample_channels, 1) \
+        + 2.0 * Hp * Wp * 9
+    total = 2 * enc + ctx + cost + N * it + up
+    return {"total": total / 1e9, "encoders": 2 * enc / 1e9, "per_iter": it / 1e9,
+            "cost": cost / 1e9, "upsample": up / 1e9, "iters": N}
+
+
+# ---------------------------------------------------------------------------
+# SGBM baseline
+# ---------------------------------------------------------------------------
+
+def fill_scanline(disp: np.ndarray, invalid: np.ndarray) -> np.ndarray:
+    """KITTI devkit ``interpolateBackground``: fill invalid runs per row with the
+    minimum of the two bordering valid values (nearest valid one at the row ends)."""
+    out = disp.astype(np.float32).copy()
+    H, W = out.shape
+    for y in range(H):
+        row, inv = out[y], invalid[y]
+        if inv.all():
+            row[:] = 0.0
+            continue
+        valid_idx = np.flatnonzero(~inv)
+        x = 0
+        while x < W:
+            if not inv[x]:
+                x += 1
+                continue
+            x1 = x
+            while x1 < W and inv[x1]:
+                x1 += 1
+            left = row[x - 1] if x > 0 else None
+            right = row[x1] if x1 < W else None
+            if left is None:
+                val = row[valid_idx[0]]
+            elif right is None:
+                val = left
+            else:
+                val = min(left, right)
+            row[x:x1] = val
+            x = x1
+    return out
+
+
+def sgbm(left: np.ndarray, right: np.ndarray, num_disp: int) -> tuple[np.ndarray, float]:
+    """Dense SGBM disparity (holes filled) and its run time in seconds."""
+    bs = 5
+    m = cv2.StereoSGBM_create(minDisparity=0, numDisparities=int(num_disp), blockSize=bs,
+                              P1=8 * 3 * bs * bs, P2=32 * 3 * bs * bs, disp12MaxDiff=1,
+                              uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                              mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    lb = cv2.cvtColor(left, cv2.COLOR_RGB2BGR)
+    rb = cv2.cvtColor(right, cv2.COLOR_RGB2BGR)
+    t0 = time.perf_counter()
+    d = m.compute(lb, rb).astype(np.float32) / 16.0
+    dt = time.perf_counter() - t0
+    return fill_scanline(d, d < 0), dt
+
+
+# ---------------------------------------------------------------------------
+# Model evaluation
+# ---------------------------------------------------------------------------
+
+def run_model(model, left, right, iters, state=None, all_iters=False):
+    kw = {} if state is None else {"init_disp": state[0], "init_hidden": state[1]}
+    with torch.no_grad():
+        out = model(torch.from_numpy(left[None]), torch.from_numpy(right[None]), iters=iters,
+                    upsample_all=all_iters, **kw)
+    return out
+
+
+def eval_stills(models, samples, iters, max_iters):
+    res = {"sgbm": [], **{n: [] for n in models}}
+    curve = {n: [[] for _ in range(max_iters)] for n in models}
+    times = {"sgbm": 0.0, **{n: 0.0 for n in models}}
+    for s in samples:
+        d, dt = sgbm(s["left"], s["right"], 192)
+        times["sgbm"] += dt
+        res["sgbm"].append(disparity_metrics(d, s["disp"]))
+        for n, m in models.items():
+            t0 = time.perf_counter()
+            out = run_model(m, s["left"], s["right"], max_iters, all_iters=True)
+            times[n] += time.perf_counter() - t0
+            for i, p in enumerate(out["disp_full"]):
+                curve[n][i].append(disparity_metrics(p[0].numpy(), s["disp"]))
+            res[n].append(curve[n][iters - 1][-1])
+    return ({k: accumulate(v) for k, v in res.items()},
+            {n: [accumulate(c) for c in cs] for n, cs in curve.items()},
+            {k: v / len(samples) for k, v in times.items()})
+
+
+def eval_sequences(models, seqs, cold_iters=8, warm=(1, 2, 4)):
+    """Per model: metrics of cold-8 on every frame vs warm-k (frames after a reset only)."""
+    out = {}
+    sg = []
+    for frames in seqs:
+        for f in frames:
+            if not f["reset"]:
+                sg.append(disparity_metrics(sgbm(f["left"], f["right"], 192)[0], f["disp"]))
+    out["sgbm"] = {"sgbm": accumulate(sg)}
+    for n, m in models.items():
+        rows = {"cold8": []} | {f"warm{k}": [] for k in warm}
+        for frames in seqs:
+            for f in frames:
+                if not f["reset"]:
+                    o = run_model(m, f["left"], f["right"], cold_iters)
+                    rows["cold8"].append(disparity_metrics(o["disp_full"][-1][0].numpy(), f["disp"]))
+            for k in warm:
+                state = None
+                for f in frames:
+                    if f["reset"]:
+                        o = run_model(m, f["left"], f["right"], cold_iters)
+                    else:
+                        o = run_model(m, f["left"], f["right"], k, state=state)
+                        rows[f"warm{k}"].append(disparity_metrics(o["disp_full"][-1][0].numpy(), f["disp"]))
+                    state = (o["disp"], o["hidden"])
+        out[n] = {k: accumulate(v) for k, v in rows.items()}
+    return out
+
+
+def eval_real(models, iters_list=(8, 16, 32)):
+    mc = sdata.motorcycle()
+    d, dt = sgbm(mc["left"], mc["right"], 64)
+    res = {"sgbm": {**disparity_metrics(d, mc["disp"]), "seconds": dt}}
+    for n, m in models.items():
+        for it in iters_list:
+            t0 = time.perf_counter()
+            o = run_model(m, mc["left"], mc["right"], it)
+            res[f"{n} ({it} it)"] = {**disparity_metrics(o["disp_full"][-1][0].numpy(), mc["disp"]),
+                                     "seconds": time.perf_counter() - t0}
+    return res, mc
+
+
+def learning_curve(name):
+    p = ROOT / "training" / "runs" / name / "log.jsonl"
+    if not p.exists():
+        return []
+    rows = [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+    return [r for r in rows if r.get("type") == "val"]
+
+
+# ---------------------------------------------------------------------------
+# Report
+# ---------------------------------------------------------------------------
+
+def fmt_row(name, m, extra=()):
+    return "| " + " | ".join([name, f"{m['epe']:.2f}", f"{m['bad1']:.1f}", f"{m['bad2']:.1f}",
+                              f"{m['bad3']:.1f}", f"{m['d1']:.1f}", *extra]) + " |"
+
+
+def plots(outdir, curves, lc_by_model, mc, real_preds):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    outdir.mkdir(parents=True, exist_ok=True)
+    files = {}
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    for n, cs in curves.items():
+        ax.plot(range(1, len(cs) + 1), [c["epe"] for c in cs], marker="o", label=f"{n} EPE")
+    ax.set_xlabel("iterations (cold start)")
+    ax.set_ylabel("EPE (px), held-out synthetic")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(outdir / "error_vs_iters.png")
+    plt.close(fig)
+    files["iters"] = "error_vs_iters.png"
+    if any(lc_by_model.values()):
+        fig, axs = plt.subplots(1, 2, figsize=(9, 3.2), dpi=100)
+        for n, lc in lc_by_model.items():
+            if not lc:
+                continue
+            st = [r["step"] for r in lc]
+            hr = [r["hours"] for r in lc]
+            axs[0].plot(st, [r["val_epe"] for r in lc], label=f"{n} synthetic val EPE")
+            axs[0].plot(st, [r["real_epe"] for r in lc], label=f"{n} motorcycle EPE")
+            axs[1].plot(hr, [r["val_bad2"] for r in lc], label=f"{n} synthetic val bad-2")
+            axs[1].plot(hr, [r["real_bad2"] for r in lc], label=f"{n} motorcycle bad-2")
+        axs[0].set_xlabel("training steps")
+        axs[0].set_ylabel("EPE (px)")
+        axs[0].set_yscale("log")
+        axs[1].set_xlabel("training hours (CPU)")
+        axs[1].set_ylabel("bad-2 (%)")
+        for a in axs:
+            a.grid(alpha=0.3)
+            a.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(outdir / "learning_curve.png")
+        plt.close(fig)
+        files["lc"] = "learning_curve.png"
+    # qualitative: motorcycle
+    vmax = float(np.nanmax(mc["disp"]))
+    panels = [("left", mc["left"]), ("ground truth", mc["disp"])] + list(real_preds.items())
+    fig, axs = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 2.4), dpi=90)
+    for a, (t, im) in zip(axs, panels):
+        a.imshow(im if im.ndim == 3 else im, cmap=None if im.ndim == 3 else "magma", vmin=0, vmax=vmax)
+        a.set_title(t, fontsize=8)
+        a.axis("off")
+    fig.tight_layout()
+    fig.savefig(outdir / "motorcycle.png")
+    plt.close(fig)
+    files["mc"] = "motorcycle.png"
+    return files
+
+
+def _rel(p: Path) -> str:
+    try:
+        return str(p.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(p)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--models", nargs="+", type=Path, default=[ROOT / "models" / "fast.safetensors"])
+    ap.add_argument("--n-stills", type=int, default=40)
+    ap.add_argument("--still-size", default="192x384")
+    ap.add_argument("--n-seqs", type=int, default=8)
+    ap.add_argument("--seq-len", type=int, default=8)
+    ap.add_argument("--max-iters", type=int, default=16)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--quick", action="store_true", help="small sets (smoke test)")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "accuracy.md")
+    ap.add_argument("--json", type=Path, default=None, help="also dump all numbers as JSON here")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if args.quick:
+        args.n_stills, args.n_seqs, args.seq_len, args.max_iters = 6, 2, 4, 8
+    sh, sw = (int(v) for v in args.still_size.split("x"))
+    t_start = time.time()
+
+    models, metas = {}, {}
+    for p in args.models:
+        m, meta = load_model(p)
+        models[meta["name"]] = m
+        metas[meta["name"]] = meta
+
+    stills = [sdata.make_sample(sdata.val_seed(1000 + i), sh, sw) for i in range(args.n_stills)]
+    still_res, curves, times = eval_stills(models, stills, 8, args.max_iters)
+    seqs = [sdata.render_sequence(sdata.val_seed(2000 + i), args.seq_len, 128, 256, motion=1.5, cut_prob=0.1)
+            for i in range(args.n_seqs)]
+    seq_res = eval_sequences(models, seqs)
+    real_res, mc = eval_real(models)
+    real_preds = {"SGBM (filled)": sgbm(mc["left"], mc["right"], 64)[0]}
+    for n, m in models.items():
+        real_preds[f"{n} (8 it)"] = run_model(m, mc["left"], mc["right"], 8)["disp_full"][-1][0].numpy()
+
+    # torch timing at 1248x384 (reference implementation, not the Rust engine)
+    torch_ms = {}
+    for n, m in models.items():
+        l = np.zeros((384, 1248, 3), np.uint8)
+        run_model(m, l, l, 8)
+        t0 = time.perf_counter()
+        run_model(m, l, l, 8)
+        torch_ms[n] = 1000 * (time.perf_counter() - t0)
+
+    lcs = {n: learning_curve(n) for n in models}
+    asset_dir = args.out.parent / "accuracy"
+    files = plots(asset_dir, curves, lcs, mc, real_preds)
+
+    L = []
+    L.append("# Accuracy of the shipped SCV-Stereo models\n")
+    L.append(f"Generated by `training/eval.py` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} "
+             f"({time.time() - t_start:.0f} s, torch {torch.__version__.split('+')[0]}, "
+             f"{args.threads} thread(s)). Every number below was measured in that one run; "
+             "StereoSGBM ran on the same images in the same run. Rerun the command to refresh.\n")
+    L.append("```\nVENV=$(.ci/venv.sh)\n$VENV/bin/python training/eval.py " +
+             " ".join(f"--models {_rel(p)}" for p in args.models) +
+             "\n```\n")
+    L.append("## Models evaluated\n")
+    L.append("| model | trained steps | trained hours (CPU) | params | file |")
+    L.append("|---|---|---|---|---|")
+    for n, m in models.items():
+        L.append(f"| {n} | {metas[n].get('trained_steps', '?')} | {metas[n].get('trained_hours', '?')} | "
+                 f"{count_params(m):,} | models/{n}.safetensors |")
+    L.append("")
+    L.append(f"## Held-out synthetic stills ({args.n_stills} pairs, {sh}x{sw}, cold start, 8 iterations)\n")
+    L.append("Seeds `val_seed(1000 + i)` (>= 10,000,000): never used by training nor to pick checkpoints "
+             "(the training run validates on `val_seed(0..11)` at 128x256). All pixels with ground truth, "
+             "occluded ones included. Disparities span about 0..190 px.\n")
+    L.append("| method | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) | D1 (%) | time per pair |")
+    L.append("|---|---|---|---|---|---|---|")
+    L.append(fmt_row("StereoSGBM (192 disp., filled)", still_res["sgbm"], (f"{1000 * times['sgbm']:.0f} ms",)))
+    for n in models:
+        L.append(fmt_row(n, still_res[n], (f"{1000 * times[n]:.0f} ms (torch, {args.max_iters} it incl.)",)))
+    L.append("")
+    for n in models:
+        e_ratio = still_res["sgbm"]["epe"] / still_res[n]["epe"]
+        b_ratio = still_res["sgbm"]["bad3"] / max(still_res[n]["bad3"], 1e-9)
+        L.append(f"- `{n}` vs SGBM: EPE ratio SGBM/model = {e_ratio:.2f}, bad-3 ratio = {b_ratio:.2f} "
+                 f"(target: at least 2 on both; above 1 means the model is better).")
+    L.append("")
+    L.append(f"![error vs iterations](accuracy/{files['iters']})\n")
+    L.append("Error after each iteration (cold start, upsampled after every iteration):\n")
+    for n, cs in curves.items():
+        L.append(f"- `{n}`: " + ", ".join(f"{i + 1}: {c['epe']:.2f}" for i, c in enumerate(cs)))
+    L.append("")
+    L.append(f"## Held-out sequences ({args.n_seqs} x {args.seq_len} frames, 128x256, ~1.5 px/frame motion, "
+             "10% scene cuts)\n")
+    L.append("Frames after a reset only (the first frame and frames right after a cut are cold in every "
+             "mode). Warm `k`: `k` iterations from the previous frame's `(D, hidden)`.\n")
+    L.append("| method | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) | D1 (%) | EPE vs cold 8 |")
+    L.append("|---|---|---|---|---|---|---|")
+    L.append(fmt_row("StereoSGBM", seq_res["sgbm"]["sgbm"], ("",)))
+    for n in models:
+        c = seq_res[n]["cold8"]["epe"]
+        for k, v in seq_res[n].items():
+            L.append(fmt_row(f"{n} {k}", v, (f"{100 * (v['epe'] / c - 1):+.1f}%",)))
+    L.append("\nTarget: warm 2 within 5% of cold 8.\n")
+    L.append("## Real pair: Middlebury 2014 Motorcycle (scikit-image `stereo_motorcycle`, 500x741)\n")
+    L.append("Available offline in scikit-image 0.26 (`skimage.data.stereo_motorcycle()`); GT covers "
+             f"{100 * mc['valid'].mean():.1f}% of the pixels (7..60 px). Never used as a training texture.\n")
+    L.append("| method | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) | D1 (%) | time |")
+    L.append("|---|---|---|---|---|---|---|")
+    for k, v in real_res.items():
+        label = "StereoSGBM (64 disp., filled)" if k == "sgbm" else k
+        L.append(fmt_row(label, v, (f"{1000 * v['seconds']:.0f} ms",)))
+    L.append(f"\n![motorcycle](accuracy/{files['mc']})\n")
+    L.append("## Candidates (compute at 1248x384)\n")
+    L.append("GFLOP counted from the layer shapes (2 per multiply-add; `eval.gflops`). "
+             "Validation EPE / real bad-2 only for trained models. The 10 frames/s budget of `fast` on "
+             "2 cores is about 10-15 GFLOP per frame (shared notes: ~180 GFLOP/s for dense 3x3 "
+             "convolutions in PyTorch on this machine).\n")
+    L.append("| config | params | GFLOP cold 8 it | GFLOP warm 2 it | GFLOP/iteration | encoders | "
+             "synthetic EPE | real EPE | real bad-2 |")
+    L.append("|---|---|---|---|---|---|---|---|---|")
+    for n, cfg in PRESETS.items():
+        g8, g2 = gflops(cfg), gflops(cfg, iters=2)
+        if n in models:
+            k8 = f"{n} (8 it)"
+            ev = (f"{still_res[n]['epe']:.2f}", f"{real_res[k8]['epe']:.2f}", f"{real_res[k8]['bad2']:.1f}%")
+        else:
+            ev = ("not trained", "-", "-")
+        L.append(f"| {n} | {count_params(ScvStereo(cfg)):,} | {g8['total']:.1f} | {g2['total']:.1f} | "
+                 f"{g8['per_iter']:.2f} | {g8['encoders']:.1f} | {' | '.join(ev)} |")
+    L.append("")
+    for n, ms in torch_ms.items():
+        L.append(f"PyTorch reference time of `{n}` at 1248x384, 8 iterations, {args.threads} thread(s): "
+                 f"{ms:.0f} ms (not the Rust engine; shared 2-core machine).")
+    L.append("")
+    L.append("## Learning curve\n")
+    if "lc" in files:
+        L.append(f"![learning curve](accuracy/{files['lc']})\n")
+        for n, lc in lcs.items():
+            if lc:
+                last = lc[-1]
+                best = min(lc, key=lambda r: r["val_epe"])
+                L.append(f"- `{n}`: {len(lc)} validations; last at step {last['step']} "
+                         f"({last['hours']:.2f} h): val EPE {last['val_epe']:.2f}, motorcycle EPE "
+                         f"{last['real_epe']:.2f} / bad-2 {last['real_bad2']:.1f}%; best val EPE "
+                         f"{best['val_epe']:.2f} at step {best['step']}.")
+    else:
+        L.append("No training log found.")
+    L.append("")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(L) + "\n")
+    if args.json:
+        args.json.write_text(json.dumps({"stills": still_res, "curves": curves, "sequences": seq_res,
+                                         "real": real_res, "torch_ms": torch_ms}, indent=1, default=float))
+    print(f"wrote {args.out} ({time.time() - t_start:.0f} s)")
+    for n in models:
+        print(f"{n}: synthetic EPE {still_res[n]['epe']:.2f} bad-2 {still_res[n]['bad2']:.1f}% | SGBM "
+              f"{still_res['sgbm']['epe']:.2f} / {still_res['sgbm']['bad2']:.1f}% | real EPE "
+              f"{real_res[n + ' (8 it)']['epe']:.2f} bad-2 {real_res[n + ' (8 it)']['bad2']:.1f}% | SGBM "
+              f"{real_res['sgbm']['epe']:.2f} / {real_res['sgbm']['bad2']:.1f}%")
+
+
+if __name__ == "__main__":
+    main()
