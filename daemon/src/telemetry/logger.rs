@@ -1,0 +1,675 @@
+//! The `scv-rerun` thread: turns [`FrameRecord`]s into Rerun archetypes.
+//!
+//! Entity layout (per stream `s`, see `docs/rerun.md`):
+//! `/s/input/{left,right}` JPEG, `/s/output/{disparity,confidence,error}`,
+//! `/s/scene/camera` pinhole with `/s/scene/camera/depth`, `/s/scene/points`,
+//! `/s/net/*` internals, `/s/timings/*` and `/s/state/*` and `/s/metrics/*`
+//! scalars, `/s/log` text; `/telemetry/*` for the logger itself.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::sync::mpsc::Receiver;
+use std::time::{Duration, Instant};
+
+use image::ExtendedColorType;
+use image::codecs::jpeg::JpegEncoder;
+use rerun::datatypes::{ChannelDatatype, TensorBuffer, TensorData};
+
+use super::record::{Calibration, FrameRecord, ImageFormat};
+use super::{Message, Shared, blueprint};
+
+/// Colour range of the disparity image when the record does not say.
+const DEFAULT_MAX_DISPARITY_PX: f32 = 192.0;
+/// Disparity is quantised to u16 with this many steps per pixel (KITTI's convention).
+const DISPARITY_STEPS_PER_PX: f32 = 256.0;
+/// Depth is quantised to u16 millimetres.
+///
+/// Depth ranges (`with_depth_range`) are in these stored units, not in pixels or metres.
+const DEPTH_STEPS_PER_METER: f32 = 1000.0;
+/// Upper end of the error map's colour range, in pixels.
+const ERROR_RANGE_PX: f64 = 8.0;
+/// An error above this many pixels counts as "bad" in the `bad2_percent` series.
+const BAD_THRESHOLD_PX: f32 = 2.0;
+/// Every n-th pixel (in x and y) becomes a point of the colour point cloud.
+const POINT_STRIDE: usize = 4;
+/// How long `finish` waits when no shutdown deadline was given.
+const DEFAULT_FLUSH: Duration = Duration::from_secs(5);
+/// Nice value of the logging thread: inference threads win the CPU.
+const LOGGER_NICE: i32 = 10;
+
+/// Settings fixed at start.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct LoggerOptions {
+    pub jpeg_quality: u8,
+    pub calibration: Option<Calibration>,
+}
+
+/// What was already logged statically for one stream.
+#[derive(Debug, Default)]
+struct StreamState {
+    /// Entity root `/<sanitised stream>`.
+    root: String,
+    /// Calibration and image size of the last logged pinhole.
+    pinhole: Option<(Calibration, usize, usize)>,
+}
+
+pub(super) struct Logger {
+    rec: rerun::RecordingStream,
+    options: LoggerOptions,
+    shared: Arc<Shared>,
+    streams: HashMap<String, StreamState>,
+    /// Stream names in the order they appeared (the blueprint's tabs).
+    stream_roots: Vec<String>,
+    reported_dropped: u64,
+    /// BGR -> RGB conversion scratch.
+    rgb_scratch: Vec<u8>,
+}
+
+impl Logger {
+    pub(super) fn new(
+        rec: rerun::RecordingStream,
+        options: LoggerOptions,
+        shared: Arc<Shared>,
+    ) -> Self {
+        let logger = Self {
+            rec,
+            options,
+            shared,
+            streams: HashMap::new(),
+            stream_roots: Vec::new(),
+            reported_dropped: 0,
+            rgb_scratch: Vec::new(),
+        };
+        logger.log_static(
+            "/telemetry/dropped_frames",
+            &rerun::SeriesLines::new().with_names(["dropped frames (total)"]),
+        );
+        logger
+    }
+
+    /// Handles messages until `Shutdown` (returns its deadline) or until every
+    /// sender is gone (returns `None`).
+    pub(super) fn run(&mut self, receiver: Receiver<Message>) -> Option<Instant> {
+        for message in receiver {
+            match message {
+                Message::Frame(record) => {
+                    self.log_frame(&record);
+                    self.shared.logged.fetch_add(1, Ordering::Relaxed);
+                    self.shared.give_back(record);
+                }
+                Message::Text {
+                    stream,
+                    level,
+                    text,
+                } => {
+                    let path = match stream {
+                        Some(s) => format!("/{}/log", sanitize(&s)),
+                        None => "/telemetry/log".to_owned(),
+                    };
+                    self.log(&path, &rerun::TextLog::new(text).with_level(level));
+                }
+                Message::Shutdown { deadline } => return Some(deadline),
+            }
+        }
+        None
+    }
+
+    /// Flushes until `deadline` and closes the stream (writing the file
+    /// footer). A stream that cannot flush in time is leaked instead of
+    /// dropped, since dropping it would wait for the sink.
+    pub(super) fn finish(mut self, deadline: Option<Instant>) {
+        self.report_drops();
+        let timeout = deadline
+            .map(|d| d.saturating_duration_since(Instant::now()))
+            .unwrap_or(DEFAULT_FLUSH);
+        match self.rec.flush_with_timeout(timeout) {
+            Ok(()) => drop(self.rec),
+            Err(err) => {
+                eprintln!("scvd: warning: Rerun flush failed: {err}");
+                std::mem::forget(self.rec);
+            }
+        }
+    }
+
+    fn log<AS: ?Sized + rerun::AsComponents>(&self, path: &str, value: &AS) {
+        if let Err(err) = self.rec.log(path, value) {
+            self.count_error(&err);
+        }
+    }
+
+    fn log_static<AS: ?Sized + rerun::AsComponents>(&self, path: &str, value: &AS) {
+        if let Err(err) = self.rec.log_static(path, value) {
+            self.count_error(&err);
+        }
+    }
+
+    fn count_error(&self, err: &rerun::RecordingStreamError) {
+        if self.shared.log_errors.fetch_add(1, Ordering::Relaxed) == 0 {
+            eprintln!(
+                "scvd: warning: Rerun logging failed (further errors are only counted): {err}"
+            );
+        }
+    }
+
+    /// Logs the cumulative drop count, and a text entry when it grew.
+    fn report_drops(&mut self) {
+        let dropped = self.shared.dropped.load(Ordering::Relaxed);
+        #[expect(clippy::cast_precision_loss, reason = "a frame count far below 2^52")]
+        self.log(
+            "/telemetry/dropped_frames",
+            &rerun::Scalars::single(dropped as f64),
+        );
+        if dropped > self.reported_dropped {
+            self.log(
+                "/telemetry/log",
+                &rerun::TextLog::new(format!(
+                    "Rerun logging behind: dropped {} frame(s), {dropped} in total",
+                    dropped - self.reported_dropped
+                ))
+                .with_level(rerun::TextLogLevel::WARN),
+            );
+            self.reported_dropped = dropped;
+        }
+    }
+
+    /// The stream's state, logging its static parts (and a new blueprint) the
+    /// first time the stream is seen.
+    fn stream_root(&mut self, stream: &str) -> String {
+        if let Some(state) = self.streams.get(stream) {
+            return state.root.clone();
+        }
+        let root = format!("/{}", sanitize(stream));
+        self.streams.insert(
+            stream.to_owned(),
+            StreamState {
+                root: root.clone(),
+                pinhole: None,
+            },
+        );
+        self.stream_roots.push(root.clone());
+        self.log_static(&format!("{root}/scene"), &rerun::ViewCoordinates::RDF());
+        for (name, _) in super::StageTimings::default().named() {
+            self.log_static(
+                &format!("{root}/timings/{name}"),
+                &rerun::SeriesLines::new().with_names([format!("{name} (ms)")]),
+            );
+        }
+        for (path, name) in [
+            ("state/warm", "warm start (1) / cold (0)"),
+            ("state/iterations", "GRU iterations"),
+            ("net/final_residual", "last iteration mean |ΔD| (1/4 px)"),
+            ("metrics/epe_px", "end-point error (px)"),
+            ("metrics/bad2_percent", "pixels with error > 2 px (%)"),
+        ] {
+            self.log_static(
+                &format!("{root}/{path}"),
+                &rerun::SeriesLines::new().with_names([name]),
+            );
+        }
+        let layout = blueprint::layout(&self.stream_roots);
+        if let Err(err) = layout.send(
+            &self.rec,
+            rerun::blueprint::BlueprintActivation {
+                make_active: true,
+                make_default: true,
+            },
+        ) {
+            self.count_error(&err);
+        }
+        root
+    }
+
+    fn log_frame(&mut self, record: &FrameRecord) {
+        let root = self.stream_root(&record.stream);
+        #[expect(
+            clippy::cast_possible_wrap,
+            reason = "sequence numbers stay far below 2^63"
+        )]
+        self.rec.set_time_sequence("frame", record.sequence as i64);
+        if record.capture_time_nanos != 0 {
+            self.rec.set_time(
+                "capture_time",
+                Duration::from_nanos(record.capture_time_nanos),
+            );
+        } else {
+            self.rec.disable_timeline("capture_time");
+        }
+
+        self.log_images(&root, record);
+        self.log_disparity(&root, record);
+        self.log_internals(&root, record);
+        self.log_scalars(&root, record);
+        self.report_drops();
+    }
+
+    fn log_images(&mut self, root: &str, record: &FrameRecord) {
+        for (side, image) in [("left", &record.left), ("right", &record.right)] {
+            let Some((data, width, height, format)) = image.get() else {
+                continue;
+            };
+            match encode_jpeg(
+                data,
+                width,
+                height,
+                format,
+                self.options.jpeg_quality,
+                &mut self.rgb_scratch,
+            ) {
+                Ok(jpeg) => self.log(
+                    &format!("{root}/input/{side}"),
+                    &rerun::EncodedImage::from_file_contents(jpeg)
+                        .with_media_type(rerun::MediaType::JPEG),
+                ),
+                Err(err) => self.log(
+                    &format!("{root}/log"),
+                    &rerun::TextLog::new(format!(
+                        "JPEG encoding of the {side} image failed: {err}"
+                    ))
+                    .with_level(rerun::TextLogLevel::ERROR),
+                ),
+            }
+        }
+    }
+
+    fn log_disparity(&mut self, root: &str, record: &FrameRecord) {
+        let Some(([_, height, width], disparity)) = record.disparity.get() else {
+            return;
+        };
+        let resolution = [dim_u32(width), dim_u32(height)];
+        let max_disparity = if record.max_disparity_px > 0.0 {
+            record.max_disparity_px
+        } else {
+            DEFAULT_MAX_DISPARITY_PX
+        };
+        self.log(
+            &format!("{root}/output/disparity"),
+            &rerun::DepthImage::from_gray16(
+                quantize_u16(disparity, DISPARITY_STEPS_PER_PX),
+                resolution,
+            )
+            .with_meter(DISPARITY_STEPS_PER_PX)
+            .with_colormap(rerun::components::Colormap::Turbo)
+            .with_depth_range([0.0, f64::from(max_disparity * DISPARITY_STEPS_PER_PX)]),
+        );
+
+        if let Some(([_, gh, gw], gt)) = record.ground_truth.get()
+            && (gh, gw) == (height, width)
+        {
+            let (error, stats) = error_map(disparity, gt);
+            self.log(
+                &format!("{root}/output/error"),
+                &rerun::DepthImage::from_gray16(
+                    quantize_u16(&error, DISPARITY_STEPS_PER_PX),
+                    resolution,
+                )
+                .with_meter(DISPARITY_STEPS_PER_PX)
+                .with_colormap(rerun::components::Colormap::Inferno)
+                .with_depth_range([0.0, ERROR_RANGE_PX * f64::from(DISPARITY_STEPS_PER_PX)]),
+            );
+            if let Some((epe, bad)) = stats {
+                self.log(
+                    &format!("{root}/metrics/epe_px"),
+                    &rerun::Scalars::single(epe),
+                );
+                self.log(
+                    &format!("{root}/metrics/bad2_percent"),
+                    &rerun::Scalars::single(bad * 100.0),
+                );
+            }
+        }
+
+        let Some(calibration) = record.calibration.or(self.options.calibration) else {
+            return;
+        };
+        let pinhole_path = format!("{root}/scene/camera");
+        let state = self.streams.get_mut(&record.stream);
+        let changed = state
+            .as_ref()
+            .is_none_or(|s| s.pinhole != Some((calibration, width, height)));
+        if changed {
+            if let Some(state) = state {
+                state.pinhole = Some((calibration, width, height));
+            }
+            #[expect(clippy::cast_precision_loss, reason = "image sizes are small")]
+            let pinhole = rerun::Pinhole::from_focal_length_and_resolution(
+                [calibration.focal_length_px, calibration.focal_length_px],
+                [width as f32, height as f32],
+            )
+            .with_principal_point(calibration.principal_point_px)
+            .with_image_plane_distance(1.0);
+            self.log_static(&pinhole_path, &pinhole);
+        }
+        let focal_baseline = calibration.focal_length_px * calibration.baseline_meters;
+        let depth_mm: Vec<u8> = disparity
+            .iter()
+            .flat_map(|&d| depth_u16(focal_baseline, d).to_le_bytes())
+            .collect();
+        let far_mm = (f64::from(focal_baseline) / 2.0).min(65.0) * f64::from(DEPTH_STEPS_PER_METER);
+        self.log(
+            &format!("{pinhole_path}/depth"),
+            &rerun::DepthImage::from_gray16(depth_mm, resolution)
+                .with_meter(DEPTH_STEPS_PER_METER)
+                .with_colormap(rerun::components::Colormap::Turbo)
+                .with_depth_range([0.0, far_mm]),
+        );
+        if record.internals.any()
+            && let Some((pixels, iw, ih, format)) = record.left.get()
+            && (iw, ih) == (width, height)
+        {
+            let (positions, colors) =
+                point_cloud(disparity, width, height, &calibration, pixels, format);
+            self.log(
+                &format!("{root}/scene/points"),
+                &rerun::Points3D::new(positions)
+                    .with_colors(colors)
+                    .with_radii([rerun::components::Radius::new_ui_points(1.5)]),
+            );
+        }
+    }
+
+    fn log_internals(&self, root: &str, record: &FrameRecord) {
+        let internals = &record.internals;
+        let max_quarter = f64::from(if record.max_disparity_px > 0.0 {
+            record.max_disparity_px
+        } else {
+            DEFAULT_MAX_DISPARITY_PX
+        }) / 4.0;
+        if let Some(([k, h, w], costs)) = internals.topk_cost.get() {
+            self.log(
+                &format!("{root}/output/confidence"),
+                &rerun::DepthImage::from_data_type_and_bytes(
+                    f32_bytes(&top1_probability(k, h * w, costs)),
+                    [dim_u32(w), dim_u32(h)],
+                    ChannelDatatype::F32,
+                )
+                .with_meter(1.0)
+                .with_colormap(rerun::components::Colormap::Viridis)
+                .with_depth_range([0.0, 1.0]),
+            );
+            self.log(
+                &format!("{root}/net/topk_cost"),
+                &rerun::Tensor::new(tensor([k, h, w], costs, ["k", "height", "width"])),
+            );
+        }
+        if let Some((dims, disp)) = internals.topk_disparity.get() {
+            self.log(
+                &format!("{root}/net/topk_disparity"),
+                &rerun::Tensor::new(tensor(dims, disp, ["k", "height", "width"]))
+                    .with_value_range([0.0, max_quarter]),
+            );
+        }
+        if let Some(([c, h, w], encoded)) = internals.encoded_cost.get() {
+            let levels = usize::try_from(internals.encoded_cost_levels)
+                .ok()
+                .filter(|&l| l > 0 && c.is_multiple_of(l))
+                .unwrap_or(1);
+            let shape = [levels, c / levels, h, w].map(dim_u64);
+            self.log(
+                &format!("{root}/net/encoded_cost"),
+                &rerun::Tensor::new(
+                    TensorData::new(shape.to_vec(), TensorBuffer::F32(encoded.to_vec().into()))
+                        .with_dim_names(["level", "bin", "height", "width"]),
+                ),
+            );
+            self.log(
+                &format!("{root}/net/encoded_cost_iteration"),
+                &rerun::Scalars::single(f64::from(internals.encoded_cost_iteration)),
+            );
+        }
+        if let Some((dims, iters)) = internals.iteration_disparity.get() {
+            self.log(
+                &format!("{root}/net/iteration_disparity"),
+                &rerun::Tensor::new(tensor(dims, iters, ["iteration", "height", "width"]))
+                    .with_value_range([0.0, max_quarter]),
+            );
+        }
+    }
+
+    fn log_scalars(&self, root: &str, record: &FrameRecord) {
+        for (name, time) in record.timings.named() {
+            if let Some(time) = time {
+                self.log(
+                    &format!("{root}/timings/{name}"),
+                    &rerun::Scalars::single(time.as_secs_f64() * 1e3),
+                );
+            }
+        }
+        if !record.residuals.is_empty() {
+            self.log(
+                &format!("{root}/net/residuals"),
+                &rerun::BarChart::new(record.residuals.as_slice()),
+            );
+            if let Some(&last) = record.residuals.last() {
+                self.log(
+                    &format!("{root}/net/final_residual"),
+                    &rerun::Scalars::single(f64::from(last)),
+                );
+            }
+        }
+        #[expect(clippy::cast_precision_loss, reason = "iteration counts are small")]
+        self.log(
+            &format!("{root}/state/iterations"),
+            &rerun::Scalars::single(record.residuals.len() as f64),
+        );
+        self.log(
+            &format!("{root}/state/warm"),
+            &rerun::Scalars::single(if record.warm { 1.0 } else { 0.0 }),
+        );
+        if let Some(reason) = record.reset_reason {
+            self.log(
+                &format!("{root}/log"),
+                &rerun::TextLog::new(format!("frame {}: cold start ({reason})", record.sequence))
+                    .with_level(rerun::TextLogLevel::INFO),
+            );
+        }
+    }
+}
+
+/// Entity-path-safe stream name.
+fn sanitize(stream: &str) -> String {
+    let s: String = stream
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '_' || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    if s.is_empty() { "stream".to_owned() } else { s }
+}
+
+fn dim_u32(n: usize) -> u32 {
+    u32::try_from(n).unwrap_or(u32::MAX)
+}
+
+fn dim_u64(n: usize) -> u64 {
+    u64::try_from(n).unwrap_or(u64::MAX)
+}
+
+fn tensor(dims: [usize; 3], values: &[f32], names: [&str; 3]) -> TensorData {
+    TensorData::new(
+        dims.map(dim_u64).to_vec(),
+        TensorBuffer::F32(values.to_vec().into()),
+    )
+    .with_dim_names(names)
+}
+
+/// Little-endian bytes of f32 values.
+fn f32_bytes(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+/// `round(v · scale)` as little-endian u16 bytes; non-finite and negative
+/// values become 0, large ones saturate.
+pub(super) fn quantize_u16(values: &[f32], scale: f32) -> Vec<u8> {
+    values
+        .iter()
+        .flat_map(|&v| {
+            let q = if v.is_finite() && v > 0.0 {
+                #[expect(
+                    clippy::cast_possible_truncation,
+                    clippy::cast_sign_loss,
+                    reason = "clamped to the u16 range first"
+                )]
+                let q = (v * scale).round().min(f32::from(u16::MAX)) as u16;
+                q
+            } else {
+                0
+            };
+            q.to_le_bytes()
+        })
+        .collect()
+}
+
+/// Depth `f·B / d` in millimetres; 0 (unknown) for `d ≤ 0` or beyond 65.5 m.
+fn depth_u16(focal_baseline: f32, disparity: f32) -> u16 {
+    if !(disparity.is_finite() && disparity > 0.0) {
+        return 0;
+    }
+    let mm = (focal_baseline / disparity * DEPTH_STEPS_PER_METER).round();
+    if mm.is_finite() && mm < f32::from(u16::MAX) {
+        #[expect(
+            clippy::cast_possible_truncation,
+            clippy::cast_sign_loss,
+            reason = "checked to be in 0..u16::MAX"
+        )]
+        let mm = mm as u16;
+        mm
+    } else {
+        0
+    }
+}
+
+/// `|d − gt|` where the ground truth is valid (finite, ≥ 0; otherwise 0) and
+/// `(mean error, fraction above 2 px)` over the valid pixels.
+pub(super) fn error_map(disparity: &[f32], gt: &[f32]) -> (Vec<f32>, Option<(f64, f64)>) {
+    let mut sum = 0.0f64;
+    let mut bad = 0usize;
+    let mut valid = 0usize;
+    let error = disparity
+        .iter()
+        .zip(gt)
+        .map(|(&d, &g)| {
+            if g.is_finite() && g >= 0.0 && d.is_finite() {
+                let e = (d - g).abs();
+                sum += f64::from(e);
+                valid += 1;
+                bad += usize::from(e > BAD_THRESHOLD_PX);
+                e
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    #[expect(
+        clippy::cast_precision_loss,
+        reason = "pixel counts are far below 2^52"
+    )]
+    let stats = (valid > 0).then(|| (sum / valid as f64, bad as f64 / valid as f64));
+    (error, stats)
+}
+
+/// Probability of the best candidate under a softmax over the K kept costs
+/// (`[K, pixels]`, any order): 1 when one candidate dominates, 1/K when all
+/// are equal.
+pub(super) fn top1_probability(k: usize, pixels: usize, costs: &[f32]) -> Vec<f32> {
+    (0..pixels)
+        .map(|p| {
+            let candidates = || (0..k).filter_map(|i| costs.get(i * pixels + p).copied());
+            let best = candidates().fold(f32::NEG_INFINITY, f32::max);
+            if !best.is_finite() {
+                return 0.0;
+            }
+            let sum: f32 = candidates().map(|c| (c - best).exp()).sum();
+            if sum > 0.0 { 1.0 / sum } else { 0.0 }
+        })
+        .collect()
+}
+
+/// Every `POINT_STRIDE`-th pixel with a valid disparity, back-projected into
+/// the left camera (RDF, metres) and coloured from the left image.
+fn point_cloud(
+    disparity: &[f32],
+    width: usize,
+    height: usize,
+    calibration: &Calibration,
+    pixels: &[u8],
+    format: ImageFormat,
+) -> (Vec<[f32; 3]>, Vec<rerun::Color>) {
+    let f = calibration.focal_length_px;
+    let [cx, cy] = calibration.principal_point_px;
+    let fb = f * calibration.baseline_meters;
+    let channels = format.channels();
+    let mut positions = Vec::new();
+    let mut colors = Vec::new();
+    for y in (0..height).step_by(POINT_STRIDE) {
+        for x in (0..width).step_by(POINT_STRIDE) {
+            let i = y * width + x;
+            let Some(&d) = disparity.get(i) else { continue };
+            let mm = depth_u16(fb, d);
+            if mm == 0 {
+                continue;
+            }
+            let z = f32::from(mm) / DEPTH_STEPS_PER_METER;
+            #[expect(clippy::cast_precision_loss, reason = "image coordinates are small")]
+            let (u, v) = (x as f32, y as f32);
+            positions.push([(u - cx) * z / f, (v - cy) * z / f, z]);
+            let px = pixels.get(i * channels..(i + 1) * channels).unwrap_or(&[]);
+            colors.push(match (format, px) {
+                (ImageFormat::Rgb8, &[r, g, b]) => rerun::Color::from_rgb(r, g, b),
+                (ImageFormat::Bgr8, &[b, g, r]) => rerun::Color::from_rgb(r, g, b),
+                (ImageFormat::Gray8, &[l]) => rerun::Color::from_rgb(l, l, l),
+                _ => rerun::Color::from_rgb(128, 128, 128),
+            });
+        }
+    }
+    (positions, colors)
+}
+
+/// JPEG bytes of a packed 8-bit image.
+fn encode_jpeg(
+    data: &[u8],
+    width: usize,
+    height: usize,
+    format: ImageFormat,
+    quality: u8,
+    rgb_scratch: &mut Vec<u8>,
+) -> Result<Vec<u8>, image::ImageError> {
+    let mut out = Vec::with_capacity(data.len() / 8);
+    let (pixels, color) = match format {
+        ImageFormat::Gray8 => (data, ExtendedColorType::L8),
+        ImageFormat::Rgb8 => (data, ExtendedColorType::Rgb8),
+        ImageFormat::Bgr8 => {
+            rgb_scratch.clear();
+            rgb_scratch.extend(data.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]));
+            (rgb_scratch.as_slice(), ExtendedColorType::Rgb8)
+        }
+    };
+    JpegEncoder::new_with_quality(&mut out, quality).encode(
+        pixels,
+        dim_u32(width),
+        dim_u32(height),
+        color,
+    )?;
+    Ok(out)
+}
+
+/// Lowers the calling thread's scheduling priority so that inference threads
+/// get the CPU first; failure only costs priority, so it is ignored.
+pub(super) fn lower_thread_priority() {
+    #[cfg(target_os = "linux")]
+    #[expect(
+        unsafe_code,
+        reason = "setpriority has no safe wrapper in std; it only changes this thread's nice value"
+    )]
+    // SAFETY: gettid and setpriority take plain integers and touch no memory of ours;
+    // on Linux PRIO_PROCESS with a thread id changes only that thread's nice value.
+    unsafe {
+        let tid = libc::gettid();
+        #[expect(clippy::cast_sign_loss, reason = "thread ids are positive")]
+        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, LOGGER_NICE);
+    }
+}

@@ -1,0 +1,563 @@
+//! Rerun telemetry: what the daemon sees and what the network does inside,
+//! streamed live or to a file, without ever making inference wait.
+//!
+//! Brief overview: [`RerunArgs`] (the `--rerun …` flags shared by `scvd infer`,
+//! `serve` and `demo`) start a [`Telemetry`] with [`Telemetry::start`], which
+//! returns `None` when Rerun is off (then nothing Rerun-related exists). The
+//! inference side takes a recycled [`FrameRecord`] with
+//! [`TelemetryHandle::record`], fills it (plain copies into buffers that keep
+//! their capacity), and gives it back with [`TelemetryHandle::submit`]. Both
+//! never block: when the `scv-rerun` thread is behind, the frame is dropped
+//! and counted. The thread owns the `RecordingStream`, does all encoding
+//! (JPEG, quantisation, confidence, depth, point clouds), logs, and returns the
+//! record to the pool. [`Telemetry::shutdown`] flushes with a timeout.
+//!
+//! The entity layout, the CLI syntax and the blueprint are described in
+//! `docs/rerun.md`.
+
+// TODO(rerun): remove once `scvd infer`, `serve` and `demo` (landing separately) call in.
+#![allow(dead_code, unused_imports)]
+
+mod blueprint;
+mod logger;
+mod record;
+
+use std::fmt;
+use std::path::PathBuf;
+use std::str::FromStr;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+pub use record::{
+    Calibration, FrameRecord, Image8, ImageFormat, InternalsRecord, Planes, RecordError,
+    StageTimings,
+};
+
+/// Default gRPC port (the viewer's default too).
+pub const DEFAULT_PORT: u16 = 9876;
+/// Default URL for `--rerun connect`.
+pub const DEFAULT_CONNECT_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
+/// Records queued for the logging thread before frames are dropped.
+const QUEUE_CAPACITY: usize = 4;
+/// Records in the pool: the queue, the one being logged, and a few being filled.
+const POOL_SIZE: usize = QUEUE_CAPACITY + 4;
+
+/// Where Rerun data goes.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum RerunMode {
+    /// Nothing is logged; no Rerun object is created.
+    #[default]
+    Off,
+    /// Start a `rerun` viewer from `PATH` (or reuse one on port 9876) and stream to it.
+    Spawn,
+    /// Stream to a running viewer's gRPC proxy (`rerun+http://HOST:PORT/proxy`).
+    Connect(String),
+    /// Host a gRPC server that viewers attach to; keeps a bounded history.
+    Serve { bind_ip: String, port: u16 },
+    /// Write an `.rrd` file.
+    Save(PathBuf),
+}
+
+/// Why a `--rerun` value could not be parsed.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum RerunModeError {
+    #[error(
+        "unknown Rerun mode {0:?}; expected off, spawn, connect[=URL], serve[=[IP:]PORT] or save=FILE"
+    )]
+    Unknown(String),
+    #[error("`save` needs a file: --rerun save=FILE.rrd")]
+    MissingFile,
+    #[error("`{mode}` takes no value, got {value:?}")]
+    UnexpectedValue { mode: &'static str, value: String },
+    #[error("invalid port {0:?} for --rerun serve (expected serve=PORT or serve=IP:PORT)")]
+    InvalidPort(String),
+}
+
+impl FromStr for RerunMode {
+    type Err = RerunModeError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let (mode, value) = match s.split_once('=') {
+            Some((m, v)) => (m.trim(), Some(v.trim())),
+            None => (s.trim(), None),
+        };
+        match (mode, value) {
+            ("off" | "none", None) => Ok(Self::Off),
+            ("spawn", None) => Ok(Self::Spawn),
+            ("off" | "none", Some(v)) => Err(RerunModeError::UnexpectedValue {
+                mode: "off",
+                value: v.to_owned(),
+            }),
+            ("spawn", Some(v)) => Err(RerunModeError::UnexpectedValue {
+                mode: "spawn",
+                value: v.to_owned(),
+            }),
+            ("connect", None | Some("")) => Ok(Self::Connect(DEFAULT_CONNECT_URL.to_owned())),
+            ("connect", Some(url)) => Ok(Self::Connect(connect_url(url))),
+            ("serve", None | Some("")) => Ok(Self::Serve {
+                bind_ip: "127.0.0.1".to_owned(),
+                port: DEFAULT_PORT,
+            }),
+            ("serve", Some(v)) => {
+                let (ip, port) = match v.rsplit_once(':') {
+                    Some((ip, port)) => (ip.trim_matches(['[', ']']), port),
+                    None => ("127.0.0.1", v),
+                };
+                let port = port
+                    .parse::<u16>()
+                    .map_err(|_| RerunModeError::InvalidPort(v.to_owned()))?;
+                Ok(Self::Serve {
+                    bind_ip: ip.to_owned(),
+                    port,
+                })
+            }
+            ("save", None | Some("")) => Err(RerunModeError::MissingFile),
+            ("save", Some(path)) => Ok(Self::Save(PathBuf::from(path))),
+            _ => Err(RerunModeError::Unknown(s.to_owned())),
+        }
+    }
+}
+
+/// `HOST:PORT` or a full `rerun+http://…/proxy` URL.
+fn connect_url(value: &str) -> String {
+    if value.contains("://") {
+        value.to_owned()
+    } else {
+        format!("rerun+http://{value}/proxy")
+    }
+}
+
+impl fmt::Display for RerunMode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Off => f.write_str("off"),
+            Self::Spawn => f.write_str("spawn"),
+            Self::Connect(url) => write!(f, "connect={url}"),
+            Self::Serve { bind_ip, port } => write!(f, "serve={bind_ip}:{port}"),
+            Self::Save(path) => write!(f, "save={}", path.display()),
+        }
+    }
+}
+
+/// Parses `FX,CX,CY,BASELINE_M`.
+fn parse_calibration(s: &str) -> Result<Calibration, String> {
+    let values: Vec<f32> = s
+        .split(',')
+        .map(|v| v.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("calibration {s:?}: {e}"))?;
+    let [fx, cx, cy, baseline] = values[..] else {
+        return Err(format!(
+            "calibration {s:?} must be FOCAL_PX,CX_PX,CY_PX,BASELINE_M"
+        ));
+    };
+    if !(fx > 0.0 && baseline > 0.0) {
+        return Err(format!(
+            "calibration {s:?}: focal length and baseline must be positive"
+        ));
+    }
+    Ok(Calibration {
+        focal_length_px: fx,
+        principal_point_px: [cx, cy],
+        baseline_meters: baseline,
+    })
+}
+
+/// The `--rerun*` flags of `scvd infer`, `scvd serve` and `scvd demo`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RerunArgs {
+    /// Stream to Rerun: off | spawn | connect[=URL or HOST:PORT] | serve[=[IP:]PORT] | save=FILE.rrd
+    #[arg(long, value_name = "MODE", default_value = "off")]
+    pub rerun: RerunMode,
+    /// Log the network internals (cost volume, encoded costs, per-iteration
+    /// disparity, colour point cloud) every N frames; 0 never.
+    #[arg(long, value_name = "N", default_value_t = 10)]
+    pub rerun_internals_every: u32,
+    /// Log the input images, disparity and maps every N frames (timings,
+    /// residuals and state are logged every frame).
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    pub rerun_images_every: u32,
+    /// History kept by `--rerun serve` for viewers that connect late (oldest dropped first).
+    #[arg(long, value_name = "SIZE", default_value = "512MiB")]
+    pub rerun_memory_limit: String,
+    /// Calibration for depth and the 3D view when the stream does not carry
+    /// one: FOCAL_PX,CX_PX,CY_PX,BASELINE_M.
+    #[arg(long, value_name = "F,CX,CY,B", value_parser = parse_calibration)]
+    pub rerun_calibration: Option<Calibration>,
+    /// JPEG quality of the logged input images (1-100).
+    #[arg(long, value_name = "Q", default_value_t = 80, value_parser = clap::value_parser!(u8).range(1..=100))]
+    pub rerun_jpeg_quality: u8,
+}
+
+impl Default for RerunArgs {
+    fn default() -> Self {
+        Self {
+            rerun: RerunMode::Off,
+            rerun_internals_every: 10,
+            rerun_images_every: 1,
+            rerun_memory_limit: "512MiB".to_owned(),
+            rerun_calibration: None,
+            rerun_jpeg_quality: 80,
+        }
+    }
+}
+
+/// Why telemetry could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum TelemetryError {
+    #[error("could not start the Rerun recording ({mode})")]
+    Recording {
+        mode: RerunMode,
+        #[source]
+        source: rerun::RecordingStreamError,
+    },
+    #[error("invalid --rerun-memory-limit {value:?}: {message}")]
+    MemoryLimit { value: String, message: String },
+    #[error("could not start the scv-rerun thread")]
+    Thread(#[source] std::io::Error),
+}
+
+/// Counters, readable at any time.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TelemetryStats {
+    /// Records accepted by [`TelemetryHandle::submit`].
+    pub submitted: u64,
+    /// Frames dropped because the logging thread was behind.
+    pub dropped: u64,
+    /// Records fully logged.
+    pub logged: u64,
+    /// Rerun calls that returned an error.
+    pub log_errors: u64,
+}
+
+/// What the logging thread receives.
+enum Message {
+    Frame(Box<FrameRecord>),
+    Text {
+        stream: Option<String>,
+        level: &'static str,
+        text: String,
+    },
+    /// Log what is queued, then flush until `deadline`.
+    Shutdown {
+        deadline: Instant,
+    },
+}
+
+/// State shared by the handles and the logging thread.
+struct Shared {
+    #[expect(
+        clippy::vec_box,
+        reason = "records travel boxed through the queue and back; the pool keeps the boxes"
+    )]
+    pool: Mutex<Vec<Box<FrameRecord>>>,
+    submitted: AtomicU64,
+    dropped: AtomicU64,
+    logged: AtomicU64,
+    log_errors: AtomicU64,
+    closing: AtomicBool,
+}
+
+impl Shared {
+    fn give_back(&self, mut record: Box<FrameRecord>) {
+        record.clear();
+        if let Ok(mut pool) = self.pool.lock() {
+            pool.push(record);
+        }
+    }
+
+    fn stats(&self) -> TelemetryStats {
+        TelemetryStats {
+            submitted: self.submitted.load(Ordering::Relaxed),
+            dropped: self.dropped.load(Ordering::Relaxed),
+            logged: self.logged.load(Ordering::Relaxed),
+            log_errors: self.log_errors.load(Ordering::Relaxed),
+        }
+    }
+}
+
+/// Logging cadence.
+#[derive(Debug, Clone, Copy)]
+struct Cadence {
+    internals_every: u32,
+    images_every: u32,
+}
+
+/// A cheap, cloneable handle for inference threads (one per stream worker).
+/// Never blocks.
+#[derive(Clone)]
+pub struct TelemetryHandle {
+    sender: SyncSender<Message>,
+    shared: Arc<Shared>,
+    cadence: Cadence,
+}
+
+impl fmt::Debug for TelemetryHandle {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("TelemetryHandle")
+            .field("stats", &self.shared.stats())
+            .finish_non_exhaustive()
+    }
+}
+
+impl TelemetryHandle {
+    /// Whether the frame with this sequence number should capture the network
+    /// internals (ask the engine for them only then).
+    pub fn wants_internals(&self, sequence: u64) -> bool {
+        self.cadence.internals_every > 0
+            && sequence.is_multiple_of(u64::from(self.cadence.internals_every))
+    }
+
+    /// Whether the frame with this sequence number logs images (copy them
+    /// into the record only then).
+    pub fn wants_images(&self, sequence: u64) -> bool {
+        sequence.is_multiple_of(u64::from(self.cadence.images_every))
+    }
+
+    /// A cleared record from the pool, or `None` (counted as a dropped frame)
+    /// when every record is still queued or being logged.
+    pub fn record(&self) -> Option<Box<FrameRecord>> {
+        if self.shared.closing.load(Ordering::Relaxed) {
+            return None;
+        }
+        let record = self.shared.pool.lock().ok().and_then(|mut pool| pool.pop());
+        if record.is_none() {
+            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+        record
+    }
+
+    /// Queues a filled record; when the queue is full the frame is dropped,
+    /// counted, and the record goes back to the pool. Returns whether it was
+    /// queued.
+    pub fn submit(&self, record: Box<FrameRecord>) -> bool {
+        if self.shared.closing.load(Ordering::Relaxed) {
+            self.shared.give_back(record);
+            return false;
+        }
+        match self.sender.try_send(Message::Frame(record)) {
+            Ok(()) => {
+                self.shared.submitted.fetch_add(1, Ordering::Relaxed);
+                true
+            }
+            Err(TrySendError::Full(Message::Frame(record)))
+            | Err(TrySendError::Disconnected(Message::Frame(record))) => {
+                self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+                self.shared.give_back(record);
+                false
+            }
+            Err(_) => false,
+        }
+    }
+
+    /// Logs a text entry (a dropped or failed frame, a state change) under
+    /// `/<stream>/log`, or `/telemetry/log` without a stream. `level` is one
+    /// of rerun's `TextLogLevel` names ("ERROR", "WARN", "INFO", ...). Dropped
+    /// (and counted) when the queue is full; returns whether it was queued.
+    pub fn log_text(
+        &self,
+        stream: Option<&str>,
+        level: &'static str,
+        text: impl Into<String>,
+    ) -> bool {
+        let message = Message::Text {
+            stream: stream.map(str::to_owned),
+            level,
+            text: text.into(),
+        };
+        let queued = self.sender.try_send(message).is_ok();
+        if !queued {
+            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+        queued
+    }
+
+    /// Current counters.
+    pub fn stats(&self) -> TelemetryStats {
+        self.shared.stats()
+    }
+}
+
+/// The running telemetry: the `scv-rerun` thread and a handle to it.
+pub struct Telemetry {
+    handle: TelemetryHandle,
+    thread: Option<JoinHandle<()>>,
+    done: Receiver<()>,
+    mode: RerunMode,
+}
+
+impl fmt::Debug for Telemetry {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Telemetry")
+            .field("mode", &self.mode)
+            .field("stats", &self.handle.stats())
+            .finish_non_exhaustive()
+    }
+}
+
+impl std::ops::Deref for Telemetry {
+    type Target = TelemetryHandle;
+
+    fn deref(&self) -> &TelemetryHandle {
+        &self.handle
+    }
+}
+
+/// How long [`Drop`] waits for the logging thread when `shutdown` was not called.
+const DROP_FLUSH_TIMEOUT: Duration = Duration::from_secs(2);
+
+impl Telemetry {
+    /// Starts telemetry as `args` say; `Ok(None)` when `--rerun off`.
+    /// `application_id` names the recording (e.g. `"scvd serve"`).
+    pub fn start(
+        args: &RerunArgs,
+        application_id: &'static str,
+    ) -> Result<Option<Self>, TelemetryError> {
+        if args.rerun == RerunMode::Off {
+            return Ok(None);
+        }
+        let rec = open_recording(args, application_id)?;
+        let shared = Arc::new(Shared {
+            pool: Mutex::new((0..POOL_SIZE).map(|_| Box::default()).collect()),
+            submitted: AtomicU64::new(0),
+            dropped: AtomicU64::new(0),
+            logged: AtomicU64::new(0),
+            log_errors: AtomicU64::new(0),
+            closing: AtomicBool::new(false),
+        });
+        let (sender, receiver) = mpsc::sync_channel(QUEUE_CAPACITY);
+        let (done_tx, done) = mpsc::sync_channel(1);
+        let cadence = Cadence {
+            internals_every: args.rerun_internals_every,
+            images_every: args.rerun_images_every.max(1),
+        };
+        let mut logger = logger::Logger::new(
+            rec,
+            logger::LoggerOptions {
+                jpeg_quality: args.rerun_jpeg_quality,
+                calibration: args.rerun_calibration,
+            },
+            shared.clone(),
+        );
+        let thread = std::thread::Builder::new()
+            .name("scv-rerun".to_owned())
+            .spawn(move || {
+                logger::lower_thread_priority();
+                let deadline = logger.run(receiver);
+                logger.finish(deadline);
+                done_tx.send(()).ok();
+            })
+            .map_err(TelemetryError::Thread)?;
+        Ok(Some(Self {
+            handle: TelemetryHandle {
+                sender,
+                shared,
+                cadence,
+            },
+            thread: Some(thread),
+            done,
+            mode: args.rerun.clone(),
+        }))
+    }
+
+    /// A handle for another thread.
+    pub fn handle(&self) -> TelemetryHandle {
+        self.handle.clone()
+    }
+
+    /// Where this telemetry streams to.
+    pub fn mode(&self) -> &RerunMode {
+        &self.mode
+    }
+
+    /// Logs what is queued, flushes the sink, and stops the thread, waiting
+    /// at most `timeout` in all. Returns the final counters; a thread that
+    /// did not finish in time (e.g. a viewer that never connected) is left
+    /// behind, detached.
+    pub fn shutdown(mut self, timeout: Duration) -> TelemetryStats {
+        self.stop(timeout);
+        self.handle.stats()
+    }
+
+    fn stop(&mut self, timeout: Duration) {
+        let Some(thread) = self.thread.take() else {
+            return;
+        };
+        let deadline = Instant::now() + timeout;
+        self.handle.shared.closing.store(true, Ordering::Relaxed);
+        // The queue may be full; the thread is draining it, so retry until the deadline.
+        let mut message = Message::Shutdown { deadline };
+        loop {
+            match self.handle.sender.try_send(message) {
+                Ok(()) | Err(TrySendError::Disconnected(_)) => break,
+                Err(TrySendError::Full(m)) => {
+                    if Instant::now() >= deadline {
+                        return;
+                    }
+                    message = m;
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            }
+        }
+        match self
+            .done
+            .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+        {
+            Ok(()) | Err(RecvTimeoutError::Disconnected) => {
+                thread.join().ok();
+            }
+            Err(RecvTimeoutError::Timeout) => {
+                eprintln!(
+                    "scvd: warning: Rerun did not flush within {timeout:?} ({}); continuing without it",
+                    self.mode
+                );
+            }
+        }
+    }
+}
+
+impl Drop for Telemetry {
+    fn drop(&mut self) {
+        self.stop(DROP_FLUSH_TIMEOUT);
+    }
+}
+
+fn open_recording(
+    args: &RerunArgs,
+    application_id: &'static str,
+) -> Result<rerun::RecordingStream, TelemetryError> {
+    let builder = rerun::RecordingStreamBuilder::new(application_id);
+    let wrap = |source| TelemetryError::Recording {
+        mode: args.rerun.clone(),
+        source,
+    };
+    match &args.rerun {
+        RerunMode::Off => Ok(rerun::RecordingStream::disabled()),
+        RerunMode::Spawn => builder.spawn().map_err(wrap),
+        RerunMode::Connect(url) => builder.connect_grpc_opts(url.clone()).map_err(wrap),
+        RerunMode::Serve { bind_ip, port } => {
+            let memory_limit =
+                rerun::MemoryLimit::parse(&args.rerun_memory_limit).map_err(|message| {
+                    TelemetryError::MemoryLimit {
+                        value: args.rerun_memory_limit.clone(),
+                        message,
+                    }
+                })?;
+            let options = rerun::ServerOptions {
+                memory_limit,
+                playback_behavior: rerun::PlaybackBehavior::NewestFirst,
+                ..Default::default()
+            };
+            builder
+                .serve_grpc_opts(bind_ip, *port, options)
+                .map_err(wrap)
+        }
+        RerunMode::Save(path) => builder.save(path).map_err(wrap),
+    }
+}
+
+#[cfg(test)]
+mod tests;

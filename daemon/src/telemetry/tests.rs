@@ -1,0 +1,386 @@
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use super::*;
+
+fn args(mode: RerunMode) -> RerunArgs {
+    RerunArgs {
+        rerun: mode,
+        rerun_calibration: Some(Calibration {
+            focal_length_px: 100.0,
+            principal_point_px: [16.0, 8.0],
+            baseline_meters: 0.1,
+        }),
+        ..RerunArgs::default()
+    }
+}
+
+fn temp_path(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("scv-telemetry-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+/// Fills a record as the inference side would, for a 32x16 frame.
+fn fill(record: &mut FrameRecord, sequence: u64, internals: bool) {
+    let (w, h) = (32, 16);
+    let (qw, qh, k, iters) = (8, 4, 8, 3);
+    record.set_stream("cam0");
+    record.sequence = sequence;
+    record.capture_time_nanos = 5_000_000_000 + 33_000_000 * sequence;
+    let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
+    record
+        .left
+        .set(&rgb, w, h, w * 3, ImageFormat::Rgb8)
+        .unwrap();
+    record
+        .right
+        .set(&rgb, w, h, w * 3, ImageFormat::Bgr8)
+        .unwrap();
+    let disparity: Vec<f32> = (0..w * h).map(|i| 1.0 + (i % w) as f32 * 0.5).collect();
+    record.disparity.set(1, h, w, &disparity).unwrap();
+    let gt: Vec<f32> = disparity.iter().map(|d| d + 0.25).collect();
+    record.ground_truth.set(1, h, w, &gt).unwrap();
+    record.max_disparity_px = 64.0;
+    if internals {
+        let costs: Vec<f32> = (0..k * qh * qw)
+            .map(|i| -((i / (qh * qw)) as f32))
+            .collect();
+        let disp: Vec<f32> = (0..k * qh * qw).map(|i| (i % 16) as f32).collect();
+        record.internals.topk_cost.set(k, qh, qw, &costs).unwrap();
+        record
+            .internals
+            .topk_disparity
+            .set(k, qh, qw, &disp)
+            .unwrap();
+        record
+            .internals
+            .encoded_cost
+            .set(45, qh, qw, &vec![0.5; 45 * qh * qw])
+            .unwrap();
+        record.internals.encoded_cost_levels = 5;
+        record.internals.encoded_cost_iteration = 1;
+        record
+            .internals
+            .iteration_disparity
+            .set(iters, qh, qw, &vec![2.0; iters * qh * qw])
+            .unwrap();
+    }
+    record.set_residuals(&[1.0, 0.5, 0.25]);
+    record.timings = StageTimings {
+        encoder: Some(Duration::from_millis(3)),
+        cost_volume: Some(Duration::from_millis(2)),
+        iterations: Some(Duration::from_millis(5)),
+        upsampling: Some(Duration::from_millis(1)),
+        transport: None,
+        total: Some(Duration::from_millis(11)),
+    };
+    record.warm = sequence > 0;
+    record.reset_reason = (sequence == 0).then_some("first frame");
+}
+
+/// Rows per entity path (non-static chunks) and the timelines seen, of the
+/// recording store in an .rrd file.
+fn read_rrd(path: &Path) -> (BTreeMap<String, usize>, Vec<String>) {
+    let mut file = std::fs::File::open(path).unwrap();
+    let stores =
+        rerun::ChunkStore::from_rrd_reader(&rerun::ChunkStoreConfig::default(), &mut file).unwrap();
+    let mut rows = BTreeMap::new();
+    let mut timelines = std::collections::BTreeSet::new();
+    for (id, store) in &stores {
+        if id.kind() != rerun::StoreKind::Recording {
+            continue;
+        }
+        for chunk in store.iter_physical_chunks() {
+            if chunk.is_static() {
+                rows.entry(chunk.entity_path().to_string()).or_insert(0);
+                continue;
+            }
+            *rows.entry(chunk.entity_path().to_string()).or_insert(0) += chunk.num_rows();
+            timelines.extend(chunk.timelines().keys().map(|t| t.as_str().to_owned()));
+        }
+    }
+    (rows, timelines.into_iter().collect())
+}
+
+#[test]
+fn modes_parse() {
+    assert_eq!("off".parse(), Ok(RerunMode::Off));
+    assert_eq!("spawn".parse(), Ok(RerunMode::Spawn));
+    assert_eq!(
+        "connect".parse(),
+        Ok(RerunMode::Connect(DEFAULT_CONNECT_URL.to_owned()))
+    );
+    assert_eq!(
+        "connect=10.0.0.2:9000".parse(),
+        Ok(RerunMode::Connect(
+            "rerun+http://10.0.0.2:9000/proxy".to_owned()
+        ))
+    );
+    assert_eq!(
+        "connect=rerun+http://h:1/proxy".parse(),
+        Ok(RerunMode::Connect("rerun+http://h:1/proxy".to_owned()))
+    );
+    assert_eq!(
+        "serve".parse(),
+        Ok(RerunMode::Serve {
+            bind_ip: "127.0.0.1".to_owned(),
+            port: DEFAULT_PORT
+        })
+    );
+    assert_eq!(
+        "serve=9000".parse(),
+        Ok(RerunMode::Serve {
+            bind_ip: "127.0.0.1".to_owned(),
+            port: 9000
+        })
+    );
+    assert_eq!(
+        "serve=0.0.0.0:9001".parse(),
+        Ok(RerunMode::Serve {
+            bind_ip: "0.0.0.0".to_owned(),
+            port: 9001
+        })
+    );
+    assert_eq!(
+        "save=/tmp/a=b.rrd".parse(),
+        Ok(RerunMode::Save("/tmp/a=b.rrd".into()))
+    );
+    assert_eq!(
+        "save".parse::<RerunMode>(),
+        Err(RerunModeError::MissingFile)
+    );
+    assert!(matches!(
+        "serve=x".parse::<RerunMode>(),
+        Err(RerunModeError::InvalidPort(_))
+    ));
+    assert!(matches!(
+        "spawn=1".parse::<RerunMode>(),
+        Err(RerunModeError::UnexpectedValue { .. })
+    ));
+    assert!(matches!(
+        "bogus".parse::<RerunMode>(),
+        Err(RerunModeError::Unknown(_))
+    ));
+    for mode in [
+        "off",
+        "spawn",
+        "connect=rerun+http://h:1/proxy",
+        "serve=1.2.3.4:5",
+        "save=x.rrd",
+    ] {
+        let parsed: RerunMode = mode.parse().unwrap();
+        assert_eq!(parsed.to_string(), mode);
+    }
+}
+
+#[test]
+fn clap_flags_parse() {
+    #[derive(Debug, clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        rerun: RerunArgs,
+    }
+    use clap::Parser as _;
+    let cli = Cli::try_parse_from([
+        "scvd",
+        "--rerun",
+        "save=out.rrd",
+        "--rerun-internals-every",
+        "5",
+        "--rerun-calibration",
+        "700,620.5,187,0.54",
+    ])
+    .unwrap();
+    assert_eq!(cli.rerun.rerun, RerunMode::Save("out.rrd".into()));
+    assert_eq!(cli.rerun.rerun_internals_every, 5);
+    assert_eq!(cli.rerun.rerun_images_every, 1);
+    assert_eq!(
+        cli.rerun.rerun_calibration,
+        Some(Calibration {
+            focal_length_px: 700.0,
+            principal_point_px: [620.5, 187.0],
+            baseline_meters: 0.54
+        })
+    );
+    let defaults = Cli::try_parse_from(["scvd"]).unwrap();
+    assert_eq!(defaults.rerun.rerun, RerunMode::Off);
+    assert_eq!(defaults.rerun.rerun_internals_every, 10);
+    assert!(Cli::try_parse_from(["scvd", "--rerun", "save"]).is_err());
+    assert!(Cli::try_parse_from(["scvd", "--rerun-images-every", "0"]).is_err());
+    assert!(Cli::try_parse_from(["scvd", "--rerun-calibration", "1,2,3"]).is_err());
+}
+
+#[test]
+fn off_builds_nothing() {
+    assert!(
+        Telemetry::start(&RerunArgs::default(), "scvd test")
+            .unwrap()
+            .is_none()
+    );
+}
+
+#[test]
+fn cadence() {
+    let path = temp_path("cadence.rrd");
+    let telemetry = Telemetry::start(
+        &RerunArgs {
+            rerun_internals_every: 4,
+            rerun_images_every: 2,
+            ..args(RerunMode::Save(path))
+        },
+        "scvd test",
+    )
+    .unwrap()
+    .unwrap();
+    let internals: Vec<u64> = (0..10).filter(|&s| telemetry.wants_internals(s)).collect();
+    let images: Vec<u64> = (0..6).filter(|&s| telemetry.wants_images(s)).collect();
+    assert_eq!(internals, [0, 4, 8]);
+    assert_eq!(images, [0, 2, 4]);
+    telemetry.shutdown(Duration::from_secs(10));
+}
+
+#[test]
+fn save_writes_entities_and_timelines() {
+    let path = temp_path("save.rrd");
+    let telemetry = Telemetry::start(&args(RerunMode::Save(path.clone())), "scvd test")
+        .unwrap()
+        .unwrap();
+    let frames = 12u64;
+    for sequence in 0..frames {
+        // Retry until queued: this test wants every frame in the file.
+        loop {
+            if let Some(mut record) = telemetry.record() {
+                fill(&mut record, sequence, telemetry.wants_internals(sequence));
+                if telemetry.submit(record) {
+                    break;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+    while !telemetry.log_text(Some("cam0"), "WARN", "a warning") {
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let stats = telemetry.shutdown(Duration::from_secs(30));
+    assert_eq!(stats.submitted, frames);
+    assert_eq!(stats.logged, frames);
+    assert_eq!(stats.log_errors, 0);
+
+    let (rows, timelines) = read_rrd(&path);
+    for timeline in ["frame", "capture_time"] {
+        assert!(
+            timelines.iter().any(|t| t == timeline),
+            "{timeline} in {timelines:?}"
+        );
+    }
+    let every_frame = [
+        "/cam0/input/left",
+        "/cam0/input/right",
+        "/cam0/output/disparity",
+        "/cam0/output/error",
+        "/cam0/scene/camera/depth",
+        "/cam0/timings/encoder",
+        "/cam0/timings/total",
+        "/cam0/net/residuals",
+        "/cam0/state/warm",
+        "/cam0/metrics/epe_px",
+    ];
+    for entity in every_frame {
+        assert_eq!(
+            rows.get(entity).copied(),
+            Some(frames as usize),
+            "{entity}: {rows:?}"
+        );
+    }
+    // Internals every 10th frame: frames 0 and 10.
+    for entity in [
+        "/cam0/output/confidence",
+        "/cam0/net/topk_cost",
+        "/cam0/net/topk_disparity",
+        "/cam0/net/encoded_cost",
+        "/cam0/net/iteration_disparity",
+        "/cam0/scene/points",
+    ] {
+        assert_eq!(rows.get(entity).copied(), Some(2), "{entity}: {rows:?}");
+    }
+    assert!(rows.contains_key("/cam0/scene/camera"), "pinhole: {rows:?}");
+    // One cold-start entry and the warning.
+    assert_eq!(rows.get("/cam0/log").copied(), Some(2), "{rows:?}");
+    // Not measured here: only the static series name.
+    assert_eq!(rows.get("/cam0/timings/transport").copied(), Some(0));
+    // Once per logged frame, and once more at shutdown.
+    assert_eq!(
+        rows.get("/telemetry/dropped_frames").copied(),
+        Some(frames as usize + 1)
+    );
+}
+
+#[test]
+fn never_blocks_without_a_viewer() {
+    // Nothing listens on this port: the gRPC client never connects, Rerun's
+    // queues fill, and its log calls would block. Submitting must still
+    // return every time, with each frame either queued or dropped.
+    let telemetry = Telemetry::start(
+        &args(RerunMode::Connect(
+            "rerun+http://127.0.0.1:9/proxy".to_owned(),
+        )),
+        "scvd test",
+    )
+    .unwrap()
+    .unwrap();
+    let attempts = 300u64;
+    let mut queued = 0;
+    for sequence in 0..attempts {
+        if let Some(mut record) = telemetry.record() {
+            fill(&mut record, sequence, true);
+            queued += u64::from(telemetry.submit(record));
+        }
+    }
+    let stats = telemetry.stats();
+    assert_eq!(stats.submitted, queued);
+    assert_eq!(stats.submitted + stats.dropped, attempts);
+    telemetry.shutdown(Duration::from_millis(200));
+}
+
+#[test]
+fn serve_without_viewer_accepts_frames() {
+    let telemetry = Telemetry::start(
+        &args(RerunMode::Serve {
+            bind_ip: "127.0.0.1".to_owned(),
+            port: 0,
+        }),
+        "scvd test",
+    )
+    .unwrap()
+    .unwrap();
+    for sequence in 0..20 {
+        if let Some(mut record) = telemetry.record() {
+            fill(&mut record, sequence, sequence % 10 == 0);
+            telemetry.submit(record);
+        }
+    }
+    let stats = telemetry.shutdown(Duration::from_secs(10));
+    assert_eq!(stats.submitted + stats.dropped, 20);
+    assert_eq!(stats.logged, stats.submitted);
+    assert_eq!(stats.log_errors, 0);
+}
+
+#[test]
+fn derived_maps() {
+    // Two pixels, K = 2: equal costs give 1/2, a large margin gives ~1.
+    let costs = [0.0, 10.0, 0.0, -10.0];
+    let p = logger::top1_probability(2, 2, &costs);
+    assert!((p[0] - 0.5).abs() < 1e-6);
+    assert!(p[1] > 0.999);
+
+    let (error, stats) = logger::error_map(&[1.0, 5.0, 3.0], &[1.5, 1.0, f32::NAN]);
+    assert_eq!(error, [0.5, 4.0, 0.0]);
+    let (epe, bad) = stats.unwrap();
+    assert!((epe - 2.25).abs() < 1e-9);
+    assert!((bad - 0.5).abs() < 1e-9);
+
+    let q = logger::quantize_u16(&[1.5, -1.0, f32::INFINITY, 1000.0], 256.0);
+    assert_eq!(q, [128, 1, 0, 0, 0, 0, 255, 255]);
+}
