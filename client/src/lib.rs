@@ -1,1 +1,25 @@
-//! Placeholder.
+//! scv-client: the scv-stereo wire protocol and the library camera and
+//! subscriber processes link.
+//!
+//! Brief overview:
+//! - [`protocol`]: protocol v1 — service names ([`protocol::StreamName`]),
+//!   the `#[repr(C)]` headers ([`protocol::FrameHeader`],
+//!   [`protocol::DisparityHeader`], [`protocol::StreamStatus`]) and frame
+//!   validation ([`protocol::validate_frame`]). `docs/protocol.md` is the
+//!   normative text.
+//! - [`ipc`]: iceoryx2 domains, the services of a stream with their QoS, a
+//!   [`ipc::Camera`] that writes pixels straight into loaned shared memory,
+//!   and a [`ipc::StreamSubscriber`] that reads disparity in place.
+//! - [`synthetic`]: a deterministic moving stereo scene with exact ground truth.
+//! - [`pfm`], [`images`]: file formats for `scv send` and `scv stream`.
+//! - [`clock`]: the protocol clock (`CLOCK_MONOTONIC` nanoseconds).
+
+pub mod clock;
+pub mod images;
+pub mod ipc;
+pub mod pfm;
+pub mod protocol;
+pub mod session;
+mod shm;
+pub mod stats;
+pub mod synthetic;

@@ -4,9 +4,11 @@
 //! `serve` (the shared-memory service), `demo` (daemon plus a synthetic
 //! camera), and `telemetry` (Rerun logging shared by all three).
 
+mod alloc_count;
 mod demo;
 mod infer;
 mod serve;
+mod stream;
 mod telemetry;
 
 use std::process::ExitCode;

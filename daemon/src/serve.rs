@@ -1,13 +1,319 @@
-//! `scvd serve` (scaffold: replaced by the real implementation).
+//! `scvd serve`: serve stereo streams over iceoryx2 shared memory.
+//!
+//! The main thread owns the iceoryx2 node and sleeps on a WaitSet that
+//! wakes for SIGINT/SIGTERM and a status interval (publish per-stream
+//! status, clean up nodes of processes that died). Each stream runs its own
+//! receiver and worker threads ([`crate::stream`]).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use scv_client::ipc::{self, StreamQos};
+use scv_client::protocol::{FrameLimits, PixelFormat, StreamName};
+use scv_kernels::Model;
+
+use crate::stream::{Ipc, RunningStream, StreamConfig};
 
 /// Arguments of `scvd serve`.
 #[derive(Debug, clap::Args)]
+#[command(after_help = "\
+Each stream NAME gets the services scv/NAME/frames (camera -> daemon, with a \
+wake-up event), scv/NAME/disparity (daemon -> subscribers, with an event), \
+scv/NAME/answers (one header per frame taken) and scv/NAME/status. \
+See docs/protocol.md.
+
+Examples:
+  scvd serve --stream cam0
+  scvd serve --stream left_rig --stream right_rig --threads 4 --warm-iters 3
+  scv stream --stream cam0 --synthetic --rate 10   (in another shell)")]
 pub struct ServeArgs {
+    #[command(flatten)]
+    pub daemon: DaemonArgs,
     #[command(flatten)]
     pub rerun: crate::telemetry::RerunArgs,
 }
 
+/// Options shared by `scvd serve` and `scvd demo`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DaemonArgs {
+    /// Stream to serve (repeat for several); each has its own engine and warm state.
+    #[arg(long = "stream", value_name = "NAME", default_value = "cam0")]
+    pub streams: Vec<StreamName>,
+    /// iceoryx2 domain: processes only meet within one domain ($SCV_DOMAIN).
+    #[arg(long, default_value_t = ipc::default_domain())]
+    pub domain: String,
+    /// Model weights (.safetensors); default: the shipped model.
+    #[arg(long, value_name = "PATH")]
+    pub model: Option<PathBuf>,
+    /// Engine threads per stream (0: the available cores divided among the streams).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Update iterations of a cold start (0: the model's default).
+    #[arg(long, default_value_t = 0)]
+    pub cold_iters: usize,
+    /// Update iterations of a warm start.
+    #[arg(long, default_value_t = 3)]
+    pub warm_iters: usize,
+    /// Never start warm (every frame cold).
+    #[arg(long)]
+    pub no_warm_start: bool,
+    /// Start cold when more than this many frames passed since the state's frame.
+    #[arg(long, value_name = "FRAMES", default_value_t = 4)]
+    pub warm_max_gap: u64,
+    /// Start cold when capture times are further apart than this.
+    #[arg(long, value_name = "MS", default_value_t = 500)]
+    pub warm_max_pause_ms: u64,
+    /// Recompute a warm frame cold when its final residual exceeds this many
+    /// times the stream's typical cold final residual.
+    #[arg(long, default_value_t = 4.0)]
+    pub divergence_factor: f32,
+    /// Largest accepted frame width; larger frames are answered with an error.
+    #[arg(long, value_name = "PX", default_value_t = 4096)]
+    pub max_width: u32,
+    /// Largest accepted frame height.
+    #[arg(long, value_name = "PX", default_value_t = 4096)]
+    pub max_height: u32,
+    /// Disparity subscribers per stream (each costs shared memory, see docs/protocol.md).
+    #[arg(long, default_value_t = 4)]
+    pub max_subscribers: usize,
+    /// Cameras per stream.
+    #[arg(long, default_value_t = 2)]
+    pub max_cameras: usize,
+    /// Frames a camera may queue for the daemon.
+    #[arg(long, default_value_t = 2)]
+    pub frame_queue: usize,
+    /// Frame size the disparity segment is first sized for, WIDTHxHEIGHT (it grows).
+    #[arg(long, value_name = "WxH", default_value = "640x480", value_parser = parse_size)]
+    pub initial_size: (u32, u32),
+    /// How often per-stream status is published.
+    #[arg(long, value_name = "MS", default_value_t = 1000)]
+    pub status_period_ms: u64,
+}
+
+/// Parses `WIDTHxHEIGHT`.
+pub fn parse_size(value: &str) -> Result<(u32, u32), String> {
+    let (w, h) = value
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("{value:?} is not WIDTHxHEIGHT"))?;
+    let parse = |s: &str| {
+        s.trim()
+            .parse::<u32>()
+            .ok()
+            .filter(|&v| v > 0)
+            .ok_or_else(|| format!("{value:?} is not WIDTHxHEIGHT with positive sizes"))
+    };
+    Ok((parse(w)?, parse(h)?))
+}
+
+/// The shipped model: `$SCV_MODEL`, else `models/fast.safetensors` next to
+/// the installation (`<exe>/../../models`, for `target/release/scvd`), else
+/// in the source tree the binary was built from.
+pub fn default_model_path() -> PathBuf {
+    if let Some(path) = std::env::var_os("SCV_MODEL") {
+        return PathBuf::from(path);
+    }
+    const FILE: &str = "models/fast.safetensors";
+    let mut candidates = Vec::new();
+    if let Ok(exe) = std::env::current_exe() {
+        for up in exe.ancestors().skip(1).take(4) {
+            candidates.push(up.join(FILE));
+        }
+    }
+    let source_tree = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join(FILE);
+    candidates
+        .into_iter()
+        .find(|p| p.exists())
+        .unwrap_or(source_tree)
+}
+
 /// Runs `scvd serve`.
-pub fn run(_args: ServeArgs) -> anyhow::Result<()> {
-    anyhow::bail!("scvd serve is not built yet")
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    let daemon = Daemon::start(&args.daemon)?;
+    eprintln!(
+        "scvd: serving {} in domain {:?} with model {} (pid {})",
+        daemon
+            .streams
+            .iter()
+            .map(|s| s.name.to_string())
+            .collect::<Vec<_>>()
+            .join(", "),
+        args.daemon.domain,
+        daemon.model_name,
+        std::process::id()
+    );
+    let stop = AtomicBool::new(false);
+    let reason = daemon.run_until(&stop, |_| {})?;
+    eprintln!("scvd: {reason}; finishing the frames in flight");
+    daemon.shutdown()
+}
+
+/// A running daemon: its node and streams.
+pub struct Daemon {
+    node: Node<Ipc>,
+    /// The served streams.
+    pub streams: Vec<RunningStream>,
+    /// The model's name.
+    pub model_name: String,
+    started: Instant,
+    status_period: Duration,
+}
+
+impl Daemon {
+    /// Loads the model, creates every stream's services and starts its threads.
+    pub fn start(args: &DaemonArgs) -> anyhow::Result<Self> {
+        let model_path = args.model.clone().unwrap_or_else(default_model_path);
+        let model = Arc::new(Model::load(&model_path).with_context(|| {
+            format!(
+                "cannot load the model {} (give one with --model or $SCV_MODEL)",
+                model_path.display()
+            )
+        })?);
+        let model_name = format!("{} ({})", model.name(), model_path.display());
+        let cold_iters = if args.cold_iters == 0 {
+            model.config().iters
+        } else {
+            args.cold_iters
+        };
+        anyhow::ensure!(
+            (1..=scv_kernels::MAX_ITERS).contains(&cold_iters)
+                && (1..=scv_kernels::MAX_ITERS).contains(&args.warm_iters),
+            "iterations must be 1..={}",
+            scv_kernels::MAX_ITERS
+        );
+        let mut names = args.streams.clone();
+        names.sort_by(|a, b| a.as_str().cmp(b.as_str()));
+        names.dedup();
+        let cores = std::thread::available_parallelism().map_or(1, usize::from);
+        let threads = if args.threads == 0 {
+            (cores / names.len().max(1)).max(1)
+        } else {
+            args.threads
+        };
+        let node = ipc::create_node::<Ipc>(&args.domain, "scvd")?;
+        // Resources of a daemon (or client) that was killed are removed now,
+        // before the services are opened again.
+        node.try_cleanup_dead_nodes();
+        let qos = StreamQos {
+            frame_queue: args.frame_queue.max(1),
+            max_cameras: args.max_cameras.max(1),
+            max_subscribers: args.max_subscribers.max(1),
+            ..StreamQos::default()
+        };
+        let (initial_width, initial_height) = args.initial_size;
+        let mut streams = Vec::new();
+        for name in names {
+            let config = StreamConfig {
+                name: name.clone(),
+                cold_iters,
+                warm_iters: args.warm_iters,
+                warm_start: !args.no_warm_start,
+                warm_max_sequence_gap: args.warm_max_gap.max(1),
+                warm_max_pause: Duration::from_millis(args.warm_max_pause_ms),
+                divergence_factor: args.divergence_factor,
+                limits: FrameLimits {
+                    max_width: args.max_width,
+                    max_height: args.max_height,
+                },
+                qos,
+                threads,
+                initial_pixels: initial_width as usize * initial_height as usize,
+            };
+            let footprint =
+                qos.footprint_bytes(initial_width, initial_height, PixelFormat::Rgb8, 1);
+            eprintln!(
+                "scvd: stream {name}: shared memory about {:.1} MiB for one {initial_width}x{initial_height} RGB camera",
+                footprint as f64 / (1024.0 * 1024.0)
+            );
+            streams.push(RunningStream::start(&node, config, model.clone())?);
+        }
+        Ok(Self {
+            node,
+            streams,
+            model_name,
+            started: Instant::now(),
+            status_period: Duration::from_millis(args.status_period_ms.max(10)),
+        })
+    }
+
+    /// Sleeps on the WaitSet until SIGINT/SIGTERM or until `stop` is set
+    /// (checked at every status tick); `on_tick` sees each status round.
+    /// Returns why it stopped.
+    pub fn run_until(
+        &self,
+        stop: &AtomicBool,
+        mut on_tick: impl FnMut(&[scv_client::protocol::StreamStatus]),
+    ) -> anyhow::Result<&'static str> {
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Ipc>()
+            .map_err(|e| anyhow::anyhow!("cannot create the WaitSet: {e:?}"))?;
+        let tick = waitset
+            .attach_interval(self.status_period)
+            .map_err(|e| anyhow::anyhow!("cannot attach the status interval: {e:?}"))?;
+        self.publish_status();
+        loop {
+            let mut ticked = false;
+            let result = waitset
+                .wait_and_process_once(|id| {
+                    if id.has_event_from(&tick) {
+                        ticked = true;
+                    }
+                    CallbackProgression::Continue
+                })
+                .map_err(|e| anyhow::anyhow!("WaitSet wait failed: {e:?}"))?;
+            match result {
+                WaitSetRunResult::TerminationRequest => return Ok("termination requested"),
+                WaitSetRunResult::Interrupt => return Ok("interrupted"),
+                WaitSetRunResult::StopRequest | WaitSetRunResult::AllEventsHandled => {}
+            }
+            if ticked {
+                self.node.try_cleanup_dead_nodes();
+                let statuses = self.publish_status();
+                on_tick(&statuses);
+                if let Some(stream) = self.streams.iter().find(|s| s.is_finished()) {
+                    anyhow::bail!("stream {} stopped unexpectedly", stream.name);
+                }
+            }
+            if stop.load(Ordering::SeqCst) {
+                return Ok("stop requested");
+            }
+        }
+    }
+
+    fn publish_status(&self) -> Vec<scv_client::protocol::StreamStatus> {
+        let uptime = self.started.elapsed().as_nanos() as u64;
+        self.streams
+            .iter()
+            .map(|s| s.publish_status(uptime))
+            .collect()
+    }
+
+    /// Stops every stream (in-flight frames are finished and published),
+    /// publishes a last status and reports the totals.
+    pub fn shutdown(self) -> anyhow::Result<()> {
+        for stream in &self.streams {
+            stream.request_stop();
+        }
+        let uptime = self.started.elapsed().as_nanos() as u64;
+        let mut clean = true;
+        for stream in self.streams {
+            let name = stream.name.clone();
+            let counters = stream.counters.clone();
+            clean &= stream.join();
+            let s = counters.snapshot(&name, uptime);
+            eprintln!(
+                "scvd: stream {name}: taken {} = ok {} + dropped {} + invalid {} + failed {}",
+                s.frames_taken, s.frames_ok, s.frames_dropped, s.frames_invalid, s.frames_failed
+            );
+        }
+        anyhow::ensure!(clean, "a stream thread panicked");
+        Ok(())
+    }
 }

@@ -1,0 +1,1050 @@
+//! One served stream: a receiver thread that takes every frame, a worker
+//! thread that runs the engine, and the warm-start policy.
+//!
+//! Threads per stream:
+//! - `scv-rx-<stream>` sleeps on a WaitSet attached to the frames event.
+//!   When woken it drains the frames queue: each frame is validated (an
+//!   invalid one is answered at once with an error status) and put into a
+//!   one-frame slot. A frame still waiting in the slot when a newer one
+//!   arrives is answered `dropped` (newest wins) and released.
+//! - `scv-stream-<stream>` takes the frame from the slot, decides warm or
+//!   cold, lets the engine read the pixels in place from the frames sample
+//!   and write the disparity into a loaned disparity sample, and publishes.
+//!
+//! Every frame taken gets exactly one answer on `answers` (and `Ok` ones
+//! also on `disparity`). Per-frame errors are logged only here.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use scv_client::clock::monotonic_nanos;
+use scv_client::ipc::{self, IpcError, Open, StreamQos};
+use scv_client::protocol::{
+    AnswerStatus, DisparityHeader, ENGINE_ERROR_CODE, EVENT_ANSWER_READY, EVENT_SHUTDOWN,
+    FLAG_RESET_WARM_START, FrameError, FrameGeometry, FrameHeader, FrameLimits, PixelFormat,
+    ResetReason, StartKind, StreamName, StreamStatus, validate_frame,
+};
+use scv_kernels::{Engine, EngineOptions, ImageRef, InferRequest, Model, WarmStart};
+
+use crate::alloc_count::{large_transport_allocations, outside_transport, transport_section};
+
+/// The iceoryx2 service variant of the daemon: ports and samples cross
+/// threads (receiver -> worker).
+pub type Ipc = ipc_threadsafe::Service;
+
+/// How a stream computes and when its warm start resets.
+#[derive(Debug, Clone)]
+pub struct StreamConfig {
+    /// The stream.
+    pub name: StreamName,
+    /// Iterations of a cold start.
+    pub cold_iters: usize,
+    /// Iterations of a warm start.
+    pub warm_iters: usize,
+    /// Whether warm starts are used at all.
+    pub warm_start: bool,
+    /// Reset when more than this many frames passed since the state's frame.
+    pub warm_max_sequence_gap: u64,
+    /// Reset when capture times are further apart than this.
+    pub warm_max_pause: Duration,
+    /// A warm frame whose final residual exceeds this factor times the
+    /// stream's typical cold final residual is recomputed cold.
+    pub divergence_factor: f32,
+    /// Frame limits.
+    pub limits: FrameLimits,
+    /// QoS of the stream's services.
+    pub qos: StreamQos,
+    /// Engine threads.
+    pub threads: usize,
+    /// Disparity values the disparity segment is first sized for (grows).
+    pub initial_pixels: usize,
+}
+
+/// Counters shared by the stream's threads and the status publisher.
+#[derive(Debug, Default)]
+pub struct Counters {
+    taken: AtomicU64,
+    ok: AtomicU64,
+    dropped: AtomicU64,
+    invalid: AtomicU64,
+    failed: AtomicU64,
+    warm: AtomicU64,
+    cold: AtomicU64,
+    unseen: AtomicU64,
+    last_sequence: AtomicU64,
+    window: Mutex<Window>,
+}
+
+/// Latencies since the last status.
+#[derive(Debug, Default)]
+struct Window {
+    latency_nanos: Vec<u64>,
+    compute_nanos: Vec<u64>,
+    handoff_nanos: Vec<u64>,
+}
+
+/// Latency samples kept per status period (more are not recorded).
+const WINDOW_CAPACITY: usize = 4096;
+
+impl Counters {
+    fn record_latency(&self, latency: u64, compute: u64, handoff: u64) {
+        if let Ok(mut w) = self.window.lock()
+            && w.latency_nanos.len() < WINDOW_CAPACITY
+        {
+            w.latency_nanos.push(latency);
+            w.compute_nanos.push(compute);
+            w.handoff_nanos.push(handoff);
+        }
+    }
+
+    fn record_handoff(&self, handoff: u64) {
+        if let Ok(mut w) = self.window.lock()
+            && w.handoff_nanos.len() < WINDOW_CAPACITY
+        {
+            w.handoff_nanos.push(handoff);
+        }
+    }
+
+    /// A status snapshot; empties the latency window.
+    pub fn snapshot(&self, stream: &StreamName, uptime_nanos: u64) -> StreamStatus {
+        use scv_client::stats::percentile;
+        let (mut latency, mut compute, mut handoff) = match self.window.lock() {
+            Ok(mut w) => (
+                std::mem::take(&mut w.latency_nanos),
+                std::mem::take(&mut w.compute_nanos),
+                std::mem::take(&mut w.handoff_nanos),
+            ),
+            Err(_) => Default::default(),
+        };
+        let load = |c: &AtomicU64| c.load(Ordering::Relaxed);
+        StreamStatus {
+            protocol_version: scv_client::protocol::PROTOCOL_VERSION,
+            daemon_pid: std::process::id(),
+            frames_taken: load(&self.taken),
+            frames_ok: load(&self.ok),
+            frames_dropped: load(&self.dropped),
+            frames_invalid: load(&self.invalid),
+            frames_failed: load(&self.failed),
+            frames_warm: load(&self.warm),
+            frames_cold: load(&self.cold),
+            frames_overwritten: load(&self.unseen),
+            last_sequence: load(&self.last_sequence),
+            latency_p50_nanos: percentile(&mut latency, 50.0).unwrap_or(0),
+            latency_p99_nanos: percentile(&mut latency, 99.0).unwrap_or(0),
+            compute_p50_nanos: percentile(&mut compute, 50.0).unwrap_or(0),
+            handoff_p50_nanos: percentile(&mut handoff, 50.0).unwrap_or(0),
+            handoff_p99_nanos: percentile(&mut handoff, 99.0).unwrap_or(0),
+            transport_large_allocations: large_transport_allocations(),
+            uptime_nanos,
+            stream: stream.to_field(),
+        }
+    }
+}
+
+/// Failures while setting a stream up.
+#[derive(Debug, thiserror::Error)]
+pub enum StreamError {
+    /// iceoryx2 plumbing failed.
+    #[error("stream {stream}: {source}")]
+    Ipc {
+        /// The stream.
+        stream: String,
+        /// The failure.
+        source: IpcError,
+    },
+    /// The engine could not be built.
+    #[error("stream {stream}: cannot build the engine: {source}")]
+    Engine {
+        /// The stream.
+        stream: String,
+        /// The failure.
+        source: scv_kernels::EngineError,
+    },
+    /// A thread could not be started.
+    #[error("stream {stream}: cannot start thread {thread}: {source}")]
+    Thread {
+        /// The stream.
+        stream: String,
+        /// The thread name.
+        thread: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+/// The publishing side, shared by receiver and worker.
+struct Outputs {
+    stream: StreamName,
+    disparity: Publisher<Ipc, [f32], DisparityHeader>,
+    answers: Publisher<Ipc, DisparityHeader, ()>,
+    notifier: Notifier<Ipc>,
+}
+
+impl Outputs {
+    /// Publishes an answer without disparity (dropped, invalid, failed).
+    fn answer(&self, mut header: DisparityHeader) {
+        header.stream = self.stream.to_field();
+        header.publish_time_nanos = monotonic_nanos();
+        if let Err(err) = self.answers.send_copy(header) {
+            eprintln!(
+                "scvd: stream {}: cannot publish the answer to frame {}: {err:?}",
+                self.stream, header.sequence
+            );
+        }
+        self.notify();
+    }
+
+    fn notify(&self) {
+        if let Err(err) = self.notifier.notify() {
+            eprintln!(
+                "scvd: stream {}: cannot notify subscribers: {err:?}",
+                self.stream
+            );
+        }
+    }
+}
+
+/// A validated frame waiting for or in the engine.
+struct Taken {
+    sample: Sample<Ipc, [u8], FrameHeader>,
+    geometry: FrameGeometry,
+    header: FrameHeader,
+    receive_time_nanos: u64,
+    /// The frame comes from a camera the stream has not seen before.
+    new_camera: bool,
+}
+
+impl Taken {
+    fn base_answer(&self) -> DisparityHeader {
+        answer_for(&self.header, self.receive_time_nanos)
+    }
+}
+
+fn answer_for(header: &FrameHeader, receive_time_nanos: u64) -> DisparityHeader {
+    DisparityHeader {
+        sequence: header.sequence,
+        capture_time_nanos: header.capture_time_nanos,
+        frame_send_time_nanos: header.send_time_nanos,
+        receive_time_nanos,
+        width: header.width,
+        height: header.height,
+        ..DisparityHeader::default()
+    }
+}
+
+#[derive(Default)]
+struct SlotState {
+    pending: Option<Taken>,
+    closed: bool,
+}
+
+/// The one-frame hand-over between receiver and worker.
+#[derive(Default)]
+struct Slot {
+    state: Mutex<SlotState>,
+    ready: Condvar,
+}
+
+/// A running stream.
+pub struct RunningStream {
+    /// The stream.
+    pub name: StreamName,
+    /// Its counters.
+    pub counters: Arc<Counters>,
+    shutdown_notifier: Notifier<Ipc>,
+    stop: Arc<AtomicBool>,
+    receiver: Option<JoinHandle<()>>,
+    worker: Option<JoinHandle<()>>,
+    status: Publisher<Ipc, StreamStatus, ()>,
+    _services: Services,
+}
+
+/// Keeps the stream's services open for the daemon's lifetime.
+#[expect(dead_code, reason = "held only to keep the services alive")]
+struct Services {
+    frames: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
+    frames_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+    disparity: iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        Ipc,
+        [f32],
+        DisparityHeader,
+    >,
+    disparity_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+    answers:
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, DisparityHeader, ()>,
+    status: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, StreamStatus, ()>,
+}
+
+fn ipc_err(stream: &StreamName) -> impl Fn(IpcError) -> StreamError + '_ {
+    move |source| StreamError::Ipc {
+        stream: stream.to_string(),
+        source,
+    }
+}
+
+fn port_err<E: std::fmt::Debug>(
+    stream: &StreamName,
+    port: &'static str,
+    service: String,
+) -> impl FnOnce(E) -> StreamError {
+    let stream = stream.to_string();
+    move |e| StreamError::Ipc {
+        stream,
+        source: IpcError::Port {
+            port,
+            service,
+            details: format!("{e:?}"),
+        },
+    }
+}
+
+impl RunningStream {
+    /// Creates the stream's services and ports and starts its threads.
+    pub fn start(
+        node: &Node<Ipc>,
+        config: StreamConfig,
+        model: Arc<Model>,
+    ) -> Result<Self, StreamError> {
+        let name = config.name.clone();
+        let err = ipc_err(&name);
+        let mode = Open::CreateWith(&config.qos);
+        let frames = ipc::frames_service(node, &name, mode).map_err(&err)?;
+        let frames_event = ipc::frames_event(node, &name, mode).map_err(&err)?;
+        let disparity = ipc::disparity_service(node, &name, mode).map_err(&err)?;
+        let disparity_event = ipc::disparity_event(node, &name, mode).map_err(&err)?;
+        let answers = ipc::answers_service(node, &name, mode).map_err(&err)?;
+        let status = ipc::status_service(node, &name, mode).map_err(&err)?;
+
+        let subscriber = create_frame_subscriber(node, &frames, &name)?;
+        let listener = frames_event.listener_builder().create().map_err(port_err(
+            &name,
+            "listener",
+            name.frames_service(),
+        ))?;
+        let shutdown_notifier = frames_event
+            .notifier_builder()
+            .default_event_id(EventId::new(EVENT_SHUTDOWN))
+            .create()
+            .map_err(port_err(&name, "notifier", name.frames_service()))?;
+        let disparity_publisher = disparity
+            .publisher_builder()
+            .initial_max_slice_len(config.initial_pixels.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(port_err(&name, "publisher", name.disparity_service()))?;
+        let answers_publisher = answers
+            .publisher_builder()
+            .max_loaned_samples(1)
+            .create()
+            .map_err(port_err(&name, "publisher", name.answers_service()))?;
+        let notifier = disparity_event
+            .notifier_builder()
+            .default_event_id(EventId::new(EVENT_ANSWER_READY))
+            .create()
+            .map_err(port_err(&name, "notifier", name.disparity_service()))?;
+        let status_publisher = status
+            .publisher_builder()
+            .max_loaned_samples(1)
+            .create()
+            .map_err(port_err(&name, "publisher", name.status_service()))?;
+
+        let engine = Engine::new(
+            model,
+            EngineOptions {
+                threads: config.threads,
+                isa: None,
+                thread_name: format!("scv-kernel-{name}"),
+            },
+        )
+        .map_err(|source| StreamError::Engine {
+            stream: name.to_string(),
+            source,
+        })?;
+
+        let outputs = Arc::new(Mutex::new(Outputs {
+            stream: name.clone(),
+            disparity: disparity_publisher,
+            answers: answers_publisher,
+            notifier,
+        }));
+        let counters = Arc::new(Counters::default());
+        let slot = Arc::new(Slot::default());
+        let stop = Arc::new(AtomicBool::new(false));
+
+        let receiver = Receiver {
+            name: name.clone(),
+            limits: config.limits,
+            subscriber,
+            outputs: outputs.clone(),
+            counters: counters.clone(),
+            slot: slot.clone(),
+            stop: stop.clone(),
+            last_sequence_by_camera: HashMap::new(),
+        };
+        let worker = Worker {
+            config: config.clone(),
+            engine,
+            outputs,
+            counters: counters.clone(),
+            slot,
+            warm: WarmTracker::default(),
+            cold_residual_reference: None,
+        };
+        let spawn = |thread: String, f: Box<dyn FnOnce() + Send>| {
+            std::thread::Builder::new()
+                .name(thread.clone())
+                .spawn(f)
+                .map_err(|source| StreamError::Thread {
+                    stream: name.to_string(),
+                    thread,
+                    source,
+                })
+        };
+        let worker = spawn(format!("scv-stream-{name}"), Box::new(move || worker.run()))?;
+        let receiver = spawn(
+            format!("scv-rx-{name}"),
+            Box::new(move || receiver.run(listener)),
+        )?;
+        Ok(Self {
+            name: name.clone(),
+            counters,
+            shutdown_notifier,
+            stop,
+            receiver: Some(receiver),
+            worker: Some(worker),
+            status: status_publisher,
+            _services: Services {
+                frames,
+                frames_event,
+                disparity,
+                disparity_event,
+                answers,
+                status,
+            },
+        })
+    }
+
+    /// Publishes a status snapshot.
+    pub fn publish_status(&self, uptime_nanos: u64) -> StreamStatus {
+        let status = self.counters.snapshot(&self.name, uptime_nanos);
+        if let Err(err) = self.status.send_copy(status) {
+            eprintln!("scvd: stream {}: cannot publish status: {err:?}", self.name);
+        }
+        status
+    }
+
+    /// Asks the threads to stop: the receiver stops taking frames, a frame
+    /// waiting in the slot is answered `dropped`, the frame in the engine is
+    /// finished and published.
+    pub fn request_stop(&self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Err(err) = self.shutdown_notifier.notify() {
+            eprintln!(
+                "scvd: stream {}: cannot wake the receiver: {err:?}",
+                self.name
+            );
+        }
+    }
+
+    /// Waits for both threads; returns whether they ended without a panic.
+    pub fn join(mut self) -> bool {
+        let mut clean = true;
+        for handle in [self.receiver.take(), self.worker.take()]
+            .into_iter()
+            .flatten()
+        {
+            clean &= handle.join().is_ok();
+        }
+        clean
+    }
+
+    /// Whether a thread of the stream has ended (it only ends on a stop
+    /// request or a fatal error).
+    pub fn is_finished(&self) -> bool {
+        self.receiver.as_ref().is_none_or(JoinHandle::is_finished)
+            || self.worker.as_ref().is_none_or(JoinHandle::is_finished)
+    }
+}
+
+/// Creates the frames subscriber; a subscriber left by a daemon that was
+/// killed is cleaned up first when the service is full.
+fn create_frame_subscriber(
+    node: &Node<Ipc>,
+    frames: &iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        Ipc,
+        [u8],
+        FrameHeader,
+    >,
+    name: &StreamName,
+) -> Result<Subscriber<Ipc, [u8], FrameHeader>, StreamError> {
+    let mut attempts = 0;
+    loop {
+        match frames.subscriber_builder().create() {
+            Ok(subscriber) => return Ok(subscriber),
+            Err(err) if attempts < 50 => {
+                attempts += 1;
+                let _ = err;
+                node.blocking_cleanup_dead_nodes(Duration::from_millis(100));
+                frames.blocking_cleanup_dead_nodes(Duration::from_millis(100));
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            Err(err) => {
+                return Err(port_err(name, "subscriber", name.frames_service())(err));
+            }
+        }
+    }
+}
+
+struct Receiver {
+    name: StreamName,
+    limits: FrameLimits,
+    subscriber: Subscriber<Ipc, [u8], FrameHeader>,
+    outputs: Arc<Mutex<Outputs>>,
+    counters: Arc<Counters>,
+    slot: Arc<Slot>,
+    stop: Arc<AtomicBool>,
+    last_sequence_by_camera: HashMap<u128, u64>,
+}
+
+impl Receiver {
+    fn run(mut self, listener: Listener<Ipc>) {
+        if let Err(err) = self.wait_loop(&listener) {
+            eprintln!("scvd: stream {}: receiver stopped: {err}", self.name);
+        }
+        // Close the slot: the worker answers a waiting frame `dropped` and
+        // finishes the one it is computing.
+        if let Ok(mut state) = self.slot.state.lock() {
+            state.closed = true;
+            if let Some(taken) = state.pending.take() {
+                drop(state);
+                self.answer_dropped(taken, "daemon shutting down before computing this frame");
+            }
+        }
+        self.slot.ready.notify_all();
+    }
+
+    fn wait_loop(&mut self, listener: &Listener<Ipc>) -> Result<(), String> {
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Ipc>()
+            .map_err(|e| format!("cannot create the WaitSet: {e:?}"))?;
+        let guard = waitset
+            .attach_notification(listener)
+            .map_err(|e| format!("cannot attach the frames listener: {e:?}"))?;
+        // Frames sent before the daemon attached are taken right away.
+        self.drain();
+        while !self.stop.load(Ordering::SeqCst) {
+            let mut woken = false;
+            waitset
+                .wait_and_process_once(|id| {
+                    if id.has_event_from(&guard) {
+                        woken = true;
+                    }
+                    CallbackProgression::Continue
+                })
+                .map_err(|e| format!("WaitSet wait failed: {e:?}"))?;
+            if woken {
+                // Consume the notifications, else the WaitSet reports them again.
+                listener
+                    .try_wait(|_| {})
+                    .map_err(|e| format!("listener failed: {e:?}"))?;
+            }
+            if self.stop.load(Ordering::SeqCst) {
+                break;
+            }
+            self.drain();
+        }
+        Ok(())
+    }
+
+    /// Takes every queued frame.
+    fn drain(&mut self) {
+        loop {
+            let _section = transport_section();
+            // Release a frame still waiting for the worker before taking a
+            // newer one: the newest wins, and the daemon never holds more
+            // than two frames (one waiting, one in the engine).
+            match self.subscriber.has_samples() {
+                Ok(true) => {
+                    let replaced = self
+                        .slot
+                        .state
+                        .lock()
+                        .ok()
+                        .and_then(|mut s| s.pending.take());
+                    if let Some(taken) = replaced {
+                        self.answer_dropped(taken, "replaced by a newer frame (newest wins)");
+                    }
+                }
+                Ok(false) => return,
+                Err(err) => {
+                    eprintln!(
+                        "scvd: stream {}: frames queue unreadable: {err:?}",
+                        self.name
+                    );
+                    return;
+                }
+            }
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => self.take(sample),
+                Ok(None) => return,
+                Err(err) => {
+                    eprintln!("scvd: stream {}: cannot take a frame: {err:?}", self.name);
+                    return;
+                }
+            }
+        }
+    }
+
+    fn take(&mut self, sample: Sample<Ipc, [u8], FrameHeader>) {
+        let receive_time_nanos = monotonic_nanos();
+        let header = *sample.user_header();
+        self.counters.taken.fetch_add(1, Ordering::Relaxed);
+        self.counters
+            .last_sequence
+            .store(header.sequence, Ordering::Relaxed);
+        self.counters
+            .record_handoff(receive_time_nanos.saturating_sub(header.send_time_nanos));
+
+        let camera = sample.origin().value();
+        let previous = self.last_sequence_by_camera.get(&camera).copied();
+        let result = validate_frame(&header, sample.payload().len(), &self.name, &self.limits)
+            .and_then(|geometry| match previous {
+                Some(previous) if header.sequence <= previous => {
+                    Err(FrameError::SequenceBackwards {
+                        sequence: header.sequence,
+                        previous,
+                    })
+                }
+                _ => Ok(geometry),
+            });
+        let geometry = match result {
+            Ok(geometry) => geometry,
+            Err(error) => {
+                drop(sample);
+                self.counters.invalid.fetch_add(1, Ordering::Relaxed);
+                eprintln!(
+                    "scvd: stream {}: frame {} rejected: {error}",
+                    self.name, header.sequence
+                );
+                let mut answer = answer_for(&header, receive_time_nanos);
+                answer.status = AnswerStatus::InvalidFrame as u32;
+                answer.error_code = error.code();
+                answer.set_message(&error.to_string());
+                self.publish(answer);
+                return;
+            }
+        };
+        if let Some(previous) = previous
+            && header.sequence > previous + 1
+        {
+            self.counters
+                .unseen
+                .fetch_add(header.sequence - previous - 1, Ordering::Relaxed);
+        }
+        self.last_sequence_by_camera.insert(camera, header.sequence);
+        let taken = Taken {
+            sample,
+            geometry,
+            header,
+            receive_time_nanos,
+            new_camera: previous.is_none(),
+        };
+        let replaced = match self.slot.state.lock() {
+            Ok(mut state) => state.pending.replace(taken),
+            Err(_) => None,
+        };
+        self.slot.ready.notify_one();
+        if let Some(old) = replaced {
+            self.answer_dropped(old, "replaced by a newer frame (newest wins)");
+        }
+    }
+
+    fn answer_dropped(&self, taken: Taken, why: &str) {
+        let mut answer = taken.base_answer();
+        drop(taken);
+        self.counters.dropped.fetch_add(1, Ordering::Relaxed);
+        answer.status = AnswerStatus::Dropped as u32;
+        answer.set_message(why);
+        self.publish(answer);
+    }
+
+    fn publish(&self, answer: DisparityHeader) {
+        if let Ok(outputs) = self.outputs.lock() {
+            outputs.answer(answer);
+        }
+    }
+}
+
+/// What the warm-start policy remembers of the state's frame.
+#[derive(Debug, Clone, Copy, Default)]
+struct WarmTracker {
+    /// `(sequence, width, height, capture_time_nanos)` of the frame whose
+    /// state the engine holds.
+    last: Option<(u64, u32, u32, u64)>,
+    previous_failed: bool,
+}
+
+/// The facts about a frame the policy looks at.
+#[derive(Debug, Clone, Copy)]
+struct FrameFacts {
+    sequence: u64,
+    width: u32,
+    height: u32,
+    capture_time_nanos: u64,
+    reset_flag: bool,
+    new_camera: bool,
+}
+
+impl WarmTracker {
+    /// Warm start, or the reason for a cold one.
+    fn decide(&self, frame: &FrameFacts, config: &StreamConfig) -> Result<(), ResetReason> {
+        if !config.warm_start {
+            return Err(ResetReason::WarmDisabled);
+        }
+        let Some((sequence, width, height, capture)) = self.last else {
+            return Err(ResetReason::FirstFrame);
+        };
+        if frame.new_camera {
+            return Err(ResetReason::FirstFrame);
+        }
+        if frame.reset_flag {
+            return Err(ResetReason::ResetFlag);
+        }
+        if self.previous_failed {
+            return Err(ResetReason::PreviousFailed);
+        }
+        if (frame.width, frame.height) != (width, height) {
+            return Err(ResetReason::SizeChanged);
+        }
+        if frame.sequence.saturating_sub(sequence) > config.warm_max_sequence_gap {
+            return Err(ResetReason::SequenceGap);
+        }
+        let pause = frame.capture_time_nanos.abs_diff(capture);
+        if u128::from(pause) > config.warm_max_pause.as_nanos() {
+            return Err(ResetReason::LongPause);
+        }
+        Ok(())
+    }
+}
+
+struct Worker {
+    config: StreamConfig,
+    engine: Engine,
+    outputs: Arc<Mutex<Outputs>>,
+    counters: Arc<Counters>,
+    slot: Arc<Slot>,
+    warm: WarmTracker,
+    /// Running mean of the final residual of cold frames.
+    cold_residual_reference: Option<f32>,
+}
+
+/// Outcome of the engine on one frame.
+struct Computed {
+    start: StartKind,
+    reset: ResetReason,
+    iterations: usize,
+    final_residual: f32,
+    compute_nanos: u64,
+}
+
+impl Worker {
+    fn run(mut self) {
+        loop {
+            let taken = {
+                let Ok(mut state) = self.slot.state.lock() else {
+                    return;
+                };
+                loop {
+                    if let Some(taken) = state.pending.take() {
+                        break taken;
+                    }
+                    if state.closed {
+                        return;
+                    }
+                    state = match self.slot.ready.wait(state) {
+                        Ok(state) => state,
+                        Err(_) => return,
+                    };
+                }
+            };
+            self.process(taken);
+        }
+    }
+
+    fn process(&mut self, taken: Taken) {
+        let section = transport_section();
+        let geometry = taken.geometry;
+        let pixels = geometry.pixels();
+        let loaned = match self.outputs.lock() {
+            Ok(outputs) => ipc::loan_disparity(&outputs.disparity, &self.config.name, pixels)
+                .map_err(|e| e.to_string()),
+            Err(_) => Err("output lock poisoned".to_owned()),
+        };
+        let mut sample = match loaned {
+            Ok(sample) => sample,
+            Err(err) => {
+                self.fail(taken, &format!("cannot loan the disparity sample: {err}"));
+                return;
+            }
+        };
+        let facts = FrameFacts {
+            sequence: taken.header.sequence,
+            width: geometry.width,
+            height: geometry.height,
+            capture_time_nanos: taken.header.capture_time_nanos,
+            reset_flag: taken.header.flags & FLAG_RESET_WARM_START != 0,
+            new_camera: taken.new_camera,
+        };
+        let computed = outside_transport(|| self.compute(&taken, &facts, sample.payload_mut()));
+        drop(section);
+        let _section = transport_section();
+        let computed = match computed {
+            Ok(computed) => computed,
+            Err(message) => {
+                drop(sample);
+                self.warm.previous_failed = true;
+                self.fail(taken, &message);
+                return;
+            }
+        };
+        self.warm.previous_failed = false;
+        self.warm.last = Some((
+            facts.sequence,
+            facts.width,
+            facts.height,
+            facts.capture_time_nanos,
+        ));
+
+        let mut header = taken.base_answer();
+        drop(taken); // releases the frame back to the camera
+        header.status = AnswerStatus::Ok as u32;
+        header.start = computed.start as u32;
+        header.reset_reason = computed.reset as u32;
+        header.iterations = computed.iterations as u32;
+        header.final_residual = computed.final_residual;
+        header.compute_nanos = computed.compute_nanos;
+        header.stream = self.config.name.to_field();
+        let publish_time = monotonic_nanos();
+        header.publish_time_nanos = publish_time;
+        *sample.user_header_mut() = header;
+        let Ok(outputs) = self.outputs.lock() else {
+            return;
+        };
+        if let Err(err) = sample.send() {
+            eprintln!(
+                "scvd: stream {}: cannot publish the disparity of frame {}: {err:?}",
+                self.config.name, header.sequence
+            );
+        }
+        self.counters.ok.fetch_add(1, Ordering::Relaxed);
+        let kind = if computed.start == StartKind::Warm {
+            &self.counters.warm
+        } else {
+            &self.counters.cold
+        };
+        kind.fetch_add(1, Ordering::Relaxed);
+        outputs.answer(header);
+        drop(outputs);
+        self.counters.record_latency(
+            publish_time.saturating_sub(header.receive_time_nanos),
+            computed.compute_nanos,
+            header
+                .receive_time_nanos
+                .saturating_sub(header.frame_send_time_nanos),
+        );
+    }
+
+    /// Runs the engine: warm if the policy allows, recomputed cold if the
+    /// warm result looks diverged.
+    fn compute(
+        &mut self,
+        taken: &Taken,
+        facts: &FrameFacts,
+        out: &mut [f32],
+    ) -> Result<Computed, String> {
+        let geometry = taken.geometry;
+        let payload = taken.sample.payload();
+        let (left_bytes, right_bytes) = payload.split_at(geometry.right_offset_bytes);
+        let format = match geometry.pixel_format {
+            PixelFormat::Rgb8 => scv_kernels::PixelFormat::Rgb8,
+            PixelFormat::Bgr8 => scv_kernels::PixelFormat::Bgr8,
+            PixelFormat::Gray8 => scv_kernels::PixelFormat::Gray8,
+        };
+        let image = |bytes| {
+            ImageRef::new(
+                bytes,
+                geometry.width as usize,
+                geometry.height as usize,
+                geometry.row_stride_bytes as usize,
+                format,
+            )
+            .map_err(|e| format!("the engine rejects the image: {e}"))
+        };
+        let (left, right) = (image(left_bytes)?, image(right_bytes)?);
+        let decision = self.warm.decide(facts, &self.config);
+        let warm_ok = decision.is_ok()
+            && self
+                .engine
+                .has_state_for(geometry.width as usize, geometry.height as usize);
+        let started = monotonic_nanos();
+        let (warm_iters, cold_iters) = (self.config.warm_iters, self.config.cold_iters);
+        let run = |engine: &mut Engine, warm: bool, out: &mut [f32]| {
+            let request = InferRequest {
+                iters: if warm { warm_iters } else { cold_iters },
+                warm: if warm {
+                    WarmStart::Previous
+                } else {
+                    WarmStart::Cold
+                },
+                capture_internals: false,
+            };
+            engine
+                .infer(left, right, &request, out)
+                .map_err(|e| format!("engine failed: {e}"))
+        };
+        let mut report = run(&mut self.engine, warm_ok, out)?;
+        let final_of = |r: &scv_kernels::InferReport| r.residuals().last().copied().unwrap_or(0.0);
+        let (start, reset) = if warm_ok {
+            let warm_final = final_of(&report);
+            let diverged = !warm_final.is_finite()
+                || self.cold_residual_reference.is_some_and(|cold| {
+                    warm_final > self.config.divergence_factor * cold.max(1e-3)
+                });
+            if diverged {
+                report = run(&mut self.engine, false, out)?;
+                (StartKind::Cold, ResetReason::Diverged)
+            } else {
+                (StartKind::Warm, ResetReason::None)
+            }
+        } else {
+            let reason = decision.err().unwrap_or(ResetReason::FirstFrame);
+            (StartKind::Cold, reason)
+        };
+        let final_residual = final_of(&report);
+        if start == StartKind::Cold && final_residual.is_finite() {
+            self.cold_residual_reference = Some(match self.cold_residual_reference {
+                Some(mean) => 0.8 * mean + 0.2 * final_residual,
+                None => final_residual,
+            });
+        }
+        Ok(Computed {
+            start,
+            reset,
+            iterations: report.iters_run,
+            final_residual,
+            compute_nanos: monotonic_nanos().saturating_sub(started),
+        })
+    }
+
+    fn fail(&self, taken: Taken, message: &str) {
+        let mut answer = taken.base_answer();
+        drop(taken);
+        eprintln!(
+            "scvd: stream {}: frame {} failed: {message}",
+            self.config.name, answer.sequence
+        );
+        self.counters.failed.fetch_add(1, Ordering::Relaxed);
+        answer.status = AnswerStatus::EngineError as u32;
+        answer.error_code = ENGINE_ERROR_CODE;
+        answer.set_message(message);
+        if let Ok(outputs) = self.outputs.lock() {
+            outputs.answer(answer);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config() -> StreamConfig {
+        StreamConfig {
+            name: StreamName::new("t").expect("valid"),
+            cold_iters: 8,
+            warm_iters: 2,
+            warm_start: true,
+            warm_max_sequence_gap: 4,
+            warm_max_pause: Duration::from_millis(500),
+            divergence_factor: 4.0,
+            limits: FrameLimits::default(),
+            qos: StreamQos::default(),
+            threads: 1,
+            initial_pixels: 16,
+        }
+    }
+
+    fn facts(sequence: u64) -> FrameFacts {
+        FrameFacts {
+            sequence,
+            width: 64,
+            height: 32,
+            capture_time_nanos: sequence * 33_000_000,
+            reset_flag: false,
+            new_camera: false,
+        }
+    }
+
+    #[test]
+    fn warm_start_resets_for_each_reason() {
+        let cfg = config();
+        let mut tracker = WarmTracker::default();
+        assert_eq!(
+            tracker.decide(&facts(0), &cfg),
+            Err(ResetReason::FirstFrame)
+        );
+        tracker.last = Some((10, 64, 32, 10 * 33_000_000));
+        assert_eq!(tracker.decide(&facts(11), &cfg), Ok(()));
+        assert_eq!(tracker.decide(&facts(14), &cfg), Ok(()));
+        assert_eq!(
+            tracker.decide(&facts(15), &cfg),
+            Err(ResetReason::SequenceGap)
+        );
+        let resized = FrameFacts {
+            width: 32,
+            ..facts(11)
+        };
+        assert_eq!(
+            tracker.decide(&resized, &cfg),
+            Err(ResetReason::SizeChanged)
+        );
+        let flagged = FrameFacts {
+            reset_flag: true,
+            ..facts(11)
+        };
+        assert_eq!(tracker.decide(&flagged, &cfg), Err(ResetReason::ResetFlag));
+        let paused = FrameFacts {
+            capture_time_nanos: 10 * 33_000_000 + 600_000_000,
+            ..facts(11)
+        };
+        assert_eq!(tracker.decide(&paused, &cfg), Err(ResetReason::LongPause));
+        let camera = FrameFacts {
+            new_camera: true,
+            ..facts(11)
+        };
+        assert_eq!(tracker.decide(&camera, &cfg), Err(ResetReason::FirstFrame));
+        tracker.previous_failed = true;
+        assert_eq!(
+            tracker.decide(&facts(11), &cfg),
+            Err(ResetReason::PreviousFailed)
+        );
+        let disabled = StreamConfig {
+            warm_start: false,
+            ..config()
+        };
+        assert_eq!(
+            tracker.decide(&facts(11), &disabled),
+            Err(ResetReason::WarmDisabled)
+        );
+    }
+}
