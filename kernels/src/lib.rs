@@ -1,1 +1,260 @@
-//! Placeholder until the kernels land.
+//! SCV-Stereo forward pass on the CPU: weights, SIMD kernels, engine. Numbers only.
+//!
+//! Brief overview: a [`Model`] is loaded once ([`Model::load`] maps the safetensors file and
+//! validates it against docs/model.md), shared in an `Arc`, and run by one [`Engine`] per
+//! stream. An engine owns its packed weights, a scratch arena reused for every frame of a size,
+//! the warm-start [`WarmState`], and a named rayon pool; the SIMD tier ([`Isa`]) is chosen at
+//! run time (`EngineOptions::isa`, else `SCV_ISA`, else the best the CPU has).
+//!
+//! ```no_run
+//! use std::sync::Arc;
+//! use scv_kernels::*;
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let model = Arc::new(Model::load("models/fast.safetensors")?);
+//! let mut engine = Engine::new(model, EngineOptions { threads: 2, ..Default::default() })?;
+//! let (w, h) = (640, 480);
+//! let (l, r) = (vec![0u8; w * h * 3], vec![0u8; w * h * 3]);
+//! let left = ImageRef::new(&l, w, h, w * 3, PixelFormat::Rgb8)?;
+//! let right = ImageRef::new(&r, w, h, w * 3, PixelFormat::Rgb8)?;
+//! let mut disparity = vec![0f32; w * h];
+//! let request = InferRequest { iters: 8, warm: WarmStart::Cold, capture_internals: false };
+//! let report = engine.infer(left, right, &request, &mut disparity)?;
+//! println!("{} iterations, residuals {:?}", report.iters_run, report.residuals());
+//! # Ok(()) }
+//! ```
+
+mod config;
+mod engine;
+mod error;
+mod image;
+mod isa;
+mod simd;
+mod weights;
+
+#[cfg(any(test, feature = "reference"))]
+pub mod reference;
+#[cfg(any(test, feature = "testing"))]
+pub mod testing;
+
+pub use config::ModelConfig;
+pub use engine::{
+    Engine, EngineOptions, InferReport, InferRequest, Internals, StageTimings, WarmStart,
+    WarmState, quarter_size,
+};
+pub use error::{EngineError, ImageError, InferError, WeightsError};
+pub use image::{ImageRef, PixelFormat};
+pub use isa::{Isa, ParseIsaError};
+pub use weights::{Header, MAX_HEADER_BYTES, Model, TensorEntry, parse_header};
+
+/// The most GRU iterations one call may run.
+pub const MAX_ITERS: usize = 32;
+
+/// Single kernels with an explicit ISA, for conformance tests and benchmarks.
+///
+/// Each function runs one kernel of the engine on caller-provided HWC buffers, with the SIMD tier
+/// given (returns `None` if the CPU lacks it).
+pub mod kernels {
+    use crate::Isa;
+    use crate::simd::{self, Act, ConvJob, CostRow, Kernels, Seg, UpRow};
+
+    /// Activation of a convolution epilogue.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum Activation {
+        /// Identity.
+        None,
+        /// `max(x, 0)`.
+        Relu,
+        /// `1 / (1 + e^-x)`.
+        Sigmoid,
+        /// `tanh(x)`.
+        Tanh,
+    }
+
+    /// A convolution problem over HWC maps (PyTorch-layout weights), zero padding `k / 2`.
+    #[derive(Debug, Clone)]
+    pub struct Conv2d<'a> {
+        /// Input segments, concatenated along channels: `(data [in_h*in_w*c], c)`.
+        pub inputs: Vec<(&'a [f32], usize)>,
+        /// Input height.
+        pub in_h: usize,
+        /// Input width.
+        pub in_w: usize,
+        /// Weight `[co][ci][k][k]`.
+        pub weight: &'a [f32],
+        /// Bias `[co]`.
+        pub bias: &'a [f32],
+        /// Output channels.
+        pub co: usize,
+        /// Kernel size.
+        pub k: usize,
+        /// Stride.
+        pub stride: usize,
+        /// Epilogue activation.
+        pub act: Activation,
+        /// Added before the activation, output-shaped HWC.
+        pub addend: Option<&'a [f32]>,
+    }
+
+    impl Conv2d<'_> {
+        /// Output `(height, width)`.
+        pub fn out_size(&self) -> (usize, usize) {
+            let pad = self.k / 2;
+            (
+                (self.in_h + 2 * pad - self.k) / self.stride + 1,
+                (self.in_w + 2 * pad - self.k) / self.stride + 1,
+            )
+        }
+
+        /// Multiply-adds of the convolution.
+        pub fn macs(&self) -> usize {
+            let (oh, ow) = self.out_size();
+            let ci: usize = self.inputs.iter().map(|i| i.1).sum();
+            oh * ow * self.co * ci * self.k * self.k
+        }
+    }
+
+    /// Weights packed once for [`conv2d`] (`[tap][ci][co_pad]`).
+    #[derive(Debug, Clone)]
+    pub struct PackedWeights {
+        weights: Vec<f32>,
+        bias: Vec<f32>,
+        co_pad: usize,
+    }
+
+    /// Packs a problem's weights.
+    pub fn pack(p: &Conv2d<'_>) -> PackedWeights {
+        let ci: usize = p.inputs.iter().map(|i| i.1).sum();
+        let co_pad = p.co.div_ceil(16) * 16;
+        let k = p.k;
+        let mut weights = vec![0.0; k * k * ci * co_pad];
+        for tap in 0..k * k {
+            for i in 0..ci {
+                for o in 0..p.co {
+                    weights[(tap * ci + i) * co_pad + o] = p.weight[(o * ci + i) * k * k + tap];
+                }
+            }
+        }
+        let mut bias = vec![0.0; co_pad];
+        bias[..p.co].copy_from_slice(&p.bias[..p.co]);
+        PackedWeights {
+            weights,
+            bias,
+            co_pad,
+        }
+    }
+
+    /// Runs the convolution with `isa` (single thread) into `out` (`[out_h*out_w*co]`).
+    pub fn conv2d(isa: Isa, p: &Conv2d<'_>, packed: &PackedWeights, out: &mut [f32]) -> Option<()> {
+        let k = Kernels::new(isa)?;
+        let segs: Vec<Seg<'_>> = p
+            .inputs
+            .iter()
+            .map(|&(data, c)| Seg {
+                data,
+                stride: c,
+                channels: c,
+            })
+            .collect();
+        let (out_h, out_w) = p.out_size();
+        let job = ConvJob {
+            segs: &segs,
+            in_h: p.in_h,
+            in_w: p.in_w,
+            out_h,
+            out_w,
+            k: p.k,
+            stride: p.stride,
+            pad: p.k / 2,
+            weights: &packed.weights,
+            bias: &packed.bias,
+            co: p.co,
+            co_pad: packed.co_pad,
+            act: match p.act {
+                Activation::None => Act::None,
+                Activation::Relu => Act::Relu,
+                Activation::Sigmoid => Act::Sigmoid,
+                Activation::Tanh => Act::Tanh,
+            },
+            addend: p.addend,
+        };
+        (k.conv_rows)(&job, 0, &mut out[..out_h * out_w * p.co]);
+        Some(())
+    }
+
+    /// Banded dot products plus top-K for a whole `h x w` map of normalised HWC features
+    /// `[h*w*f]`; writes `[h*w*k]` costs and candidate disparities.
+    #[expect(clippy::too_many_arguments, reason = "mirrors the kernel's parameters")]
+    pub fn cost_topk(
+        isa: Isa,
+        left: &[f32],
+        right: &[f32],
+        h: usize,
+        w: usize,
+        f: usize,
+        dq: usize,
+        k: usize,
+        scale: f32,
+        top_cost: &mut [f32],
+        top_disp: &mut [f32],
+    ) -> Option<()> {
+        let kern = Kernels::new(isa)?;
+        let pre = dq.div_ceil(16) * 16;
+        let mut rt = vec![0.0; f * (pre + w)];
+        for y in 0..h {
+            for ch in 0..f {
+                for x in 0..w {
+                    rt[ch * (pre + w) + pre + x] = right[(y * w + x) * f + ch];
+                }
+            }
+            let row = CostRow {
+                left: &left[y * w * f..(y + 1) * w * f],
+                right_t: &rt,
+                w,
+                f,
+                pre,
+                dq,
+                k,
+                scale,
+            };
+            (kern.cost_row)(
+                &row,
+                &mut top_cost[y * w * k..(y + 1) * w * k],
+                &mut top_disp[y * w * k..(y + 1) * w * k],
+            );
+        }
+        Some(())
+    }
+
+    /// Convex upsampling of a whole map: `mask [h*w*144]` HWC, `disp [h*w]`, output
+    /// `[height*width]` with `height <= 4h`, `width <= 4w`.
+    #[expect(clippy::too_many_arguments, reason = "mirrors the kernel's parameters")]
+    pub fn convex_upsample(
+        isa: Isa,
+        mask: &[f32],
+        disp: &[f32],
+        h: usize,
+        w: usize,
+        height: usize,
+        width: usize,
+        out: &mut [f32],
+    ) -> Option<()> {
+        let kern = Kernels::new(isa)?;
+        for (y, chunk) in out[..height * width].chunks_mut(4 * width).enumerate() {
+            let row = UpRow {
+                mask: &mask[y * w * 144..(y + 1) * w * 144],
+                disp,
+                h,
+                w,
+                y,
+                width,
+            };
+            (kern.upsample_row)(&row, chunk);
+        }
+        Some(())
+    }
+
+    /// `exp` of every value with the ISA's vector polynomial.
+    pub fn exp(isa: Isa, values: &mut [f32]) -> Option<()> {
+        isa.is_available().then(|| simd::exp_slice(isa, values))
+    }
+}

@@ -1,0 +1,1142 @@
+//! The engine: packed weights, a reused scratch arena, a named thread pool, and the forward pass
+//! of docs/model.md over channels-last (HWC) maps.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use rayon::prelude::*;
+
+use crate::simd::{Act, ConvJob, CostRow, Kernels, Seg, UpRow};
+use crate::{EngineError, ImageRef, InferError, Isa, MAX_ITERS, Model, ModelConfig};
+
+/// How an engine is built.
+#[derive(Debug, Clone, Default)]
+pub struct EngineOptions {
+    /// Worker threads of the engine's own rayon pool (0: one per available core).
+    pub threads: usize,
+    /// Instruction set; `None` takes `SCV_ISA` if set, else the best this CPU has.
+    pub isa: Option<Isa>,
+    /// Prefix of the pool's thread names (`<prefix>-<n>`); empty gives `scv-kernel`.
+    pub thread_name: String,
+}
+
+/// Where the recurrent state of a frame comes from.
+#[derive(Debug, Clone, Copy)]
+pub enum WarmStart<'a> {
+    /// `D = 0`, `h = h0` from the context network.
+    Cold,
+    /// The engine's state after its previous frame (which must have the same size).
+    Previous,
+    /// A state supplied by the caller (same size as this frame).
+    Explicit(&'a WarmState),
+}
+
+/// One inference request.
+#[derive(Debug, Clone, Copy)]
+pub struct InferRequest<'a> {
+    /// GRU iterations (1 ..= [`MAX_ITERS`]).
+    pub iters: usize,
+    /// Initial state.
+    pub warm: WarmStart<'a>,
+    /// Whether to record [`Internals`] (costs extra copies).
+    pub capture_internals: bool,
+}
+
+/// The recurrent state after a frame, at the padded quarter size.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct WarmState {
+    /// Image width the state belongs to.
+    pub width: usize,
+    /// Image height the state belongs to.
+    pub height: usize,
+    /// Padded quarter-grid width `w`.
+    pub quarter_width: usize,
+    /// Padded quarter-grid height `h`.
+    pub quarter_height: usize,
+    /// Hidden channels `Hc`.
+    pub hidden_channels: usize,
+    /// Quarter-resolution disparity `D`, `[h, w]` row-major, in quarter pixels.
+    pub disparity: Vec<f32>,
+    /// Hidden state, channels last: `[h, w, Hc]`.
+    pub hidden: Vec<f32>,
+}
+
+impl WarmState {
+    /// The hidden state in `[Hc, h, w]` (channels-first) order.
+    pub fn hidden_chw(&self) -> Vec<f32> {
+        hwc_to_chw(
+            &self.hidden,
+            self.quarter_height * self.quarter_width,
+            self.hidden_channels,
+        )
+    }
+
+    /// Builds a state from a channels-first `[Hc, h, w]` hidden state.
+    pub fn from_chw(
+        width: usize,
+        height: usize,
+        disparity: Vec<f32>,
+        hidden_chw: &[f32],
+        hidden_channels: usize,
+    ) -> Self {
+        let (quarter_height, quarter_width) = quarter_size(height, width);
+        let pixels = quarter_height * quarter_width;
+        let mut hidden = vec![0.0; pixels * hidden_channels];
+        for c in 0..hidden_channels {
+            for p in 0..pixels {
+                hidden[p * hidden_channels + c] =
+                    hidden_chw.get(c * pixels + p).copied().unwrap_or(0.0);
+            }
+        }
+        Self {
+            width,
+            height,
+            quarter_width,
+            quarter_height,
+            hidden_channels,
+            disparity,
+            hidden,
+        }
+    }
+}
+
+/// Network intermediates of one frame, channels first (`[C, h, w]`), as named in the fixtures.
+#[derive(Debug, Clone, Default)]
+pub struct Internals {
+    /// Padded quarter-grid height.
+    pub quarter_height: usize,
+    /// Padded quarter-grid width.
+    pub quarter_width: usize,
+    /// `features.left` `[F, h, w]` (normalised).
+    pub features_left: Vec<f32>,
+    /// `features.right` `[F, h, w]`.
+    pub features_right: Vec<f32>,
+    /// `context` `[Cc, h, w]`.
+    pub context: Vec<f32>,
+    /// `hidden.init` `[Hc, h, w]`.
+    pub hidden_init: Vec<f32>,
+    /// `topk.cost` `[K, h, w]`.
+    pub topk_cost: Vec<f32>,
+    /// `topk.disp` `[K, h, w]`.
+    pub topk_disp: Vec<f32>,
+    /// `corr.iter1` `[L*(2*dmax+1), h, w]`.
+    pub corr_iter1: Vec<f32>,
+    /// `disp.iter{i}` `[h, w]` for each iteration.
+    pub disp_iters: Vec<Vec<f32>>,
+    /// `hidden.final` `[Hc, h, w]`.
+    pub hidden_final: Vec<f32>,
+}
+
+/// Wall time of each stage of one frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimings {
+    /// Both encoders (stem to normalised features).
+    pub encode: Duration,
+    /// Context, initial hidden state and the GRU context precomputation.
+    pub context: Duration,
+    /// Dot products and top-K.
+    pub cost_volume: Duration,
+    /// All GRU iterations.
+    pub iterations: Duration,
+    /// Mask head and convex upsampling.
+    pub upsample: Duration,
+    /// The whole call.
+    pub total: Duration,
+}
+
+/// What one `infer` call did.
+#[derive(Debug, Clone, Copy)]
+pub struct InferReport {
+    /// Iterations run.
+    pub iters_run: usize,
+    residuals: [f32; MAX_ITERS],
+    /// Per-stage timings.
+    pub timings: StageTimings,
+    /// The ISA that ran.
+    pub isa: Isa,
+}
+
+impl InferReport {
+    /// `mean |ΔD|` over the padded quarter grid, one per iteration.
+    pub fn residuals(&self) -> &[f32] {
+        &self.residuals[..self.iters_run]
+    }
+}
+
+/// `(h, w)` of the padded quarter grid for an `height x width` image.
+pub fn quarter_size(height: usize, width: usize) -> (usize, usize) {
+    (height.div_ceil(8) * 2, width.div_ceil(8) * 2)
+}
+
+fn hwc_to_chw(src: &[f32], pixels: usize, channels: usize) -> Vec<f32> {
+    let mut out = vec![0.0; pixels * channels];
+    for p in 0..pixels {
+        for c in 0..channels {
+            out[c * pixels + p] = src[p * channels + c];
+        }
+    }
+    out
+}
+
+/// A convolution's weights packed for the kernels: `[tap][ci][co_pad]`, bias `[co_pad]`.
+struct PackedConv {
+    weights: Vec<f32>,
+    bias: Vec<f32>,
+    co: usize,
+    co_pad: usize,
+    k: usize,
+    stride: usize,
+}
+
+impl PackedConv {
+    /// Packs `co` outputs over `ci` inputs of a `k x k` convolution; `w(o, i, ky, kx)`, `b(o)`.
+    fn new(
+        co: usize,
+        ci: usize,
+        k: usize,
+        stride: usize,
+        w: impl Fn(usize, usize, usize, usize) -> f32,
+        b: impl Fn(usize) -> f32,
+    ) -> Self {
+        let co_pad = co.div_ceil(16) * 16;
+        let mut weights = vec![0.0; k * k * ci * co_pad];
+        for ky in 0..k {
+            for kx in 0..k {
+                for i in 0..ci {
+                    for o in 0..co {
+                        weights[((ky * k + kx) * ci + i) * co_pad + o] = w(o, i, ky, kx);
+                    }
+                }
+            }
+        }
+        let mut bias = vec![0.0; co_pad];
+        for (o, v) in bias.iter_mut().enumerate().take(co) {
+            *v = b(o);
+        }
+        Self {
+            weights,
+            bias,
+            co,
+            co_pad,
+            k,
+            stride,
+        }
+    }
+
+    /// A plain PyTorch `[co][ci][k][k]` tensor with output rows `co_range` and input columns
+    /// `ci_map[i]` (original input index of packed input `i`); bias optional.
+    fn from_torch(
+        w: &[f32],
+        b: Option<&[f32]>,
+        ci_orig: usize,
+        k: usize,
+        stride: usize,
+        co_range: std::ops::Range<usize>,
+        ci_map: &[usize],
+    ) -> Self {
+        let co0 = co_range.start;
+        Self::new(
+            co_range.len(),
+            ci_map.len(),
+            k,
+            stride,
+            |o, i, ky, kx| w[(((co0 + o) * ci_orig + ci_map[i]) * k + ky) * k + kx],
+            |o| b.map_or(0.0, |b| b[co0 + o]),
+        )
+    }
+}
+
+struct Packed {
+    stem: PackedConv,
+    down: PackedConv,
+    res: Vec<(PackedConv, PackedConv)>,
+    head: PackedConv,
+    ctx_h: PackedConv,
+    ctx_c: PackedConv,
+    corr: PackedConv,
+    motion: PackedConv,
+    zr_ctx: PackedConv,
+    zr: PackedConv,
+    q_ctx: PackedConv,
+    q: PackedConv,
+    head1: PackedConv,
+    head2: PackedConv,
+    up1: PackedConv,
+    up2: PackedConv,
+    scale: f32,
+}
+
+fn tensor<'m>(model: &'m Model, name: &str) -> &'m [f32] {
+    // Model validation guarantees every tensor of the configuration exists.
+    model.tensor_data(name).unwrap_or_default()
+}
+
+impl Packed {
+    fn new(model: &Model) -> Self {
+        let c = *model.config();
+        let conv = |name: &str, ci: usize, k: usize, stride: usize, co: std::ops::Range<usize>| {
+            let w = tensor(model, &format!("{name}.weight"));
+            let b = tensor(model, &format!("{name}.bias"));
+            let map: Vec<usize> = (0..ci).collect();
+            PackedConv::from_torch(w, Some(b), ci, k, stride, co, &map)
+        };
+        let stem_w = tensor(model, "enc.stem.weight");
+        let stem_b = tensor(model, "enc.stem.bias");
+        let stem = PackedConv::new(
+            c.stem_channels,
+            27,
+            1,
+            1,
+            |o, i, _, _| {
+                let (tap, ch) = (i / 3, i % 3);
+                stem_w[((o * 3 + ch) * 3 + tap / 3) * 3 + tap % 3]
+            },
+            |o| stem_b[o],
+        );
+        let (hc, m, cc) = (c.hidden_channels, c.motion_channels, c.context_channels);
+        let g = c.gru_kernel;
+        let gin = hc + m + cc;
+        let main_map: Vec<usize> = (0..hc + m).collect();
+        let ctx_map: Vec<usize> = (hc + m..gin).collect();
+        let gate = |name: &str| {
+            (
+                tensor(model, &format!("upd.gru.{name}.weight")),
+                tensor(model, &format!("upd.gru.{name}.bias")),
+            )
+        };
+        let ((zw, zb), (rw, rb), (qw, qb)) = (gate("z"), gate("r"), gate("q"));
+        let zr_pick = |map: &[usize], with_bias: bool| {
+            let idx = |o: usize, i: usize, ky: usize, kx: usize| {
+                let (w, o) = if o < hc { (zw, o) } else { (rw, o - hc) };
+                w[((o * gin + map[i]) * g + ky) * g + kx]
+            };
+            PackedConv::new(2 * hc, map.len(), g, 1, idx, |o| {
+                if !with_bias {
+                    0.0
+                } else if o < hc {
+                    zb[o]
+                } else {
+                    rb[o - hc]
+                }
+            })
+        };
+        let res = (0..c.res_blocks)
+            .map(|i| {
+                let t = c.trunk_channels;
+                (
+                    conv(&format!("enc.res{i}.conv1"), t, 3, 1, 0..t),
+                    conv(&format!("enc.res{i}.conv2"), t, 3, 1, 0..t),
+                )
+            })
+            .collect();
+        let scale = tensor(model, "cost.log_scale")
+            .first()
+            .copied()
+            .unwrap_or(0.0)
+            .exp();
+        Self {
+            stem,
+            down: conv("enc.down", c.stem_channels, 3, 2, 0..c.trunk_channels),
+            res,
+            head: conv("enc.head", c.trunk_channels, 1, 1, 0..c.feature_channels),
+            ctx_h: conv("ctx.conv", c.trunk_channels, 1, 1, 0..hc),
+            ctx_c: conv("ctx.conv", c.trunk_channels, 1, 1, hc..hc + cc),
+            corr: conv("upd.corr", c.corr_channels(), 1, 1, 0..m),
+            motion: conv("upd.motion", m + 1, 3, 1, 0..m - 1),
+            zr_ctx: zr_pick(&ctx_map, true),
+            zr: zr_pick(&main_map, false),
+            q_ctx: PackedConv::from_torch(qw, Some(qb), gin, g, 1, 0..hc, &ctx_map),
+            q: PackedConv::from_torch(qw, None, gin, g, 1, 0..hc, &main_map),
+            head1: conv("upd.head1", hc, 3, 1, 0..c.head_channels),
+            head2: conv("upd.head2", c.head_channels, 3, 1, 0..1),
+            up1: conv("up.conv1", hc, 3, 1, 0..c.upsample_channels),
+            up2: conv("up.conv2", c.upsample_channels, 1, 1, 0..144),
+            scale,
+        }
+    }
+}
+
+/// Buffers for one frame size; allocated on the first frame of a size, then reused.
+#[derive(Default)]
+struct Scratch {
+    width: usize,
+    height: usize,
+    stem_out: Vec<f32>,
+    stem_cols: Vec<f32>,
+    trunk: [Vec<f32>; 3],
+    feat_l: Vec<f32>,
+    feat_r: Vec<f32>,
+    right_t: Vec<f32>,
+    ctx: Vec<f32>,
+    zr_ctx: Vec<f32>,
+    q_ctx: Vec<f32>,
+    top_cost: Vec<f32>,
+    top_disp: Vec<f32>,
+    corr: Vec<f32>,
+    cbuf: Vec<f32>,
+    mbuf: Vec<f32>,
+    zr: Vec<f32>,
+    rh: Vec<f32>,
+    q: Vec<f32>,
+    u: Vec<f32>,
+    delta: Vec<f32>,
+    v: Vec<f32>,
+    mask: Vec<f32>,
+}
+
+fn resize(v: &mut Vec<f32>, n: usize) {
+    v.clear();
+    v.resize(n, 0.0);
+}
+
+/// Geometry of one frame size.
+#[derive(Debug, Clone, Copy)]
+struct Geom {
+    width: usize,
+    height: usize,
+    h2: usize,
+    w2: usize,
+    h: usize,
+    w: usize,
+    /// Leading zero columns of the transposed right features.
+    pre: usize,
+}
+
+impl Geom {
+    fn new(width: usize, height: usize, cfg: &ModelConfig) -> Self {
+        let (h, w) = quarter_size(height, width);
+        Self {
+            width,
+            height,
+            h2: 2 * h,
+            w2: 2 * w,
+            h,
+            w,
+            pre: cfg.num_candidates().div_ceil(16) * 16,
+        }
+    }
+    fn pixels(&self) -> usize {
+        self.h * self.w
+    }
+}
+
+/// One inference engine (one per stream): owns the packed weights, scratch, state and pool.
+pub struct Engine {
+    model: Arc<Model>,
+    cfg: ModelConfig,
+    packed: Packed,
+    kernels: Kernels,
+    pool: rayon::ThreadPool,
+    threads: usize,
+    scratch: Scratch,
+    state: WarmState,
+    state_valid: bool,
+    internals: Option<Internals>,
+    internals_valid: bool,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Engine")
+            .field("model", &self.model.name())
+            .field("isa", &self.kernels.isa)
+            .field("threads", &self.threads)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Engine {
+    /// Builds an engine: resolves the ISA, packs the weights, starts the named pool.
+    pub fn new(model: Arc<Model>, options: EngineOptions) -> Result<Self, EngineError> {
+        let isa = match options.isa {
+            Some(isa) => isa,
+            None => Isa::from_env_or_best()?,
+        };
+        let kernels = Kernels::new(isa).ok_or_else(|| EngineError::IsaUnavailable {
+            isa,
+            available: Isa::available()
+                .iter()
+                .map(|i| i.name())
+                .collect::<Vec<_>>()
+                .join(", "),
+        })?;
+        let threads = if options.threads == 0 {
+            std::thread::available_parallelism().map_or(1, |n| n.get())
+        } else {
+            options.threads
+        };
+        let prefix = if options.thread_name.is_empty() {
+            "scv-kernel".to_owned()
+        } else {
+            options.thread_name.clone()
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(move |i| format!("{prefix}-{i}"))
+            .build()?;
+        let cfg = *model.config();
+        let packed = Packed::new(&model);
+        Ok(Self {
+            model,
+            cfg,
+            packed,
+            kernels,
+            pool,
+            threads,
+            scratch: Scratch::default(),
+            state: WarmState::default(),
+            state_valid: false,
+            internals: None,
+            internals_valid: false,
+        })
+    }
+
+    /// The model this engine runs.
+    pub fn model(&self) -> &Arc<Model> {
+        &self.model
+    }
+
+    /// The instruction set in use.
+    pub fn isa(&self) -> Isa {
+        self.kernels.isa
+    }
+
+    /// Worker threads of the pool.
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// The state after the last successful frame (empty before the first).
+    pub fn state(&self) -> &WarmState {
+        &self.state
+    }
+
+    /// Whether [`WarmStart::Previous`] is usable for a frame of this size.
+    pub fn has_state_for(&self, width: usize, height: usize) -> bool {
+        self.state_valid && self.state.width == width && self.state.height == height
+    }
+
+    /// Internals of the last frame run with `capture_internals`.
+    pub fn internals(&self) -> Option<&Internals> {
+        if self.internals_valid {
+            self.internals.as_ref()
+        } else {
+            None
+        }
+    }
+
+    /// Runs the network on a rectified pair and writes the full-resolution disparity (row-major
+    /// `height x width`, in pixels) into `out`.
+    pub fn infer(
+        &mut self,
+        left: ImageRef<'_>,
+        right: ImageRef<'_>,
+        request: &InferRequest<'_>,
+        out: &mut [f32],
+    ) -> Result<InferReport, InferError> {
+        let t_start = Instant::now();
+        let (width, height) = (left.width(), left.height());
+        if right.width() != width || right.height() != height {
+            return Err(InferError::SizeMismatch {
+                left_width: width,
+                left_height: height,
+                right_width: right.width(),
+                right_height: right.height(),
+            });
+        }
+        if out.len() != width * height {
+            return Err(InferError::OutputLength {
+                expected: width * height,
+                found: out.len(),
+            });
+        }
+        if request.iters == 0 || request.iters > MAX_ITERS {
+            return Err(InferError::Iters {
+                iters: request.iters,
+                max: MAX_ITERS,
+            });
+        }
+        let geom = Geom::new(width, height, &self.cfg);
+        let hc = self.cfg.hidden_channels;
+        match request.warm {
+            WarmStart::Cold => {}
+            WarmStart::Previous => {
+                if !self.has_state_for(width, height) {
+                    return Err(InferError::NoPreviousState { width, height });
+                }
+            }
+            WarmStart::Explicit(s) => {
+                let ok = s.quarter_width == geom.w
+                    && s.quarter_height == geom.h
+                    && s.hidden_channels == hc
+                    && s.disparity.len() == geom.pixels()
+                    && s.hidden.len() == geom.pixels() * hc;
+                if !ok {
+                    return Err(InferError::WarmState {
+                        expected_width: geom.w,
+                        expected_height: geom.h,
+                        expected_hidden: hc,
+                        found_width: s.quarter_width,
+                        found_height: s.quarter_height,
+                        found_hidden: s.hidden_channels,
+                    });
+                }
+            }
+        }
+        self.prepare(geom);
+        if let WarmStart::Explicit(s) = request.warm {
+            self.state.disparity.copy_from_slice(&s.disparity);
+            self.state.hidden.copy_from_slice(&s.hidden);
+        }
+        let cold = matches!(request.warm, WarmStart::Cold);
+        self.state_valid = false;
+        self.internals_valid = false;
+        let mut report = InferReport {
+            iters_run: request.iters,
+            residuals: [0.0; MAX_ITERS],
+            timings: StageTimings::default(),
+            isa: self.kernels.isa,
+        };
+        let capture = request.capture_internals;
+        if capture && self.internals.is_none() {
+            self.internals = Some(Internals::default());
+        }
+        let pool = &self.pool;
+        let fwd = Forward {
+            cfg: &self.cfg,
+            p: &self.packed,
+            k: self.kernels,
+            g: geom,
+            threads: self.threads,
+        };
+        let scratch = &mut self.scratch;
+        let state = &mut self.state;
+        let internals = if capture {
+            self.internals.as_mut()
+        } else {
+            None
+        };
+        pool.install(|| {
+            fwd.run(
+                left,
+                right,
+                cold,
+                request.iters,
+                scratch,
+                state,
+                internals,
+                &mut report,
+                out,
+            )
+        });
+        self.state_valid = true;
+        self.internals_valid = capture;
+        report.timings.total = t_start.elapsed();
+        Ok(report)
+    }
+
+    fn prepare(&mut self, g: Geom) {
+        let c = self.cfg;
+        let s = &mut self.scratch;
+        let p = g.pixels();
+        if s.width != g.width || s.height != g.height || s.stem_out.is_empty() {
+            s.width = g.width;
+            s.height = g.height;
+            resize(&mut s.stem_out, g.h2 * g.w2 * c.stem_channels);
+            resize(&mut s.stem_cols, g.h2 * g.w2 * 27);
+            for t in &mut s.trunk {
+                resize(t, p * c.trunk_channels);
+            }
+            resize(&mut s.feat_l, p * c.feature_channels);
+            resize(&mut s.feat_r, p * c.feature_channels);
+            resize(&mut s.right_t, g.h * c.feature_channels * (g.pre + g.w));
+            resize(&mut s.ctx, p * c.context_channels);
+            resize(&mut s.zr_ctx, p * 2 * c.hidden_channels);
+            resize(&mut s.q_ctx, p * c.hidden_channels);
+            resize(&mut s.top_cost, p * c.top_k);
+            resize(&mut s.top_disp, p * c.top_k);
+            resize(&mut s.corr, p * c.corr_channels());
+            resize(&mut s.cbuf, p * c.motion_channels);
+            resize(&mut s.mbuf, p * (c.motion_channels - 1));
+            resize(&mut s.zr, p * 2 * c.hidden_channels);
+            resize(&mut s.rh, p * c.hidden_channels);
+            resize(&mut s.q, p * c.hidden_channels);
+            resize(&mut s.u, p * c.head_channels);
+            resize(&mut s.delta, p);
+            resize(&mut s.v, p * c.upsample_channels);
+            resize(&mut s.mask, p * 144);
+        }
+        let st = &mut self.state;
+        if st.width != g.width || st.height != g.height || st.disparity.len() != p {
+            *st = WarmState {
+                width: g.width,
+                height: g.height,
+                quarter_width: g.w,
+                quarter_height: g.h,
+                hidden_channels: c.hidden_channels,
+                disparity: vec![0.0; p],
+                hidden: vec![0.0; p * c.hidden_channels],
+            };
+            self.state_valid = false;
+        }
+    }
+}
+
+/// Borrowed pieces of an engine for one forward pass.
+struct Forward<'a> {
+    cfg: &'a ModelConfig,
+    p: &'a Packed,
+    k: Kernels,
+    g: Geom,
+    threads: usize,
+}
+
+/// Rows per parallel task for `rows` rows.
+fn band_rows(rows: usize, threads: usize) -> usize {
+    rows.div_ceil(threads * 4).max(1)
+}
+
+impl Forward<'_> {
+    /// Runs `f(first_row, rows_chunk)` over `out` split into bands of whole rows.
+    fn par_rows<F>(&self, out: &mut [f32], row_len: usize, f: F)
+    where
+        F: Fn(usize, &mut [f32]) + Sync + Send,
+    {
+        let rows = out.len() / row_len.max(1);
+        let band = band_rows(rows, self.threads);
+        out.par_chunks_mut(band * row_len)
+            .enumerate()
+            .for_each(|(b, chunk)| f(b * band, chunk));
+    }
+
+    /// A convolution over `segs` (each an `in_h x in_w` HWC map) into `out`.
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "one call site per layer reads clearest flat"
+    )]
+    fn conv(
+        &self,
+        pc: &PackedConv,
+        segs: &[Seg<'_>],
+        in_h: usize,
+        in_w: usize,
+        act: Act,
+        addend: Option<&[f32]>,
+        out: &mut [f32],
+    ) {
+        let pad = pc.k / 2;
+        let out_h = (in_h + 2 * pad - pc.k) / pc.stride + 1;
+        let out_w = (in_w + 2 * pad - pc.k) / pc.stride + 1;
+        let job = ConvJob {
+            segs,
+            in_h,
+            in_w,
+            out_h,
+            out_w,
+            k: pc.k,
+            stride: pc.stride,
+            pad,
+            weights: &pc.weights,
+            bias: &pc.bias,
+            co: pc.co,
+            co_pad: pc.co_pad,
+            act,
+            addend,
+        };
+        let kern = self.k.conv_rows;
+        let out = &mut out[..out_h * out_w * pc.co];
+        self.par_rows(out, out_w * pc.co, |oy0, chunk| kern(&job, oy0, chunk));
+    }
+
+    /// Encoder up to the trunk (into `trunk[0]`) and normalised features.
+    fn encode(&self, img: ImageRef<'_>, s: &mut Scratch, feat: FeatSlot) {
+        let c = self.cfg;
+        let g = self.g;
+        let p = self.p;
+        // Stem: gather each output pixel's 3x3x3 window from the u8 image (virtual replicate
+        // padding to the multiple of 8, zero padding of the convolution), then a 1x1 product.
+        let mut lut = [0f32; 256];
+        for (v, l) in lut.iter_mut().enumerate() {
+            *l = 2.0 * (v as f32 / 255.0) - 1.0;
+        }
+        let (hp, wp) = (2 * g.h2, 2 * g.w2);
+        let cols_row = g.w2 * 27;
+        let stem_row = g.w2 * p.stem.co;
+        let band = band_rows(g.h2, self.threads);
+        let kern = self.k.conv_rows;
+        s.stem_out
+            .par_chunks_mut(band * stem_row)
+            .zip(s.stem_cols.par_chunks_mut(band * cols_row))
+            .enumerate()
+            .for_each(|(b, (out, cols))| {
+                let rows = out.len() / stem_row;
+                for r in 0..rows {
+                    let oy = b * band + r;
+                    let col = &mut cols[r * cols_row..(r + 1) * cols_row];
+                    for ox in 0..g.w2 {
+                        for ky in 0..3 {
+                            let iy = (2 * oy + ky) as isize - 1;
+                            for kx in 0..3 {
+                                let ix = (2 * ox + kx) as isize - 1;
+                                let dst = &mut col[ox * 27 + (ky * 3 + kx) * 3..][..3];
+                                if iy < 0 || ix < 0 || iy >= hp as isize || ix >= wp as isize {
+                                    dst.fill(0.0);
+                                } else {
+                                    let px = img.rgb_clamped(ix as usize, iy as usize);
+                                    for ch in 0..3 {
+                                        dst[ch] = lut[px[ch] as usize];
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    let seg = [Seg {
+                        data: col,
+                        stride: 27,
+                        channels: 27,
+                    }];
+                    let job = ConvJob {
+                        segs: &seg,
+                        in_h: 1,
+                        in_w: g.w2,
+                        out_h: 1,
+                        out_w: g.w2,
+                        k: 1,
+                        stride: 1,
+                        pad: 0,
+                        weights: &p.stem.weights,
+                        bias: &p.stem.bias,
+                        co: p.stem.co,
+                        co_pad: p.stem.co_pad,
+                        act: Act::Relu,
+                        addend: None,
+                    };
+                    kern(&job, 0, &mut out[r * stem_row..(r + 1) * stem_row]);
+                }
+            });
+        let [t0, t1, t2] = &mut s.trunk;
+        let c0 = c.stem_channels;
+        let c1 = c.trunk_channels;
+        self.conv(
+            &p.down,
+            &[seg(&s.stem_out, c0)],
+            g.h2,
+            g.w2,
+            Act::Relu,
+            None,
+            t0,
+        );
+        for (conv1, conv2) in &p.res {
+            self.conv(conv1, &[seg(t0, c1)], g.h, g.w, Act::Relu, None, t1);
+            self.conv(conv2, &[seg(t1, c1)], g.h, g.w, Act::Relu, Some(t0), t2);
+            std::mem::swap(t0, t2);
+        }
+        let f = c.feature_channels;
+        let feat = match feat {
+            FeatSlot::Left => &mut s.feat_l,
+            FeatSlot::Right => &mut s.feat_r,
+        };
+        self.conv(&p.head, &[seg(t0, c1)], g.h, g.w, Act::None, None, feat);
+        self.par_rows(feat, g.w * f, |_, chunk| {
+            for px in chunk.chunks_exact_mut(f) {
+                let norm = px.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
+                for v in px {
+                    *v /= norm;
+                }
+            }
+        });
+    }
+
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the engine's split borrows, passed once"
+    )]
+    fn run(
+        &self,
+        left: ImageRef<'_>,
+        right: ImageRef<'_>,
+        cold: bool,
+        iters: usize,
+        s: &mut Scratch,
+        state: &mut WarmState,
+        mut internals: Option<&mut Internals>,
+        report: &mut InferReport,
+        out: &mut [f32],
+    ) {
+        let c = self.cfg;
+        let g = self.g;
+        let p = self.p;
+        let (hc, m, cc) = (c.hidden_channels, c.motion_channels, c.context_channels);
+        let np = g.pixels();
+        let (h, w) = (g.h, g.w);
+
+        let t = Instant::now();
+        self.encode(left, s, FeatSlot::Left);
+        // Context from the left trunk (trunk[0] holds it until the right image is encoded).
+        let t_ctx = Instant::now();
+        let trunk = seg(&s.trunk[0], c.trunk_channels);
+        if cold {
+            self.conv(&p.ctx_h, &[trunk], h, w, Act::Tanh, None, &mut state.hidden);
+            state.disparity.fill(0.0);
+        }
+        self.conv(&p.ctx_c, &[trunk], h, w, Act::Relu, None, &mut s.ctx);
+        let ctx_seg = [seg(&s.ctx, cc)];
+        self.conv(&p.zr_ctx, &ctx_seg, h, w, Act::None, None, &mut s.zr_ctx);
+        self.conv(&p.q_ctx, &ctx_seg, h, w, Act::None, None, &mut s.q_ctx);
+        let ctx_time = t_ctx.elapsed();
+        self.encode(right, s, FeatSlot::Right);
+        report.timings.encode = t.elapsed() - ctx_time;
+        report.timings.context = ctx_time;
+
+        if let Some(int) = internals.as_deref_mut() {
+            int.quarter_height = h;
+            int.quarter_width = w;
+            int.features_left = hwc_to_chw(&s.feat_l, np, c.feature_channels);
+            int.features_right = hwc_to_chw(&s.feat_r, np, c.feature_channels);
+            int.context = hwc_to_chw(&s.ctx, np, cc);
+            int.hidden_init = hwc_to_chw(&state.hidden, np, hc);
+            int.disp_iters.clear();
+        }
+
+        // Cost volume: transpose the right features per row behind `pre` zero columns.
+        let t = Instant::now();
+        let f = c.feature_channels;
+        let rt_row = f * (g.pre + w);
+        let feat_r = &s.feat_r;
+        self.par_rows(&mut s.right_t, rt_row, |y0, chunk| {
+            for (r, rows) in chunk.chunks_exact_mut(rt_row).enumerate() {
+                let y = y0 + r;
+                for ch in 0..f {
+                    let dst = &mut rows[ch * (g.pre + w)..(ch + 1) * (g.pre + w)];
+                    dst[..g.pre].fill(0.0);
+                    for x in 0..w {
+                        dst[g.pre + x] = feat_r[(y * w + x) * f + ch];
+                    }
+                }
+            }
+        });
+        let kk = c.top_k;
+        let band = band_rows(h, self.threads);
+        let kern = self.k.cost_row;
+        let (feat_l, right_t) = (&s.feat_l, &s.right_t);
+        let scale = p.scale;
+        let dq = c.num_candidates();
+        s.top_cost
+            .par_chunks_mut(band * w * kk)
+            .zip(s.top_disp.par_chunks_mut(band * w * kk))
+            .enumerate()
+            .for_each(|(b, (tc, td))| {
+                let rows = tc.len() / (w * kk);
+                for r in 0..rows {
+                    let y = b * band + r;
+                    let row = CostRow {
+                        left: &feat_l[y * w * f..(y + 1) * w * f],
+                        right_t: &right_t[y * rt_row..(y + 1) * rt_row],
+                        w,
+                        f,
+                        pre: g.pre,
+                        dq,
+                        k: kk,
+                        scale,
+                    };
+                    let span = r * w * kk..(r + 1) * w * kk;
+                    kern(&row, &mut tc[span.clone()], &mut td[span]);
+                }
+            });
+        report.timings.cost_volume = t.elapsed();
+        if let Some(int) = internals.as_deref_mut() {
+            int.topk_cost = hwc_to_chw(&s.top_cost, np, kk);
+            int.topk_disp = hwc_to_chw(&s.top_disp, np, kk);
+        }
+
+        // GRU iterations.
+        let t = Instant::now();
+        let nc = c.corr_channels();
+        let bins = c.bins();
+        let radius = c.radius as i64;
+        for it in 0..iters {
+            {
+                let (tc, td, disp) = (&s.top_cost, &s.top_disp, &state.disparity);
+                self.par_rows(&mut s.corr, w * nc, |y0, chunk| {
+                    for (i, px_out) in chunk.chunks_exact_mut(nc).enumerate() {
+                        let px = y0 * w + i;
+                        px_out.fill(0.0);
+                        let d0 = disp[px];
+                        for j in 0..kk {
+                            let cost = tc[px * kk + j];
+                            let dd = td[px * kk + j] - d0;
+                            let mut inv = 1.0f32;
+                            for l in 0..c.levels {
+                                let r = dd * inv;
+                                let b0 = r.floor();
+                                let a = r - b0;
+                                let b0 = b0 as i64;
+                                for (b, wgt) in [(b0, 1.0 - a), (b0 + 1, a)] {
+                                    if b.abs() <= radius {
+                                        let ch = l * bins + (b + radius) as usize;
+                                        px_out[ch] += wgt * cost;
+                                    }
+                                }
+                                inv *= 0.5;
+                            }
+                        }
+                    }
+                });
+            }
+            if it == 0
+                && let Some(int) = internals.as_deref_mut()
+            {
+                int.corr_iter1 = hwc_to_chw(&s.corr, np, nc);
+            }
+            // c = relu(conv1x1(corr)); motion input [c, D].
+            self.conv(
+                &p.corr,
+                &[seg(&s.corr, nc)],
+                h,
+                w,
+                Act::Relu,
+                None,
+                &mut s.cbuf,
+            );
+            let dseg = seg(&state.disparity, 1);
+            self.conv(
+                &p.motion,
+                &[seg(&s.cbuf, m), dseg],
+                h,
+                w,
+                Act::Relu,
+                None,
+                &mut s.mbuf,
+            );
+            let mseg = seg(&s.mbuf, m - 1);
+            self.conv(
+                &p.zr,
+                &[seg(&state.hidden, hc), mseg, dseg],
+                h,
+                w,
+                Act::Sigmoid,
+                Some(&s.zr_ctx),
+                &mut s.zr,
+            );
+            {
+                let (zr, hid) = (&s.zr, &state.hidden);
+                self.par_rows(&mut s.rh, w * hc, |y0, chunk| {
+                    let base = y0 * w;
+                    for (i, px) in chunk.chunks_exact_mut(hc).enumerate() {
+                        let pi = base + i;
+                        let r = &zr[pi * 2 * hc + hc..(pi + 1) * 2 * hc];
+                        let hh = &hid[pi * hc..(pi + 1) * hc];
+                        for ((o, &rv), &hv) in px.iter_mut().zip(r).zip(hh) {
+                            *o = rv * hv;
+                        }
+                    }
+                });
+            }
+            self.conv(
+                &p.q,
+                &[seg(&s.rh, hc), mseg, dseg],
+                h,
+                w,
+                Act::Tanh,
+                Some(&s.q_ctx),
+                &mut s.q,
+            );
+            {
+                let (zr, q) = (&s.zr, &s.q);
+                self.par_rows(&mut state.hidden, w * hc, |y0, chunk| {
+                    let base = y0 * w;
+                    for (i, px) in chunk.chunks_exact_mut(hc).enumerate() {
+                        let pi = base + i;
+                        let z = &zr[pi * 2 * hc..pi * 2 * hc + hc];
+                        let qq = &q[pi * hc..(pi + 1) * hc];
+                        for ((hv, &zv), &qv) in px.iter_mut().zip(z).zip(qq) {
+                            *hv = (1.0 - zv) * *hv + zv * qv;
+                        }
+                    }
+                });
+            }
+            self.conv(
+                &p.head1,
+                &[seg(&state.hidden, hc)],
+                h,
+                w,
+                Act::Relu,
+                None,
+                &mut s.u,
+            );
+            self.conv(
+                &p.head2,
+                &[seg(&s.u, c.head_channels)],
+                h,
+                w,
+                Act::None,
+                None,
+                &mut s.delta,
+            );
+            let mut sum = 0f64;
+            for (d, &dd) in state.disparity.iter_mut().zip(&s.delta) {
+                *d += dd;
+                sum += f64::from(dd.abs());
+            }
+            report.residuals[it] = (sum / np as f64) as f32;
+            if let Some(int) = internals.as_deref_mut() {
+                int.disp_iters.push(state.disparity.clone());
+            }
+        }
+        report.timings.iterations = t.elapsed();
+
+        let t = Instant::now();
+        self.conv(
+            &p.up1,
+            &[seg(&state.hidden, hc)],
+            h,
+            w,
+            Act::Relu,
+            None,
+            &mut s.v,
+        );
+        self.conv(
+            &p.up2,
+            &[seg(&s.v, c.upsample_channels)],
+            h,
+            w,
+            Act::None,
+            None,
+            &mut s.mask,
+        );
+        let kern = self.k.upsample_row;
+        let (mask, disp) = (&s.mask, &state.disparity);
+        let width = g.width;
+        out.par_chunks_mut(4 * width)
+            .enumerate()
+            .for_each(|(y, chunk)| {
+                let row = UpRow {
+                    mask: &mask[y * w * 144..(y + 1) * w * 144],
+                    disp,
+                    h,
+                    w,
+                    y,
+                    width,
+                };
+                kern(&row, chunk);
+            });
+        report.timings.upsample = t.elapsed();
+        if let Some(int) = internals {
+            int.hidden_final = hwc_to_chw(&state.hidden, np, hc);
+        }
+    }
+}
+
+#[derive(Clone, Copy)]
+enum FeatSlot {
+    Left,
+    Right,
+}
+
+fn seg(data: &[f32], channels: usize) -> Seg<'_> {
+    Seg {
+        data,
+        stride: channels,
+        channels,
+    }
+}

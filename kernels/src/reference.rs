@@ -1,0 +1,376 @@
+//! Naive oracles written straight from docs/model.md: channels-first (`[C, H, W]`) loops with
+//! no blocking, no SIMD and no sharing of code with the engine. Used by tests and as the
+//! benchmarks' baseline.
+
+use crate::{ImageRef, Model};
+
+/// A `[c, h, w]` map.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Map {
+    /// Channels.
+    pub c: usize,
+    /// Height.
+    pub h: usize,
+    /// Width.
+    pub w: usize,
+    /// Values, channels first.
+    pub data: Vec<f32>,
+}
+
+impl Map {
+    /// A zero map.
+    pub fn zeros(c: usize, h: usize, w: usize) -> Self {
+        Self {
+            c,
+            h,
+            w,
+            data: vec![0.0; c * h * w],
+        }
+    }
+
+    /// Value at `(c, y, x)`.
+    pub fn at(&self, c: usize, y: usize, x: usize) -> f32 {
+        self.data[(c * self.h + y) * self.w + x]
+    }
+
+    /// Channels `a..b`.
+    pub fn channels(&self, a: usize, b: usize) -> Self {
+        let n = self.h * self.w;
+        Self {
+            c: b - a,
+            h: self.h,
+            w: self.w,
+            data: self.data[a * n..b * n].to_vec(),
+        }
+    }
+
+    /// Concatenation along channels.
+    pub fn cat(parts: &[&Map]) -> Self {
+        let mut out = Map::zeros(0, parts[0].h, parts[0].w);
+        for p in parts {
+            out.c += p.c;
+            out.data.extend_from_slice(&p.data);
+        }
+        out
+    }
+
+    /// Applies `f` to every value.
+    pub fn map(mut self, f: impl Fn(f32) -> f32) -> Self {
+        for v in &mut self.data {
+            *v = f(*v);
+        }
+        self
+    }
+
+    /// Converts to channels-last `[h, w, c]`.
+    pub fn to_hwc(&self) -> Vec<f32> {
+        let n = self.h * self.w;
+        let mut out = vec![0.0; self.data.len()];
+        for c in 0..self.c {
+            for p in 0..n {
+                out[p * self.c + c] = self.data[c * n + p];
+            }
+        }
+        out
+    }
+
+    /// From channels-last `[h, w, c]`.
+    pub fn from_hwc(c: usize, h: usize, w: usize, hwc: &[f32]) -> Self {
+        let mut m = Map::zeros(c, h, w);
+        for ch in 0..c {
+            for p in 0..h * w {
+                m.data[ch * h * w + p] = hwc[p * c + ch];
+            }
+        }
+        m
+    }
+}
+
+/// `k x k` convolution with stride, zero padding `k / 2`, and bias; `weight [co][ci][k][k]`.
+pub fn conv2d(x: &Map, weight: &[f32], bias: &[f32], co: usize, k: usize, stride: usize) -> Map {
+    let pad = k / 2;
+    let oh = (x.h + 2 * pad - k) / stride + 1;
+    let ow = (x.w + 2 * pad - k) / stride + 1;
+    let mut out = Map::zeros(co, oh, ow);
+    for o in 0..co {
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let mut acc = f64::from(bias[o]);
+                for i in 0..x.c {
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            let iy = (oy * stride + ky) as isize - pad as isize;
+                            let ix = (ox * stride + kx) as isize - pad as isize;
+                            if iy < 0 || ix < 0 || iy >= x.h as isize || ix >= x.w as isize {
+                                continue;
+                            }
+                            let wv = weight[((o * x.c + i) * k + ky) * k + kx];
+                            acc += f64::from(wv) * f64::from(x.at(i, iy as usize, ix as usize));
+                        }
+                    }
+                }
+                out.data[(o * oh + oy) * ow + ox] = acc as f32;
+            }
+        }
+    }
+    out
+}
+
+/// `1 / (1 + e^-x)`.
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+fn relu(x: f32) -> f32 {
+    x.max(0.0)
+}
+
+/// Top-K of the dense cost volume: `(cost [K, h, w], disp [K, h, w])`, costs
+/// `s * <fl(x,y), fr(x-d,y)>` (0 where `x - d < 0`), sorted descending, ties to lower `d`.
+pub fn cost_topk(fl: &Map, fr: &Map, dq: usize, k: usize, scale: f32) -> (Map, Map) {
+    let (h, w) = (fl.h, fl.w);
+    let mut cost = Map::zeros(k, h, w);
+    let mut disp = Map::zeros(k, h, w);
+    for y in 0..h {
+        for x in 0..w {
+            let mut cands: Vec<(f32, usize)> = (0..dq)
+                .map(|d| {
+                    if x < d {
+                        return (0.0, d);
+                    }
+                    let dot: f32 = (0..fl.c).map(|c| fl.at(c, y, x) * fr.at(c, y, x - d)).sum();
+                    (scale * dot, d)
+                })
+                .collect();
+            // Stable sort: equal costs keep ascending d.
+            cands.sort_by(|a, b| b.0.total_cmp(&a.0));
+            for (j, &(c, d)) in cands.iter().take(k).enumerate() {
+                cost.data[(j * h + y) * w + x] = c;
+                disp.data[(j * h + y) * w + x] = d as f32;
+            }
+        }
+    }
+    (cost, disp)
+}
+
+/// Sparse displacement encoding: `corr [levels * (2 * radius + 1), h, w]`.
+pub fn splat(cost: &Map, disp: &Map, d: &Map, radius: usize, levels: usize) -> Map {
+    let bins = 2 * radius + 1;
+    let mut out = Map::zeros(levels * bins, d.h, d.w);
+    for y in 0..d.h {
+        for x in 0..d.w {
+            for k in 0..cost.c {
+                for l in 0..levels {
+                    let r = (disp.at(k, y, x) - d.at(0, y, x)) / 2f32.powi(l as i32);
+                    let b0 = r.floor();
+                    let a = r - b0;
+                    for (b, wgt) in [(b0 as i64, 1.0 - a), (b0 as i64 + 1, a)] {
+                        if b.unsigned_abs() as usize <= radius {
+                            let ch = l * bins + (b + radius as i64) as usize;
+                            out.data[(ch * d.h + y) * d.w + x] += wgt * cost.at(k, y, x);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Convex upsampling (`mask [144, h, w]`, `d [1, h, w]`) cropped to `height x width`.
+pub fn convex_upsample(mask: &Map, d: &Map, height: usize, width: usize) -> Vec<f32> {
+    let mut out = vec![0.0; height * width];
+    for yo in 0..height {
+        for xo in 0..width {
+            let (y, i, x, j) = (yo / 4, yo % 4, xo / 4, xo % 4);
+            let logits: Vec<f32> = (0..9).map(|n| mask.at(n * 16 + i * 4 + j, y, x)).collect();
+            let mx = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let e: Vec<f32> = logits.iter().map(|l| (l - mx).exp()).collect();
+            let sum: f32 = e.iter().sum();
+            let mut acc = 0.0;
+            for (n, en) in e.iter().enumerate() {
+                let (dy, dx) = (n as isize / 3 - 1, n as isize % 3 - 1);
+                let yy = (y as isize + dy).clamp(0, d.h as isize - 1) as usize;
+                let xx = (x as isize + dx).clamp(0, d.w as isize - 1) as usize;
+                acc += en / sum * 4.0 * d.at(0, yy, xx);
+            }
+            out[yo * width + xo] = acc;
+        }
+    }
+    out
+}
+
+/// Every intermediate of one frame, channels first, named as in the fixtures.
+#[derive(Debug, Clone)]
+pub struct Trace {
+    /// `features.left`.
+    pub features_left: Map,
+    /// `features.right`.
+    pub features_right: Map,
+    /// `context`.
+    pub context: Map,
+    /// `hidden.init`.
+    pub hidden_init: Map,
+    /// `topk.cost`.
+    pub topk_cost: Map,
+    /// `topk.disp`.
+    pub topk_disp: Map,
+    /// `corr.iter1`.
+    pub corr_iter1: Map,
+    /// `disp.iter{i}`.
+    pub disp_iters: Vec<Map>,
+    /// `hidden.final`.
+    pub hidden_final: Map,
+    /// `disp.full` `[H, W]`.
+    pub disp_full: Vec<f32>,
+}
+
+fn tensor<'m>(model: &'m Model, name: &str) -> &'m [f32] {
+    model
+        .tensor_data(name)
+        .unwrap_or_else(|| panic!("validated model lacks {name}"))
+}
+
+fn layer(model: &Model, name: &str, x: &Map, co: usize, k: usize, stride: usize) -> Map {
+    conv2d(
+        x,
+        tensor(model, &format!("{name}.weight")),
+        tensor(model, &format!("{name}.bias")),
+        co,
+        k,
+        stride,
+    )
+}
+
+/// The padded, normalised input `[3, H_pad, W_pad]`.
+pub fn input(img: &ImageRef<'_>) -> Map {
+    let hp = img.height().div_ceil(8) * 8;
+    let wp = img.width().div_ceil(8) * 8;
+    let mut m = Map::zeros(3, hp, wp);
+    for y in 0..hp {
+        for x in 0..wp {
+            let px = img.rgb_clamped(x, y);
+            for (c, &v) in px.iter().enumerate() {
+                m.data[(c * hp + y) * wp + x] = 2.0 * (f32::from(v) / 255.0) - 1.0;
+            }
+        }
+    }
+    m
+}
+
+/// Encoder: `(trunk, normalised features)`.
+pub fn encode(model: &Model, img: &ImageRef<'_>) -> (Map, Map) {
+    let c = model.config();
+    let x = input(img);
+    let s = layer(model, "enc.stem", &x, c.stem_channels, 3, 2).map(relu);
+    let mut t = layer(model, "enc.down", &s, c.trunk_channels, 3, 2).map(relu);
+    for i in 0..c.res_blocks {
+        let a = layer(
+            model,
+            &format!("enc.res{i}.conv1"),
+            &t,
+            c.trunk_channels,
+            3,
+            1,
+        )
+        .map(relu);
+        let b = layer(
+            model,
+            &format!("enc.res{i}.conv2"),
+            &a,
+            c.trunk_channels,
+            3,
+            1,
+        );
+        for (tv, bv) in t.data.iter_mut().zip(&b.data) {
+            *tv = relu(*tv + bv);
+        }
+    }
+    let mut f = layer(model, "enc.head", &t, c.feature_channels, 1, 1);
+    let n = f.h * f.w;
+    for p in 0..n {
+        let norm = (0..f.c)
+            .map(|ch| f.data[ch * n + p].powi(2))
+            .sum::<f32>()
+            .sqrt()
+            .max(1e-6);
+        for ch in 0..f.c {
+            f.data[ch * n + p] /= norm;
+        }
+    }
+    (t, f)
+}
+
+/// The whole network on one pair. `warm` supplies `(D [1,h,w], h [Hc,h,w])`; cold otherwise.
+pub fn forward(
+    model: &Model,
+    left: &ImageRef<'_>,
+    right: &ImageRef<'_>,
+    iters: usize,
+    warm: Option<(&Map, &Map)>,
+) -> Trace {
+    let c = model.config();
+    let (hc, cc) = (c.hidden_channels, c.context_channels);
+    let (tl, fl) = encode(model, left);
+    let (_, fr) = encode(model, right);
+    let cv = layer(model, "ctx.conv", &tl, hc + cc, 1, 1);
+    let hidden_init_cold = cv.channels(0, hc).map(f32::tanh);
+    let ctx = cv.channels(hc, hc + cc).map(relu);
+    let scale = tensor(model, "cost.log_scale")[0].exp();
+    let (tc, td) = cost_topk(&fl, &fr, c.num_candidates(), c.top_k, scale);
+    let (mut d, mut h) = match warm {
+        Some((d, h)) => (d.clone(), h.clone()),
+        None => (Map::zeros(1, fl.h, fl.w), hidden_init_cold),
+    };
+    let hidden_init = h.clone();
+    let mut disp_iters = Vec::new();
+    let mut corr_iter1 = None;
+    let g = c.gru_kernel;
+    for _ in 0..iters {
+        let corr = splat(&tc, &td, &d, c.radius, c.levels);
+        let cm = layer(model, "upd.corr", &corr, c.motion_channels, 1, 1).map(relu);
+        corr_iter1.get_or_insert(corr);
+        let m = layer(
+            model,
+            "upd.motion",
+            &Map::cat(&[&cm, &d]),
+            c.motion_channels - 1,
+            3,
+            1,
+        )
+        .map(relu);
+        let x = Map::cat(&[&m, &d, &ctx]);
+        let hx = Map::cat(&[&h, &x]);
+        let z = layer(model, "upd.gru.z", &hx, hc, g, 1).map(sigmoid);
+        let r = layer(model, "upd.gru.r", &hx, hc, g, 1).map(sigmoid);
+        let mut rh = h.clone();
+        for (v, rv) in rh.data.iter_mut().zip(&r.data) {
+            *v *= rv;
+        }
+        let q = layer(model, "upd.gru.q", &Map::cat(&[&rh, &x]), hc, g, 1).map(f32::tanh);
+        for ((hv, zv), qv) in h.data.iter_mut().zip(&z.data).zip(&q.data) {
+            *hv = (1.0 - zv) * *hv + zv * qv;
+        }
+        let u = layer(model, "upd.head1", &h, c.head_channels, 3, 1).map(relu);
+        let dd = layer(model, "upd.head2", &u, 1, 3, 1);
+        for (dv, ddv) in d.data.iter_mut().zip(&dd.data) {
+            *dv += ddv;
+        }
+        disp_iters.push(d.clone());
+    }
+    let v = layer(model, "up.conv1", &h, c.upsample_channels, 3, 1).map(relu);
+    let mask = layer(model, "up.conv2", &v, 144, 1, 1);
+    let disp_full = convex_upsample(&mask, &d, left.height(), left.width());
+    Trace {
+        features_left: fl,
+        features_right: fr,
+        context: ctx,
+        hidden_init,
+        topk_cost: tc,
+        topk_disp: td,
+        corr_iter1: corr_iter1.unwrap_or_else(|| Map::zeros(0, 0, 0)),
+        disp_iters,
+        hidden_final: h,
+        disp_full,
+    }
+}

@@ -1,0 +1,685 @@
+//! SIMD kernels: written once against the [`Simd`] trait, instantiated per ISA, and gathered
+//! into a [`Kernels`] table of safe function pointers built once per engine.
+//!
+//! This module (with its `x86` child) and the mapping in `weights` are the only places with
+//! `unsafe`: raw-pointer loads and stores whose bounds are checked at each kernel's entry, and
+//! calls into `#[target_feature]` functions that are reachable only after the CPU feature was
+//! detected.
+#![expect(
+    unsafe_code,
+    reason = "SIMD intrinsics, unaligned vector loads/stores and target-feature entry points"
+)]
+
+#[cfg(target_arch = "x86_64")]
+mod x86;
+
+use crate::Isa;
+
+/// A vector instruction set: a zero-sized token whose existence proves the ISA is usable.
+pub(crate) trait Simd: Copy {
+    /// f32 lanes per vector.
+    const LANES: usize;
+    /// One vector of `LANES` f32.
+    type V: Copy;
+    fn splat(self, x: f32) -> Self::V;
+    /// # Safety
+    /// `p` must be valid for reading `LANES` f32 (no alignment needed).
+    unsafe fn load(self, p: *const f32) -> Self::V;
+    /// # Safety
+    /// `p` must be valid for writing `LANES` f32 (no alignment needed).
+    unsafe fn store(self, p: *mut f32, v: Self::V);
+    fn add(self, a: Self::V, b: Self::V) -> Self::V;
+    fn sub(self, a: Self::V, b: Self::V) -> Self::V;
+    fn mul(self, a: Self::V, b: Self::V) -> Self::V;
+    fn div(self, a: Self::V, b: Self::V) -> Self::V;
+    fn max(self, a: Self::V, b: Self::V) -> Self::V;
+    fn min(self, a: Self::V, b: Self::V) -> Self::V;
+    /// `a * b + c`, fused.
+    fn fma(self, a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+    /// Round to nearest integer (ties to even).
+    fn round(self, a: Self::V) -> Self::V;
+    /// `2^n` for integral `n` in `-126..=127`.
+    fn pow2i(self, n: Self::V) -> Self::V;
+}
+
+/// The portable tier: 8-lane arrays the compiler vectorises for the baseline target.
+#[derive(Clone, Copy)]
+pub(crate) struct Portable;
+
+impl Simd for Portable {
+    const LANES: usize = 8;
+    type V = [f32; 8];
+    #[inline(always)]
+    fn splat(self, x: f32) -> Self::V {
+        [x; 8]
+    }
+    #[inline(always)]
+    unsafe fn load(self, p: *const f32) -> Self::V {
+        // SAFETY: the caller guarantees 8 readable f32 at `p`; read_unaligned needs no alignment.
+        unsafe { p.cast::<[f32; 8]>().read_unaligned() }
+    }
+    #[inline(always)]
+    unsafe fn store(self, p: *mut f32, v: Self::V) {
+        // SAFETY: the caller guarantees 8 writable f32 at `p`.
+        unsafe { p.cast::<[f32; 8]>().write_unaligned(v) }
+    }
+    #[inline(always)]
+    fn add(self, a: Self::V, b: Self::V) -> Self::V {
+        std::array::from_fn(|i| a[i] + b[i])
+    }
+    #[inline(always)]
+    fn sub(self, a: Self::V, b: Self::V) -> Self::V {
+        std::array::from_fn(|i| a[i] - b[i])
+    }
+    #[inline(always)]
+    fn mul(self, a: Self::V, b: Self::V) -> Self::V {
+        std::array::from_fn(|i| a[i] * b[i])
+    }
+    #[inline(always)]
+    fn div(self, a: Self::V, b: Self::V) -> Self::V {
+        std::array::from_fn(|i| a[i] / b[i])
+    }
+    #[inline(always)]
+    fn max(self, a: Self::V, b: Self::V) -> Self::V {
+        std::array::from_fn(|i| if a[i] > b[i] { a[i] } else { b[i] })
+    }
+    #[inline(always)]
+    fn min(self, a: Self::V, b: Self::V) -> Self::V {
+        std::array::from_fn(|i| if a[i] < b[i] { a[i] } else { b[i] })
+    }
+    #[inline(always)]
+    fn fma(self, a: Self::V, b: Self::V, c: Self::V) -> Self::V {
+        // Separate multiply and add: the baseline target has no FMA instruction, and
+        // `f32::mul_add` would become a slow library call there.
+        std::array::from_fn(|i| a[i] * b[i] + c[i])
+    }
+    #[inline(always)]
+    fn round(self, a: Self::V) -> Self::V {
+        std::array::from_fn(|i| a[i].round_ties_even())
+    }
+    #[inline(always)]
+    fn pow2i(self, n: Self::V) -> Self::V {
+        std::array::from_fn(|i| f32::from_bits((((n[i] as i32) + 127) as u32) << 23))
+    }
+}
+
+/// Activation applied in a convolution's epilogue.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Act {
+    None,
+    Relu,
+    Sigmoid,
+    Tanh,
+}
+
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+
+/// `exp(x)`, Cephes-style: range reduction by `ln 2`, degree-5 polynomial, input clamped to
+/// `[-87.3, 88.3]` (about 2 ulp in that range).
+#[inline(always)]
+pub(crate) fn exp<S: Simd>(s: S, x: S::V) -> S::V {
+    let x = s.min(s.max(x, s.splat(-87.3)), s.splat(88.3));
+    let n = s.round(s.mul(x, s.splat(LOG2E)));
+    let r = s.fma(n, s.splat(-LN2_HI), x);
+    let r = s.fma(n, s.splat(-LN2_LO), r);
+    let mut p = s.splat(1.987_569_1e-4);
+    p = s.fma(p, r, s.splat(1.398_199_9e-3));
+    p = s.fma(p, r, s.splat(8.333_452e-3));
+    p = s.fma(p, r, s.splat(4.166_579_6e-2));
+    p = s.fma(p, r, s.splat(1.666_666_5e-1));
+    p = s.fma(p, r, s.splat(0.5));
+    let r2 = s.mul(r, r);
+    let y = s.fma(p, r2, s.add(r, s.splat(1.0)));
+    s.mul(y, s.pow2i(n))
+}
+
+#[inline(always)]
+fn activate<S: Simd>(s: S, act: Act, v: S::V) -> S::V {
+    match act {
+        Act::None => v,
+        Act::Relu => s.max(v, s.splat(0.0)),
+        Act::Sigmoid => {
+            let e = exp(s, s.sub(s.splat(0.0), v));
+            s.div(s.splat(1.0), s.add(s.splat(1.0), e))
+        }
+        Act::Tanh => {
+            let e = exp(s, s.add(v, v));
+            s.sub(s.splat(1.0), s.div(s.splat(2.0), s.add(s.splat(1.0), e)))
+        }
+    }
+}
+
+/// Loads `n <= LANES` f32 from `p`, zero-filling the rest.
+///
+/// # Safety
+/// `p` must be valid for reading `n` f32.
+#[inline(always)]
+unsafe fn load_partial<S: Simd>(s: S, p: *const f32, n: usize) -> S::V {
+    let mut tmp = [0f32; 16];
+    // SAFETY: `n <= LANES <= 16` values are readable at `p` (caller), `tmp` holds 16.
+    unsafe {
+        std::ptr::copy_nonoverlapping(p, tmp.as_mut_ptr(), n.min(S::LANES));
+        s.load(tmp.as_ptr())
+    }
+}
+
+/// Stores the first `n <= LANES` lanes of `v` at `p`.
+///
+/// # Safety
+/// `p` must be valid for writing `n` f32.
+#[inline(always)]
+unsafe fn store_partial<S: Simd>(s: S, p: *mut f32, v: S::V, n: usize) {
+    let mut tmp = [0f32; 16];
+    // SAFETY: `tmp` holds 16 >= LANES values; `n` values are writable at `p` (caller).
+    unsafe {
+        s.store(tmp.as_mut_ptr(), v);
+        std::ptr::copy_nonoverlapping(tmp.as_ptr(), p, n.min(S::LANES));
+    }
+}
+
+/// One input of a convolution: an HWC map of `in_h x in_w` pixels, `channels` values per pixel
+/// at pixel stride `stride`. Several segments are concatenated along channels.
+#[derive(Clone, Copy)]
+pub(crate) struct Seg<'a> {
+    pub data: &'a [f32],
+    pub stride: usize,
+    pub channels: usize,
+}
+
+/// A convolution over HWC maps with zero padding, fused bias, optional addend and activation.
+///
+/// Weights are packed `[tap = ky * k + kx][ci over all segments][co_pad]`, `co_pad` a multiple
+/// of 16 with zero columns; `bias` has `co_pad` entries. The output is dense HWC with `co`
+/// channels; `addend`, if present, has the output's shape and is added before the activation.
+pub(crate) struct ConvJob<'a> {
+    pub segs: &'a [Seg<'a>],
+    pub in_h: usize,
+    pub in_w: usize,
+    pub out_h: usize,
+    pub out_w: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub weights: &'a [f32],
+    pub bias: &'a [f32],
+    pub co: usize,
+    pub co_pad: usize,
+    pub act: Act,
+    pub addend: Option<&'a [f32]>,
+}
+
+impl ConvJob<'_> {
+    fn ci_total(&self) -> usize {
+        self.segs.iter().map(|s| s.channels).sum()
+    }
+
+    /// Panics if any buffer is too small for the described convolution (a programming error in
+    /// the caller, never an input-dependent condition).
+    fn check(&self, oy0: usize, out: &[f32]) {
+        let pixels = self.in_h * self.in_w;
+        for seg in self.segs {
+            assert!(seg.channels <= seg.stride && pixels > 0);
+            assert!(seg.data.len() >= (pixels - 1) * seg.stride + seg.channels);
+        }
+        assert!(self.co_pad.is_multiple_of(16) && self.co <= self.co_pad && self.co > 0);
+        assert!(self.weights.len() >= self.k * self.k * self.ci_total() * self.co_pad);
+        assert!(self.bias.len() >= self.co_pad);
+        let row = self.out_w * self.co;
+        assert!(row > 0 && out.len().is_multiple_of(row));
+        assert!(oy0 + out.len() / row <= self.out_h);
+        if let Some(a) = self.addend {
+            assert!(a.len() >= self.out_h * row);
+        }
+        assert!(self.stride >= 1 && self.k >= 1);
+    }
+}
+
+/// Computes output rows `oy0 ..` into `out` (whole rows of `out_w * co` values).
+///
+/// # Safety
+/// `job.check(oy0, out)` must have passed.
+#[inline(always)]
+unsafe fn conv_rows<
+    S: Simd,
+    const MAXCV: usize,
+    const NR1: usize,
+    const NR2: usize,
+    const NR3: usize,
+    const NR4: usize,
+>(
+    s: S,
+    job: &ConvJob<'_>,
+    oy0: usize,
+    out: &mut [f32],
+) {
+    let lanes = S::LANES;
+    let nv_total = job.co.div_ceil(lanes);
+    let nblocks = nv_total.div_ceil(MAXCV);
+    let cv_per = nv_total.div_ceil(nblocks);
+    let rows = out.len() / (job.out_w * job.co);
+    // Interior output columns: every tap lands inside the input row.
+    let x_lo = job.pad.div_ceil(job.stride).min(job.out_w);
+    let x_hi = if job.in_w + job.pad >= job.k {
+        ((job.in_w + job.pad - job.k) / job.stride + 1).min(job.out_w)
+    } else {
+        0
+    }
+    .max(x_lo);
+    for r in 0..rows {
+        let oy = oy0 + r;
+        let out_row = &mut out[r * job.out_w * job.co..(r + 1) * job.out_w * job.co];
+        let mut v0 = 0;
+        while v0 < nv_total {
+            let cv = cv_per.min(nv_total - v0);
+            let blk = v0 * lanes;
+            // SAFETY: bounds validated by `check` (caller contract); x ranges are within out_w.
+            unsafe {
+                match cv {
+                    1 => conv_block::<S, 1, NR1>(s, job, oy, blk, x_lo, x_hi, out_row),
+                    2 => conv_block::<S, 2, NR2>(s, job, oy, blk, x_lo, x_hi, out_row),
+                    3 => conv_block::<S, 3, NR3>(s, job, oy, blk, x_lo, x_hi, out_row),
+                    _ => conv_block::<S, 4, NR4>(s, job, oy, blk, x_lo, x_hi, out_row),
+                }
+            }
+            v0 += cv;
+        }
+    }
+}
+
+/// # Safety
+/// As [`conv_rows`]; `blk + CV * LANES` may exceed `co` only within `co_pad`.
+#[inline(always)]
+unsafe fn conv_block<S: Simd, const CV: usize, const NR: usize>(
+    s: S,
+    job: &ConvJob<'_>,
+    oy: usize,
+    blk: usize,
+    x_lo: usize,
+    x_hi: usize,
+    out_row: &mut [f32],
+) {
+    // SAFETY: forwarded caller contract; each tile reads only taps inside the input.
+    unsafe {
+        for x in 0..x_lo {
+            tile::<S, CV, 1, true>(s, job, oy, x, blk, out_row);
+        }
+        let mut x = x_lo;
+        while x + NR <= x_hi {
+            tile::<S, CV, NR, false>(s, job, oy, x, blk, out_row);
+            x += NR;
+        }
+        while x < x_hi {
+            tile::<S, CV, 1, false>(s, job, oy, x, blk, out_row);
+            x += 1;
+        }
+        for x in x_hi.max(x_lo)..job.out_w {
+            tile::<S, CV, 1, true>(s, job, oy, x, blk, out_row);
+        }
+    }
+}
+
+/// `NR` output pixels starting at column `x0` times `CV` vectors of output channels from
+/// channel `blk`. With `CHECK` (only for `NR == 1`), taps outside the input are skipped.
+///
+/// # Safety
+/// As [`conv_rows`]; without `CHECK`, every tap of the tile must be inside the input row.
+#[inline(always)]
+unsafe fn tile<S: Simd, const CV: usize, const NR: usize, const CHECK: bool>(
+    s: S,
+    job: &ConvJob<'_>,
+    oy: usize,
+    x0: usize,
+    blk: usize,
+    out_row: &mut [f32],
+) {
+    let lanes = S::LANES;
+    let ci_total = job.ci_total();
+    let co_pad = job.co_pad;
+    let mut acc = [[s.splat(0.0); CV]; NR];
+    let w_base = job.weights.as_ptr();
+    let mut ci_off = 0;
+    // SAFETY: all pointer offsets below stay within the buffers whose sizes `check` validated:
+    // input rows `iy` and columns `ix` are range-checked (or interior by construction), weight
+    // offsets are below `k*k*ci_total*co_pad`, bias below `co_pad`, outputs below `out_w*co`.
+    unsafe {
+        for seg in job.segs {
+            let ip_base = seg.data.as_ptr();
+            for ky in 0..job.k {
+                let iy = (oy * job.stride + ky) as isize - job.pad as isize;
+                if iy < 0 || iy >= job.in_h as isize {
+                    continue;
+                }
+                let iy = iy as usize;
+                for kx in 0..job.k {
+                    let ix0 = (x0 * job.stride + kx) as isize - job.pad as isize;
+                    if CHECK && (ix0 < 0 || ix0 >= job.in_w as isize) {
+                        continue;
+                    }
+                    let ix0 = ix0 as usize;
+                    let tap = ky * job.k + kx;
+                    let wp = w_base.add((tap * ci_total + ci_off) * co_pad + blk);
+                    let ip = ip_base.add((iy * job.in_w + ix0) * seg.stride);
+                    let pstep = job.stride * seg.stride;
+                    for ci in 0..seg.channels {
+                        let mut wv = [s.splat(0.0); CV];
+                        for (v, w) in wv.iter_mut().enumerate() {
+                            *w = s.load(wp.add(ci * co_pad + v * lanes));
+                        }
+                        for (p, accp) in acc.iter_mut().enumerate() {
+                            let a = s.splat(*ip.add(p * pstep + ci));
+                            for v in 0..CV {
+                                accp[v] = s.fma(a, wv[v], accp[v]);
+                            }
+                        }
+                    }
+                }
+            }
+            ci_off += seg.channels;
+        }
+        let co = job.co;
+        for (p, accp) in acc.iter().enumerate() {
+            let x = x0 + p;
+            let px = oy * job.out_w + x;
+            for (v, a) in accp.iter().enumerate() {
+                let c0 = blk + v * lanes;
+                if c0 >= co {
+                    break;
+                }
+                let n = (co - c0).min(lanes);
+                let mut val = s.add(*a, s.load(job.bias.as_ptr().add(c0)));
+                if let Some(add) = job.addend {
+                    let ap = add.as_ptr().add(px * co + c0);
+                    let addv = if n == lanes {
+                        s.load(ap)
+                    } else {
+                        load_partial(s, ap, n)
+                    };
+                    val = s.add(val, addv);
+                }
+                val = activate(s, job.act, val);
+                let op = out_row.as_mut_ptr().add(x * co + c0);
+                if n == lanes {
+                    s.store(op, val);
+                } else {
+                    store_partial(s, op, val, n);
+                }
+            }
+        }
+    }
+}
+
+/// The banded dot products of one quarter-resolution row and their top-K.
+///
+/// `left` is the row's normalised left features `[w][f]`; `right_t` the row's right features
+/// transposed to `[f][pre + w]` with `pre` leading zeros (`pre >= round_up(dq, 16)`), so that
+/// candidate `d` of column `x` reads column `pre + x - d`. Writes `top_cost`/`top_disp`
+/// `[w][k]`: costs `scale * <l, r>` (0 where `x - d < 0`) sorted descending, ties to lower `d`.
+pub(crate) struct CostRow<'a> {
+    pub left: &'a [f32],
+    pub right_t: &'a [f32],
+    pub w: usize,
+    pub f: usize,
+    pub pre: usize,
+    pub dq: usize,
+    pub k: usize,
+    pub scale: f32,
+}
+
+impl CostRow<'_> {
+    fn check(&self, top_cost: &[f32], top_disp: &[f32]) {
+        assert!(self.left.len() >= self.w * self.f);
+        assert!(self.right_t.len() >= self.f * (self.pre + self.w));
+        assert!(self.pre >= self.dq.div_ceil(16) * 16);
+        assert!(self.k >= 1 && self.k <= self.dq && self.dq <= 1024);
+        assert!(top_cost.len() >= self.w * self.k && top_disp.len() >= self.w * self.k);
+    }
+}
+
+/// # Safety
+/// `row.check(top_cost, top_disp)` must have passed.
+#[inline(always)]
+unsafe fn cost_row<S: Simd>(s: S, row: &CostRow<'_>, top_cost: &mut [f32], top_disp: &mut [f32]) {
+    let lanes = S::LANES;
+    let nv = row.dq.div_ceil(lanes);
+    let dq_pad = nv * lanes;
+    let stride = row.pre + row.w;
+    let mut costs = [0f32; 1024];
+    let mut best_c = [0f32; 1024];
+    let mut best_d = [0u32; 1024];
+    for x in 0..row.w {
+        // Column j' of `costs` is candidate d = dq_pad - 1 - j'.
+        let base = row.pre + x + 1 - dq_pad;
+        let mut v0 = 0;
+        while v0 < nv {
+            let n = (nv - v0).min(8);
+            // SAFETY: `check` guarantees `pre >= dq_pad`, so columns `base ..= pre + x` exist in
+            // every feature row of `right_t`; `left` holds `w * f`; `costs` holds 1024 >= dq_pad.
+            unsafe {
+                let rp = row.right_t.as_ptr().add(base + v0 * lanes);
+                let lp = row.left.as_ptr().add(x * row.f);
+                let cp = costs.as_mut_ptr().add(v0 * lanes);
+                match n {
+                    1 => dots::<S, 1>(s, lp, rp, row.f, stride, cp),
+                    2 => dots::<S, 2>(s, lp, rp, row.f, stride, cp),
+                    3 => dots::<S, 3>(s, lp, rp, row.f, stride, cp),
+                    4 => dots::<S, 4>(s, lp, rp, row.f, stride, cp),
+                    5 => dots::<S, 5>(s, lp, rp, row.f, stride, cp),
+                    6 => dots::<S, 6>(s, lp, rp, row.f, stride, cp),
+                    7 => dots::<S, 7>(s, lp, rp, row.f, stride, cp),
+                    _ => dots::<S, 8>(s, lp, rp, row.f, stride, cp),
+                }
+            }
+            v0 += n;
+        }
+        let k = row.k;
+        let mut len = 0usize;
+        for d in 0..row.dq {
+            let c = costs[dq_pad - 1 - d] * row.scale;
+            if len == k && c <= best_c[k - 1] {
+                continue;
+            }
+            // Insert after every kept candidate with cost >= c (they have lower d).
+            let mut pos = len.min(k - 1);
+            while pos > 0 && best_c[pos - 1] < c {
+                if pos < k {
+                    best_c[pos] = best_c[pos - 1];
+                    best_d[pos] = best_d[pos - 1];
+                }
+                pos -= 1;
+            }
+            best_c[pos] = c;
+            best_d[pos] = d as u32;
+            len = (len + 1).min(k);
+        }
+        top_cost[x * k..(x + 1) * k].copy_from_slice(&best_c[..k]);
+        for (dst, &d) in top_disp[x * k..(x + 1) * k].iter_mut().zip(&best_d[..k]) {
+            *dst = d as f32;
+        }
+    }
+}
+
+/// `out[v*LANES + i] = sum_c l[c] * r[c*stride + v*LANES + i]` for `NV` vectors.
+///
+/// # Safety
+/// `l` readable for `f`, `r` readable for `(f-1)*stride + NV*LANES`, `out` writable for
+/// `NV*LANES`.
+#[inline(always)]
+unsafe fn dots<S: Simd, const NV: usize>(
+    s: S,
+    l: *const f32,
+    r: *const f32,
+    f: usize,
+    stride: usize,
+    out: *mut f32,
+) {
+    let mut acc = [s.splat(0.0); NV];
+    // SAFETY: offsets within the ranges stated in the function contract.
+    unsafe {
+        for c in 0..f {
+            let a = s.splat(*l.add(c));
+            let rp = r.add(c * stride);
+            for (v, accv) in acc.iter_mut().enumerate() {
+                *accv = s.fma(a, s.load(rp.add(v * S::LANES)), *accv);
+            }
+        }
+        for (v, accv) in acc.iter().enumerate() {
+            s.store(out.add(v * S::LANES), *accv);
+        }
+    }
+}
+
+/// Convex upsampling of one quarter row `y` (docs/model.md section 5).
+///
+/// `mask` is the row's `[w][144]` logits, `disp` the whole quarter disparity `[h][w]`; writes
+/// full-resolution rows `4y .. 4y + out.len() / width` (cropped to `width` columns).
+pub(crate) struct UpRow<'a> {
+    pub mask: &'a [f32],
+    pub disp: &'a [f32],
+    pub h: usize,
+    pub w: usize,
+    pub y: usize,
+    pub width: usize,
+}
+
+impl UpRow<'_> {
+    fn check(&self, out: &[f32]) {
+        assert!(self.mask.len() >= self.w * 144);
+        assert!(self.disp.len() >= self.h * self.w && self.y < self.h);
+        assert!(self.width <= 4 * self.w && self.width > 0);
+        assert!(out.len().is_multiple_of(self.width) && out.len() / self.width <= 4);
+    }
+}
+
+/// # Safety
+/// `row.check(out)` must have passed.
+#[inline(always)]
+unsafe fn upsample_row<S: Simd>(s: S, row: &UpRow<'_>, out: &mut [f32]) {
+    let (h, w, y) = (row.h, row.w, row.y);
+    let rows_out = out.len() / row.width;
+    let ys = [y.saturating_sub(1), y, (y + 1).min(h - 1)];
+    let mut sub = [0f32; 16];
+    for x in 0..w {
+        let xs = [x.saturating_sub(1), x, (x + 1).min(w - 1)];
+        let mut dn = [0f32; 9];
+        for (a, &yy) in ys.iter().enumerate() {
+            for (b, &xx) in xs.iter().enumerate() {
+                dn[a * 3 + b] = 4.0 * row.disp[yy * w + xx];
+            }
+        }
+        let mut c = 0;
+        while c < 16 {
+            // SAFETY: `check` guarantees 144 mask values per column; `c + LANES <= 16` since
+            // LANES divides 16; `sub` holds 16.
+            unsafe {
+                let mp = row.mask.as_ptr().add(x * 144 + c);
+                let mut m = [s.splat(0.0); 9];
+                for (n, mv) in m.iter_mut().enumerate() {
+                    *mv = s.load(mp.add(n * 16));
+                }
+                let mut mx = m[0];
+                for mv in &m[1..] {
+                    mx = s.max(mx, *mv);
+                }
+                let mut sum = s.splat(0.0);
+                let mut acc = s.splat(0.0);
+                for (n, mv) in m.iter().enumerate() {
+                    let e = exp(s, s.sub(*mv, mx));
+                    sum = s.add(sum, e);
+                    acc = s.fma(e, s.splat(dn[n]), acc);
+                }
+                s.store(sub.as_mut_ptr().add(c), s.div(acc, sum));
+            }
+            c += S::LANES;
+        }
+        for i in 0..rows_out {
+            for j in 0..4 {
+                let xo = 4 * x + j;
+                if xo < row.width {
+                    out[i * row.width + xo] = sub[i * 4 + j];
+                }
+            }
+        }
+    }
+}
+
+/// The kernels of one ISA, as safe function pointers. Built once per engine.
+#[derive(Clone, Copy)]
+pub(crate) struct Kernels {
+    pub isa: Isa,
+    /// Output rows `oy0 ..` of a convolution into `out`.
+    pub conv_rows: fn(&ConvJob<'_>, usize, &mut [f32]),
+    /// Dot products and top-K of one quarter row.
+    pub cost_row: fn(&CostRow<'_>, &mut [f32], &mut [f32]),
+    /// Convex upsampling of one quarter row.
+    pub upsample_row: fn(&UpRow<'_>, &mut [f32]),
+}
+
+impl std::fmt::Debug for Kernels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Kernels").field("isa", &self.isa).finish()
+    }
+}
+
+fn conv_rows_portable(job: &ConvJob<'_>, oy0: usize, out: &mut [f32]) {
+    job.check(oy0, out);
+    // SAFETY: `check` passed.
+    unsafe { conv_rows::<Portable, 2, 4, 3, 2, 2>(Portable, job, oy0, out) }
+}
+
+fn cost_row_portable(row: &CostRow<'_>, top_cost: &mut [f32], top_disp: &mut [f32]) {
+    row.check(top_cost, top_disp);
+    // SAFETY: `check` passed.
+    unsafe { cost_row(Portable, row, top_cost, top_disp) }
+}
+
+fn upsample_row_portable(row: &UpRow<'_>, out: &mut [f32]) {
+    row.check(out);
+    // SAFETY: `check` passed.
+    unsafe { upsample_row(Portable, row, out) }
+}
+
+impl Kernels {
+    /// The table for `isa`, or `None` if this CPU lacks it.
+    pub fn new(isa: Isa) -> Option<Self> {
+        if !isa.is_available() {
+            return None;
+        }
+        match isa {
+            Isa::Scalar => Some(Self {
+                isa,
+                conv_rows: conv_rows_portable,
+                cost_row: cost_row_portable,
+                upsample_row: upsample_row_portable,
+            }),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Fma => Some(x86::avx2_kernels()),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => Some(x86::avx512_kernels()),
+            #[cfg(not(target_arch = "x86_64"))]
+            Isa::Avx2Fma | Isa::Avx512 => None,
+        }
+    }
+}
+
+/// `exp` of each value with the given ISA's vector code (for tests and benches).
+pub(crate) fn exp_slice(isa: Isa, values: &mut [f32]) {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma | Isa::Avx512 if isa.is_available() => x86::exp_slice(isa, values),
+        _ => exp_slice_generic(Portable, values),
+    }
+}
+
+#[inline(always)]
+fn exp_slice_generic<S: Simd>(s: S, values: &mut [f32]) {
+    for chunk in values.chunks_mut(S::LANES) {
+        let n = chunk.len();
+        // SAFETY: `chunk` holds `n <= LANES` values, read and written through partial helpers.
+        unsafe {
+            let v = load_partial(s, chunk.as_ptr(), n);
+            store_partial(s, chunk.as_mut_ptr(), exp(s, v), n);
+        }
+    }
+}

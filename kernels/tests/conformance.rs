@@ -1,0 +1,292 @@
+//! Every kernel, on every ISA this CPU has, against the naive oracles of `reference`.
+//! ISAs the machine lacks are reported as skipped.
+
+use scv_kernels::Isa;
+use scv_kernels::kernels::{self, Activation, Conv2d};
+use scv_kernels::reference::{self, Map};
+use scv_kernels::testing::{Rng, Tolerance, assert_close};
+
+fn isas() -> Vec<Isa> {
+    for isa in Isa::ALL {
+        if !isa.is_available() {
+            eprintln!("SKIPPED: ISA {isa} is not available on this CPU");
+        }
+    }
+    Isa::available()
+}
+
+fn random(rng: &mut Rng, n: usize, a: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.uniform(-a, a)).collect()
+}
+
+struct Case {
+    name: &'static str,
+    cis: Vec<usize>,
+    co: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+    stride: usize,
+    act: Activation,
+    addend: bool,
+}
+
+fn cases() -> Vec<Case> {
+    use Activation::*;
+    let c = |name, cis: &[usize], co, h, w, k, stride, act, addend| Case {
+        name,
+        cis: cis.to_vec(),
+        co,
+        h,
+        w,
+        k,
+        stride,
+        act,
+        addend,
+    };
+    vec![
+        c("1x1_gemm", &[32], 32, 5, 37, 1, 1, None, false),
+        c("1x1_odd_channels", &[45], 31, 3, 19, 1, 1, Relu, false),
+        c("3x3_relu", &[16], 32, 7, 29, 3, 1, Relu, false),
+        c("3x3_stride2", &[16], 32, 9, 30, 3, 2, Relu, false),
+        c("3x3_stride2_odd", &[3], 16, 11, 17, 3, 2, Relu, false),
+        c("3x3_single_output", &[16], 1, 6, 25, 3, 1, None, false),
+        c(
+            "3x3_three_segments",
+            &[32, 31, 1],
+            64,
+            4,
+            21,
+            3,
+            1,
+            Sigmoid,
+            true,
+        ),
+        c(
+            "1x1_segments_tanh_addend",
+            &[32, 31, 1],
+            32,
+            4,
+            40,
+            1,
+            1,
+            Tanh,
+            true,
+        ),
+        c("1x1_144_outputs", &[32], 144, 3, 23, 1, 1, None, false),
+        c("3x3_residual", &[32], 32, 5, 26, 3, 1, Relu, true),
+        c("tiny_1x1_image", &[8], 20, 1, 1, 3, 1, Relu, false),
+        c("5x5", &[7], 18, 6, 13, 5, 1, Tanh, false),
+    ]
+}
+
+#[test]
+fn conv2d_matches_reference_on_every_isa() {
+    let mut rng = Rng::new(7);
+    for case in cases() {
+        let ci: usize = case.cis.iter().sum();
+        let inputs: Vec<Vec<f32>> = case
+            .cis
+            .iter()
+            .map(|&c| random(&mut rng, c * case.h * case.w, 1.0))
+            .collect();
+        let weight = random(&mut rng, case.co * ci * case.k * case.k, 0.5);
+        let bias = random(&mut rng, case.co, 0.5);
+        let p0 = Conv2d {
+            inputs: inputs
+                .iter()
+                .zip(&case.cis)
+                .map(|(d, &c)| (d.as_slice(), c))
+                .collect(),
+            in_h: case.h,
+            in_w: case.w,
+            weight: &weight,
+            bias: &bias,
+            co: case.co,
+            k: case.k,
+            stride: case.stride,
+            act: case.act,
+            addend: None,
+        };
+        let (oh, ow) = p0.out_size();
+        let addend = random(&mut rng, oh * ow * case.co, 1.0);
+        let p = Conv2d {
+            addend: case.addend.then_some(addend.as_slice()),
+            ..p0
+        };
+        // Oracle: channels-first concat, naive conv, addend, activation.
+        let maps: Vec<Map> = inputs
+            .iter()
+            .zip(&case.cis)
+            .map(|(d, &c)| Map::from_hwc(c, case.h, case.w, d))
+            .collect();
+        let x = Map::cat(&maps.iter().collect::<Vec<_>>());
+        let mut y = reference::conv2d(&x, &weight, &bias, case.co, case.k, case.stride);
+        if case.addend {
+            let a = Map::from_hwc(case.co, oh, ow, &addend);
+            for (v, av) in y.data.iter_mut().zip(&a.data) {
+                *v += av;
+            }
+        }
+        let y = y.map(|v| match case.act {
+            Activation::None => v,
+            Activation::Relu => v.max(0.0),
+            Activation::Sigmoid => reference::sigmoid(v),
+            Activation::Tanh => v.tanh(),
+        });
+        let expected = y.to_hwc();
+        let packed = kernels::pack(&p);
+        for isa in isas() {
+            let mut out = vec![f32::NAN; oh * ow * case.co];
+            kernels::conv2d(isa, &p, &packed, &mut out).unwrap();
+            assert_close(
+                &format!("{} on {isa}", case.name),
+                &out,
+                &expected,
+                Tolerance::F32Accum,
+            );
+        }
+    }
+}
+
+#[test]
+fn conv2d_fails_on_wrong_weights() {
+    // A deliberately wrong oracle input must be caught (the test can fail).
+    let mut rng = Rng::new(3);
+    let x = random(&mut rng, 16 * 5 * 9, 1.0);
+    let w = random(&mut rng, 16 * 16 * 9, 0.5);
+    let b = vec![0.0; 16];
+    let p = Conv2d {
+        inputs: vec![(&x, 16)],
+        in_h: 5,
+        in_w: 9,
+        weight: &w,
+        bias: &b,
+        co: 16,
+        k: 3,
+        stride: 1,
+        act: Activation::None,
+        addend: None,
+    };
+    let mut w2 = w.clone();
+    w2[100] += 0.1;
+    let expected = reference::conv2d(&Map::from_hwc(16, 5, 9, &x), &w2, &b, 16, 3, 1).to_hwc();
+    let mut out = vec![0.0; expected.len()];
+    kernels::conv2d(Isa::Scalar, &p, &kernels::pack(&p), &mut out).unwrap();
+    let r = std::panic::catch_unwind(|| assert_close("x", &out, &expected, Tolerance::F32Accum));
+    assert!(r.is_err());
+}
+
+fn normalised(rng: &mut Rng, n: usize, f: usize) -> Vec<f32> {
+    let mut v = random(rng, n * f, 1.0);
+    for px in v.chunks_mut(f) {
+        let norm = px.iter().map(|x| x * x).sum::<f32>().sqrt();
+        px.iter_mut().for_each(|x| *x /= norm);
+    }
+    v
+}
+
+#[test]
+fn cost_topk_matches_reference_on_every_isa() {
+    let mut rng = Rng::new(11);
+    for &(h, w, f, dq, k) in &[
+        (3, 70, 32, 48, 8),
+        (2, 20, 16, 24, 5),
+        (4, 9, 8, 17, 3),
+        (1, 130, 64, 48, 8),
+    ] {
+        let fl = normalised(&mut rng, h * w, f);
+        let mut fr = normalised(&mut rng, h * w, f);
+        // Exact duplicates of a right column create exact ties that must go to the lower d.
+        for y in 0..h {
+            for c in 0..f {
+                fr[(y * w + 5) * f + c] = fr[(y * w + 2) * f + c];
+            }
+        }
+        let scale = 10.0;
+        let (rc, rd) = reference::cost_topk(
+            &Map::from_hwc(f, h, w, &fl),
+            &Map::from_hwc(f, h, w, &fr),
+            dq,
+            k,
+            scale,
+        );
+        let (rc, rd) = (rc.to_hwc(), rd.to_hwc());
+        for isa in isas() {
+            let mut tc = vec![0.0; h * w * k];
+            let mut td = vec![0.0; h * w * k];
+            kernels::cost_topk(isa, &fl, &fr, h, w, f, dq, k, scale, &mut tc, &mut td).unwrap();
+            assert_close(&format!("topk cost {isa}"), &tc, &rc, Tolerance::F32Accum);
+            for i in 0..td.len() {
+                if td[i] != rd[i] {
+                    // Allowed only where the two costs are a near-tie.
+                    let near = (tc[i] - rc[i]).abs() < 1e-4
+                        && rc
+                            .iter()
+                            .skip(i - i % k)
+                            .take(k)
+                            .filter(|&&c| (c - rc[i]).abs() < 1e-4)
+                            .count()
+                            > 1;
+                    assert!(
+                        near,
+                        "{isa}: disparity at {i}: {} vs {} (cost {} vs {})",
+                        td[i], rd[i], tc[i], rc[i]
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn convex_upsample_matches_reference_on_every_isa() {
+    let mut rng = Rng::new(5);
+    for &(h, w, height, width) in &[(4, 6, 16, 24), (3, 5, 10, 17), (1, 1, 3, 2)] {
+        let mask = random(&mut rng, h * w * 144, 4.0);
+        let disp = random(&mut rng, h * w, 20.0);
+        let expected = reference::convex_upsample(
+            &Map::from_hwc(144, h, w, &mask),
+            &Map {
+                c: 1,
+                h,
+                w,
+                data: disp.clone(),
+            },
+            height,
+            width,
+        );
+        for isa in isas() {
+            let mut out = vec![f32::NAN; height * width];
+            kernels::convex_upsample(isa, &mask, &disp, h, w, height, width, &mut out).unwrap();
+            assert_close(
+                &format!("upsample {isa}"),
+                &out,
+                &expected,
+                Tolerance::Custom {
+                    abs: 1e-4,
+                    rel: 1e-5,
+                },
+            );
+        }
+    }
+}
+
+#[test]
+fn exp_matches_std_on_every_isa() {
+    let values: Vec<f32> = (-2000..=2000).map(|i| i as f32 * 0.0437).collect();
+    let expected: Vec<f32> = values.iter().map(|v| v.max(-87.3).exp()).collect();
+    for isa in isas() {
+        let mut v = values.clone();
+        kernels::exp(isa, &mut v).unwrap();
+        assert_close(
+            &format!("exp {isa}"),
+            &v,
+            &expected,
+            Tolerance::Custom {
+                abs: 1e-30,
+                rel: 3e-7,
+            },
+        );
+    }
+}

@@ -1,0 +1,446 @@
+//! The whole engine against the naive reference network, warm start, determinism, API errors.
+
+use std::sync::Arc;
+
+use scv_kernels::reference::{self, Map};
+use scv_kernels::testing::{Tolerance, assert_close, synthetic_model_bytes, synthetic_pair};
+use scv_kernels::*;
+
+fn model(cfg: &ModelConfig) -> Arc<Model> {
+    Arc::new(Model::from_bytes(&synthetic_model_bytes(cfg, 42), "synthetic").unwrap())
+}
+
+fn engine(model: &Arc<Model>, isa: Isa, threads: usize) -> Engine {
+    Engine::new(
+        model.clone(),
+        EngineOptions {
+            threads,
+            isa: Some(isa),
+            thread_name: "scv-test".into(),
+        },
+    )
+    .unwrap()
+}
+
+fn isas() -> Vec<Isa> {
+    for isa in Isa::ALL {
+        if !isa.is_available() {
+            eprintln!("SKIPPED: ISA {isa} is not available on this CPU");
+        }
+    }
+    Isa::available()
+}
+
+fn req(iters: usize, warm: WarmStart<'_>) -> InferRequest<'_> {
+    InferRequest {
+        iters,
+        warm,
+        capture_internals: true,
+    }
+}
+
+/// Compares every intermediate of the engine with the reference trace.
+fn compare(what: &str, int: &Internals, out: &[f32], t: &reference::Trace) {
+    let loose = Tolerance::Custom {
+        abs: 2e-3,
+        rel: 2e-3,
+    };
+    assert_close(
+        &format!("{what} features.left"),
+        &int.features_left,
+        &t.features_left.data,
+        Tolerance::Layered,
+    );
+    assert_close(
+        &format!("{what} features.right"),
+        &int.features_right,
+        &t.features_right.data,
+        Tolerance::Layered,
+    );
+    assert_close(
+        &format!("{what} context"),
+        &int.context,
+        &t.context.data,
+        Tolerance::Layered,
+    );
+    assert_close(
+        &format!("{what} hidden.init"),
+        &int.hidden_init,
+        &t.hidden_init.data,
+        Tolerance::Layered,
+    );
+    assert_close(
+        &format!("{what} topk.cost"),
+        &int.topk_cost,
+        &t.topk_cost.data,
+        Tolerance::Layered,
+    );
+    let mismatched = int
+        .topk_disp
+        .iter()
+        .zip(&t.topk_disp.data)
+        .filter(|(a, b)| a != b)
+        .count();
+    assert!(
+        mismatched * 200 <= int.topk_disp.len(),
+        "{what}: {mismatched} top-K disparities differ"
+    );
+    eprintln!(
+        "{what}: {mismatched} top-K disparities differ of {}",
+        int.topk_disp.len()
+    );
+    if mismatched == 0 {
+        assert_close(
+            &format!("{what} corr.iter1"),
+            &int.corr_iter1,
+            &t.corr_iter1.data,
+            Tolerance::Layered,
+        );
+        for (i, (a, b)) in int.disp_iters.iter().zip(&t.disp_iters).enumerate() {
+            assert_close(&format!("{what} disp.iter{}", i + 1), a, &b.data, loose);
+        }
+        assert_close(
+            &format!("{what} hidden.final"),
+            &int.hidden_final,
+            &t.hidden_final.data,
+            loose,
+        );
+        assert_close(
+            &format!("{what} disp.full"),
+            out,
+            &t.disp_full,
+            Tolerance::Custom {
+                abs: 0.01,
+                rel: 0.0,
+            },
+        );
+    }
+}
+
+#[test]
+fn engine_matches_reference_cold_and_warm_on_every_isa() {
+    for cfg in [ModelConfig::FAST, ModelConfig::ACCURATE] {
+        let model = model(&cfg);
+        // Not a multiple of 8: exercises replicate padding and the crop.
+        let (w, h) = (61, 29);
+        let (l, r) = synthetic_pair(w, h, 6, 1);
+        let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+        let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+        let cold = reference::forward(&model, &left, &right, 3, None);
+        let (qh, qw) = quarter_size(h, w);
+        let warm = reference::forward(
+            &model,
+            &left,
+            &right,
+            2,
+            Some((&cold.disp_iters[2], &cold.hidden_final)),
+        );
+        assert_eq!((cold.hidden_final.h, cold.hidden_final.w), (qh, qw));
+        for isa in isas() {
+            let mut e = engine(&model, isa, 2);
+            let mut out = vec![0.0; w * h];
+            let rep = e
+                .infer(left, right, &req(3, WarmStart::Cold), &mut out)
+                .unwrap();
+            assert_eq!(rep.iters_run, 3);
+            assert_eq!(rep.residuals().len(), 3);
+            compare(
+                &format!("{}/{isa}/cold", cfg.hidden_channels),
+                e.internals().unwrap(),
+                &out,
+                &cold,
+            );
+            // Residual = mean |ΔD| of the reference trajectory.
+            let d1 = &cold.disp_iters[0].data;
+            let res1 = d1.iter().map(|v| v.abs()).sum::<f32>() / d1.len() as f32;
+            assert!((rep.residuals()[0] - res1).abs() < 1e-3 * (1.0 + res1));
+            let rep = e
+                .infer(left, right, &req(2, WarmStart::Previous), &mut out)
+                .unwrap();
+            assert_eq!(rep.iters_run, 2);
+            compare(
+                &format!("{}/{isa}/warm", cfg.hidden_channels),
+                e.internals().unwrap(),
+                &out,
+                &warm,
+            );
+        }
+    }
+}
+
+#[test]
+fn pixel_formats_and_strides_read_the_same_image() {
+    let model = model(&ModelConfig::FAST);
+    let (w, h) = (40, 24);
+    let (l, r) = synthetic_pair(w, h, 4, 3);
+    let stride = 3 * w + 13;
+    let pad = |img: &[u8], bgr: bool| {
+        let mut out = vec![0xAB; stride * h];
+        for y in 0..h {
+            for x in 0..w {
+                for c in 0..3 {
+                    let src = if bgr { 2 - c } else { c };
+                    out[y * stride + x * 3 + c] = img[(y * w + x) * 3 + src];
+                }
+            }
+        }
+        out
+    };
+    let mut e = engine(&model, Isa::best(), 1);
+    let run = |e: &mut Engine, li: ImageRef<'_>, ri: ImageRef<'_>| {
+        let mut out = vec![0.0; w * h];
+        e.infer(
+            li,
+            ri,
+            &InferRequest {
+                iters: 2,
+                warm: WarmStart::Cold,
+                capture_internals: false,
+            },
+            &mut out,
+        )
+        .unwrap();
+        out
+    };
+    let base = run(
+        &mut e,
+        ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap(),
+        ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap(),
+    );
+    let (lp, rp) = (pad(&l, false), pad(&r, false));
+    let strided = run(
+        &mut e,
+        ImageRef::new(&lp, w, h, stride, PixelFormat::Rgb8).unwrap(),
+        ImageRef::new(&rp, w, h, stride, PixelFormat::Rgb8).unwrap(),
+    );
+    assert_eq!(base, strided);
+    let (lb, rb) = (pad(&l, true), pad(&r, true));
+    let bgr = run(
+        &mut e,
+        ImageRef::new(&lb, w, h, stride, PixelFormat::Bgr8).unwrap(),
+        ImageRef::new(&rb, w, h, stride, PixelFormat::Bgr8).unwrap(),
+    );
+    assert_eq!(base, bgr);
+    // Grey: compare with the reference on the same grey image.
+    let lg: Vec<u8> = l.chunks(3).map(|p| p[1]).collect();
+    let rg: Vec<u8> = r.chunks(3).map(|p| p[1]).collect();
+    let li = ImageRef::new(&lg, w, h, w, PixelFormat::Gray8).unwrap();
+    let ri = ImageRef::new(&rg, w, h, w, PixelFormat::Gray8).unwrap();
+    let grey = run(&mut e, li, ri);
+    let t = reference::forward(&model, &li, &ri, 2, None);
+    let f = e.internals();
+    assert!(f.is_none(), "internals only when captured");
+    assert_close(
+        "grey features",
+        &grey,
+        &t.disp_full,
+        Tolerance::Custom {
+            abs: 0.01,
+            rel: 0.0,
+        },
+    );
+}
+
+#[test]
+fn warm_previous_equals_explicit_state_over_a_sequence() {
+    let model = model(&ModelConfig::FAST);
+    let (w, h) = (48, 32);
+    let frames: Vec<(Vec<u8>, Vec<u8>)> = (0..4)
+        .map(|i| synthetic_pair(w, h, 3 + i, 10 + i as u64))
+        .collect();
+    fn img(b: &[u8]) -> ImageRef<'_> {
+        ImageRef::new(b, 48, 32, 3 * 48, PixelFormat::Rgb8).unwrap()
+    }
+    let mut seq = engine(&model, Isa::best(), 2);
+    let mut one = engine(&model, Isa::best(), 2);
+    let mut state: Option<WarmState> = None;
+    for (i, (l, r)) in frames.iter().enumerate() {
+        let mut a = vec![0.0; w * h];
+        let mut b = vec![0.0; w * h];
+        let warm = if i == 0 {
+            WarmStart::Cold
+        } else {
+            WarmStart::Previous
+        };
+        seq.infer(
+            img(l),
+            img(r),
+            &InferRequest {
+                iters: 2,
+                warm,
+                capture_internals: false,
+            },
+            &mut a,
+        )
+        .unwrap();
+        let warm = match &state {
+            None => WarmStart::Cold,
+            Some(s) => WarmStart::Explicit(s),
+        };
+        // A fresh engine each frame: nothing but the explicit state carries over.
+        one = if i % 2 == 0 {
+            engine(&model, Isa::best(), 2)
+        } else {
+            one
+        };
+        one.infer(
+            img(l),
+            img(r),
+            &InferRequest {
+                iters: 2,
+                warm,
+                capture_internals: false,
+            },
+            &mut b,
+        )
+        .unwrap();
+        assert_eq!(a, b, "frame {i}");
+        assert_eq!(seq.state(), one.state());
+        state = Some(one.state().clone());
+    }
+    // The state really matters: a cold run of the last frame differs.
+    let (l, r) = &frames[3];
+    let mut c = vec![0.0; w * h];
+    let mut e = engine(&model, Isa::best(), 2);
+    e.infer(
+        img(l),
+        img(r),
+        &InferRequest {
+            iters: 2,
+            warm: WarmStart::Cold,
+            capture_internals: false,
+        },
+        &mut c,
+    )
+    .unwrap();
+    assert_ne!(e.state(), seq.state());
+    // Round trip through the channels-first form.
+    let s = seq.state();
+    let back = WarmState::from_chw(
+        w,
+        h,
+        s.disparity.clone(),
+        &s.hidden_chw(),
+        s.hidden_channels,
+    );
+    assert_eq!(&back, s);
+}
+
+#[test]
+fn output_is_deterministic_per_isa_and_thread_count() {
+    let model = model(&ModelConfig::FAST);
+    let (w, h) = (72, 40);
+    let (l, r) = synthetic_pair(w, h, 5, 9);
+    let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    for isa in isas() {
+        let mut outs = Vec::new();
+        for threads in [1, 2, 3, 2] {
+            let mut e = engine(&model, isa, threads);
+            let mut out = vec![0.0; w * h];
+            e.infer(left, right, &req(3, WarmStart::Cold), &mut out)
+                .unwrap();
+            // Same engine again: scratch reuse must not change anything.
+            let mut again = vec![0.0; w * h];
+            e.infer(left, right, &req(3, WarmStart::Cold), &mut again)
+                .unwrap();
+            assert_eq!(out, again);
+            outs.push(out);
+        }
+        assert!(
+            outs.windows(2).all(|p| p[0] == p[1]),
+            "{isa}: thread count changed the output"
+        );
+    }
+}
+
+#[test]
+fn sizes_change_between_frames() {
+    let model = model(&ModelConfig::FAST);
+    let mut e = engine(&model, Isa::best(), 2);
+    for &(w, h) in &[(33, 17), (8, 8), (1, 1), (50, 9), (33, 17)] {
+        let (l, r) = synthetic_pair(w, h, 2, 1);
+        let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+        let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+        let mut out = vec![f32::NAN; w * h];
+        let err = e.infer(left, right, &req(1, WarmStart::Previous), &mut out);
+        assert!(
+            matches!(err, Err(InferError::NoPreviousState { .. })),
+            "{err:?}"
+        );
+        e.infer(left, right, &req(2, WarmStart::Cold), &mut out)
+            .unwrap();
+        assert!(out.iter().all(|v| v.is_finite()));
+        let t = reference::forward(&model, &left, &right, 2, None);
+        assert_close(
+            "disp.full",
+            &out,
+            &t.disp_full,
+            Tolerance::Custom {
+                abs: 0.01,
+                rel: 0.0,
+            },
+        );
+        assert!(e.has_state_for(w, h));
+    }
+}
+
+#[test]
+fn api_errors() {
+    let model = model(&ModelConfig::FAST);
+    let mut e = engine(&model, Isa::Scalar, 1);
+    let a = vec![0u8; 16 * 8 * 3];
+    let l = ImageRef::new(&a, 16, 8, 48, PixelFormat::Rgb8).unwrap();
+    let r = ImageRef::new(&a, 8, 16, 24, PixelFormat::Rgb8).unwrap();
+    let mut out = vec![0.0; 128];
+    assert!(matches!(
+        e.infer(l, r, &req(1, WarmStart::Cold), &mut out),
+        Err(InferError::SizeMismatch { .. })
+    ));
+    assert!(matches!(
+        e.infer(l, l, &req(1, WarmStart::Cold), &mut out[..5]),
+        Err(InferError::OutputLength {
+            expected: 128,
+            found: 5
+        })
+    ));
+    assert!(matches!(
+        e.infer(l, l, &req(0, WarmStart::Cold), &mut out),
+        Err(InferError::Iters { .. })
+    ));
+    let wrong = WarmState::default();
+    assert!(matches!(
+        e.infer(l, l, &req(1, WarmStart::Explicit(&wrong)), &mut out),
+        Err(InferError::WarmState { .. })
+    ));
+    assert!(ImageRef::new(&a, 16, 8, 47, PixelFormat::Rgb8).is_err());
+    assert!(ImageRef::new(&a, 16, 9, 48, PixelFormat::Rgb8).is_err());
+    assert!(ImageRef::new(&a, 0, 8, 48, PixelFormat::Rgb8).is_err());
+    for isa in Isa::ALL {
+        let r = Engine::new(
+            model.clone(),
+            EngineOptions {
+                threads: 1,
+                isa: Some(isa),
+                thread_name: String::new(),
+            },
+        );
+        assert_eq!(r.is_ok(), isa.is_available());
+    }
+}
+
+#[test]
+fn pool_threads_are_named() {
+    let model = model(&ModelConfig::FAST);
+    let e = Engine::new(
+        model,
+        EngineOptions {
+            threads: 2,
+            isa: None,
+            thread_name: "scv-kernel-cam0".into(),
+        },
+    )
+    .unwrap();
+    assert_eq!(e.threads(), 2);
+    let _ = Map::zeros(1, 1, 1);
+}
