@@ -20,10 +20,10 @@ from pathlib import Path
 
 import torch
 from safetensors import safe_open
-from safetensors.torch import save_file
 
 from .config import ScvConfig
 from .model import MASK_SCALE, ScvStereo
+from .st_io import save_safetensors
 
 FORMAT = "scv-stereo"
 FORMAT_VERSION = "1"
@@ -114,7 +114,7 @@ def export_model(model: ScvStereo, path: str | Path, name: str, trained_steps: i
     if git_commit:
         meta["git_commit"] = git_commit
     tmp = path.with_suffix(path.suffix + ".tmp")
-    save_file(tensors, str(tmp), metadata=meta)
+    save_safetensors(tmp, tensors, meta)
     check_alignment(tmp)
     tmp.replace(path)
     return path

@@ -89,3 +89,17 @@ def test_check_alignment_detects_misalignment(tmp_path):
     p.write_bytes(struct.pack("<Q", len(hdr)) + hdr + b"\0" * 5)
     with pytest.raises(ValueError, match="aligned"):
         check_alignment(p)
+
+
+def test_canonical_writer_is_byte_stable_and_readable(tmp_path):
+    from scv.st_io import save_safetensors
+    t = {"b": torch.arange(6, dtype=torch.float32).view(2, 3), "a": torch.ones(3, dtype=torch.float64)}
+    meta = {"z": "1", "format": "x", "name": "n"}
+    save_safetensors(tmp_path / "1.safetensors", t, meta)
+    save_safetensors(tmp_path / "2.safetensors", dict(reversed(list(t.items()))), dict(reversed(list(meta.items()))))
+    assert (tmp_path / "1.safetensors").read_bytes() == (tmp_path / "2.safetensors").read_bytes()
+    check_alignment(tmp_path / "1.safetensors")
+    with safe_open(str(tmp_path / "1.safetensors"), framework="pt") as f:
+        assert f.metadata() == meta
+        assert torch.equal(f.get_tensor("b"), t["b"])
+        assert f.get_tensor("a").dtype == torch.float32
