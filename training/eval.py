@@ -227,7 +227,7 @@ def fmt_row(name, m, extra=()):
                               f"{m['bad3']:.1f}", f"{m['d1']:.1f}", *extra]) + " |"
 
 
-def plots(outdir, curves, lc_by_model, mc, real_preds):
+def plots(outdir, curves, lc_by_model, mc, real_preds, cfgs=None, sgbm_epe=None):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -244,6 +244,21 @@ def plots(outdir, curves, lc_by_model, mc, real_preds):
     fig.savefig(outdir / "error_vs_iters.png")
     plt.close(fig)
     files["iters"] = "error_vs_iters.png"
+    if cfgs:
+        fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+        for n, cs in curves.items():
+            xs = [gflops(cfgs[n], iters=i + 1)["total"] for i in range(len(cs))]
+            ax.plot(xs, [c["epe"] for c in cs], marker="o", label=f"{n} (1..{len(cs)} iterations)")
+        if sgbm_epe is not None:
+            ax.axhline(sgbm_epe, color="k", ls="--", lw=1, label="StereoSGBM")
+        ax.set_xlabel("GFLOP per 1248x384 frame (counted)")
+        ax.set_ylabel("EPE (px), held-out synthetic")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(outdir / "error_vs_gflop.png")
+        plt.close(fig)
+        files["gflop"] = "error_vs_gflop.png"
     if any(lc_by_model.values()):
         fig, axs = plt.subplots(1, 2, figsize=(9, 3.2), dpi=100)
         for n, lc in lc_by_model.items():
@@ -335,7 +350,8 @@ def main(argv=None):
 
     lcs = {n: learning_curve(n) for n in models}
     asset_dir = args.out.parent / "accuracy"
-    files = plots(asset_dir, curves, lcs, mc, real_preds)
+    files = plots(asset_dir, curves, lcs, mc, real_preds, cfgs={n: m.cfg for n, m in models.items()},
+                  sgbm_epe=still_res["sgbm"]["epe"])
 
     L = []
     L.append("# Accuracy of the shipped SCV-Stereo models\n")
@@ -369,7 +385,7 @@ def main(argv=None):
         L.append(f"- `{n}` vs SGBM: EPE ratio SGBM/model = {e_ratio:.2f}, bad-3 ratio = {b_ratio:.2f} "
                  f"(target: at least 2 on both; above 1 means the model is better).")
     L.append("")
-    L.append(f"![error vs iterations](accuracy/{files['iters']})\n")
+    L.append(f"![error vs iterations](accuracy/{files['iters']}) ![error vs GFLOP](accuracy/{files['gflop']})\n")
     L.append("Error after each iteration (cold start, upsampled after every iteration):\n")
     for n, cs in curves.items():
         L.append(f"- `{n}`: " + ", ".join(f"{i + 1}: {c['epe']:.2f}" for i, c in enumerate(cs)))
@@ -417,6 +433,30 @@ def main(argv=None):
         L.append(f"PyTorch reference time of `{n}` at 1248x384, 8 iterations, {args.threads} thread(s): "
                  f"{ms:.0f} ms (not the Rust engine; shared 2-core machine).")
     L.append("")
+    L.append("## Targets of issue 3 (measured here, not tested)\n")
+    L.append("| target | model | measured | met |")
+    L.append("|---|---|---|---|")
+    for n in models:
+        e_r = still_res["sgbm"]["epe"] / still_res[n]["epe"]
+        b_r = still_res["sgbm"]["bad3"] / max(still_res[n]["bad3"], 1e-9)
+        L.append(f"| synthetic EPE and bad-3 >= 2x better than SGBM | {n} | {e_r:.2f}x / {b_r:.2f}x | "
+                 f"{'yes' if min(e_r, b_r) >= 2 else 'no'} |")
+        r8 = real_res[f"{n} (8 it)"]
+        L.append(f"| real pair: better EPE than SGBM (fast), bad-2 as close as possible | {n} | "
+                 f"EPE {r8['epe']:.2f} vs {real_res['sgbm']['epe']:.2f}, bad-2 {r8['bad2']:.1f}% vs "
+                 f"{real_res['sgbm']['bad2']:.1f}% | {'yes' if r8['epe'] < real_res['sgbm']['epe'] else 'no'} |")
+        w2 = seq_res[n]["warm2"]["epe"] / seq_res[n]["cold8"]["epe"] - 1
+        L.append(f"| warm 2 within 5% of cold 8 on sequences | {n} | {100 * w2:+.1f}% | "
+                 f"{'yes' if w2 <= 0.05 else 'no'} |")
+    L.append("")
+    L.append("## Training recipe\n")
+    L.append("`training/train.py` (see its `--help`): AdamW, lr 4e-4 with 200 warm-up steps and a "
+             "30k-step half-life, gradient clip 1; loss = eq. (4) sequence loss (smooth-L1, alpha 0.8, 8 "
+             "iterations) + 1.0 x cross-entropy of the dense quarter-resolution cost volume against a two-bin "
+             "target at gt/4 on non-occluded pixels; crops grow 8x64x128 -> 6x96x192 (step 800) -> "
+             "4x128x256 (2,500) -> 4x160x320 (8,000); scene difficulty ramps over 3,000 steps; 30% of the "
+             "steps are 3-frame sequences (frame 0 cold with 8 iterations, frames 1-2 warm with 2, state "
+             "carried detached). One torch thread plus one data process on the shared 2-core machine.\n")
     L.append("## Learning curve\n")
     if "lc" in files:
         L.append(f"![learning curve](accuracy/{files['lc']})\n")
