@@ -1,0 +1,44 @@
+"""eval.py helpers: KITTI-style hole filling and the GFLOP counter."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import eval as ev  # noqa: E402
+from scv.config import preset  # noqa: E402
+from scv.model import ScvStereo  # noqa: E402
+
+
+def test_fill_scanline_like_kitti_devkit():
+    d = np.array([[0, 5, 0, 0, 3, 0],
+                  [0, 0, 0, 0, 0, 0],
+                  [7, 0, 2, 2, 0, 0]], np.float32)
+    inv = d == 0
+    out = ev.fill_scanline(d, inv)
+    assert out[0].tolist() == [5, 5, 3, 3, 3, 3]   # holes take min(left, right); ends the nearest
+    assert out[1].tolist() == [0] * 6               # an all-invalid row stays 0
+    assert out[2].tolist() == [7, 2, 2, 2, 2, 2]
+
+
+def test_gflops_matches_torch_flop_counter_for_the_convolutions():
+    from torch.utils.flop_counter import FlopCounterMode
+    for name in ("fast", "accurate"):
+        cfg = preset(name)
+        m = ScvStereo(cfg).eval()
+        H, W, N = 64, 128, 3
+        l = torch.zeros(1, H, W, 3, dtype=torch.uint8)
+        with FlopCounterMode(display=False) as fc, torch.no_grad():
+            m(l, l, iters=N)
+        counted = fc.get_total_flops()
+        g = ev.gflops(cfg, H=H, W=W, iters=N)
+        conv_only = (g["total"] - g["cost"]) * 1e9 - 2.0 * H * W * 9
+        assert abs(conv_only - counted) / counted < 1e-9, (name, conv_only, counted)
+
+
+def test_sgbm_runs_and_is_dense():
+    from scv import data as sd
+    s = sd.make_sample(sd.val_seed(5), 64, 128)
+    d, dt = ev.sgbm(s["left"], s["right"], 64)
+    assert d.shape == (64, 128) and np.all(d >= 0) and dt >= 0
