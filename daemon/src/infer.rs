@@ -1,13 +1,348 @@
-//! `scvd infer` (scaffold: replaced by the real implementation).
+//! `scvd infer`: the disparity of one rectified stereo pair from image files.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context as _, bail, ensure};
+use scv_kernels::{
+    Engine, EngineOptions, ImageRef, InferReport, InferRequest, Isa, Model, PixelFormat, WarmStart,
+};
+
+use crate::telemetry::{FrameView, Telemetry};
 
 /// Arguments of `scvd infer`.
 #[derive(Debug, clap::Args)]
 pub struct InferArgs {
+    /// Left image (PNG or JPEG; RGB or grey).
+    #[arg(long, value_name = "FILE")]
+    pub left: PathBuf,
+    /// Right image, same size as the left.
+    #[arg(long, value_name = "FILE")]
+    pub right: PathBuf,
+    /// Where to write the disparity: `.pfm` (f32), `.png` (16-bit, disparity x 256, the KITTI
+    /// convention; 0 = invalid) or `.npy` (f32, `[H, W]`).
+    #[arg(long, short, value_name = "FILE")]
+    pub output: Option<PathBuf>,
+    /// Weights file (default: `$SCV_MODEL`, else the shipped `models/fast.safetensors`).
+    #[arg(long, value_name = "FILE")]
+    pub model: Option<PathBuf>,
+    /// GRU iterations (default: the model's `iters`).
+    #[arg(long)]
+    pub iters: Option<usize>,
+    /// Kernel threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Instruction set: scalar | avx2 | avx512 (default: `$SCV_ISA`, else the best available).
+    #[arg(long)]
+    pub isa: Option<Isa>,
+    /// Run the pair N times and print the median per-frame compute time.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    pub repeat: u32,
+    /// With `--repeat`, warm-start every run after the first from the previous one with this
+    /// many iterations (0: every run is cold).
+    #[arg(long, default_value_t = 0)]
+    pub warm_iters: usize,
     #[command(flatten)]
     pub rerun: crate::telemetry::RerunArgs,
 }
 
+/// An 8-bit RGB image read from a file.
+struct Loaded {
+    rgb: Vec<u8>,
+    width: usize,
+    height: usize,
+}
+
+fn load_image(path: &Path, side: &str) -> anyhow::Result<Loaded> {
+    let img = image::ImageReader::open(path)
+        .with_context(|| format!("cannot open the {side} image {}", path.display()))?
+        .with_guessed_format()
+        .with_context(|| format!("cannot read the {side} image {}", path.display()))?
+        .decode()
+        .with_context(|| format!("cannot decode the {side} image {}", path.display()))?;
+    let rgb = img.to_rgb8();
+    let (width, height) = (rgb.width() as usize, rgb.height() as usize);
+    ensure!(
+        width > 0 && height > 0,
+        "the {side} image {} is empty",
+        path.display()
+    );
+    Ok(Loaded {
+        rgb: rgb.into_raw(),
+        width,
+        height,
+    })
+}
+
+enum OutputKind {
+    Pfm,
+    Png,
+    Npy,
+}
+
+fn output_kind(path: &Path) -> anyhow::Result<OutputKind> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    match ext.as_deref() {
+        Some("pfm") => Ok(OutputKind::Pfm),
+        Some("png") => Ok(OutputKind::Png),
+        Some("npy") => Ok(OutputKind::Npy),
+        _ => bail!(
+            "cannot tell the output format of {}: use a .pfm, .png or .npy name",
+            path.display()
+        ),
+    }
+}
+
+/// Encodes a disparity map in the format of `kind`.
+fn encode_output(
+    kind: &OutputKind,
+    disp: &[f32],
+    width: usize,
+    height: usize,
+) -> anyhow::Result<Vec<u8>> {
+    Ok(match kind {
+        OutputKind::Pfm => {
+            // Grey PFM, little-endian (negative scale), rows stored bottom to top.
+            let mut out = format!("Pf\n{width} {height}\n-1.0\n").into_bytes();
+            for row in disp.chunks_exact(width).rev() {
+                for v in row {
+                    out.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            out
+        }
+        OutputKind::Npy => {
+            let dict = format!(
+                "{{'descr': '<f4', 'fortran_order': False, 'shape': ({height}, {width}), }}"
+            );
+            // Magic (6) + version (2) + length (2) + dict, padded with spaces to 64, then '\n'.
+            let mut header = dict.into_bytes();
+            while (10 + header.len() + 1) % 64 != 0 {
+                header.push(b' ');
+            }
+            header.push(b'\n');
+            let mut out = b"\x93NUMPY\x01\x00".to_vec();
+            out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+            out.extend_from_slice(&header);
+            for v in disp {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+            out
+        }
+        OutputKind::Png => {
+            let values: Vec<u16> = disp
+                .iter()
+                .map(|&d| {
+                    if d.is_finite() && d > 0.0 {
+                        (d * 256.0).round().clamp(1.0, 65535.0) as u16
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(
+                width as u32,
+                height as u32,
+                values,
+            )
+            .context("disparity buffer size")?;
+            let mut out = std::io::Cursor::new(Vec::new());
+            img.write_to(&mut out, image::ImageFormat::Png)
+                .context("cannot encode the 16-bit PNG")?;
+            out.into_inner()
+        }
+    })
+}
+
+fn median(mut v: Vec<Duration>) -> Duration {
+    v.sort();
+    v[v.len() / 2]
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
 /// Runs `scvd infer`.
-pub fn run(_args: InferArgs) -> anyhow::Result<()> {
-    anyhow::bail!("scvd infer is not built yet")
+pub fn run(args: InferArgs) -> anyhow::Result<()> {
+    let kind = args.output.as_deref().map(output_kind).transpose()?;
+    let left = load_image(&args.left, "left")?;
+    let right = load_image(&args.right, "right")?;
+    ensure!(
+        left.width == right.width && left.height == right.height,
+        "the left image {} is {}x{} but the right image {} is {}x{}; a rectified pair has one size",
+        args.left.display(),
+        left.width,
+        left.height,
+        args.right.display(),
+        right.width,
+        right.height
+    );
+    let model_path = args
+        .model
+        .clone()
+        .unwrap_or_else(crate::serve::default_model_path);
+    let model = Arc::new(Model::load(&model_path).with_context(|| {
+        format!(
+            "cannot load the model {} (give one with --model or $SCV_MODEL)",
+            model_path.display()
+        )
+    })?);
+    let iters = args.iters.unwrap_or(model.config().iters);
+    ensure!(
+        (1..=scv_kernels::MAX_ITERS).contains(&iters),
+        "--iters {iters} is out of range 1..={}",
+        scv_kernels::MAX_ITERS
+    );
+    ensure!(
+        args.warm_iters <= scv_kernels::MAX_ITERS,
+        "--warm-iters {} is out of range 0..={}",
+        args.warm_iters,
+        scv_kernels::MAX_ITERS
+    );
+    let mut engine = Engine::new(
+        model.clone(),
+        EngineOptions {
+            threads: args.threads,
+            isa: args.isa,
+            thread_name: "scv-kernel-infer".to_owned(),
+        },
+    )
+    .context("cannot start the inference engine")?;
+    let (width, height) = (left.width, left.height);
+    let li = ImageRef::new(&left.rgb, width, height, 3 * width, PixelFormat::Rgb8)?;
+    let ri = ImageRef::new(&right.rgb, width, height, 3 * width, PixelFormat::Rgb8)?;
+    let telemetry = Telemetry::start(&args.rerun, "scvd infer").context("cannot start Rerun")?;
+    let mut disparity = vec![0f32; width * height];
+    let mut times = Vec::with_capacity(args.repeat as usize);
+    let mut last: Option<InferReport> = None;
+    for i in 0..u64::from(args.repeat) {
+        let warm = i > 0 && args.warm_iters > 0;
+        let request = InferRequest {
+            iters: if warm { args.warm_iters } else { iters },
+            warm: if warm {
+                WarmStart::Previous
+            } else {
+                WarmStart::Cold
+            },
+            capture_internals: telemetry
+                .as_ref()
+                .is_some_and(|t| t.handle().wants_internals(i)),
+        };
+        let report = engine
+            .infer(li, ri, &request, &mut disparity)
+            .context("inference failed")?;
+        times.push(report.timings.total);
+        if let Some(t) = &telemetry {
+            t.handle().submit_frame(&FrameView {
+                stream: "infer",
+                sequence: i,
+                capture_time_nanos: 0,
+                left: li,
+                right: ri,
+                disparity: &disparity,
+                ground_truth: None,
+                report: &report,
+                internals: engine.internals(),
+                levels: model.config().levels,
+                max_disparity_px: model.config().max_disparity_px as f32,
+                warm,
+                reset_reason: None,
+                transport: None,
+                total: None,
+                calibration: None,
+            });
+        }
+        last = Some(report);
+    }
+    let report = last.context("no frame ran")?;
+    let t = report.timings;
+    let mut err = std::io::stderr().lock();
+    writeln!(
+        err,
+        "scvd infer: {width}x{height}, model {:?} ({}), isa {}, {} threads, {} iterations",
+        model.name(),
+        model_path.display(),
+        engine.isa(),
+        engine.threads(),
+        report.iters_run
+    )?;
+    writeln!(
+        err,
+        "  last frame: encode {:.1} ms, context {:.1} ms, cost volume {:.1} ms, iterations {:.1} ms, upsample {:.1} ms, total {:.1} ms; final residual {:.4}",
+        ms(t.encode),
+        ms(t.context),
+        ms(t.cost_volume),
+        ms(t.iterations),
+        ms(t.upsample),
+        ms(t.total),
+        report.residuals().last().copied().unwrap_or(0.0)
+    )?;
+    if args.repeat > 1 {
+        let first = times[0];
+        writeln!(
+            err,
+            "  {} runs: median compute time {:.2} ms per frame (first {:.2} ms{})",
+            args.repeat,
+            ms(median(times.clone())),
+            ms(first),
+            if args.warm_iters > 0 {
+                format!(", later runs warm with {} iterations", args.warm_iters)
+            } else {
+                String::new()
+            }
+        )?;
+    }
+    if let (Some(path), Some(kind)) = (&args.output, &kind) {
+        let bytes = encode_output(kind, &disparity, width, height)?;
+        std::fs::write(path, bytes)
+            .with_context(|| format!("cannot write the disparity to {}", path.display()))?;
+        writeln!(err, "  wrote {}", path.display())?;
+    }
+    if let Some(t) = telemetry {
+        t.shutdown(Duration::from_secs(10));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn npy_header_is_aligned_and_parsable() {
+        let out = encode_output(&OutputKind::Npy, &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 3, 2).unwrap();
+        let hlen = u16::from_le_bytes([out[8], out[9]]) as usize;
+        assert_eq!((10 + hlen) % 64, 0);
+        let header = std::str::from_utf8(&out[10..10 + hlen]).unwrap();
+        assert!(header.contains("'shape': (2, 3)"));
+        assert_eq!(out.len(), 10 + hlen + 24);
+        assert_eq!(&out[10 + hlen..10 + hlen + 4], &1f32.to_le_bytes());
+    }
+
+    #[test]
+    fn pfm_is_bottom_up() {
+        let out = encode_output(&OutputKind::Pfm, &[1.0, 2.0, 3.0, 4.0], 2, 2).unwrap();
+        let header = b"Pf\n2 2\n-1.0\n";
+        assert_eq!(&out[..header.len()], header);
+        assert_eq!(&out[header.len()..header.len() + 4], &3f32.to_le_bytes());
+    }
+
+    #[test]
+    fn png_is_kitti_16_bit() {
+        let out = encode_output(&OutputKind::Png, &[1.5, 0.0, -2.0, 300.0], 2, 2).unwrap();
+        let img = image::load_from_memory(&out).unwrap().to_luma16();
+        assert_eq!(img.as_raw(), &vec![384, 0, 0, 65535]);
+    }
+
+    #[test]
+    fn unknown_output_extension_is_an_error() {
+        assert!(output_kind(Path::new("x.tiff")).is_err());
+        assert!(output_kind(Path::new("x.PFM")).is_ok());
+    }
 }
