@@ -181,6 +181,8 @@ fn hwc_to_chw(src: &[f32], pixels: usize, channels: usize) -> Vec<f32> {
 /// A convolution's weights packed for the kernels: `[tap][ci][co_pad]`, bias `[co_pad]`.
 struct PackedConv {
     weights: Vec<f32>,
+    /// `[tap][ci]` for single-output convolutions, else empty.
+    weights_t: Vec<f32>,
     bias: Vec<f32>,
     co: usize,
     co_pad: usize,
@@ -213,8 +215,14 @@ impl PackedConv {
         for (o, v) in bias.iter_mut().enumerate().take(co) {
             *v = b(o);
         }
+        let weights_t = if co == 1 {
+            (0..k * k * ci).map(|i| weights[i * co_pad]).collect()
+        } else {
+            Vec::new()
+        };
         Self {
             weights,
+            weights_t,
             bias,
             co,
             co_pad,
@@ -737,6 +745,7 @@ impl Forward<'_> {
             stride: pc.stride,
             pad,
             weights: &pc.weights,
+            weights_t: &pc.weights_t,
             bias: &pc.bias,
             co: pc.co,
             co_pad: pc.co_pad,
@@ -805,6 +814,7 @@ impl Forward<'_> {
                         stride: 1,
                         pad: 0,
                         weights: &p.stem.weights,
+                        weights_t: &[],
                         bias: &p.stem.bias,
                         co: p.stem.co,
                         co_pad: p.stem.co_pad,

@@ -117,6 +117,7 @@ pub mod kernels {
     #[derive(Debug, Clone)]
     pub struct PackedWeights {
         weights: Vec<f32>,
+        weights_t: Vec<f32>,
         bias: Vec<f32>,
         co_pad: usize,
     }
@@ -136,8 +137,14 @@ pub mod kernels {
         }
         let mut bias = vec![0.0; co_pad];
         bias[..p.co].copy_from_slice(&p.bias[..p.co]);
+        let weights_t = if p.co == 1 {
+            (0..k * k * ci).map(|i| weights[i * co_pad]).collect()
+        } else {
+            Vec::new()
+        };
         PackedWeights {
             weights,
+            weights_t,
             bias,
             co_pad,
         }
@@ -166,6 +173,7 @@ pub mod kernels {
             stride: p.stride,
             pad: p.k / 2,
             weights: &packed.weights,
+            weights_t: &packed.weights_t,
             bias: &packed.bias,
             co: p.co,
             co_pad: packed.co_pad,
@@ -251,6 +259,16 @@ pub mod kernels {
             (kern.upsample_row)(&row, chunk);
         }
         Some(())
+    }
+
+    /// The machine's fp32 ceiling for one ISA on the calling thread: runs independent FMA chains
+    /// for `rounds` rounds and returns `(flops, seconds)`.
+    pub fn fma_peak(isa: Isa, rounds: usize) -> Option<(f64, f64)> {
+        let t = std::time::Instant::now();
+        let (flops, check) = simd::fma_peak(isa, rounds)?;
+        let secs = t.elapsed().as_secs_f64();
+        std::hint::black_box(check);
+        Some((flops, secs))
     }
 
     /// `exp` of every value with the ISA's vector polynomial.

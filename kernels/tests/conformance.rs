@@ -76,6 +76,18 @@ fn cases() -> Vec<Case> {
         c("1x1_144_outputs", &[32], 144, 3, 23, 1, 1, None, false),
         c("3x3_residual", &[32], 32, 5, 26, 3, 1, Relu, true),
         c("tiny_1x1_image", &[8], 20, 1, 1, 3, 1, Relu, false),
+        c(
+            "single_output_segments",
+            &[19, 1],
+            1,
+            5,
+            14,
+            3,
+            1,
+            Relu,
+            true,
+        ),
+        c("single_output_stride2", &[16], 1, 8, 12, 3, 2, None, false),
         c("5x5", &[7], 18, 6, 13, 5, 1, Tanh, false),
     ]
 }

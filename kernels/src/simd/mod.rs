@@ -40,6 +40,17 @@ pub(crate) trait Simd: Copy {
     fn round(self, a: Self::V) -> Self::V;
     /// `2^n` for integral `n` in `-126..=127`.
     fn pow2i(self, n: Self::V) -> Self::V;
+    /// The largest lane.
+    fn hmax(self, a: Self::V) -> f32;
+    /// The sum of the lanes.
+    fn hsum(self, a: Self::V) -> f32 {
+        let mut tmp = [0f32; 16];
+        // SAFETY: `tmp` holds 16 >= LANES values.
+        unsafe { self.store(tmp.as_mut_ptr(), a) };
+        tmp[..Self::LANES].iter().sum()
+    }
+    /// Bit `i` set where lane `i` equals `x`.
+    fn eq_mask(self, a: Self::V, x: f32) -> u32;
 }
 
 /// The portable tier: 8-lane arrays the compiler vectorises for the baseline target.
@@ -100,6 +111,16 @@ impl Simd for Portable {
     #[inline(always)]
     fn pow2i(self, n: Self::V) -> Self::V {
         std::array::from_fn(|i| f32::from_bits((((n[i] as i32) + 127) as u32) << 23))
+    }
+    #[inline(always)]
+    fn hmax(self, a: Self::V) -> f32 {
+        a.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+    }
+    #[inline(always)]
+    fn eq_mask(self, a: Self::V, x: f32) -> u32 {
+        a.iter()
+            .enumerate()
+            .fold(0, |m, (i, &v)| m | (u32::from(v == x) << i))
     }
 }
 
@@ -203,6 +224,8 @@ pub(crate) struct ConvJob<'a> {
     pub stride: usize,
     pub pad: usize,
     pub weights: &'a [f32],
+    /// For `co == 1`: the weights as `[tap][ci]` (empty otherwise).
+    pub weights_t: &'a [f32],
     pub bias: &'a [f32],
     pub co: usize,
     pub co_pad: usize,
@@ -226,6 +249,9 @@ impl ConvJob<'_> {
         assert!(self.co_pad.is_multiple_of(16) && self.co <= self.co_pad && self.co > 0);
         assert!(self.weights.len() >= self.k * self.k * self.ci_total() * self.co_pad);
         assert!(self.bias.len() >= self.co_pad);
+        if self.co == 1 {
+            assert!(self.weights_t.len() >= self.k * self.k * self.ci_total());
+        }
         let row = self.out_w * self.co;
         assert!(row > 0 && out.len().is_multiple_of(row));
         assert!(oy0 + out.len() / row <= self.out_h);
@@ -259,6 +285,20 @@ unsafe fn conv_rows<
     let nblocks = nv_total.div_ceil(MAXCV);
     let cv_per = nv_total.div_ceil(nblocks);
     let rows = out.len() / (job.out_w * job.co);
+    if job.co == 1 {
+        for r in 0..rows {
+            // SAFETY: forwarded caller contract.
+            unsafe {
+                conv_single_output(
+                    s,
+                    job,
+                    oy0 + r,
+                    &mut out[r * job.out_w..(r + 1) * job.out_w],
+                )
+            };
+        }
+        return;
+    }
     // Interior output columns: every tap lands inside the input row.
     let x_lo = job.pad.div_ceil(job.stride).min(job.out_w);
     let x_hi = if job.in_w + job.pad >= job.k {
@@ -284,6 +324,69 @@ unsafe fn conv_rows<
                 }
             }
             v0 += cv;
+        }
+    }
+}
+
+/// One output channel: each pixel is a dot product over taps and input channels, vectorised
+/// along the input channels (`weights_t` layout).
+///
+/// # Safety
+/// As [`conv_rows`], with `job.co == 1`.
+#[inline(always)]
+unsafe fn conv_single_output<S: Simd>(s: S, job: &ConvJob<'_>, oy: usize, out_row: &mut [f32]) {
+    let lanes = S::LANES;
+    let ci_total = job.ci_total();
+    // SAFETY: taps are range-checked per pixel; channel chunks stay within each segment's
+    // `channels` (partial loads for tails); `weights_t` holds `k*k*ci_total` (checked).
+    unsafe {
+        for (x, o) in out_row.iter_mut().enumerate().take(job.out_w) {
+            let mut acc = s.splat(0.0);
+            let mut ci_off = 0;
+            for seg in job.segs {
+                for ky in 0..job.k {
+                    let iy = (oy * job.stride + ky) as isize - job.pad as isize;
+                    if iy < 0 || iy >= job.in_h as isize {
+                        continue;
+                    }
+                    for kx in 0..job.k {
+                        let ix = (x * job.stride + kx) as isize - job.pad as isize;
+                        if ix < 0 || ix >= job.in_w as isize {
+                            continue;
+                        }
+                        let ip = seg
+                            .data
+                            .as_ptr()
+                            .add((iy as usize * job.in_w + ix as usize) * seg.stride);
+                        let wp = job
+                            .weights_t
+                            .as_ptr()
+                            .add((ky * job.k + kx) * ci_total + ci_off);
+                        let mut c0 = 0;
+                        while c0 < seg.channels {
+                            let n = (seg.channels - c0).min(lanes);
+                            let (a, w) = if n == lanes {
+                                (s.load(ip.add(c0)), s.load(wp.add(c0)))
+                            } else {
+                                (
+                                    load_partial(s, ip.add(c0), n),
+                                    load_partial(s, wp.add(c0), n),
+                                )
+                            };
+                            acc = s.fma(a, w, acc);
+                            c0 += lanes;
+                        }
+                    }
+                }
+                ci_off += seg.channels;
+            }
+            let mut v = s.hsum(acc) + job.bias[0];
+            if let Some(add) = job.addend {
+                v += add[oy * job.out_w + x];
+            }
+            let mut tmp = [0f32; 16];
+            s.store(tmp.as_mut_ptr(), activate(s, job.act, s.splat(v)));
+            *o = tmp[0];
         }
     }
 }
@@ -446,6 +549,7 @@ unsafe fn cost_row<S: Simd>(s: S, row: &CostRow<'_>, top_cost: &mut [f32], top_d
     let dq_pad = nv * lanes;
     let stride = row.pre + row.w;
     let mut costs = [0f32; 1024];
+    let mut by_d = [0f32; 1024];
     let mut best_c = [0f32; 1024];
     let mut best_d = [0u32; 1024];
     for x in 0..row.w {
@@ -473,25 +577,37 @@ unsafe fn cost_row<S: Simd>(s: S, row: &CostRow<'_>, top_cost: &mut [f32], top_d
             }
             v0 += n;
         }
+        // Candidates in d order (scaled), padding lanes at -inf; then K rounds of "take the
+        // largest, lowest d first on ties, and knock it out".
+        for d in 0..dq_pad {
+            by_d[d] = if d < row.dq {
+                costs[dq_pad - 1 - d] * row.scale
+            } else {
+                f32::NEG_INFINITY
+            };
+        }
         let k = row.k;
-        let mut len = 0usize;
-        for d in 0..row.dq {
-            let c = costs[dq_pad - 1 - d] * row.scale;
-            if len == k && c <= best_c[k - 1] {
-                continue;
-            }
-            // Insert after every kept candidate with cost >= c (they have lower d).
-            let mut pos = len.min(k - 1);
-            while pos > 0 && best_c[pos - 1] < c {
-                if pos < k {
-                    best_c[pos] = best_c[pos - 1];
-                    best_d[pos] = best_d[pos - 1];
+        for slot in 0..k {
+            // SAFETY: `by_d` holds 1024 >= nv * LANES values.
+            unsafe {
+                let p = by_d.as_ptr();
+                let mut mx = s.load(p);
+                for v in 1..nv {
+                    mx = s.max(mx, s.load(p.add(v * lanes)));
                 }
-                pos -= 1;
+                let best = s.hmax(mx);
+                let mut d = 0;
+                for v in 0..nv {
+                    let mask = s.eq_mask(s.load(p.add(v * lanes)), best);
+                    if mask != 0 {
+                        d = v * lanes + mask.trailing_zeros() as usize;
+                        break;
+                    }
+                }
+                best_c[slot] = best;
+                best_d[slot] = d as u32;
+                by_d[d] = f32::NEG_INFINITY;
             }
-            best_c[pos] = c;
-            best_d[pos] = d as u32;
-            len = (len + 1).min(k);
         }
         top_cost[x * k..(x + 1) * k].copy_from_slice(&best_c[..k]);
         for (dst, &d) in top_disp[x * k..(x + 1) * k].iter_mut().zip(&best_d[..k]) {
@@ -681,5 +797,40 @@ fn exp_slice_generic<S: Simd>(s: S, values: &mut [f32]) {
             let v = load_partial(s, chunk.as_ptr(), n);
             store_partial(s, chunk.as_mut_ptr(), exp(s, v), n);
         }
+    }
+}
+
+/// Runs `rounds` rounds of 24 independent vector FMA chains; returns a value that depends on
+/// all of them (so the work cannot be removed). Performs `rounds * 24 * LANES * 2` flops.
+#[inline(always)]
+fn fma_chains<S: Simd>(s: S, rounds: usize) -> f32 {
+    let mut acc = [s.splat(0.0); 24];
+    let a = s.splat(0.999_999);
+    let b = s.splat(1e-7);
+    for _ in 0..rounds {
+        for v in acc.iter_mut() {
+            *v = s.fma(*v, a, b);
+        }
+    }
+    let mut sum = s.splat(0.0);
+    for v in acc {
+        sum = s.add(sum, v);
+    }
+    let mut out = [0f32; 16];
+    // SAFETY: `out` holds 16 >= LANES values.
+    unsafe { s.store(out.as_mut_ptr(), sum) };
+    out.iter().sum()
+}
+
+/// The fp32 FMA throughput probe of one ISA: `(flops performed, checksum)`.
+pub(crate) fn fma_peak(isa: Isa, rounds: usize) -> Option<(f64, f32)> {
+    if !isa.is_available() {
+        return None;
+    }
+    let flops = |lanes: usize| (rounds * 24 * lanes * 2) as f64;
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma | Isa::Avx512 => x86::fma_peak(isa, rounds).map(|v| (flops(isa.lanes()), v)),
+        _ => Some((flops(8), fma_chains(Portable, rounds))),
     }
 }

@@ -81,6 +81,21 @@ impl Simd for Avx2 {
             _mm256_castsi256_ps(_mm256_slli_epi32::<23>(i))
         }
     }
+    #[inline(always)]
+    fn hmax(self, a: __m256) -> f32 {
+        // SAFETY: AVX available (token).
+        unsafe {
+            let m = _mm_max_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps::<1>(a));
+            let m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+            let m = _mm_max_ss(m, _mm_shuffle_ps::<0b01>(m, m));
+            _mm_cvtss_f32(m)
+        }
+    }
+    #[inline(always)]
+    fn eq_mask(self, a: __m256, x: f32) -> u32 {
+        // SAFETY: AVX available (token).
+        unsafe { _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(a, _mm256_set1_ps(x))) as u32 }
+    }
 }
 
 impl Simd for Avx512 {
@@ -148,6 +163,16 @@ impl Simd for Avx512 {
             let i = _mm512_add_epi32(_mm512_cvtps_epi32(n), _mm512_set1_epi32(127));
             _mm512_castsi512_ps(_mm512_slli_epi32::<23>(i))
         }
+    }
+    #[inline(always)]
+    fn hmax(self, a: __m512) -> f32 {
+        // SAFETY: AVX-512F available (token).
+        unsafe { _mm512_reduce_max_ps(a) }
+    }
+    #[inline(always)]
+    fn eq_mask(self, a: __m512, x: f32) -> u32 {
+        // SAFETY: AVX-512F available (token).
+        unsafe { u32::from(_mm512_cmpeq_ps_mask(a, _mm512_set1_ps(x))) }
     }
 }
 
@@ -263,5 +288,26 @@ pub(super) fn exp_slice(isa: Isa, values: &mut [f32]) {
         // SAFETY: the caller checked `isa.is_available()`.
         Isa::Avx2Fma => unsafe { exp_slice_avx2_tf(values) },
         Isa::Scalar => super::exp_slice_generic(Portable, values),
+    }
+}
+
+#[target_feature(enable = "avx2,fma")]
+fn fma_avx2_tf(rounds: usize) -> f32 {
+    super::fma_chains(Avx2(()), rounds)
+}
+
+#[target_feature(enable = "avx512f")]
+fn fma_avx512_tf(rounds: usize) -> f32 {
+    super::fma_chains(Avx512(()), rounds)
+}
+
+/// The FMA probe with the vector code of `isa` (which the caller checked is available).
+pub(super) fn fma_peak(isa: Isa, rounds: usize) -> Option<f32> {
+    match isa {
+        // SAFETY: the caller checked `isa.is_available()`.
+        Isa::Avx512 => Some(unsafe { fma_avx512_tf(rounds) }),
+        // SAFETY: the caller checked `isa.is_available()`.
+        Isa::Avx2Fma => Some(unsafe { fma_avx2_tf(rounds) }),
+        Isa::Scalar => None,
     }
 }

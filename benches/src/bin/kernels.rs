@@ -1,0 +1,380 @@
+//! Kernel throughput at the shapes the `fast` network runs at 1242x375 (quarter grid 94x312):
+//! GFLOP/s of every ISA and of the naive reference, next to the fp32 ceiling measured in the same
+//! run (independent AVX-512 / AVX2 FMA chains on one core). Single thread.
+//!
+//! `cargo run --release -p scv-bench --bin kernels [-- --quick]`
+
+use std::time::{Duration, Instant};
+
+use scv_kernels::kernels::{self, Activation, Conv2d};
+use scv_kernels::reference::{self, Map};
+use scv_kernels::testing::Rng;
+use scv_kernels::{Isa, ModelConfig};
+
+fn median_time(reps: usize, mut f: impl FnMut()) -> Duration {
+    f();
+    let mut times: Vec<Duration> = (0..reps)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed()
+        })
+        .collect();
+    times.sort();
+    times[reps / 2]
+}
+
+fn random(rng: &mut Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.uniform(-1.0, 1.0)).collect()
+}
+
+struct Layer {
+    name: &'static str,
+    cis: Vec<usize>,
+    co: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+    stride: usize,
+    act: Activation,
+    addend: bool,
+    /// Times the layer runs per cold frame (8 iterations).
+    per_frame: usize,
+}
+
+fn main() {
+    let quick = std::env::args().any(|a| a == "--quick");
+    let reps = if quick { 3 } else { 9 };
+    let c = ModelConfig::FAST;
+    let (h2, w2, h, w) = (188, 624, 94, 312);
+    let (hc, m) = (c.hidden_channels, c.motion_channels);
+    use Activation::{None as Id, Relu, Sigmoid, Tanh};
+    let l = |name, cis: &[usize], co, h, w, k, stride, act, addend, per_frame| Layer {
+        name,
+        cis: cis.to_vec(),
+        co,
+        h,
+        w,
+        k,
+        stride,
+        act,
+        addend,
+        per_frame,
+    };
+    let layers = vec![
+        l(
+            "enc.stem (27->16 gemm)",
+            &[27],
+            16,
+            h2,
+            w2,
+            1,
+            1,
+            Relu,
+            false,
+            2,
+        ),
+        l(
+            "enc.down 3x3/2 16->32",
+            &[16],
+            32,
+            h2,
+            w2,
+            3,
+            2,
+            Relu,
+            false,
+            2,
+        ),
+        l(
+            "enc.res conv 3x3 32->32",
+            &[32],
+            32,
+            h,
+            w,
+            3,
+            1,
+            Relu,
+            true,
+            4,
+        ),
+        l("enc.head 1x1 32->32", &[32], 32, h, w, 1, 1, Id, false, 2),
+        l("upd.corr 1x1 45->32", &[45], 32, h, w, 1, 1, Relu, false, 8),
+        l(
+            "upd.motion 3x3 33->31",
+            &[m, 1],
+            m - 1,
+            h,
+            w,
+            3,
+            1,
+            Relu,
+            false,
+            8,
+        ),
+        l(
+            "upd.gru.zr 1x1 64->64",
+            &[hc, m - 1, 1],
+            2 * hc,
+            h,
+            w,
+            1,
+            1,
+            Sigmoid,
+            true,
+            8,
+        ),
+        l(
+            "upd.gru.q 1x1 64->32",
+            &[hc, m - 1, 1],
+            hc,
+            h,
+            w,
+            1,
+            1,
+            Tanh,
+            true,
+            8,
+        ),
+        l(
+            "upd.head1 3x3 32->16",
+            &[hc],
+            c.head_channels,
+            h,
+            w,
+            3,
+            1,
+            Relu,
+            false,
+            8,
+        ),
+        l(
+            "upd.head2 3x3 16->1",
+            &[c.head_channels],
+            1,
+            h,
+            w,
+            3,
+            1,
+            Id,
+            false,
+            8,
+        ),
+        l(
+            "up.conv1 3x3 32->32",
+            &[hc],
+            c.upsample_channels,
+            h,
+            w,
+            3,
+            1,
+            Relu,
+            false,
+            1,
+        ),
+        l(
+            "up.conv2 1x1 32->144",
+            &[c.upsample_channels],
+            144,
+            h,
+            w,
+            1,
+            1,
+            Id,
+            false,
+            1,
+        ),
+    ];
+    println!(
+        "machine: {} threads available; single-thread kernels; fast model shapes at 1242x375",
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
+    let mut peaks = Vec::new();
+    for isa in Isa::ALL {
+        match kernels::fma_peak(isa, 20_000_000 / isa.lanes()) {
+            None => println!("SKIPPED: {isa} not available"),
+            Some(_) => {
+                let best = (0..5)
+                    .filter_map(|_| kernels::fma_peak(isa, 20_000_000 / isa.lanes()))
+                    .map(|(f, s)| f / s / 1e9)
+                    .fold(0.0, f64::max);
+                println!("fp32 ceiling ({isa} FMA chains, 1 core): {best:.1} GFLOP/s");
+                peaks.push((isa, best));
+            }
+        }
+    }
+    let ceiling = peaks.iter().map(|p| p.1).fold(0.0, f64::max);
+    println!();
+    println!(
+        "| kernel | MFLOP | naive GFLOP/s | {} | best % of ceiling | ms/frame (best, 1 thread) |",
+        Isa::available()
+            .iter()
+            .map(|i| format!("{i} GFLOP/s"))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
+    println!(
+        "|---|---|---|{}---|---|",
+        "---|".repeat(Isa::available().len())
+    );
+    let mut rng = Rng::new(1);
+    let mut frame_ms = 0.0;
+    for layer in &layers {
+        let ci: usize = layer.cis.iter().sum();
+        let inputs: Vec<Vec<f32>> = layer
+            .cis
+            .iter()
+            .map(|&c| random(&mut rng, c * layer.h * layer.w))
+            .collect();
+        let weight: Vec<f32> = random(&mut rng, layer.co * ci * layer.k * layer.k)
+            .iter()
+            .map(|v| v * 0.2)
+            .collect();
+        let bias = random(&mut rng, layer.co);
+        let mut p = Conv2d {
+            inputs: inputs
+                .iter()
+                .zip(&layer.cis)
+                .map(|(d, &c)| (d.as_slice(), c))
+                .collect(),
+            in_h: layer.h,
+            in_w: layer.w,
+            weight: &weight,
+            bias: &bias,
+            co: layer.co,
+            k: layer.k,
+            stride: layer.stride,
+            act: layer.act,
+            addend: None,
+        };
+        let (oh, ow) = p.out_size();
+        let addend = random(&mut rng, oh * ow * layer.co);
+        if layer.addend {
+            p.addend = Some(&addend);
+        }
+        let flops = 2.0 * p.macs() as f64;
+        let packed = kernels::pack(&p);
+        let mut out = vec![0.0; oh * ow * layer.co];
+        let x = Map::cat(
+            &inputs
+                .iter()
+                .zip(&layer.cis)
+                .map(|(d, &c)| Map::from_hwc(c, layer.h, layer.w, d))
+                .collect::<Vec<_>>()
+                .iter()
+                .collect::<Vec<_>>(),
+        );
+        let t_naive = median_time(1, || {
+            std::hint::black_box(reference::conv2d(
+                &x,
+                &weight,
+                &bias,
+                layer.co,
+                layer.k,
+                layer.stride,
+            ));
+        });
+        let mut cols = Vec::new();
+        let mut best = Duration::MAX;
+        for isa in Isa::available() {
+            let t = median_time(reps, || {
+                kernels::conv2d(isa, &p, &packed, &mut out);
+                std::hint::black_box(&out);
+            });
+            best = best.min(t);
+            cols.push(format!("{:.1}", flops / t.as_secs_f64() / 1e9));
+        }
+        let best_gf = flops / best.as_secs_f64() / 1e9;
+        frame_ms += best.as_secs_f64() * 1e3 * layer.per_frame as f64;
+        println!(
+            "| {} | {:.0} | {:.2} | {} | {:.0}% | {:.2} x{} |",
+            layer.name,
+            flops / 1e6,
+            flops / t_naive.as_secs_f64() / 1e9,
+            cols.join(" | "),
+            100.0 * best_gf / ceiling,
+            best.as_secs_f64() * 1e3,
+            layer.per_frame
+        );
+    }
+    // Cost volume: dot products over 48 candidates + top-8.
+    {
+        let (f, dq, k) = (c.feature_channels, c.num_candidates(), c.top_k);
+        let norm = |v: Vec<f32>| {
+            let mut v = v;
+            for px in v.chunks_mut(f) {
+                let n = px.iter().map(|x| x * x).sum::<f32>().sqrt();
+                px.iter_mut().for_each(|x| *x /= n);
+            }
+            v
+        };
+        let fl = norm(random(&mut rng, h * w * f));
+        let fr = norm(random(&mut rng, h * w * f));
+        let flops = 2.0 * (h * w * dq * f) as f64;
+        let (ml, mr) = (Map::from_hwc(f, h, w, &fl), Map::from_hwc(f, h, w, &fr));
+        let t_naive = median_time(1, || {
+            std::hint::black_box(reference::cost_topk(&ml, &mr, dq, k, 10.0));
+        });
+        let mut tc = vec![0.0; h * w * k];
+        let mut td = vec![0.0; h * w * k];
+        let mut cols = Vec::new();
+        let mut best = Duration::MAX;
+        for isa in Isa::available() {
+            let t = median_time(reps, || {
+                kernels::cost_topk(isa, &fl, &fr, h, w, f, dq, k, 10.0, &mut tc, &mut td);
+            });
+            best = best.min(t);
+            cols.push(format!("{:.1}", flops / t.as_secs_f64() / 1e9));
+        }
+        frame_ms += best.as_secs_f64() * 1e3;
+        println!(
+            "| cost volume dots+top-8 (48 cand.) | {:.0} | {:.2} | {} | {:.0}% | {:.2} x1 |",
+            flops / 1e6,
+            flops / t_naive.as_secs_f64() / 1e9,
+            cols.join(" | "),
+            100.0 * flops / best.as_secs_f64() / 1e9 / ceiling,
+            best.as_secs_f64() * 1e3
+        );
+    }
+    // Convex upsampling (9-way softmax + weighted sum per output pixel).
+    {
+        let mask = random(&mut rng, h * w * 144);
+        let disp = random(&mut rng, h * w);
+        let (height, width) = (375, 1242);
+        // Per output pixel: 9 exp (~15 flops each) + 9 max + 9 fma + 1 div, counted as 170 flops.
+        let flops = 170.0 * (height * width) as f64;
+        let dm = Map {
+            c: 1,
+            h,
+            w,
+            data: disp.clone(),
+        };
+        let mm = Map::from_hwc(144, h, w, &mask);
+        let t_naive = median_time(1, || {
+            std::hint::black_box(reference::convex_upsample(&mm, &dm, height, width));
+        });
+        let mut out = vec![0.0; height * width];
+        let mut cols = Vec::new();
+        let mut best = Duration::MAX;
+        for isa in Isa::available() {
+            let t = median_time(reps, || {
+                kernels::convex_upsample(isa, &mask, &disp, h, w, height, width, &mut out);
+            });
+            best = best.min(t);
+            cols.push(format!("{:.1}", flops / t.as_secs_f64() / 1e9));
+        }
+        frame_ms += best.as_secs_f64() * 1e3;
+        println!(
+            "| convex upsample (170 flop/px est.) | {:.0} | {:.2} | {} | {:.0}% | {:.2} x1 |",
+            flops / 1e6,
+            flops / t_naive.as_secs_f64() / 1e9,
+            cols.join(" | "),
+            100.0 * flops / best.as_secs_f64() / 1e9 / ceiling,
+            best.as_secs_f64() * 1e3
+        );
+    }
+    println!();
+    println!(
+        "sum of the kernels of one cold frame (8 iterations), best ISA, 1 thread: {frame_ms:.1} ms"
+    );
+}
