@@ -304,12 +304,11 @@ pub fn run_session<S: Service>(
             let index = header
                 .sequence
                 .wrapping_sub(camera_first_sequence(&camera, summary.sent));
-            if source.ground_truth(index, &mut ground_truth) {
-                if let Some(epe) =
+            if source.ground_truth(index, &mut ground_truth)
+                && let Some(epe) =
                     end_point_error(sample.payload(), &ground_truth, header.width as usize)
-                {
-                    epe_by_sequence.insert(header.sequence, epe);
-                }
+            {
+                epe_by_sequence.insert(header.sequence, epe);
             }
         }
         for mut report in answered {

@@ -269,8 +269,10 @@ impl Daemon {
                 })
                 .map_err(|e| anyhow::anyhow!("WaitSet wait failed: {e:?}"))?;
             match result {
-                WaitSetRunResult::TerminationRequest => return Ok("termination requested"),
-                WaitSetRunResult::Interrupt => return Ok("interrupted"),
+                WaitSetRunResult::TerminationRequest => {
+                    return Ok("termination requested (SIGTERM)");
+                }
+                WaitSetRunResult::Interrupt => return Ok("signal received (SIGINT or SIGTERM)"),
                 WaitSetRunResult::StopRequest | WaitSetRunResult::AllEventsHandled => {}
             }
             if ticked {

@@ -61,3 +61,5 @@ pub fn python() -> PathBuf {
 pub fn rerun_cli() -> PathBuf {
     venv().join("bin/rerun")
 }
+
+pub mod procs;

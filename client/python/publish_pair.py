@@ -1,0 +1,85 @@
+"""Publish one stereo pair to scvd over shared memory (zero copy into the sample).
+
+    python publish_pair.py --stream cam0 [--left l.png --right r.png] [--count N]
+
+Without images it sends a synthetic pair (a random texture and the same
+texture shifted by 8 pixels, i.e. disparity 8 everywhere it is defined).
+Prints the sequence numbers it sent. Needs numpy (and Pillow for images).
+"""
+
+import argparse
+import ctypes
+import time
+
+import iceoryx2 as iox2
+import numpy as np
+
+import scv_protocol as scv
+
+
+def load_pair(args):
+    if args.left and args.right:
+        from PIL import Image
+
+        left = np.asarray(Image.open(args.left).convert("RGB"), dtype=np.uint8)
+        right = np.asarray(Image.open(args.right).convert("RGB"), dtype=np.uint8)
+        return left, right
+    rng = np.random.default_rng(1)
+    texture = rng.integers(0, 256, size=(args.height, args.width + 8, 3), dtype=np.uint8)
+    return np.ascontiguousarray(texture[:, 8:]), np.ascontiguousarray(texture[:, :-8])
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--stream", default="cam0")
+    parser.add_argument("--domain", default=None)
+    parser.add_argument("--left")
+    parser.add_argument("--right")
+    parser.add_argument("--width", type=int, default=128)
+    parser.add_argument("--height", type=int, default=96)
+    parser.add_argument("--count", type=int, default=1)
+    parser.add_argument("--first-sequence", type=int, default=0)
+    parser.add_argument("--interval", type=float, default=0.2, help="seconds between frames")
+    args = parser.parse_args()
+
+    left, right = load_pair(args)
+    height, width, _ = left.shape
+    image_bytes = left.nbytes
+    node = scv.create_node("py-publish-pair", args.domain)
+    name = iox2.ServiceName.new(f"scv/{args.stream}/frames")
+    service = scv.open_with_retry(
+        lambda: node.service_builder(name)
+        .publish_subscribe(iox2.Slice[ctypes.c_uint8])
+        .user_header(scv.FrameHeader)
+        .open()
+    )
+    event = scv.open_with_retry(lambda: node.service_builder(name).event().open())
+    publisher = service.publisher_builder().initial_max_slice_len(2 * image_bytes).create()
+    notifier = event.notifier_builder().default_event_id(iox2.EventId.new(scv.EVENT_FRAME_READY)).create()
+
+    for i in range(args.count):
+        sample = publisher.loan_slice_uninit(2 * image_bytes)
+        # Pixels go straight into the shared-memory sample.
+        ctypes.memmove(sample.payload_ptr, left.ctypes.data, image_bytes)
+        ctypes.memmove(sample.payload_ptr + image_bytes, right.ctypes.data, image_bytes)
+        header = sample.user_header().contents
+        header.protocol_version = scv.PROTOCOL_VERSION
+        header.pixel_format = scv.PIXEL_FORMATS["rgb8"]
+        header.width = width
+        header.height = height
+        header.row_stride_bytes = width * 3
+        header.flags = 0
+        header.sequence = args.first_sequence + i
+        now = time.monotonic_ns()
+        header.capture_time_nanos = now
+        header.send_time_nanos = now
+        header.right_offset_bytes = image_bytes
+        receivers = sample.assume_init().send()
+        notifier.notify()
+        print(f"sent sequence {args.first_sequence + i} {width}x{height} to {receivers} daemon(s)", flush=True)
+        if i + 1 < args.count:
+            time.sleep(args.interval)
+
+
+if __name__ == "__main__":
+    main()

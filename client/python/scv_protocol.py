@@ -1,0 +1,107 @@
+"""scv-stereo wire protocol v1 for Python (iceoryx2 0.10.0 from PyPI).
+
+Mirrors client/src/protocol.rs; docs/protocol.md is the normative text.
+The type names must match the Rust side byte for byte, or iceoryx2 refuses
+to connect (IncompatibleTypes).
+"""
+
+import ctypes
+import os
+import time
+
+import iceoryx2 as iox2
+
+PROTOCOL_VERSION = 1
+PIXEL_FORMATS = {"rgb8": 1, "bgr8": 2, "gray8": 3}
+STATUS_NAMES = {0: "ok", 1: "dropped", 2: "invalid-frame", 3: "engine-error"}
+START_NAMES = {0: "none", 1: "cold", 2: "warm"}
+FLAG_RESET_WARM_START = 1
+EVENT_FRAME_READY = 1
+
+
+class FrameHeader(ctypes.Structure):
+    """User header of scv/<stream>/frames (ScvFrameHeaderV1, 88 bytes)."""
+
+    _fields_ = [
+        ("protocol_version", ctypes.c_uint32),
+        ("pixel_format", ctypes.c_uint32),
+        ("width", ctypes.c_uint32),
+        ("height", ctypes.c_uint32),
+        ("row_stride_bytes", ctypes.c_uint32),
+        ("flags", ctypes.c_uint32),
+        ("sequence", ctypes.c_uint64),
+        ("capture_time_nanos", ctypes.c_uint64),
+        ("send_time_nanos", ctypes.c_uint64),
+        ("right_offset_bytes", ctypes.c_uint64),
+        ("stream", ctypes.c_uint8 * 32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "ScvFrameHeaderV1"
+
+
+class DisparityHeader(ctypes.Structure):
+    """User header of scv/<stream>/disparity (ScvDisparityHeaderV1, 248 bytes)."""
+
+    _fields_ = [
+        ("protocol_version", ctypes.c_uint32),
+        ("status", ctypes.c_uint32),
+        ("error_code", ctypes.c_uint32),
+        ("start", ctypes.c_uint32),
+        ("reset_reason", ctypes.c_uint32),
+        ("iterations", ctypes.c_uint32),
+        ("width", ctypes.c_uint32),
+        ("height", ctypes.c_uint32),
+        ("sequence", ctypes.c_uint64),
+        ("capture_time_nanos", ctypes.c_uint64),
+        ("frame_send_time_nanos", ctypes.c_uint64),
+        ("receive_time_nanos", ctypes.c_uint64),
+        ("publish_time_nanos", ctypes.c_uint64),
+        ("compute_nanos", ctypes.c_uint64),
+        ("final_residual", ctypes.c_float),
+        ("reserved", ctypes.c_uint32),
+        ("stream", ctypes.c_uint8 * 32),
+        ("message", ctypes.c_uint8 * 128),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "ScvDisparityHeaderV1"
+
+    def message_text(self) -> str:
+        return bytes(self.message).split(b"\0", 1)[0].decode("utf-8", "replace")
+
+
+assert ctypes.sizeof(FrameHeader) == 88
+assert ctypes.sizeof(DisparityHeader) == 248
+
+
+def domain_config(domain=None):
+    """The iceoryx2 config of an scv domain: prefix '<domain>_' (default 'scv')."""
+    domain = domain or os.environ.get("SCV_DOMAIN") or "scv"
+    config = iox2.config.default()
+    config.global_cfg.prefix = iox2.FileName.new(domain + "_")
+    return config
+
+
+def create_node(name, domain=None):
+    return (
+        iox2.NodeBuilder.new()
+        .name(iox2.NodeName.new(name))
+        .config(domain_config(domain))
+        .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
+        .create(iox2.ServiceType.Ipc)
+    )
+
+
+def open_with_retry(open_fn, timeout_s=10.0):
+    """Opens a service the daemon creates, retrying while it does not exist yet."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return open_fn()
+        except Exception:  # iceoryx2 raises PublishSubscribeOpenError / EventOpenError
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.02)

@@ -1,0 +1,792 @@
+//! End-to-end tests of the shared-memory transport against real processes:
+//! `scvd serve`, `scv`, `scvd demo` and the Python examples.
+//!
+//! Run after `cargo build --release --workspace --bins`. Each test uses its
+//! own iceoryx2 domain and kills what it starts; every wait has a deadline.
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+use iceoryx2::node::Node;
+use iceoryx2::prelude::ipc;
+use scv_client::clock::monotonic_nanos;
+use scv_client::ipc::{Camera, FrameSpec, StreamSubscriber, read_status};
+use scv_client::protocol::{
+    AnswerStatus, DisparityHeader, FLAG_RESET_WARM_START, FrameHeader, PixelFormat, ResetReason,
+    StartKind, StreamName, StreamStatus,
+};
+use scv_client::synthetic::SyntheticScene;
+use scv_e2e::procs::{Domain, Proc, test_model, wait_for};
+
+const LONG: Duration = Duration::from_secs(120);
+
+fn stream(name: &str) -> StreamName {
+    StreamName::new(name).expect("valid stream name")
+}
+
+/// Starts `scvd serve` for `streams` with small, fast settings plus `extra`.
+fn daemon(domain: &Domain, streams: &[&str], extra: &[&str]) -> Proc {
+    let model = test_model();
+    let mut args = vec![
+        "serve".to_owned(),
+        "--model".to_owned(),
+        model.display().to_string(),
+    ];
+    // Small, fast defaults unless the test gives its own.
+    for (flag, value) in [
+        ("--threads", "1"),
+        ("--cold-iters", "2"),
+        ("--warm-iters", "1"),
+        ("--status-period-ms", "20"),
+        ("--initial-size", "128x96"),
+    ] {
+        if !extra.contains(&flag) {
+            args.push(flag.to_owned());
+            args.push(value.to_owned());
+        }
+    }
+    for s in streams {
+        args.push("--stream".to_owned());
+        args.push((*s).to_owned());
+    }
+    args.extend(extra.iter().map(|s| (*s).to_owned()));
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    Proc::spawn(domain, "scvd", &scv_e2e::binary("scvd"), &refs)
+}
+
+struct Client {
+    camera: Camera<ipc::Service>,
+    subscriber: StreamSubscriber<ipc::Service>,
+    scene: SyntheticScene,
+    spec: FrameSpec,
+}
+
+impl Client {
+    fn connect(node: &Node<ipc::Service>, name: &str, width: u32, height: u32) -> Self {
+        let s = stream(name);
+        let subscriber = StreamSubscriber::connect(node, &s, true, Some(LONG)).expect("subscriber");
+        let spec = FrameSpec::packed(width, height, PixelFormat::Rgb8);
+        let camera = Camera::connect(node, &s, spec.pair_bytes(), Some(LONG)).expect("camera");
+        Self {
+            camera,
+            subscriber,
+            scene: SyntheticScene::new(width, height),
+            spec,
+        }
+    }
+
+    /// Sends synthetic frame `index` with sequence `sequence`; `edit` may change the header.
+    fn send_with(&mut self, sequence: u64, edit: impl FnOnce(&mut FrameHeader)) -> u64 {
+        self.camera.set_next_sequence(sequence);
+        let mut frame = self.camera.loan(&self.spec).expect("loan");
+        {
+            let (left, right) = frame.images_mut();
+            self.scene.render(
+                sequence,
+                PixelFormat::Rgb8,
+                self.spec.row_stride_bytes as usize,
+                left,
+                right,
+            );
+        }
+        let capture = monotonic_nanos();
+        edit(frame.header_mut());
+        let capture = if frame.header().capture_time_nanos != 0 {
+            frame.header().capture_time_nanos
+        } else {
+            capture
+        };
+        let sent = self.camera.send(frame, capture).expect("send");
+        sent.sequence
+    }
+
+    fn set_size(&mut self, width: u32, height: u32) {
+        self.spec = FrameSpec::packed(width, height, PixelFormat::Rgb8);
+        self.scene = SyntheticScene::new(width, height);
+    }
+
+    fn send(&mut self, sequence: u64) -> u64 {
+        self.send_with(sequence, |_| {})
+    }
+
+    /// Sends a raw payload of `len` bytes with `header`.
+    fn send_raw(&mut self, header: FrameHeader, len: usize) {
+        let mut frame = self.camera.loan_raw(len).expect("raw loan");
+        *frame.header_mut() = header;
+        let capture = monotonic_nanos();
+        self.camera.send(frame, capture).expect("send raw");
+    }
+
+    /// Collects answers until `done` holds for the map of answers by sequence.
+    fn answers_until(
+        &self,
+        answers: &mut BTreeMap<u64, Vec<DisparityHeader>>,
+        mut done: impl FnMut(&BTreeMap<u64, Vec<DisparityHeader>>) -> bool,
+    ) {
+        let held = wait_for(LONG, || {
+            self.subscriber
+                .wait(Duration::from_millis(50))
+                .expect("wait");
+            while let Some(h) = self.subscriber.receive_answer().expect("answer") {
+                answers.entry(h.sequence).or_default().push(h);
+            }
+            while self
+                .subscriber
+                .receive_disparity()
+                .expect("disparity")
+                .is_some()
+            {}
+            done(answers)
+        });
+        assert!(held, "answers did not arrive in time: {answers:?}");
+    }
+
+    /// Sends frame `sequence` and waits for its answer.
+    fn round_trip(
+        &mut self,
+        sequence: u64,
+        edit: impl FnOnce(&mut FrameHeader),
+    ) -> DisparityHeader {
+        self.send_with(sequence, edit);
+        self.answer_of(sequence)
+    }
+
+    fn answer_of(&self, sequence: u64) -> DisparityHeader {
+        let mut answers = BTreeMap::new();
+        self.answers_until(&mut answers, |a| a.contains_key(&sequence));
+        answers[&sequence][0]
+    }
+}
+
+fn status_of(node: &Node<ipc::Service>, name: &str) -> Option<StreamStatus> {
+    read_status(node, &stream(name), Duration::from_millis(500))
+        .ok()
+        .flatten()
+}
+
+fn status_until(
+    node: &Node<ipc::Service>,
+    name: &str,
+    mut f: impl FnMut(&StreamStatus) -> bool,
+) -> StreamStatus {
+    let mut last = None;
+    let held = wait_for(LONG, || {
+        last = status_of(node, name);
+        last.as_ref().is_some_and(&mut f)
+    });
+    assert!(held, "status never satisfied the condition; last {last:?}");
+    last.expect("status")
+}
+
+#[test]
+fn every_frame_gets_one_answer_newest_wins_and_transport_allocates_nothing() {
+    let domain = Domain::new("answers");
+    let _daemon = daemon(&domain, &["s"], &[]);
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 128, 96);
+
+    let mut answers = BTreeMap::new();
+    let burst =
+        |client: &mut Client, first: u64, answers: &mut BTreeMap<u64, Vec<DisparityHeader>>| {
+            // Back to back, faster than the engine: the daemon must drop stale frames.
+            for seq in first..first + 30 {
+                client.send(seq);
+            }
+            client.answers_until(answers, |a| (first..first + 30).all(|s| a.contains_key(&s)));
+        };
+    burst(&mut client, 0, &mut answers);
+    let after_first = status_until(&node, "s", |s| s.frames_taken == 30);
+    burst(&mut client, 30, &mut answers);
+    let after_second = status_until(&node, "s", |s| s.frames_taken == 60);
+
+    for seq in 0..60 {
+        let got = &answers[&seq];
+        assert_eq!(got.len(), 1, "frame {seq} answered {} times", got.len());
+        let status = got[0].answer_status();
+        assert!(
+            matches!(status, Some(AnswerStatus::Ok | AnswerStatus::Dropped)),
+            "frame {seq}: {status:?} {}",
+            got[0].message_text()
+        );
+    }
+    // The newest frame of each burst is never replaced.
+    assert_eq!(answers[&29][0].answer_status(), Some(AnswerStatus::Ok));
+    assert_eq!(answers[&59][0].answer_status(), Some(AnswerStatus::Ok));
+    let ok = answers
+        .values()
+        .filter(|a| a[0].answer_status() == Some(AnswerStatus::Ok))
+        .count() as u64;
+    assert_eq!(after_second.frames_ok, ok);
+    assert_eq!(after_second.frames_ok + after_second.frames_dropped, 60);
+    // No frame-sized heap buffer in the transport path once running.
+    assert_eq!(
+        after_first.transport_large_allocations, after_second.transport_large_allocations,
+        "the transport allocated frame-sized buffers per frame"
+    );
+}
+
+#[test]
+fn disparity_is_read_in_place_at_full_resolution() {
+    let domain = Domain::new("inplace");
+    let _daemon = daemon(&domain, &["s"], &[]);
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 96, 64);
+    let seq = client.send(0);
+    let mut found = None;
+    assert!(wait_for(LONG, || {
+        client
+            .subscriber
+            .wait(Duration::from_millis(50))
+            .expect("wait");
+        while let Some(sample) = client.subscriber.receive_disparity().expect("receive") {
+            if sample.user_header().sequence == seq {
+                let payload = sample.payload();
+                // The slice points into the shared-memory sample, right after
+                // the header area iceoryx2 manages (not a heap copy).
+                let header_addr = sample.user_header() as *const DisparityHeader as usize;
+                let payload_addr = payload.as_ptr() as usize;
+                found = Some((
+                    payload.len(),
+                    payload_addr.abs_diff(header_addr) < 4096,
+                    payload.iter().all(|v| v.is_finite()),
+                ));
+            }
+        }
+        found.is_some()
+    }));
+    let (len, adjacent, finite) = found.expect("disparity");
+    assert_eq!(len, 96 * 64);
+    assert!(adjacent, "payload is not next to its header in the sample");
+    assert!(finite);
+}
+
+#[test]
+fn malformed_frames_are_answered_with_the_problem_and_serving_continues() {
+    let domain = Domain::new("malformed");
+    let _daemon = daemon(
+        &domain,
+        &["s"],
+        &["--max-width", "256", "--max-height", "256"],
+    );
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 64, 32);
+    let good = FrameHeader {
+        pixel_format: PixelFormat::Rgb8.to_wire(),
+        width: 64,
+        height: 32,
+        row_stride_bytes: 192,
+        right_offset_bytes: 192 * 32,
+        ..FrameHeader::default()
+    };
+    let image = 192 * 32;
+    let cases: Vec<(&str, FrameHeader, usize, u32, &str)> = vec![
+        (
+            "zero",
+            FrameHeader { width: 0, ..good },
+            2 * image,
+            2,
+            "zero",
+        ),
+        (
+            "oversized",
+            FrameHeader {
+                width: 300,
+                row_stride_bytes: 900,
+                right_offset_bytes: 900 * 32,
+                ..good
+            },
+            2 * 900 * 32,
+            3,
+            "exceeds",
+        ),
+        (
+            "format",
+            FrameHeader {
+                pixel_format: 9,
+                ..good
+            },
+            2 * image,
+            4,
+            "unknown",
+        ),
+        (
+            "stride",
+            FrameHeader {
+                row_stride_bytes: 100,
+                right_offset_bytes: 100 * 32,
+                ..good
+            },
+            2 * 100 * 32,
+            5,
+            "stride",
+        ),
+        ("left/right", good, 2 * image - 10, 6, "right image"),
+        (
+            "length",
+            FrameHeader {
+                right_offset_bytes: (image - 192) as u64,
+                ..good
+            },
+            2 * (image - 192),
+            7,
+            "payload",
+        ),
+        (
+            "version",
+            FrameHeader {
+                protocol_version: 2,
+                ..good
+            },
+            2 * image,
+            1,
+            "version",
+        ),
+    ];
+    for (i, (what, mut header, len, code, word)) in cases.into_iter().enumerate() {
+        header.sequence = i as u64;
+        client.send_raw(header, len);
+        let answer = client.answer_of(i as u64);
+        assert_eq!(
+            answer.answer_status(),
+            Some(AnswerStatus::InvalidFrame),
+            "{what}"
+        );
+        assert_eq!(answer.error_code, code, "{what}: {}", answer.message_text());
+        assert!(
+            answer.message_text().contains(word),
+            "{what}: {}",
+            answer.message_text()
+        );
+    }
+    // A good frame, then one whose sequence goes backwards.
+    assert_eq!(
+        client.round_trip(20, |_| {}).answer_status(),
+        Some(AnswerStatus::Ok)
+    );
+    let backwards = client.round_trip(15, |_| {});
+    assert_eq!(backwards.answer_status(), Some(AnswerStatus::InvalidFrame));
+    assert_eq!(backwards.error_code, 10, "{}", backwards.message_text());
+    assert!(backwards.message_text().contains("backwards"));
+    // Still serving.
+    assert_eq!(
+        client.round_trip(21, |_| {}).answer_status(),
+        Some(AnswerStatus::Ok)
+    );
+}
+
+#[test]
+fn warm_start_resets_and_the_header_says_why() {
+    let domain = Domain::new("warm");
+    let _daemon = daemon(
+        &domain,
+        &["s"],
+        &[
+            "--warm-max-gap",
+            "3",
+            "--warm-max-pause-ms",
+            "60000",
+            "--divergence-factor",
+            "1e9",
+        ],
+    );
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 96, 64);
+    let check = |h: DisparityHeader, start: StartKind, reason: ResetReason, iters: u32| {
+        assert_eq!(
+            h.answer_status(),
+            Some(AnswerStatus::Ok),
+            "{}",
+            h.message_text()
+        );
+        assert_eq!(
+            (h.start_kind(), h.reset()),
+            (Some(start), Some(reason)),
+            "frame {}",
+            h.sequence
+        );
+        assert_eq!(h.iterations, iters, "frame {}", h.sequence);
+    };
+    check(
+        client.round_trip(0, |_| {}),
+        StartKind::Cold,
+        ResetReason::FirstFrame,
+        2,
+    );
+    check(
+        client.round_trip(1, |_| {}),
+        StartKind::Warm,
+        ResetReason::None,
+        1,
+    );
+    check(
+        client.round_trip(2, |h| h.flags |= FLAG_RESET_WARM_START),
+        StartKind::Cold,
+        ResetReason::ResetFlag,
+        2,
+    );
+    check(
+        client.round_trip(3, |_| {}),
+        StartKind::Warm,
+        ResetReason::None,
+        1,
+    );
+    check(
+        client.round_trip(10, |_| {}),
+        StartKind::Cold,
+        ResetReason::SequenceGap,
+        2,
+    );
+    let capture = monotonic_nanos() + 120_000_000_000;
+    check(
+        client.round_trip(11, |h| h.capture_time_nanos = capture),
+        StartKind::Cold,
+        ResetReason::LongPause,
+        2,
+    );
+    // A size change on the same camera, then back.
+    client.set_size(64, 48);
+    check(
+        client.round_trip(12, |_| {}),
+        StartKind::Cold,
+        ResetReason::SizeChanged,
+        2,
+    );
+    check(
+        client.round_trip(13, |_| {}),
+        StartKind::Warm,
+        ResetReason::None,
+        1,
+    );
+    client.set_size(96, 64);
+    check(
+        client.round_trip(14, |_| {}),
+        StartKind::Cold,
+        ResetReason::SizeChanged,
+        2,
+    );
+    // A second camera on the stream starts cold.
+    let mut other = Client::connect(&node, "s", 96, 64);
+    check(
+        other.round_trip(0, |_| {}),
+        StartKind::Cold,
+        ResetReason::FirstFrame,
+        2,
+    );
+}
+
+#[test]
+fn a_diverged_warm_start_is_recomputed_cold() {
+    let domain = Domain::new("diverge");
+    // Factor 0: every warm result counts as diverged.
+    let _daemon = daemon(&domain, &["s"], &["--divergence-factor", "0"]);
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 96, 64);
+    assert_eq!(
+        client.round_trip(0, |_| {}).reset(),
+        Some(ResetReason::FirstFrame)
+    );
+    let h = client.round_trip(1, |_| {});
+    assert_eq!(
+        (h.start_kind(), h.reset()),
+        (Some(StartKind::Cold), Some(ResetReason::Diverged))
+    );
+    assert_eq!(h.iterations, 2);
+}
+
+#[test]
+fn killed_camera_and_subscriber_do_not_stall_the_daemon() {
+    let domain = Domain::new("killcli");
+    let daemon = daemon(&domain, &["s"], &[]);
+    let node = domain.node("test");
+    let scv = scv_e2e::binary("scv");
+    let mut camera = Proc::spawn(
+        &domain,
+        "camera",
+        &scv,
+        &[
+            "stream",
+            "--stream",
+            "s",
+            "--synthetic",
+            "--size",
+            "128x96",
+            "--rate",
+            "50",
+            "--quiet",
+        ],
+    );
+    let mut watcher = Proc::spawn(&domain, "watch", &scv, &["watch", "--stream", "s"]);
+    status_until(&node, "s", |s| s.frames_ok >= 5);
+    assert!(
+        wait_for(LONG, || watcher.stdout().lines().count() >= 3),
+        "watcher saw nothing"
+    );
+    camera.kill9();
+    watcher.kill9();
+    // A new camera and subscriber are served as before.
+    let mut client = Client::connect(&node, "s", 128, 96);
+    for seq in 0..5 {
+        let h = client.round_trip(seq, |_| {});
+        assert_eq!(
+            h.answer_status(),
+            Some(AnswerStatus::Ok),
+            "{}",
+            h.message_text()
+        );
+    }
+    drop(daemon);
+}
+
+#[test]
+fn daemon_killed_and_restarted_clients_resume_by_themselves() {
+    let domain = Domain::new("restart");
+    let mut first = daemon(&domain, &["s"], &[]);
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 96, 64);
+    assert_eq!(
+        client.round_trip(0, |_| {}).answer_status(),
+        Some(AnswerStatus::Ok)
+    );
+    let first_pid = first.pid();
+    first.kill9();
+    let _second = daemon(&domain, &["s"], &[]);
+    // The same camera and subscriber keep going; nothing reconnects by hand.
+    let mut seq = 1;
+    let mut answers = BTreeMap::new();
+    let resumed = wait_for(LONG, || {
+        client.send(seq);
+        seq += 1;
+        client
+            .subscriber
+            .wait(Duration::from_millis(200))
+            .expect("wait");
+        while let Some(h) = client.subscriber.receive_answer().expect("answer") {
+            answers.insert(h.sequence, h);
+        }
+        while client
+            .subscriber
+            .receive_disparity()
+            .expect("disparity")
+            .is_some()
+        {}
+        answers
+            .values()
+            .any(|h| h.answer_status() == Some(AnswerStatus::Ok))
+    });
+    assert!(resumed, "no answer after the restart");
+    for _ in 0..3 {
+        let h = client.round_trip(seq, |_| {});
+        seq += 1;
+        assert_eq!(
+            h.answer_status(),
+            Some(AnswerStatus::Ok),
+            "{}",
+            h.message_text()
+        );
+    }
+    let status = status_until(&node, "s", |s| s.daemon_pid != first_pid);
+    assert!(status.frames_ok >= 4);
+}
+
+#[test]
+fn sigterm_finishes_the_frame_in_flight_and_exits_zero() {
+    for signal in ["TERM", "INT"] {
+        let domain = Domain::new("sigterm");
+        // Many cold iterations on a larger frame: the frame is in the engine
+        // when the signal arrives.
+        let mut daemon = daemon(&domain, &["s"], &["--cold-iters", "32"]);
+        let node = domain.node("test");
+        let mut client = Client::connect(&node, "s", 640, 480);
+        let seq = client.send(0);
+        let status = status_until(&node, "s", |s| s.frames_taken == 1);
+        daemon.signal(signal);
+        let h = client.answer_of(seq);
+        assert_eq!(
+            h.answer_status(),
+            Some(AnswerStatus::Ok),
+            "{signal}: {}",
+            h.message_text()
+        );
+        let exit = daemon.wait_exit(LONG).expect("daemon did not exit");
+        assert!(
+            exit.success(),
+            "{signal}: exit {exit:?}: {}",
+            daemon.stderr()
+        );
+        let _ = status;
+    }
+}
+
+#[test]
+fn one_daemon_serves_several_streams_independently() {
+    let domain = Domain::new("multi");
+    let _daemon = daemon(&domain, &["a", "b"], &[]);
+    let node = domain.node("test");
+    let mut a = Client::connect(&node, "a", 96, 64);
+    let mut b = Client::connect(&node, "b", 64, 48);
+    for seq in 0..4 {
+        let ha = a.round_trip(seq, |_| {});
+        let hb = b.round_trip(seq, |_| {});
+        assert_eq!((ha.stream_name().as_str(), ha.width), ("a", 96));
+        assert_eq!((hb.stream_name().as_str(), hb.width), ("b", 64));
+        // Each stream has its own warm state.
+        let expected = if seq == 0 {
+            StartKind::Cold
+        } else {
+            StartKind::Warm
+        };
+        assert_eq!(ha.start_kind(), Some(expected));
+        assert_eq!(hb.start_kind(), Some(expected));
+    }
+}
+
+#[test]
+fn scv_send_status_and_demo_work_end_to_end() {
+    let domain = Domain::new("cli");
+    let _daemon = daemon(&domain, &["cam0"], &[]);
+    let scv = scv_e2e::binary("scv");
+    let scene = SyntheticScene::new(96, 64);
+    let (mut left, mut right) = (vec![0u8; 96 * 64 * 3], vec![0u8; 96 * 64 * 3]);
+    scene.render(0, PixelFormat::Rgb8, 96 * 3, &mut left, &mut right);
+    let (lp, rp, out) = (
+        domain.dir.join("l.png"),
+        domain.dir.join("r.png"),
+        domain.dir.join("d.pfm"),
+    );
+    image::save_buffer(&lp, &left, 96, 64, image::ExtendedColorType::Rgb8).expect("png");
+    image::save_buffer(&rp, &right, 96, 64, image::ExtendedColorType::Rgb8).expect("png");
+    let args = [
+        "send",
+        "--left",
+        lp.to_str().unwrap_or(""),
+        "--right",
+        rp.to_str().unwrap_or(""),
+        "--output",
+        out.to_str().unwrap_or(""),
+    ];
+    let mut send = Proc::spawn(&domain, "send", &scv, &args);
+    let exit = send.wait_exit(LONG).expect("scv send hung");
+    assert!(exit.success(), "{}{}", send.stdout(), send.stderr());
+    let (w, h, d) = scv_client::pfm::read_pfm(&out).expect("pfm");
+    assert_eq!((w, h, d.len()), (96, 64, 96 * 64));
+
+    let mut status = Proc::spawn(&domain, "status", &scv, &["status"]);
+    assert!(
+        status.wait_exit(LONG).expect("scv status hung").success(),
+        "{}",
+        status.stderr()
+    );
+    assert!(
+        status.stdout().contains("cam0: daemon pid"),
+        "{}",
+        status.stdout()
+    );
+    assert!(status.stdout().contains("ok 1"), "{}", status.stdout());
+
+    // The demo, on its own domain: N frames, then exit 0; and Ctrl-C.
+    let demo_domain = Domain::new("demo");
+    let model = test_model();
+    let model = model.to_str().unwrap_or("");
+    let scvd = scv_e2e::binary("scvd");
+    let mut demo = Proc::spawn(
+        &demo_domain,
+        "demo",
+        &scvd,
+        &[
+            "demo",
+            "--model",
+            model,
+            "--frames",
+            "4",
+            "--size",
+            "96x64",
+            "--rate",
+            "20",
+            "--cold-iters",
+            "2",
+            "--warm-iters",
+            "1",
+        ],
+    );
+    let exit = demo.wait_exit(LONG).expect("demo hung");
+    assert!(exit.success(), "{}{}", demo.stdout(), demo.stderr());
+    assert!(demo.stdout().contains("EPE"), "{}", demo.stdout());
+    assert!(demo.stdout().contains("answered ok 4"), "{}", demo.stdout());
+    let mut demo = Proc::spawn(
+        &demo_domain,
+        "demo-int",
+        &scvd,
+        &[
+            "demo",
+            "--model",
+            model,
+            "--seconds",
+            "600",
+            "--size",
+            "96x64",
+            "--rate",
+            "20",
+            "--cold-iters",
+            "2",
+            "--warm-iters",
+            "1",
+        ],
+    );
+    assert!(
+        wait_for(LONG, || demo.stdout().contains("frame     2")),
+        "{}",
+        demo.stderr()
+    );
+    demo.signal("INT");
+    let exit = demo.wait_exit(LONG).expect("demo ignored SIGINT");
+    assert!(exit.success(), "{}{}", demo.stdout(), demo.stderr());
+    assert!(demo.stdout().contains("unanswered 0"), "{}", demo.stdout());
+}
+
+#[test]
+fn python_examples_publish_a_pair_and_subscribe_to_disparity() {
+    let domain = Domain::new("python");
+    let _daemon = daemon(&domain, &["cam0"], &[]);
+    let node = domain.node("test");
+    // Wait until the daemon serves the stream.
+    drop(StreamSubscriber::connect(&node, &stream("cam0"), false, Some(LONG)).expect("served"));
+    let python = scv_e2e::python();
+    let examples = scv_e2e::workspace_root().join("client/python");
+    let script = |name: &str| examples.join(name).display().to_string();
+    let sub_script = script("subscribe_disparity.py");
+    let pub_script = script("publish_pair.py");
+    let mut subscriber = Proc::spawn(
+        &domain,
+        "py-sub",
+        &python,
+        &[&sub_script, "--count", "2", "--timeout", "100"],
+    );
+    assert!(
+        wait_for(LONG, || subscriber.stdout().contains("subscribed")),
+        "{}",
+        subscriber.stderr()
+    );
+    let mut publisher = Proc::spawn(&domain, "py-pub", &python, &[&pub_script, "--count", "2"]);
+    let exit = publisher.wait_exit(LONG).expect("publisher hung");
+    assert!(
+        exit.success(),
+        "{}{}",
+        publisher.stdout(),
+        publisher.stderr()
+    );
+    assert!(
+        publisher.stdout().contains("to 1 daemon(s)"),
+        "{}",
+        publisher.stdout()
+    );
+    let exit = subscriber.wait_exit(LONG).expect("subscriber hung");
+    assert!(
+        exit.success(),
+        "{}{}",
+        subscriber.stdout(),
+        subscriber.stderr()
+    );
+    let out = subscriber.stdout();
+    assert!(out.contains("sequence 0 ok 128x96 cold"), "{out}");
+    assert!(out.contains("sequence 1 ok 128x96 warm"), "{out}");
+}
