@@ -19,6 +19,7 @@
 #![allow(dead_code, unused_imports)]
 
 mod blueprint;
+mod frame;
 mod logger;
 mod record;
 
@@ -31,6 +32,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+pub use frame::FrameView;
 pub use record::{
     Calibration, FrameRecord, Image8, ImageFormat, InternalsRecord, Planes, RecordError,
     StageTimings,
@@ -218,6 +220,8 @@ pub enum TelemetryError {
     MemoryLimit { value: String, message: String },
     #[error("could not start the scv-rerun thread")]
     Thread(#[source] std::io::Error),
+    #[error("the scv-rerun thread ended while opening the recording")]
+    ThreadDied,
 }
 
 /// Counters, readable at any time.
@@ -407,7 +411,7 @@ impl std::ops::Deref for Telemetry {
 }
 
 /// How long [`Drop`] waits for the logging thread when `shutdown` was not called.
-const DROP_FLUSH_TIMEOUT: Duration = Duration::from_secs(2);
+const DROP_FLUSH_TIMEOUT: Duration = Duration::from_secs(10);
 
 impl Telemetry {
     /// Starts telemetry as `args` say; `Ok(None)` when `--rerun off`.
@@ -419,7 +423,18 @@ impl Telemetry {
         if args.rerun == RerunMode::Off {
             return Ok(None);
         }
-        let rec = open_recording(args, application_id)?;
+        // Validate what can fail before any thread exists.
+        let memory_limit = match &args.rerun {
+            RerunMode::Serve { .. } => Some(
+                rerun::MemoryLimit::parse(&args.rerun_memory_limit).map_err(|message| {
+                    TelemetryError::MemoryLimit {
+                        value: args.rerun_memory_limit.clone(),
+                        message,
+                    }
+                })?,
+            ),
+            _ => None,
+        };
         let shared = Arc::new(Shared {
             pool: Mutex::new((0..POOL_SIZE).map(|_| Box::default()).collect()),
             submitted: AtomicU64::new(0),
@@ -430,27 +445,47 @@ impl Telemetry {
         });
         let (sender, receiver) = mpsc::sync_channel(QUEUE_CAPACITY);
         let (done_tx, done) = mpsc::sync_channel(1);
+        let (opened_tx, opened) = mpsc::sync_channel(1);
         let cadence = Cadence {
             internals_every: args.rerun_internals_every,
             images_every: args.rerun_images_every.max(1),
         };
-        let mut logger = logger::Logger::new(
-            rec,
-            logger::LoggerOptions {
-                jpeg_quality: args.rerun_jpeg_quality,
-                calibration: args.rerun_calibration,
-            },
-            shared.clone(),
-        );
+        let options = logger::LoggerOptions {
+            jpeg_quality: args.rerun_jpeg_quality,
+            calibration: args.rerun_calibration,
+        };
+        let mode = args.rerun.clone();
+        let thread_shared = shared.clone();
+        // The recording is opened on the logging thread after its priority is
+        // lowered, so Rerun's own threads (batcher, sinks, server) inherit it.
         let thread = std::thread::Builder::new()
             .name("scv-rerun".to_owned())
             .spawn(move || {
                 logger::lower_thread_priority();
+                let rec = match open_recording(&mode, memory_limit, application_id) {
+                    Ok(rec) => {
+                        opened_tx.send(Ok(())).ok();
+                        rec
+                    }
+                    Err(err) => {
+                        opened_tx.send(Err(err)).ok();
+                        return;
+                    }
+                };
+                let mut logger = logger::Logger::new(rec, options, thread_shared);
                 let deadline = logger.run(receiver);
                 logger.finish(deadline);
                 done_tx.send(()).ok();
             })
             .map_err(TelemetryError::Thread)?;
+        match opened.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(err)) => {
+                thread.join().ok();
+                return Err(err);
+            }
+            Err(_) => return Err(TelemetryError::ThreadDied),
+        }
         Ok(Some(Self {
             handle: TelemetryHandle {
                 sender,
@@ -526,28 +561,23 @@ impl Drop for Telemetry {
 }
 
 fn open_recording(
-    args: &RerunArgs,
+    mode: &RerunMode,
+    memory_limit: Option<rerun::MemoryLimit>,
     application_id: &'static str,
 ) -> Result<rerun::RecordingStream, TelemetryError> {
     let builder = rerun::RecordingStreamBuilder::new(application_id);
     let wrap = |source| TelemetryError::Recording {
-        mode: args.rerun.clone(),
+        mode: mode.clone(),
         source,
     };
-    match &args.rerun {
+    match mode {
         RerunMode::Off => Ok(rerun::RecordingStream::disabled()),
         RerunMode::Spawn => builder.spawn().map_err(wrap),
         RerunMode::Connect(url) => builder.connect_grpc_opts(url.clone()).map_err(wrap),
         RerunMode::Serve { bind_ip, port } => {
-            let memory_limit =
-                rerun::MemoryLimit::parse(&args.rerun_memory_limit).map_err(|message| {
-                    TelemetryError::MemoryLimit {
-                        value: args.rerun_memory_limit.clone(),
-                        message,
-                    }
-                })?;
             let options = rerun::ServerOptions {
-                memory_limit,
+                memory_limit: memory_limit
+                    .unwrap_or_else(|| rerun::MemoryLimit::from_bytes(512 << 20)),
                 playback_behavior: rerun::PlaybackBehavior::NewestFirst,
                 ..Default::default()
             };

@@ -1,0 +1,324 @@
+//! Frames/s of the engine on a synthetic moving stereo sequence with Rerun
+//! off, saving to a file, and serving with no viewer connected — the same
+//! `Telemetry` code as `scvd` (the daemon's module, compiled in here), images
+//! every frame and internals every `--internals-every` frames.
+//!
+//! Modes run interleaved (`--rounds` times each, in turn) so that machine
+//! noise hits all of them alike; the median round of each is reported.
+//!
+//! `cargo run --release -p scv-bench --bin rerun_overhead -- --size 640x480 --frames 40`
+
+#[path = "../../../daemon/src/telemetry/mod.rs"]
+mod telemetry;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+use clap::Parser;
+use scv_client::protocol::PixelFormat as WirePixelFormat;
+use scv_client::synthetic::SyntheticScene;
+use scv_kernels::{
+    Engine, EngineOptions, ImageRef, InferRequest, Model, ModelConfig, PixelFormat, WarmStart,
+};
+
+use telemetry::{Calibration, FrameView, RerunArgs, RerunMode, Telemetry};
+
+#[derive(Debug, Parser)]
+struct Args {
+    /// Image size.
+    #[arg(long, default_value = "640x480", value_parser = parse_size)]
+    size: (usize, usize),
+    /// Timed frames per round and mode.
+    #[arg(long, default_value_t = 40)]
+    frames: u64,
+    /// Untimed frames before each round.
+    #[arg(long, default_value_t = 3)]
+    warmup: u64,
+    /// Rounds (each runs every mode once).
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
+    /// Model weights; default the shipped `models/fast.safetensors`, else
+    /// random weights of the `fast` configuration.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Engine threads (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Iterations of the first (cold) frame and of the warm frames after it.
+    #[arg(long, default_value_t = 8)]
+    cold_iters: usize,
+    #[arg(long, default_value_t = 3)]
+    warm_iters: usize,
+    /// Log the internals every N frames.
+    #[arg(long, default_value_t = 10)]
+    internals_every: u32,
+    /// Modes to compare (the first is the baseline).
+    #[arg(long, value_delimiter = ',', default_value = "off,save,serve")]
+    modes: Vec<String>,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s
+        .split_once('x')
+        .ok_or_else(|| format!("size {s:?} is not WxH"))?;
+    Ok((
+        w.parse().map_err(|e| format!("width {w:?}: {e}"))?,
+        h.parse().map_err(|e| format!("height {h:?}: {e}"))?,
+    ))
+}
+
+/// CPU time of the whole process (all threads, live and exited), seconds.
+fn process_cpu_seconds() -> f64 {
+    // Fields 14 and 15 of /proc/self/stat: utime and stime in USER_HZ (100 on Linux).
+    std::fs::read_to_string("/proc/self/stat")
+        .ok()
+        .and_then(|stat| {
+            let after_comm = stat.rsplit_once(')')?.1;
+            let fields: Vec<&str> = after_comm.split_whitespace().collect();
+            let utime: f64 = fields.get(11)?.parse().ok()?;
+            let stime: f64 = fields.get(12)?.parse().ok()?;
+            Some((utime + stime) / 100.0)
+        })
+        .unwrap_or(0.0)
+}
+
+/// One timed run.
+struct RoundResult {
+    fps: f64,
+    /// Process CPU per timed frame, milliseconds.
+    cpu_ms_per_frame: f64,
+    dropped: u64,
+    logged: u64,
+}
+
+fn load_model(args: &Args) -> anyhow::Result<(Arc<Model>, String)> {
+    let shipped = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/fast.safetensors");
+    let path = args
+        .model
+        .clone()
+        .or_else(|| shipped.exists().then_some(shipped));
+    Ok(match path {
+        Some(path) => {
+            let model =
+                Model::load(&path).with_context(|| format!("loading {}", path.display()))?;
+            (Arc::new(model), path.display().to_string())
+        }
+        None => {
+            let bytes = scv_kernels::testing::synthetic_model_bytes(&ModelConfig::FAST, 7);
+            (
+                Arc::new(Model::from_bytes(&bytes, "synthetic-fast")?),
+                "random weights, fast configuration".to_owned(),
+            )
+        }
+    })
+}
+
+fn mode_args(
+    mode: &str,
+    dir: &std::path::Path,
+    round: usize,
+    args: &Args,
+) -> anyhow::Result<RerunArgs> {
+    let rerun = match mode {
+        "off" => RerunMode::Off,
+        "save" => RerunMode::Save(dir.join(format!("round{round}.rrd"))),
+        "serve" => RerunMode::Serve {
+            bind_ip: "127.0.0.1".to_owned(),
+            port: 0,
+        },
+        other => other.parse().map_err(|e| anyhow::anyhow!("{e}"))?,
+    };
+    Ok(RerunArgs {
+        rerun,
+        rerun_internals_every: args.internals_every,
+        ..RerunArgs::default()
+    })
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let (width, height) = args.size;
+    let (model, model_name) = load_model(&args)?;
+    let config = *model.config();
+    let mut engine = Engine::new(
+        model,
+        EngineOptions {
+            threads: args.threads,
+            isa: None,
+            thread_name: "scv-kernel-bench".to_owned(),
+        },
+    )?;
+    let scene = SyntheticScene::new(u32::try_from(width)?, u32::try_from(height)?);
+    // Frames are rendered up front: the camera is not what is measured.
+    let ring = 30u64;
+    let stride = width * 3;
+    let frames: Vec<(Vec<u8>, Vec<u8>, Vec<f32>)> = (0..ring)
+        .map(|i| {
+            let mut left = vec![0u8; stride * height];
+            let mut right = vec![0u8; stride * height];
+            let mut gt = vec![0f32; width * height];
+            scene.render(i, WirePixelFormat::Rgb8, stride, &mut left, &mut right);
+            scene.ground_truth(i, &mut gt);
+            (left, right, gt)
+        })
+        .collect();
+    #[expect(clippy::cast_precision_loss, reason = "image sizes are small")]
+    let calibration = Calibration {
+        focal_length_px: width as f32,
+        principal_point_px: [width as f32 / 2.0, height as f32 / 2.0],
+        baseline_meters: 0.1,
+    };
+    let dir = std::env::temp_dir().join(format!("scv-rerun-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let mut output = vec![0f32; width * height];
+
+    println!(
+        "rerun_overhead: {width}x{height}, model {model_name}, isa {}, {} engine threads, {} cores, \
+         {} timed frames x {} rounds per mode, cold {} / warm {} iterations, internals every {}",
+        engine.isa().name(),
+        engine.threads(),
+        std::thread::available_parallelism().map_or(1, usize::from),
+        args.frames,
+        args.rounds,
+        args.cold_iters,
+        args.warm_iters,
+        args.internals_every
+    );
+
+    let mut results: Vec<Vec<RoundResult>> = args.modes.iter().map(|_| Vec::new()).collect();
+    let mut sequence = 0u64;
+    for round in 0..args.rounds {
+        for (m, mode) in args.modes.iter().enumerate() {
+            let telemetry = Telemetry::start(&mode_args(mode, &dir, round, &args)?, "scv-bench")?;
+            let handle = telemetry.as_ref().map(Telemetry::handle);
+            let mut first = true;
+            let mut run = |n: u64, sequence: &mut u64| -> anyhow::Result<Duration> {
+                let start = Instant::now();
+                for _ in 0..n {
+                    let seq = *sequence;
+                    *sequence += 1;
+                    let Some((left, right, gt)) =
+                        usize::try_from(seq % ring).ok().and_then(|i| frames.get(i))
+                    else {
+                        anyhow::bail!("frame ring index out of range");
+                    };
+                    let left = ImageRef::new(left, width, height, stride, PixelFormat::Rgb8)?;
+                    let right = ImageRef::new(right, width, height, stride, PixelFormat::Rgb8)?;
+                    let internals = handle.as_ref().is_some_and(|h| h.wants_internals(seq));
+                    let warm = !first;
+                    first = false;
+                    let report = engine.infer(
+                        left,
+                        right,
+                        &InferRequest {
+                            iters: if warm {
+                                args.warm_iters
+                            } else {
+                                args.cold_iters
+                            },
+                            warm: if warm {
+                                WarmStart::Previous
+                            } else {
+                                WarmStart::Cold
+                            },
+                            capture_internals: internals,
+                        },
+                        &mut output,
+                    )?;
+                    if let Some(handle) = &handle {
+                        #[expect(clippy::cast_precision_loss, reason = "small integer")]
+                        handle.submit_frame(&FrameView {
+                            stream: "bench",
+                            sequence: seq,
+                            capture_time_nanos: 1 + seq * 33_333_333,
+                            left,
+                            right,
+                            disparity: &output,
+                            ground_truth: Some(gt),
+                            report: &report,
+                            internals: if internals { engine.internals() } else { None },
+                            levels: config.levels,
+                            max_disparity_px: config.max_disparity_px as f32,
+                            warm,
+                            reset_reason: (!warm).then_some("first frame"),
+                            transport: None,
+                            total: None,
+                            calibration: Some(calibration),
+                        });
+                    }
+                }
+                Ok(start.elapsed())
+            };
+            run(args.warmup, &mut sequence)?;
+            let cpu_before = process_cpu_seconds();
+            let elapsed = run(args.frames, &mut sequence)?;
+            let cpu = process_cpu_seconds() - cpu_before;
+            #[expect(clippy::cast_precision_loss, reason = "small frame counts")]
+            let (fps, cpu_ms_per_frame) = (
+                args.frames as f64 / elapsed.as_secs_f64(),
+                cpu * 1e3 / args.frames as f64,
+            );
+            let stats = telemetry
+                .map(|t| t.shutdown(Duration::from_secs(30)))
+                .unwrap_or_default();
+            println!(
+                "  round {round} {mode:>6}: {fps:7.2} frames/s, {cpu_ms_per_frame:6.1} CPU ms/frame (dropped {}, logged {})",
+                stats.dropped, stats.logged
+            );
+            if let Some(r) = results.get_mut(m) {
+                r.push(RoundResult {
+                    fps,
+                    cpu_ms_per_frame,
+                    dropped: stats.dropped,
+                    logged: stats.logged,
+                });
+            }
+        }
+    }
+
+    let median = |values: Vec<f64>| {
+        let mut values = values;
+        values.sort_by(f64::total_cmp);
+        values.get(values.len() / 2).copied().unwrap_or(0.0)
+    };
+    let fps: Vec<f64> = results
+        .iter()
+        .map(|r| median(r.iter().map(|x| x.fps).collect()))
+        .collect();
+    let cpu: Vec<f64> = results
+        .iter()
+        .map(|r| median(r.iter().map(|x| x.cpu_ms_per_frame).collect()))
+        .collect();
+    let (base_fps, base_cpu) = (
+        fps.first().copied().unwrap_or(0.0),
+        cpu.first().copied().unwrap_or(0.0),
+    );
+    let base = args.modes.first().map_or("-", String::as_str);
+    println!();
+    println!(
+        "| mode | frames/s (median of {}) | vs {base} | CPU ms/frame (median) | extra CPU vs {base} | dropped / logged (all rounds) |",
+        args.rounds
+    );
+    println!("|---|---|---|---|---|---|");
+    for (((mode, fps), cpu), rounds) in args.modes.iter().zip(&fps).zip(&cpu).zip(&results) {
+        let dropped: u64 = rounds.iter().map(|r| r.dropped).sum();
+        let logged: u64 = rounds.iter().map(|r| r.logged).sum();
+        println!(
+            "| {mode} | {fps:.2} | {:+.1}% | {cpu:.0} | {:+.1}% | {dropped} / {logged} |",
+            (fps / base_fps - 1.0) * 100.0,
+            (cpu / base_cpu - 1.0) * 100.0,
+        );
+    }
+    let sizes: Vec<String> = std::fs::read_dir(&dir)?
+        .filter_map(Result::ok)
+        .filter_map(|e| e.metadata().ok().map(|m| m.len()))
+        .map(|len| format!("{:.1} MB", len as f64 / 1e6))
+        .collect();
+    if !sizes.is_empty() {
+        println!("\nsaved files: {}", sizes.join(", "));
+    }
+    std::fs::remove_dir_all(&dir).ok();
+    Ok(())
+}

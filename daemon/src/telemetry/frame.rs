@@ -1,0 +1,148 @@
+//! [`FrameView`]: one frame as the engine and the stream worker see it, and
+//! the copy of it into a pooled [`FrameRecord`] — the single call the
+//! inference side makes per frame ([`TelemetryHandle::submit_frame`]).
+
+use std::time::Duration;
+
+use scv_kernels::{ImageRef, InferReport, Internals, PixelFormat};
+
+use super::TelemetryHandle;
+use super::record::{Calibration, FrameRecord, ImageFormat, RecordError, StageTimings};
+
+/// Borrowed views of everything logged about one frame.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameView<'a> {
+    pub stream: &'a str,
+    pub sequence: u64,
+    /// `CLOCK_MONOTONIC` nanoseconds; 0 when unknown.
+    pub capture_time_nanos: u64,
+    pub left: ImageRef<'a>,
+    pub right: ImageRef<'a>,
+    /// Full-resolution disparity, `height x width`, pixels.
+    pub disparity: &'a [f32],
+    /// Ground-truth disparity of the same size (synthetic streams).
+    pub ground_truth: Option<&'a [f32]>,
+    pub report: &'a InferReport,
+    /// The engine's internals, when this frame captured them.
+    pub internals: Option<&'a Internals>,
+    /// Pyramid levels of the encoded costs (the model's `levels`).
+    pub levels: usize,
+    /// The model's `max_disparity_px` (fixes the disparity colour range).
+    pub max_disparity_px: f32,
+    pub warm: bool,
+    /// Why the warm state was reset (cold frames).
+    pub reset_reason: Option<&'static str>,
+    /// Shared-memory receive and publish time (serve).
+    pub transport: Option<Duration>,
+    /// Frame time as the caller sees it (e.g. receive to publish); defaults
+    /// to the engine's total.
+    pub total: Option<Duration>,
+    pub calibration: Option<Calibration>,
+}
+
+fn format_of(format: PixelFormat) -> ImageFormat {
+    match format {
+        PixelFormat::Gray8 => ImageFormat::Gray8,
+        PixelFormat::Rgb8 => ImageFormat::Rgb8,
+        PixelFormat::Bgr8 => ImageFormat::Bgr8,
+    }
+}
+
+fn copy_image(dst: &mut super::Image8, src: &ImageRef<'_>) -> Result<(), RecordError> {
+    dst.set(
+        src.bytes(),
+        src.width(),
+        src.height(),
+        src.row_stride_bytes(),
+        format_of(src.format()),
+    )
+}
+
+impl FrameRecord {
+    /// Copies `frame` into this record; images only when `images`, the
+    /// engine's internals only when `frame.internals` is set.
+    pub fn fill(&mut self, frame: &FrameView<'_>, images: bool) -> Result<(), RecordError> {
+        self.set_stream(frame.stream);
+        self.sequence = frame.sequence;
+        self.capture_time_nanos = frame.capture_time_nanos;
+        let (width, height) = (frame.left.width(), frame.left.height());
+        if images {
+            copy_image(&mut self.left, &frame.left)?;
+            copy_image(&mut self.right, &frame.right)?;
+            self.disparity.set(1, height, width, frame.disparity)?;
+            if let Some(gt) = frame.ground_truth {
+                self.ground_truth.set(1, height, width, gt)?;
+            }
+        }
+        self.calibration = frame.calibration;
+        self.max_disparity_px = frame.max_disparity_px;
+        self.set_residuals(frame.report.residuals());
+        let t = &frame.report.timings;
+        self.timings = StageTimings {
+            encoder: Some(t.encode + t.context),
+            cost_volume: Some(t.cost_volume),
+            iterations: Some(t.iterations),
+            upsampling: Some(t.upsample),
+            transport: frame.transport,
+            total: Some(frame.total.unwrap_or(t.total)),
+        };
+        self.warm = frame.warm;
+        self.reset_reason = frame.reset_reason;
+        if let Some(internals) = frame.internals {
+            self.fill_internals(internals, frame.levels)?;
+        }
+        Ok(())
+    }
+
+    fn fill_internals(&mut self, internals: &Internals, levels: usize) -> Result<(), RecordError> {
+        let (h, w) = (internals.quarter_height, internals.quarter_width);
+        let plane = h * w;
+        if plane == 0 {
+            return Ok(());
+        }
+        let out = &mut self.internals;
+        if !internals.topk_cost.is_empty() {
+            let k = internals.topk_cost.len() / plane;
+            out.topk_cost.set(k, h, w, &internals.topk_cost)?;
+        }
+        if !internals.topk_disp.is_empty() {
+            let k = internals.topk_disp.len() / plane;
+            out.topk_disparity.set(k, h, w, &internals.topk_disp)?;
+        }
+        if !internals.corr_iter1.is_empty() {
+            let c = internals.corr_iter1.len() / plane;
+            out.encoded_cost.set(c, h, w, &internals.corr_iter1)?;
+            out.encoded_cost_iteration = 1;
+            out.encoded_cost_levels = u32::try_from(levels).unwrap_or(0);
+        }
+        if !internals.disp_iters.is_empty() {
+            out.iteration_disparity.set_from_planes(
+                h,
+                w,
+                internals.disp_iters.iter().map(Vec::as_slice),
+            )?;
+        }
+        Ok(())
+    }
+}
+
+impl TelemetryHandle {
+    /// Copies `frame` into a pooled record and queues it; never blocks.
+    /// Returns whether it was queued (false: dropped and counted, or a size
+    /// mismatch, which is logged as a text entry of the stream).
+    pub fn submit_frame(&self, frame: &FrameView<'_>) -> bool {
+        let Some(mut record) = self.record() else {
+            return false;
+        };
+        if let Err(err) = record.fill(frame, self.wants_images(frame.sequence)) {
+            self.shared.give_back(record);
+            self.log_text(
+                Some(frame.stream),
+                "ERROR",
+                format!("frame {}: not logged: {err}", frame.sequence),
+            );
+            return false;
+        }
+        self.submit(record)
+    }
+}
