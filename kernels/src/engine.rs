@@ -519,6 +519,39 @@ impl Engine {
         &self.state
     }
 
+    /// Bytes held by the scratch arena and the warm-start state for the current frame size.
+    pub fn scratch_bytes(&self) -> usize {
+        let s = &self.scratch;
+        let bufs = [
+            &s.stem_out,
+            &s.stem_cols,
+            &s.trunk[0],
+            &s.trunk[1],
+            &s.trunk[2],
+            &s.feat_l,
+            &s.feat_r,
+            &s.right_t,
+            &s.ctx,
+            &s.zr_ctx,
+            &s.q_ctx,
+            &s.top_cost,
+            &s.top_disp,
+            &s.corr,
+            &s.cbuf,
+            &s.mbuf,
+            &s.zr,
+            &s.rh,
+            &s.q,
+            &s.u,
+            &s.delta,
+            &s.v,
+            &s.mask,
+            &self.state.disparity,
+            &self.state.hidden,
+        ];
+        bufs.iter().map(|b| b.capacity() * 4).sum()
+    }
+
     /// Whether [`WarmStart::Previous`] is usable for a frame of this size.
     pub fn has_state_for(&self, width: usize, height: usize) -> bool {
         self.state_valid && self.state.width == width && self.state.height == height
@@ -978,9 +1011,10 @@ impl Forward<'_> {
                             let mut inv = 1.0f32;
                             for l in 0..c.levels {
                                 let r = dd * inv;
-                                let b0 = r.floor();
-                                let a = r - b0;
-                                let b0 = b0 as i64;
+                                // floor without a libm call on the baseline target.
+                                let t = r as i64;
+                                let b0 = if (t as f32) > r { t - 1 } else { t };
+                                let a = r - b0 as f32;
                                 for (b, wgt) in [(b0, 1.0 - a), (b0 + 1, a)] {
                                     if b.abs() <= radius {
                                         let ch = l * bins + (b + radius) as usize;

@@ -44,6 +44,8 @@ struct Layer {
 
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
+    let only: Option<String> = std::env::args().skip_while(|a| a != "--only").nth(1);
+    let wanted = |name: &str| only.as_deref().is_none_or(|o| name.contains(o));
     let reps = if quick { 3 } else { 9 };
     let c = ModelConfig::FAST;
     let (h2, w2, h, w) = (188, 624, 94, 312);
@@ -219,7 +221,7 @@ fn main() {
     );
     let mut rng = Rng::new(1);
     let mut frame_ms = 0.0;
-    for layer in &layers {
+    for layer in layers.iter().filter(|l| wanted(l.name)) {
         let ci: usize = layer.cis.iter().sum();
         let inputs: Vec<Vec<f32>> = layer
             .cis
@@ -298,7 +300,7 @@ fn main() {
         );
     }
     // Cost volume: dot products over 48 candidates + top-8.
-    {
+    if wanted("cost") {
         let (f, dq, k) = (c.feature_channels, c.num_candidates(), c.top_k);
         let norm = |v: Vec<f32>| {
             let mut v = v;
@@ -337,7 +339,7 @@ fn main() {
         );
     }
     // Convex upsampling (9-way softmax + weighted sum per output pixel).
-    {
+    if wanted("upsample") {
         let mask = random(&mut rng, h * w * 144);
         let disp = random(&mut rng, h * w);
         let (height, width) = (375, 1242);

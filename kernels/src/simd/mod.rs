@@ -106,7 +106,10 @@ impl Simd for Portable {
     }
     #[inline(always)]
     fn round(self, a: Self::V) -> Self::V {
-        std::array::from_fn(|i| a[i].round_ties_even())
+        // Adding and subtracting 1.5 * 2^23 rounds to nearest-even for |x| < 2^22 (all that
+        // `exp` needs) without a libm call on the baseline target.
+        const MAGIC: f32 = 12_582_912.0;
+        std::array::from_fn(|i| (a[i] + MAGIC) - MAGIC)
     }
     #[inline(always)]
     fn pow2i(self, n: Self::V) -> Self::V {
