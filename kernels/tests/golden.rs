@@ -19,6 +19,7 @@ fn root() -> PathBuf {
 
 struct Fixture {
     tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    metadata: BTreeMap<String, String>,
 }
 
 impl Fixture {
@@ -39,7 +40,22 @@ impl Fixture {
                 (t.name.clone(), (t.shape.clone(), vals))
             })
             .collect();
-        Self { tensors }
+        Self {
+            tensors,
+            metadata: header.metadata,
+        }
+    }
+
+    /// Residuals recorded by the fixture script (`residuals_a` / `residuals_b`, JSON lists).
+    fn residuals(&self, key: &str) -> Vec<f32> {
+        let text = self
+            .metadata
+            .get(key)
+            .unwrap_or_else(|| panic!("fixture lacks {key}"));
+        text.trim_matches(|c| c == '[' || c == ']')
+            .split(',')
+            .map(|v| v.trim().parse::<f32>().unwrap())
+            .collect()
     }
 
     fn get(&self, name: &str) -> &[f32] {
@@ -190,9 +206,7 @@ fn engine_matches_golden_fixtures_cold_and_warm_on_every_isa() {
                 e.internals().unwrap(),
                 &out,
             );
-            let expected = [
-                0.917959, 0.15332, 0.060573, 0.038653, 0.029823, 0.024855, 0.021627, 0.019212,
-            ];
+            let expected = fx.residuals("residuals_a");
             assert_close(
                 "residuals a",
                 rep.residuals(),
@@ -215,7 +229,7 @@ fn engine_matches_golden_fixtures_cold_and_warm_on_every_isa() {
             assert_close(
                 "residuals b",
                 rep.residuals(),
-                &[0.035805, 0.020925],
+                &fx.residuals("residuals_b"),
                 Tolerance::Custom {
                     abs: 1e-4,
                     rel: 1e-3,
