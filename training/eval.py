@@ -210,6 +210,39 @@ def eval_real(models, iters_list=(8, 16, 32)):
     return res, mc
 
 
+def ablations(model_names):
+    """Rows comparing every other run in training/runs with its model's run at the same step."""
+    rows = []
+    runs = ROOT / "training" / "runs"
+    for d in sorted(runs.iterdir()) if runs.exists() else []:
+        if d.name in model_names or not (d / "log.jsonl").exists():
+            continue
+        base = next((n for n in model_names if d.name.startswith(n + "-")), None)
+        if base is None:
+            continue
+        recs = [json.loads(x) for x in (d / "log.jsonl").read_text().splitlines() if x.strip()]
+        vals = [r for r in recs if r.get("type") == "val" and r["step"] > 0]
+        start = next((r for r in recs if r.get("type") == "start"), None)
+        base_vals = {r["step"]: r for r in learning_curve(base)}
+        if not vals or start is None:
+            continue
+        v = vals[-1]
+        b = base_vals.get(v["step"])
+        base_start = next((json.loads(x) for x in (runs / base / "log.jsonl").read_text().splitlines()
+                           if '"start"' in x), None)
+        diff = {k: val for k, val in start["args"].items()
+                if base_start and base_start["args"].get(k) != val and k not in ("name", "minutes", "max_steps",
+                                                                                  "val_minutes", "ckpt_minutes",
+                                                                                  "resume", "no_progress")}
+        flags = ", ".join(f"{k}={val}" for k, val in diff.items()) or "-"
+        rows.append(f"| {d.name} | {flags} | {v['step']} | {v['val_epe']:.2f} | {v['val_bad2']:.1f}% | "
+                    f"{v['real_epe']:.2f} | {v['real_bad2']:.1f}% |")
+        if b:
+            rows.append(f"| {base} (reference) | - | {b['step']} | {b['val_epe']:.2f} | {b['val_bad2']:.1f}% | "
+                        f"{b['real_epe']:.2f} | {b['real_bad2']:.1f}% |")
+    return rows
+
+
 def learning_curve(name):
     p = ROOT / "training" / "runs" / name / "log.jsonl"
     if not p.exists():
@@ -457,6 +490,16 @@ def main(argv=None):
              "4x128x256 (2,500) -> 4x160x320 (8,000); scene difficulty ramps over 3,000 steps; 30% of the "
              "steps are 3-frame sequences (frame 0 cold with 8 iterations, frames 1-2 warm with 2, state "
              "carried detached). One torch thread plus one data process on the shared 2-core machine.\n")
+    abl = ablations(list(models))
+    if abl:
+        L.append("## Ablations (same data stream, seeds and schedule; compared at equal steps)\n")
+        L.append("Each ablation run differs from its model's run only in the flags listed; the model's "
+                 "run is read at the same step from its log (its validation at that step).\n")
+        L.append("| run | differs by | step | synthetic val EPE | val bad-2 | motorcycle EPE | motorcycle bad-2 |")
+        L.append("|---|---|---|---|---|---|---|")
+        for row in abl:
+            L.append(row)
+        L.append("")
     L.append("## Learning curve\n")
     if "lc" in files:
         L.append(f"![learning curve](accuracy/{files['lc']})\n")
