@@ -9,6 +9,13 @@
 //! `cargo run --release -p scv-bench --bin rerun_overhead -- --size 640x480 --frames 40`
 
 #[path = "../../../daemon/src/telemetry/mod.rs"]
+#[cfg_attr(
+    not(test),
+    expect(
+        dead_code,
+        reason = "the daemon's telemetry module; the bench uses part of it"
+    )
+)]
 mod telemetry;
 
 use std::path::PathBuf;

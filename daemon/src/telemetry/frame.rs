@@ -48,7 +48,7 @@ fn format_of(format: PixelFormat) -> ImageFormat {
     }
 }
 
-fn copy_image(dst: &mut super::Image8, src: &ImageRef<'_>) -> Result<(), RecordError> {
+fn copy_image(dst: &mut super::record::Image8, src: &ImageRef<'_>) -> Result<(), RecordError> {
     dst.set(
         src.bytes(),
         src.width(),

@@ -6,7 +6,7 @@
 //! `/s/net/*` internals, `/s/timings/*` and `/s/state/*` and `/s/metrics/*`
 //! scalars, `/s/log` text; `/telemetry/*` for the logger itself.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::sync::mpsc::Receiver;
@@ -52,6 +52,38 @@ struct StreamState {
     root: String,
     /// Calibration and image size of the last logged pinhole.
     pinhole: Option<(Calibration, usize, usize)>,
+    /// The last frames' disparities, for ground truth that arrives later.
+    recent: VecDeque<Kept>,
+    /// Ground truth that arrived before its frame's disparity.
+    pending_truth: VecDeque<Kept>,
+}
+
+/// A plane kept until its counterpart (disparity or ground truth) arrives.
+#[derive(Debug, Default)]
+struct Kept {
+    sequence: u64,
+    capture_time_nanos: u64,
+    width: usize,
+    height: usize,
+    values: Vec<f32>,
+}
+
+/// Frames (per stream) whose disparity or ground truth waits for the other.
+const KEPT_FRAMES: usize = 8;
+
+/// Keeps a copy of `values` in `ring`, reusing the oldest entry's buffer.
+fn keep(ring: &mut VecDeque<Kept>, sequence: u64, capture: u64, dims: [usize; 2], values: &[f32]) {
+    let mut kept = if ring.len() >= KEPT_FRAMES {
+        ring.pop_front().unwrap_or_default()
+    } else {
+        Kept::default()
+    };
+    kept.sequence = sequence;
+    kept.capture_time_nanos = capture;
+    [kept.height, kept.width] = dims;
+    kept.values.clear();
+    kept.values.extend_from_slice(values);
+    ring.push_back(kept);
 }
 
 pub(super) struct Logger {
@@ -96,6 +128,10 @@ impl Logger {
                 Message::Frame(record) => {
                     self.log_frame(&record);
                     self.shared.logged.fetch_add(1, Ordering::Relaxed);
+                    self.shared.give_back(record);
+                }
+                Message::GroundTruth(record) => {
+                    self.log_late_truth(&record);
                     self.shared.give_back(record);
                 }
                 Message::Text {
@@ -184,12 +220,12 @@ impl Logger {
             stream.to_owned(),
             StreamState {
                 root: root.clone(),
-                pinhole: None,
+                ..StreamState::default()
             },
         );
         self.stream_roots.push(root.clone());
         self.log_static(&format!("{root}/scene"), &rerun::ViewCoordinates::RDF());
-        for (name, _) in super::StageTimings::default().named() {
+        for (name, _) in super::record::StageTimings::default().named() {
             self.log_static(
                 &format!("{root}/timings/{name}"),
                 &rerun::SeriesLines::new().with_names([format!("{name} (ms)")]),
@@ -222,19 +258,7 @@ impl Logger {
 
     fn log_frame(&mut self, record: &FrameRecord) {
         let root = self.stream_root(&record.stream);
-        #[expect(
-            clippy::cast_possible_wrap,
-            reason = "sequence numbers stay far below 2^63"
-        )]
-        self.rec.set_time_sequence("frame", record.sequence as i64);
-        if record.capture_time_nanos != 0 {
-            self.rec.set_time(
-                "capture_time",
-                Duration::from_nanos(record.capture_time_nanos),
-            );
-        } else {
-            self.rec.disable_timeline("capture_time");
-        }
+        self.set_frame_time(record.sequence, record.capture_time_nanos);
 
         self.log_images(&root, record);
         self.log_disparity(&root, record);
@@ -296,26 +320,20 @@ impl Logger {
         if let Some(([_, gh, gw], gt)) = record.ground_truth.get()
             && (gh, gw) == (height, width)
         {
-            let (error, stats) = error_map(disparity, gt);
-            self.log(
-                &format!("{root}/output/error"),
-                &rerun::DepthImage::from_gray16(
-                    quantize_u16(&error, DISPARITY_STEPS_PER_PX),
-                    resolution,
-                )
-                .with_meter(DISPARITY_STEPS_PER_PX)
-                .with_colormap(rerun::components::Colormap::Inferno)
-                .with_depth_range([0.0, ERROR_RANGE_PX * f64::from(DISPARITY_STEPS_PER_PX)]),
-            );
-            if let Some((epe, bad)) = stats {
-                self.log(
-                    &format!("{root}/metrics/epe_px"),
-                    &rerun::Scalars::single(epe),
-                );
-                self.log(
-                    &format!("{root}/metrics/bad2_percent"),
-                    &rerun::Scalars::single(bad * 100.0),
-                );
+            self.log_error_map(root, disparity, gt, resolution);
+        } else if let Some(state) = self.streams.get_mut(&record.stream) {
+            let truth = state.pending_truth.iter().position(|k| {
+                k.sequence == record.sequence && (k.width, k.height) == (width, height)
+            });
+            match truth.and_then(|i| state.pending_truth.remove(i)) {
+                Some(truth) => self.log_error_map(root, disparity, &truth.values, resolution),
+                None => keep(
+                    &mut state.recent,
+                    record.sequence,
+                    record.capture_time_nanos,
+                    [height, width],
+                    disparity,
+                ),
             }
         }
 
@@ -365,6 +383,73 @@ impl Logger {
                     .with_colors(colors)
                     .with_radii([rerun::components::Radius::new_ui_points(1.5)]),
             );
+        }
+    }
+
+    fn log_error_map(&self, root: &str, disparity: &[f32], gt: &[f32], resolution: [u32; 2]) {
+        let (error, stats) = error_map(disparity, gt);
+        self.log(
+            &format!("{root}/output/error"),
+            &rerun::DepthImage::from_gray16(
+                quantize_u16(&error, DISPARITY_STEPS_PER_PX),
+                resolution,
+            )
+            .with_meter(DISPARITY_STEPS_PER_PX)
+            .with_colormap(rerun::components::Colormap::Inferno)
+            .with_depth_range([0.0, ERROR_RANGE_PX * f64::from(DISPARITY_STEPS_PER_PX)]),
+        );
+        if let Some((epe, bad)) = stats {
+            self.log(
+                &format!("{root}/metrics/epe_px"),
+                &rerun::Scalars::single(epe),
+            );
+            self.log(
+                &format!("{root}/metrics/bad2_percent"),
+                &rerun::Scalars::single(bad * 100.0),
+            );
+        }
+    }
+
+    /// Ground truth sent on its own (by the camera side, e.g. the demo's
+    /// synthetic scene): matched with the frame's disparity by sequence
+    /// number, whichever arrives first.
+    fn log_late_truth(&mut self, record: &FrameRecord) {
+        let Some(([_, height, width], gt)) = record.ground_truth.get() else {
+            return;
+        };
+        let root = self.stream_root(&record.stream);
+        let Some(state) = self.streams.get_mut(&record.stream) else {
+            return;
+        };
+        let found = state
+            .recent
+            .iter()
+            .position(|k| k.sequence == record.sequence && (k.width, k.height) == (width, height));
+        let Some(frame) = found.and_then(|i| state.recent.remove(i)) else {
+            keep(
+                &mut state.pending_truth,
+                record.sequence,
+                record.capture_time_nanos,
+                [height, width],
+                gt,
+            );
+            return;
+        };
+        self.set_frame_time(frame.sequence, frame.capture_time_nanos);
+        self.log_error_map(&root, &frame.values, gt, [dim_u32(width), dim_u32(height)]);
+    }
+
+    fn set_frame_time(&self, sequence: u64, capture_time_nanos: u64) {
+        #[expect(
+            clippy::cast_possible_wrap,
+            reason = "sequence numbers stay far below 2^63"
+        )]
+        self.rec.set_time_sequence("frame", sequence as i64);
+        if capture_time_nanos != 0 {
+            self.rec
+                .set_time("capture_time", Duration::from_nanos(capture_time_nanos));
+        } else {
+            self.rec.disable_timeline("capture_time");
         }
     }
 

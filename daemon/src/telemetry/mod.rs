@@ -15,9 +15,6 @@
 //! The entity layout, the CLI syntax and the blueprint are described in
 //! `docs/rerun.md`.
 
-// TODO(rerun): remove once `scvd infer`, `serve` and `demo` (landing separately) call in.
-#![allow(dead_code, unused_imports)]
-
 mod blueprint;
 mod frame;
 mod logger;
@@ -28,15 +25,12 @@ use std::path::PathBuf;
 use std::str::FromStr;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 pub use frame::FrameView;
-pub use record::{
-    Calibration, FrameRecord, Image8, ImageFormat, InternalsRecord, Planes, RecordError,
-    StageTimings,
-};
+pub use record::{Calibration, FrameRecord};
 
 /// Default gRPC port (the viewer's default too).
 pub const DEFAULT_PORT: u16 = 9876;
@@ -189,6 +183,11 @@ pub struct RerunArgs {
     /// one: FOCAL_PX,CX_PX,CY_PX,BASELINE_M.
     #[arg(long, value_name = "F,CX,CY,B", value_parser = parse_calibration)]
     pub rerun_calibration: Option<Calibration>,
+    /// Wait for the logging thread instead of dropping frames: for offline
+    /// runs (`scvd infer --repeat`, tests) that want every frame; never for
+    /// a live camera.
+    #[arg(long)]
+    pub rerun_lossless: bool,
     /// JPEG quality of the logged input images (1-100).
     #[arg(long, value_name = "Q", default_value_t = 80, value_parser = clap::value_parser!(u8).range(1..=100))]
     pub rerun_jpeg_quality: u8,
@@ -202,6 +201,7 @@ impl Default for RerunArgs {
             rerun_images_every: 1,
             rerun_memory_limit: "512MiB".to_owned(),
             rerun_calibration: None,
+            rerun_lossless: false,
             rerun_jpeg_quality: 80,
         }
     }
@@ -240,6 +240,8 @@ pub struct TelemetryStats {
 /// What the logging thread receives.
 enum Message {
     Frame(Box<FrameRecord>),
+    /// Only `stream`, `sequence`, `capture_time_nanos` and `ground_truth` are set.
+    GroundTruth(Box<FrameRecord>),
     Text {
         stream: Option<String>,
         level: &'static str,
@@ -258,6 +260,8 @@ struct Shared {
         reason = "records travel boxed through the queue and back; the pool keeps the boxes"
     )]
     pool: Mutex<Vec<Box<FrameRecord>>>,
+    /// Signalled when a record returns to the pool (for `--rerun-lossless`).
+    returned: Condvar,
     submitted: AtomicU64,
     dropped: AtomicU64,
     logged: AtomicU64,
@@ -271,6 +275,7 @@ impl Shared {
         if let Ok(mut pool) = self.pool.lock() {
             pool.push(record);
         }
+        self.returned.notify_one();
     }
 
     fn stats(&self) -> TelemetryStats {
@@ -288,6 +293,8 @@ impl Shared {
 struct Cadence {
     internals_every: u32,
     images_every: u32,
+    /// Wait for the logging thread instead of dropping.
+    lossless: bool,
 }
 
 /// A cheap, cloneable handle for inference threads (one per stream worker).
@@ -322,12 +329,20 @@ impl TelemetryHandle {
     }
 
     /// A cleared record from the pool, or `None` (counted as a dropped frame)
-    /// when every record is still queued or being logged.
+    /// when every record is still queued or being logged. With
+    /// `--rerun-lossless` it waits for a record instead.
     pub fn record(&self) -> Option<Box<FrameRecord>> {
         if self.shared.closing.load(Ordering::Relaxed) {
             return None;
         }
-        let record = self.shared.pool.lock().ok().and_then(|mut pool| pool.pop());
+        let mut pool = self.shared.pool.lock().ok()?;
+        if self.cadence.lossless {
+            while pool.is_empty() && !self.shared.closing.load(Ordering::Relaxed) {
+                pool = self.shared.returned.wait(pool).ok()?;
+            }
+        }
+        let record = pool.pop();
+        drop(pool);
         if record.is_none() {
             self.shared.dropped.fetch_add(1, Ordering::Relaxed);
         }
@@ -335,20 +350,70 @@ impl TelemetryHandle {
     }
 
     /// Queues a filled record; when the queue is full the frame is dropped,
-    /// counted, and the record goes back to the pool. Returns whether it was
+    /// counted, and the record goes back to the pool (with
+    /// `--rerun-lossless` it waits for room instead). Returns whether it was
     /// queued.
     pub fn submit(&self, record: Box<FrameRecord>) -> bool {
         if self.shared.closing.load(Ordering::Relaxed) {
             self.shared.give_back(record);
             return false;
         }
-        match self.sender.try_send(Message::Frame(record)) {
+        let sent = if self.cadence.lossless {
+            self.sender
+                .send(Message::Frame(record))
+                .map_err(|mpsc::SendError(m)| TrySendError::Disconnected(m))
+        } else {
+            self.sender.try_send(Message::Frame(record))
+        };
+        match sent {
             Ok(()) => {
                 self.shared.submitted.fetch_add(1, Ordering::Relaxed);
                 true
             }
             Err(TrySendError::Full(Message::Frame(record)))
             | Err(TrySendError::Disconnected(Message::Frame(record))) => {
+                self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+                self.shared.give_back(record);
+                false
+            }
+            Err(_) => false,
+        }
+    }
+
+    /// Sends the ground-truth disparity (`height x width`, pixels) of a frame
+    /// from a place other than the one that submits the frame (the demo's
+    /// synthetic camera); the logging thread pairs it with the frame's
+    /// disparity by stream and sequence number, whichever comes first, and
+    /// logs the error map and metrics. Never blocks; returns whether it was
+    /// queued.
+    pub fn submit_ground_truth(
+        &self,
+        stream: &str,
+        sequence: u64,
+        width: usize,
+        height: usize,
+        ground_truth: &[f32],
+    ) -> bool {
+        if !self.wants_images(sequence) {
+            return false;
+        }
+        let Some(mut record) = self.record() else {
+            return false;
+        };
+        record.set_stream(stream);
+        record.sequence = sequence;
+        if record
+            .ground_truth
+            .set(1, height, width, ground_truth)
+            .is_err()
+        {
+            self.shared.give_back(record);
+            return false;
+        }
+        match self.sender.try_send(Message::GroundTruth(record)) {
+            Ok(()) => true,
+            Err(TrySendError::Full(Message::GroundTruth(record)))
+            | Err(TrySendError::Disconnected(Message::GroundTruth(record))) => {
                 self.shared.dropped.fetch_add(1, Ordering::Relaxed);
                 self.shared.give_back(record);
                 false
@@ -437,6 +502,7 @@ impl Telemetry {
         };
         let shared = Arc::new(Shared {
             pool: Mutex::new((0..POOL_SIZE).map(|_| Box::default()).collect()),
+            returned: Condvar::new(),
             submitted: AtomicU64::new(0),
             dropped: AtomicU64::new(0),
             logged: AtomicU64::new(0),
@@ -449,6 +515,7 @@ impl Telemetry {
         let cadence = Cadence {
             internals_every: args.rerun_internals_every,
             images_every: args.rerun_images_every.max(1),
+            lossless: args.rerun_lossless,
         };
         let options = logger::LoggerOptions {
             jpeg_quality: args.rerun_jpeg_quality,
@@ -503,11 +570,6 @@ impl Telemetry {
         self.handle.clone()
     }
 
-    /// Where this telemetry streams to.
-    pub fn mode(&self) -> &RerunMode {
-        &self.mode
-    }
-
     /// Logs what is queued, flushes the sink, and stops the thread, waiting
     /// at most `timeout` in all. Returns the final counters; a thread that
     /// did not finish in time (e.g. a viewer that never connected) is left
@@ -523,6 +585,7 @@ impl Telemetry {
         };
         let deadline = Instant::now() + timeout;
         self.handle.shared.closing.store(true, Ordering::Relaxed);
+        self.handle.shared.returned.notify_all();
         // The queue may be full; the thread is draining it, so retry until the deadline.
         let mut message = Message::Shutdown { deadline };
         loop {

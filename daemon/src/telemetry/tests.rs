@@ -2,6 +2,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use super::record::{ImageFormat, StageTimings};
 use super::*;
 
 fn args(mode: RerunMode) -> RerunArgs {
@@ -383,4 +384,45 @@ fn derived_maps() {
 
     let q = logger::quantize_u16(&[1.5, -1.0, f32::INFINITY, 1000.0], 256.0);
     assert_eq!(q, [128, 1, 0, 0, 0, 0, 255, 255]);
+}
+
+#[test]
+fn ground_truth_pairs_with_its_frame_in_either_order() {
+    let path = temp_path("truth.rrd");
+    let telemetry = Telemetry::start(
+        &RerunArgs {
+            rerun_lossless: true,
+            ..args(RerunMode::Save(path.clone()))
+        },
+        "scvd test",
+    )
+    .unwrap()
+    .unwrap();
+    let gt = vec![3.0f32; 32 * 16];
+    let frame = |sequence| {
+        let mut record = telemetry.record().unwrap();
+        fill(&mut record, sequence, false);
+        record.ground_truth.clear();
+        assert!(telemetry.submit(record));
+    };
+    // Truth first, then the frame; then a frame, then its truth; frame 2 never gets one.
+    assert!(telemetry.submit_ground_truth("cam0", 0, 32, 16, &gt));
+    frame(0);
+    frame(1);
+    assert!(telemetry.submit_ground_truth("cam0", 1, 32, 16, &gt));
+    frame(2);
+    let stats = telemetry.shutdown(Duration::from_secs(30));
+    assert_eq!((stats.logged, stats.dropped), (3, 0));
+    let (rows, _) = read_rrd(&path);
+    assert_eq!(rows.get("/cam0/output/error").copied(), Some(2), "{rows:?}");
+    assert_eq!(
+        rows.get("/cam0/metrics/epe_px").copied(),
+        Some(2),
+        "{rows:?}"
+    );
+    assert_eq!(
+        rows.get("/cam0/output/disparity").copied(),
+        Some(3),
+        "{rows:?}"
+    );
 }
