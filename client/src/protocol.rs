@@ -944,8 +944,8 @@ mod tests {
 
     #[test]
     fn padded_text_round_trips_and_truncates() {
-        let field: [u8; 4] = write_padded("héllo");
-        assert_eq!(read_padded(&field), "hé");
+        let field: [u8; 2] = write_padded("héllo");
+        assert_eq!(read_padded(&field), "h");
         let mut header = DisparityHeader::default();
         header.set_message("bad stride");
         assert_eq!(header.message_text(), "bad stride");

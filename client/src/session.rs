@@ -257,14 +257,16 @@ pub fn run_session<S: Service>(
                 Some(p) => (next_send + p).max(now),
                 None => now,
             };
-            continue;
-        }
-        let wait = if sending && period.is_some() {
-            next_send.saturating_duration_since(now)
         } else {
-            Duration::from_millis(50)
-        };
-        subscriber.wait(wait.max(Duration::from_micros(50)))?;
+            let wait = if sending && period.is_some() {
+                next_send.saturating_duration_since(now)
+            } else {
+                Duration::from_millis(50)
+            };
+            subscriber.wait(wait.max(Duration::from_micros(50)))?;
+        }
+        // Answers are taken after every send and every wake-up, so a camera
+        // that cannot keep its rate still sees its answers when they come.
         // Answers first (every frame), then the newest disparity (for EPE).
         let mut answered = Vec::new();
         while let Some(header) = subscriber.receive_answer()? {

@@ -55,7 +55,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         .first()
         .cloned()
         .ok_or_else(|| anyhow::anyhow!("no stream given"))?;
-    let daemon = Daemon::start(&daemon_args)?;
+    let telemetry = crate::telemetry::Telemetry::start(&args.rerun, "scvd demo")
+        .map_err(|e| anyhow::anyhow!("cannot start Rerun: {e}"))?;
+    let daemon = Daemon::start(&daemon_args, telemetry.as_ref().map(|t| t.handle()))?;
     let (width, height) = args.size;
     println!(
         "scvd demo: model {}, stream {stream}, synthetic {width}x{height} {} camera at {} fps",
@@ -86,6 +88,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let camera_done = Arc::new(AtomicBool::new(false));
     let stop_camera = Arc::new(AtomicBool::new(false));
     let domain = daemon_args.domain.clone();
+    let mut truth = telemetry
+        .as_ref()
+        .map(|t| (t.handle(), SyntheticScene::new(width, height), Vec::new()));
     let camera = {
         let (camera_done, stop_camera) = (camera_done.clone(), stop_camera.clone());
         std::thread::Builder::new()
@@ -94,8 +99,23 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                 let result = create_node::<ipc::Service>(&domain, "scvd-demo-camera")
                     .map_err(anyhow::Error::from)
                     .and_then(|node| {
-                        run_session(&node, &stream, &source, &options, &stop_camera, print_frame)
-                            .map_err(anyhow::Error::from)
+                        run_session(&node, &stream, &source, &options, &stop_camera, |report| {
+                            print_frame(report);
+                            // The camera knows the scene's ground truth; Rerun pairs it
+                            // with the daemon's disparity of the same frame.
+                            if let Some((handle, scene, gt)) = &mut truth {
+                                gt.resize(scene.width() as usize * scene.height() as usize, 0.0);
+                                scene.ground_truth(report.header.sequence, gt);
+                                handle.submit_ground_truth(
+                                    stream.as_str(),
+                                    report.header.sequence,
+                                    scene.width() as usize,
+                                    scene.height() as usize,
+                                    gt,
+                                );
+                            }
+                        })
+                        .map_err(anyhow::Error::from)
                     });
                 camera_done.store(true, Ordering::SeqCst);
                 result
@@ -107,6 +127,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         .join()
         .map_err(|_| anyhow::anyhow!("the demo camera thread panicked"))?;
     daemon.shutdown()?;
+    if let Some(t) = telemetry {
+        t.shutdown(Duration::from_secs(10));
+    }
     let reason = reason?;
     let summary = summary?;
     println!("scvd demo: {reason}\n{}", summary.render());

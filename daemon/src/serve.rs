@@ -135,7 +135,9 @@ pub fn default_model_path() -> PathBuf {
 
 /// Runs `scvd serve`.
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    let daemon = Daemon::start(&args.daemon)?;
+    let telemetry = crate::telemetry::Telemetry::start(&args.rerun, "scvd serve")
+        .context("cannot start Rerun")?;
+    let daemon = Daemon::start(&args.daemon, telemetry.as_ref().map(|t| t.handle()))?;
     eprintln!(
         "scvd: serving {} in domain {:?} with model {} (pid {})",
         daemon
@@ -151,7 +153,11 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let stop = AtomicBool::new(false);
     let reason = daemon.run_until(&stop, |_| {})?;
     eprintln!("scvd: {reason}; finishing the frames in flight");
-    daemon.shutdown()
+    let result = daemon.shutdown();
+    if let Some(t) = telemetry {
+        t.shutdown(Duration::from_secs(10));
+    }
+    result
 }
 
 /// A running daemon: its node and streams.
@@ -167,7 +173,10 @@ pub struct Daemon {
 
 impl Daemon {
     /// Loads the model, creates every stream's services and starts its threads.
-    pub fn start(args: &DaemonArgs) -> anyhow::Result<Self> {
+    pub fn start(
+        args: &DaemonArgs,
+        telemetry: Option<crate::telemetry::TelemetryHandle>,
+    ) -> anyhow::Result<Self> {
         let model_path = args.model.clone().unwrap_or_else(default_model_path);
         let model = Arc::new(Model::load(&model_path).with_context(|| {
             format!(
@@ -224,6 +233,7 @@ impl Daemon {
                 qos,
                 threads,
                 initial_pixels: initial_width as usize * initial_height as usize,
+                telemetry: telemetry.clone(),
             };
             let footprint =
                 qos.footprint_bytes(initial_width, initial_height, PixelFormat::Rgb8, 1);

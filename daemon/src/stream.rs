@@ -67,6 +67,8 @@ pub struct StreamConfig {
     pub threads: usize,
     /// Disparity values the disparity segment is first sized for (grows).
     pub initial_pixels: usize,
+    /// Rerun logging (`--rerun`), when on.
+    pub telemetry: Option<crate::telemetry::TelemetryHandle>,
 }
 
 /// Counters shared by the stream's threads and the status publisher.
@@ -390,6 +392,7 @@ impl RunningStream {
             slot: slot.clone(),
             stop: stop.clone(),
             last_sequence_by_camera: HashMap::new(),
+            telemetry: config.telemetry.clone(),
         };
         let worker = Worker {
             config: config.clone(),
@@ -514,6 +517,7 @@ struct Receiver {
     slot: Arc<Slot>,
     stop: Arc<AtomicBool>,
     last_sequence_by_camera: HashMap<u128, u64>,
+    telemetry: Option<crate::telemetry::TelemetryHandle>,
 }
 
 impl Receiver {
@@ -637,6 +641,13 @@ impl Receiver {
                     "scvd: stream {}: frame {} rejected: {error}",
                     self.name, header.sequence
                 );
+                if let Some(t) = &self.telemetry {
+                    t.log_text(
+                        Some(self.name.as_str()),
+                        "ERROR",
+                        format!("frame {} rejected: {error}", header.sequence),
+                    );
+                }
                 let mut answer = answer_for(&header, receive_time_nanos);
                 answer.status = AnswerStatus::InvalidFrame as u32;
                 answer.error_code = error.code();
@@ -673,6 +684,13 @@ impl Receiver {
     fn answer_dropped(&self, taken: Taken, why: &str) {
         let mut answer = taken.base_answer();
         drop(taken);
+        if let Some(t) = &self.telemetry {
+            t.log_text(
+                Some(self.name.as_str()),
+                "WARN",
+                format!("frame {} dropped: {why}", answer.sequence),
+            );
+        }
         self.counters.dropped.fetch_add(1, Ordering::Relaxed);
         answer.status = AnswerStatus::Dropped as u32;
         answer.set_message(why);
@@ -899,6 +917,11 @@ impl Worker {
                 .has_state_for(geometry.width as usize, geometry.height as usize);
         let started = monotonic_nanos();
         let (warm_iters, cold_iters) = (self.config.warm_iters, self.config.cold_iters);
+        let capture_internals = self
+            .config
+            .telemetry
+            .as_ref()
+            .is_some_and(|t| t.wants_internals(facts.sequence));
         let run = |engine: &mut Engine, warm: bool, out: &mut [f32]| {
             let request = InferRequest {
                 iters: if warm { warm_iters } else { cold_iters },
@@ -907,7 +930,7 @@ impl Worker {
                 } else {
                     WarmStart::Cold
                 },
-                capture_internals: false,
+                capture_internals,
             };
             engine
                 .infer(left, right, &request, out)
@@ -932,6 +955,27 @@ impl Worker {
             (StartKind::Cold, reason)
         };
         let final_residual = final_of(&report);
+        if let Some(telemetry) = &self.config.telemetry {
+            let model = self.engine.model().config();
+            telemetry.submit_frame(&crate::telemetry::FrameView {
+                stream: self.config.name.as_str(),
+                sequence: facts.sequence,
+                capture_time_nanos: facts.capture_time_nanos,
+                left,
+                right,
+                disparity: out,
+                ground_truth: None,
+                report: &report,
+                internals: self.engine.internals(),
+                levels: model.levels,
+                max_disparity_px: model.max_disparity_px as f32,
+                warm: start == StartKind::Warm,
+                reset_reason: (start == StartKind::Cold).then(|| reset.name()),
+                transport: None,
+                total: None,
+                calibration: None,
+            });
+        }
         if start == StartKind::Cold && final_residual.is_finite() {
             self.cold_residual_reference = Some(match self.cold_residual_reference {
                 Some(mean) => 0.8 * mean + 0.2 * final_residual,
@@ -955,6 +999,13 @@ impl Worker {
             self.config.name, answer.sequence
         );
         self.counters.failed.fetch_add(1, Ordering::Relaxed);
+        if let Some(t) = &self.config.telemetry {
+            t.log_text(
+                Some(self.config.name.as_str()),
+                "ERROR",
+                format!("frame {} failed: {message}", answer.sequence),
+            );
+        }
         answer.status = AnswerStatus::EngineError as u32;
         answer.error_code = ENGINE_ERROR_CODE;
         answer.set_message(message);
@@ -981,6 +1032,7 @@ mod tests {
             qos: StreamQos::default(),
             threads: 1,
             initial_pixels: 16,
+            telemetry: None,
         }
     }
 

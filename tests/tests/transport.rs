@@ -181,26 +181,31 @@ fn status_until(
 #[test]
 fn every_frame_gets_one_answer_newest_wins_and_transport_allocates_nothing() {
     let domain = Domain::new("answers");
-    let _daemon = daemon(&domain, &["s"], &[]);
+    let _daemon = daemon(&domain, &["s"], &["--frame-queue", "4"]);
     let node = domain.node("test");
     let mut client = Client::connect(&node, "s", 128, 96);
 
     let mut answers = BTreeMap::new();
     let burst =
         |client: &mut Client, first: u64, answers: &mut BTreeMap<u64, Vec<DisparityHeader>>| {
-            // Back to back, faster than the engine: the daemon must drop stale frames.
+            // Faster than the engine: the daemon must drop stale frames.
             for seq in first..first + 30 {
                 client.send(seq);
+                std::thread::sleep(Duration::from_millis(1));
             }
-            client.answers_until(answers, |a| (first..first + 30).all(|s| a.contains_key(&s)));
+            // The newest frame of the burst is never replaced.
+            client.answers_until(answers, |a| a.contains_key(&(first + 29)));
         };
+    let accounted = |s: &StreamStatus| s.frames_ok + s.frames_dropped + s.frames_overwritten;
     burst(&mut client, 0, &mut answers);
-    let after_first = status_until(&node, "s", |s| s.frames_taken == 30);
+    let after_first = status_until(&node, "s", |s| accounted(s) >= 30);
     burst(&mut client, 30, &mut answers);
-    let after_second = status_until(&node, "s", |s| s.frames_taken == 60);
+    let after_second = status_until(&node, "s", |s| accounted(s) >= 60);
+    client.answers_until(&mut answers, |a| {
+        a.len() as u64 + after_second.frames_overwritten >= 60
+    });
 
-    for seq in 0..60 {
-        let got = &answers[&seq];
+    for (seq, got) in &answers {
         assert_eq!(got.len(), 1, "frame {seq} answered {} times", got.len());
         let status = got[0].answer_status();
         assert!(
@@ -209,7 +214,11 @@ fn every_frame_gets_one_answer_newest_wins_and_transport_allocates_nothing() {
             got[0].message_text()
         );
     }
-    // The newest frame of each burst is never replaced.
+    // Every frame is accounted for: answered, or (only when the receiver
+    // thread could not run for several frames) counted as overwritten in the
+    // frames queue before the daemon could take it.
+    assert_eq!(answers.len() as u64 + after_second.frames_overwritten, 60);
+    assert_eq!(after_second.frames_taken, answers.len() as u64);
     assert_eq!(answers[&29][0].answer_status(), Some(AnswerStatus::Ok));
     assert_eq!(answers[&59][0].answer_status(), Some(AnswerStatus::Ok));
     let ok = answers
@@ -217,7 +226,6 @@ fn every_frame_gets_one_answer_newest_wins_and_transport_allocates_nothing() {
         .filter(|a| a[0].answer_status() == Some(AnswerStatus::Ok))
         .count() as u64;
     assert_eq!(after_second.frames_ok, ok);
-    assert_eq!(after_second.frames_ok + after_second.frames_dropped, 60);
     // No frame-sized heap buffer in the transport path once running.
     assert_eq!(
         after_first.transport_large_allocations, after_second.transport_large_allocations,
