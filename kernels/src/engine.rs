@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use rayon::prelude::*;
 
-use crate::simd::{Act, ConvJob, CostRow, Kernels, Seg, UpRow};
+use crate::simd::{Act, ConvJob, CostRow, Epi, Kernels, Seg, SplatJob, UpRow};
 use crate::{EngineError, ImageRef, InferError, Isa, MAX_ITERS, Model, ModelConfig};
 
 /// How an engine is built.
@@ -125,6 +125,8 @@ pub struct Internals {
     pub disp_iters: Vec<Vec<f32>>,
     /// `hidden.final` `[Hc, h, w]`.
     pub hidden_final: Vec<f32>,
+    /// Buffers of `disp_iters` beyond the last frame's iteration count, kept for reuse.
+    spare: Vec<Vec<f32>>,
 }
 
 /// Wall time of each stage of one frame.
@@ -166,6 +168,17 @@ impl InferReport {
 /// `(h, w)` of the padded quarter grid for an `height x width` image.
 pub fn quarter_size(height: usize, width: usize) -> (usize, usize) {
     (height.div_ceil(8) * 2, width.div_ceil(8) * 2)
+}
+
+/// [`hwc_to_chw`] into `dst`, reusing its allocation.
+fn hwc_to_chw_into(src: &[f32], pixels: usize, channels: usize, dst: &mut Vec<f32>) {
+    dst.clear();
+    dst.resize(pixels * channels, 0.0);
+    for p in 0..pixels {
+        for c in 0..channels {
+            dst[c * pixels + p] = src[p * channels + c];
+        }
+    }
 }
 
 fn hwc_to_chw(src: &[f32], pixels: usize, channels: usize) -> Vec<f32> {
@@ -384,8 +397,6 @@ struct Scratch {
     cbuf: Vec<f32>,
     mbuf: Vec<f32>,
     zr: Vec<f32>,
-    rh: Vec<f32>,
-    q: Vec<f32>,
     u: Vec<f32>,
     delta: Vec<f32>,
     v: Vec<f32>,
@@ -540,8 +551,6 @@ impl Engine {
             &s.cbuf,
             &s.mbuf,
             &s.zr,
-            &s.rh,
-            &s.q,
             &s.u,
             &s.delta,
             &s.v,
@@ -700,8 +709,6 @@ impl Engine {
             resize(&mut s.cbuf, p * c.motion_channels);
             resize(&mut s.mbuf, p * (c.motion_channels - 1));
             resize(&mut s.zr, p * 2 * c.hidden_channels);
-            resize(&mut s.rh, p * c.hidden_channels);
-            resize(&mut s.q, p * c.hidden_channels);
             resize(&mut s.u, p * c.head_channels);
             resize(&mut s.delta, p);
             resize(&mut s.v, p * c.upsample_channels);
@@ -765,6 +772,25 @@ impl Forward<'_> {
         addend: Option<&[f32]>,
         out: &mut [f32],
     ) {
+        self.conv_epi(pc, segs, in_h, in_w, act, addend, Epi::None, out);
+    }
+
+    /// [`Self::conv`] with an epilogue step after the activation.
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "one call site per layer reads clearest flat"
+    )]
+    fn conv_epi(
+        &self,
+        pc: &PackedConv,
+        segs: &[Seg<'_>],
+        in_h: usize,
+        in_w: usize,
+        act: Act,
+        addend: Option<&[f32]>,
+        epi: Epi<'_>,
+        out: &mut [f32],
+    ) {
         let pad = pc.k / 2;
         let out_h = (in_h + 2 * pad - pc.k) / pc.stride + 1;
         let out_w = (in_w + 2 * pad - pc.k) / pc.stride + 1;
@@ -784,6 +810,7 @@ impl Forward<'_> {
             co_pad: pc.co_pad,
             act,
             addend,
+            epi,
         };
         let kern = self.k.conv_rows;
         let out = &mut out[..out_h * out_w * pc.co];
@@ -853,6 +880,7 @@ impl Forward<'_> {
                         co_pad: p.stem.co_pad,
                         act: Act::Relu,
                         addend: None,
+                        epi: Epi::None,
                     };
                     kern(&job, 0, &mut out[r * stem_row..(r + 1) * stem_row]);
                 }
@@ -934,11 +962,14 @@ impl Forward<'_> {
         if let Some(int) = internals.as_deref_mut() {
             int.quarter_height = h;
             int.quarter_width = w;
-            int.features_left = hwc_to_chw(&s.feat_l, np, c.feature_channels);
-            int.features_right = hwc_to_chw(&s.feat_r, np, c.feature_channels);
-            int.context = hwc_to_chw(&s.ctx, np, cc);
-            int.hidden_init = hwc_to_chw(&state.hidden, np, hc);
-            int.disp_iters.clear();
+            hwc_to_chw_into(&s.feat_l, np, c.feature_channels, &mut int.features_left);
+            hwc_to_chw_into(&s.feat_r, np, c.feature_channels, &mut int.features_right);
+            hwc_to_chw_into(&s.ctx, np, cc, &mut int.context);
+            hwc_to_chw_into(&state.hidden, np, hc, &mut int.hidden_init);
+            let Internals {
+                disp_iters, spare, ..
+            } = int;
+            spare.append(disp_iters);
         }
 
         // Cost volume: transpose the right features per row behind `pre` zero columns.
@@ -988,49 +1019,35 @@ impl Forward<'_> {
             });
         report.timings.cost_volume = t.elapsed();
         if let Some(int) = internals.as_deref_mut() {
-            int.topk_cost = hwc_to_chw(&s.top_cost, np, kk);
-            int.topk_disp = hwc_to_chw(&s.top_disp, np, kk);
+            hwc_to_chw_into(&s.top_cost, np, kk, &mut int.topk_cost);
+            hwc_to_chw_into(&s.top_disp, np, kk, &mut int.topk_disp);
         }
 
         // GRU iterations.
         let t = Instant::now();
         let nc = c.corr_channels();
-        let bins = c.bins();
-        let radius = c.radius as i64;
         for it in 0..iters {
             {
                 let (tc, td, disp) = (&s.top_cost, &s.top_disp, &state.disparity);
+                let kern = self.k.splat;
+                let levels = c.levels;
                 self.par_rows(&mut s.corr, w * nc, |y0, chunk| {
-                    for (i, px_out) in chunk.chunks_exact_mut(nc).enumerate() {
-                        let px = y0 * w + i;
-                        px_out.fill(0.0);
-                        let d0 = disp[px];
-                        for j in 0..kk {
-                            let cost = tc[px * kk + j];
-                            let dd = td[px * kk + j] - d0;
-                            let mut inv = 1.0f32;
-                            for l in 0..c.levels {
-                                let r = dd * inv;
-                                // floor without a libm call on the baseline target.
-                                let t = r as i64;
-                                let b0 = if (t as f32) > r { t - 1 } else { t };
-                                let a = r - b0 as f32;
-                                for (b, wgt) in [(b0, 1.0 - a), (b0 + 1, a)] {
-                                    if b.abs() <= radius {
-                                        let ch = l * bins + (b + radius) as usize;
-                                        px_out[ch] += wgt * cost;
-                                    }
-                                }
-                                inv *= 0.5;
-                            }
-                        }
-                    }
+                    let (p0, n) = (y0 * w, chunk.len() / nc);
+                    let job = SplatJob {
+                        cost: &tc[p0 * kk..(p0 + n) * kk],
+                        cand: &td[p0 * kk..(p0 + n) * kk],
+                        disp: &disp[p0..p0 + n],
+                        k: kk,
+                        levels,
+                        radius: c.radius,
+                    };
+                    kern(&job, chunk);
                 });
             }
             if it == 0
                 && let Some(int) = internals.as_deref_mut()
             {
-                int.corr_iter1 = hwc_to_chw(&s.corr, np, nc);
+                hwc_to_chw_into(&s.corr, np, nc, &mut int.corr_iter1);
             }
             // c = relu(conv1x1(corr)); motion input [c, D].
             self.conv(
@@ -1053,52 +1070,39 @@ impl Forward<'_> {
                 &mut s.mbuf,
             );
             let mseg = seg(&s.mbuf, m - 1);
-            self.conv(
+            // [z, r * h] in one pass: sigmoid gates, the r half multiplied by h in the epilogue.
+            self.conv_epi(
                 &p.zr,
                 &[seg(&state.hidden, hc), mseg, dseg],
                 h,
                 w,
                 Act::Sigmoid,
                 Some(&s.zr_ctx),
+                Epi::MulUpper {
+                    other: &state.hidden,
+                    split: hc,
+                },
                 &mut s.zr,
             );
-            {
-                let (zr, hid) = (&s.zr, &state.hidden);
-                self.par_rows(&mut s.rh, w * hc, |y0, chunk| {
-                    let base = y0 * w;
-                    for (i, px) in chunk.chunks_exact_mut(hc).enumerate() {
-                        let pi = base + i;
-                        let r = &zr[pi * 2 * hc + hc..(pi + 1) * 2 * hc];
-                        let hh = &hid[pi * hc..(pi + 1) * hc];
-                        for ((o, &rv), &hv) in px.iter_mut().zip(r).zip(hh) {
-                            *o = rv * hv;
-                        }
-                    }
-                });
-            }
-            self.conv(
+            // q = tanh(conv([r * h, m, D]) + ctx part), and h = (1 - z) h + z q in place.
+            let rh = Seg {
+                data: &s.zr[hc..],
+                stride: 2 * hc,
+                channels: hc,
+            };
+            self.conv_epi(
                 &p.q,
-                &[seg(&s.rh, hc), mseg, dseg],
+                &[rh, mseg, dseg],
                 h,
                 w,
                 Act::Tanh,
                 Some(&s.q_ctx),
-                &mut s.q,
+                Epi::Blend {
+                    z: &s.zr,
+                    z_stride: 2 * hc,
+                },
+                &mut state.hidden,
             );
-            {
-                let (zr, q) = (&s.zr, &s.q);
-                self.par_rows(&mut state.hidden, w * hc, |y0, chunk| {
-                    let base = y0 * w;
-                    for (i, px) in chunk.chunks_exact_mut(hc).enumerate() {
-                        let pi = base + i;
-                        let z = &zr[pi * 2 * hc..pi * 2 * hc + hc];
-                        let qq = &q[pi * hc..(pi + 1) * hc];
-                        for ((hv, &zv), &qv) in px.iter_mut().zip(z).zip(qq) {
-                            *hv = (1.0 - zv) * *hv + zv * qv;
-                        }
-                    }
-                });
-            }
             self.conv(
                 &p.head1,
                 &[seg(&state.hidden, hc)],
@@ -1124,7 +1128,10 @@ impl Forward<'_> {
             }
             report.residuals[it] = (sum / np as f64) as f32;
             if let Some(int) = internals.as_deref_mut() {
-                int.disp_iters.push(state.disparity.clone());
+                let mut d = int.spare.pop().unwrap_or_default();
+                d.clear();
+                d.extend_from_slice(&state.disparity);
+                int.disp_iters.push(d);
             }
         }
         report.timings.iterations = t.elapsed();
@@ -1166,7 +1173,7 @@ impl Forward<'_> {
             });
         report.timings.upsample = t.elapsed();
         if let Some(int) = internals {
-            int.hidden_final = hwc_to_chw(&state.hidden, np, hc);
+            hwc_to_chw_into(&state.hidden, np, hc, &mut int.hidden_final);
         }
     }
 }

@@ -55,7 +55,7 @@ pub const MAX_ITERS: usize = 32;
 /// given (returns `None` if the CPU lacks it).
 pub mod kernels {
     use crate::Isa;
-    use crate::simd::{self, Act, ConvJob, CostRow, Kernels, Seg, UpRow};
+    use crate::simd::{self, Act, ConvJob, CostRow, Epi, Kernels, Seg, SplatJob, UpRow};
 
     /// Activation of a convolution epilogue.
     #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -150,8 +150,38 @@ pub mod kernels {
         }
     }
 
+    /// A GRU epilogue fused into a convolution, applied after the activation.
+    #[derive(Debug, Clone, Copy)]
+    pub enum GruEpilogue<'a> {
+        /// `out[p][c] *= h[p * split + c - split]` for `c >= split` (`[z, r * h]`).
+        MulUpper {
+            /// `h`, `[pixels][split]`.
+            h: &'a [f32],
+            /// First multiplied channel.
+            split: usize,
+        },
+        /// `out[p][c] = (1 - z) * old + z * out[p][c]`, `old` being `out` before the call.
+        Blend {
+            /// `z[p * z_stride + c]`.
+            z: &'a [f32],
+            /// Pixel stride of `z`.
+            z_stride: usize,
+        },
+    }
+
     /// Runs the convolution with `isa` (single thread) into `out` (`[out_h*out_w*co]`).
     pub fn conv2d(isa: Isa, p: &Conv2d<'_>, packed: &PackedWeights, out: &mut [f32]) -> Option<()> {
+        conv2d_gru(isa, p, packed, None, out)
+    }
+
+    /// [`conv2d`] with an optional fused GRU epilogue (`co > 1`).
+    pub fn conv2d_gru(
+        isa: Isa,
+        p: &Conv2d<'_>,
+        packed: &PackedWeights,
+        epilogue: Option<GruEpilogue<'_>>,
+        out: &mut [f32],
+    ) -> Option<()> {
         let k = Kernels::new(isa)?;
         let segs: Vec<Seg<'_>> = p
             .inputs
@@ -184,6 +214,11 @@ pub mod kernels {
                 Activation::Tanh => Act::Tanh,
             },
             addend: p.addend,
+            epi: match epilogue {
+                None => Epi::None,
+                Some(GruEpilogue::MulUpper { h, split }) => Epi::MulUpper { other: h, split },
+                Some(GruEpilogue::Blend { z, z_stride }) => Epi::Blend { z, z_stride },
+            },
         };
         (k.conv_rows)(&job, 0, &mut out[..out_h * out_w * p.co]);
         Some(())
@@ -230,6 +265,32 @@ pub mod kernels {
                 &mut top_disp[y * w * k..(y + 1) * w * k],
             );
         }
+        Some(())
+    }
+
+    /// The sparse displacement encoding of `n` pixels: `cost`/`cand` `[n*k]` (HWC top-K),
+    /// `disp [n]`; writes `out [n * levels * (2 * radius + 1)]` (HWC).
+    #[expect(clippy::too_many_arguments, reason = "mirrors the kernel's parameters")]
+    pub fn splat(
+        isa: Isa,
+        cost: &[f32],
+        cand: &[f32],
+        disp: &[f32],
+        k: usize,
+        levels: usize,
+        radius: usize,
+        out: &mut [f32],
+    ) -> Option<()> {
+        let kern = Kernels::new(isa)?;
+        let job = SplatJob {
+            cost,
+            cand,
+            disp,
+            k,
+            levels,
+            radius,
+        };
+        (kern.splat)(&job, out);
         Some(())
     }
 

@@ -206,6 +206,8 @@ fn cost_topk_matches_reference_on_every_isa() {
         (2, 20, 16, 24, 5),
         (4, 9, 8, 17, 3),
         (1, 130, 64, 48, 8),
+        // More than 64 candidates: the store-and-reload selection path.
+        (2, 100, 16, 80, 6),
     ] {
         let fl = normalised(&mut rng, h * w, f);
         let mut fr = normalised(&mut rng, h * w, f);
@@ -300,5 +302,155 @@ fn exp_matches_std_on_every_isa() {
                 rel: 3e-7,
             },
         );
+    }
+}
+
+#[test]
+fn fused_gru_epilogues_match_reference_and_unfused_on_every_isa() {
+    let mut rng = Rng::new(23);
+    // (hidden channels, motion channels, h, w, k): the fast and accurate GRU shapes, plus
+    // channel counts that put the r/z split inside a vector.
+    for &(hc, m, h, w, k) in &[
+        (32, 31, 4, 23, 1),
+        (64, 63, 3, 11, 3),
+        (12, 7, 3, 9, 1),
+        (20, 5, 2, 7, 3),
+    ] {
+        let n = h * w;
+        let hid = random(&mut rng, n * hc, 1.0);
+        let mot = random(&mut rng, n * m, 1.0);
+        let ci = hc + m;
+        let wzr = random(&mut rng, 2 * hc * ci * k * k, 0.3);
+        let bzr = random(&mut rng, 2 * hc, 0.3);
+        let ctx_zr = random(&mut rng, n * 2 * hc, 1.0);
+        let pzr = Conv2d {
+            inputs: vec![(&hid, hc), (&mot, m)],
+            in_h: h,
+            in_w: w,
+            weight: &wzr,
+            bias: &bzr,
+            co: 2 * hc,
+            k,
+            stride: 1,
+            act: Activation::Sigmoid,
+            addend: Some(&ctx_zr),
+        };
+        // Oracle: naive conv, addend, sigmoid, then r * h.
+        let x = Map::cat(&[
+            &Map::from_hwc(hc, h, w, &hid),
+            &Map::from_hwc(m, h, w, &mot),
+        ]);
+        let mut zr_ref = reference::conv2d(&x, &wzr, &bzr, 2 * hc, k, 1).to_hwc();
+        for (i, v) in zr_ref.iter_mut().enumerate() {
+            let (p, c) = (i / (2 * hc), i % (2 * hc));
+            *v = reference::sigmoid(*v + ctx_zr[i]);
+            if c >= hc {
+                *v *= hid[p * hc + c - hc];
+            }
+        }
+        let packed_zr = kernels::pack(&pzr);
+        let wq = random(&mut rng, hc * ci * k * k, 0.3);
+        let bq = random(&mut rng, hc, 0.3);
+        let ctx_q = random(&mut rng, n * hc, 1.0);
+        for isa in isas() {
+            let mut zr = vec![f32::NAN; n * 2 * hc];
+            let epi = kernels::GruEpilogue::MulUpper { h: &hid, split: hc };
+            kernels::conv2d_gru(isa, &pzr, &packed_zr, Some(epi), &mut zr).unwrap();
+            let what = format!("zr {hc}x{k} on {isa}");
+            assert_close(&what, &zr, &zr_ref, Tolerance::F32Accum);
+            // Bit-equal to the unfused kernel followed by the f32 product.
+            let mut plain = vec![f32::NAN; n * 2 * hc];
+            kernels::conv2d(isa, &pzr, &packed_zr, &mut plain).unwrap();
+            for p in 0..n {
+                for c in hc..2 * hc {
+                    plain[p * 2 * hc + c] *= hid[p * hc + c - hc];
+                }
+            }
+            assert_eq!(zr, plain, "{what}: fused differs from unfused");
+
+            // q over [r * h (strided view of zr), m], tanh, then the in-place blend.
+            let rh: Vec<f32> = (0..n * hc)
+                .map(|i| zr[(i / hc) * 2 * hc + hc + i % hc])
+                .collect();
+            let pq = Conv2d {
+                inputs: vec![(&rh, hc), (&mot, m)],
+                in_h: h,
+                in_w: w,
+                weight: &wq,
+                bias: &bq,
+                co: hc,
+                k,
+                stride: 1,
+                act: Activation::Tanh,
+                addend: Some(&ctx_q),
+            };
+            let packed_q = kernels::pack(&pq);
+            let xq = Map::cat(&[&Map::from_hwc(hc, h, w, &rh), &Map::from_hwc(m, h, w, &mot)]);
+            let q_ref = reference::conv2d(&xq, &wq, &bq, hc, k, 1).to_hwc();
+            let blend_ref: Vec<f32> = (0..n * hc)
+                .map(|i| {
+                    let z = zr[(i / hc) * 2 * hc + i % hc];
+                    let q = (q_ref[i] + ctx_q[i]).tanh();
+                    (1.0 - z) * hid[i] + z * q
+                })
+                .collect();
+            let mut state = hid.clone();
+            let epi = kernels::GruEpilogue::Blend {
+                z: &zr,
+                z_stride: 2 * hc,
+            };
+            kernels::conv2d_gru(isa, &pq, &packed_q, Some(epi), &mut state).unwrap();
+            let what = format!("q blend {hc}x{k} on {isa}");
+            assert_close(&what, &state, &blend_ref, Tolerance::F32Accum);
+            let mut q = vec![f32::NAN; n * hc];
+            kernels::conv2d(isa, &pq, &packed_q, &mut q).unwrap();
+            let unfused: Vec<f32> = (0..n * hc)
+                .map(|i| {
+                    let z = zr[(i / hc) * 2 * hc + i % hc];
+                    (1.0 - z) * hid[i] + z * q[i]
+                })
+                .collect();
+            assert_eq!(state, unfused, "{what}: fused differs from unfused");
+        }
+    }
+}
+
+#[test]
+fn splat_matches_reference_exactly_on_every_isa() {
+    let mut rng = Rng::new(29);
+    for &(h, w, k, levels, radius) in &[(3, 17, 8, 5, 4), (2, 9, 5, 3, 2), (1, 13, 19, 4, 6)] {
+        let n = h * w;
+        let cost: Vec<f32> = random(&mut rng, n * k, 10.0);
+        let disp: Vec<f32> = (0..n).map(|_| rng.uniform(-5.0, 60.0)).collect();
+        // Candidates near the disparity, far away, and exact integer offsets (a == 0).
+        let cand: Vec<f32> = (0..n * k)
+            .map(|i| {
+                let d0 = disp[i / k];
+                match i % 4 {
+                    0 => d0 + rng.uniform(-3.0, 3.0),
+                    1 => (rng.uniform(0.0, 47.0)).floor(),
+                    2 => d0 + (rng.uniform(-40.0, 40.0)).floor(),
+                    _ => d0 + rng.uniform(-20.0, 20.0),
+                }
+            })
+            .collect();
+        let expected = reference::splat(
+            &Map::from_hwc(k, h, w, &cost),
+            &Map::from_hwc(k, h, w, &cand),
+            &Map::from_hwc(1, h, w, &disp),
+            radius,
+            levels,
+        )
+        .to_hwc();
+        for isa in isas() {
+            let mut out = vec![f32::NAN; n * levels * (2 * radius + 1)];
+            kernels::splat(isa, &cost, &cand, &disp, k, levels, radius, &mut out).unwrap();
+            assert_close(
+                &format!("splat k{k} l{levels} r{radius} on {isa}"),
+                &out,
+                &expected,
+                Tolerance::Exact,
+            );
+        }
     }
 }

@@ -338,6 +338,45 @@ fn main() {
             best.as_secs_f64() * 1e3
         );
     }
+    // Sparse displacement splat of the top-K (once per GRU iteration).
+    if wanted("splat") || wanted("gru") {
+        let (k, levels, radius) = (c.top_k, c.levels, c.radius);
+        let cost = random(&mut rng, h * w * k);
+        let disp: Vec<f32> = random(&mut rng, h * w)
+            .iter()
+            .map(|v| 24.0 + 20.0 * v)
+            .collect();
+        let cand: Vec<f32> = (0..h * w * k)
+            .map(|i| disp[i / k] + 6.0 * cost[(i * 7) % (h * w * k)])
+            .collect();
+        // Per candidate and level: scale, floor, 2 weights, 2 products, 2 adds (~8 flops).
+        let flops = 8.0 * (h * w * k * levels) as f64;
+        let (mc, md) = (Map::from_hwc(k, h, w, &cost), Map::from_hwc(k, h, w, &cand));
+        let mdisp = Map::from_hwc(1, h, w, &disp);
+        let t_naive = median_time(1, || {
+            std::hint::black_box(reference::splat(&mc, &md, &mdisp, radius, levels));
+        });
+        let mut out = vec![0.0; h * w * c.corr_channels()];
+        let mut cols = Vec::new();
+        let mut best = Duration::MAX;
+        for isa in Isa::available() {
+            let t = median_time(reps, || {
+                kernels::splat(isa, &cost, &cand, &disp, k, levels, radius, &mut out);
+                std::hint::black_box(&out);
+            });
+            best = best.min(t);
+            cols.push(format!("{:.1}", flops / t.as_secs_f64() / 1e9));
+        }
+        frame_ms += best.as_secs_f64() * 1e3 * 8.0;
+        println!(
+            "| upd.splat top-8 x 5 levels (8 flop/term est.) | {:.0} | {:.2} | {} | {:.0}% | {:.2} x8 |",
+            flops / 1e6,
+            flops / t_naive.as_secs_f64() / 1e9,
+            cols.join(" | "),
+            100.0 * flops / best.as_secs_f64() / 1e9 / ceiling,
+            best.as_secs_f64() * 1e3
+        );
+    }
     // Convex upsampling (9-way softmax + weighted sum per output pixel).
     if wanted("upsample") {
         let mask = random(&mut rng, h * w * 144);

@@ -51,6 +51,10 @@ pub(crate) trait Simd: Copy {
     }
     /// Bit `i` set where lane `i` equals `x`.
     fn eq_mask(self, a: Self::V, x: f32) -> u32;
+    /// Round toward negative infinity (exact for |x| < 2^23; larger values are integers).
+    fn floor(self, a: Self::V) -> Self::V;
+    /// `a` with the lanes whose bit is set in `mask` replaced by `x`.
+    fn set_lanes(self, a: Self::V, mask: u32, x: f32) -> Self::V;
 }
 
 /// The portable tier: 8-lane arrays the compiler vectorises for the baseline target.
@@ -124,6 +128,23 @@ impl Simd for Portable {
         a.iter()
             .enumerate()
             .fold(0, |m, (i, &v)| m | (u32::from(v == x) << i))
+    }
+    #[inline(always)]
+    fn floor(self, a: Self::V) -> Self::V {
+        // Truncate, then step down where that rounded up (no libm call on the baseline
+        // target); |x| >= 2^23 is already integral and kept as is.
+        std::array::from_fn(|i| {
+            let x = a[i];
+            if x.abs() >= 8_388_608.0 || x.is_nan() {
+                return x;
+            }
+            let t = x as i32 as f32;
+            if t > x { t - 1.0 } else { t }
+        })
+    }
+    #[inline(always)]
+    fn set_lanes(self, a: Self::V, mask: u32, x: f32) -> Self::V {
+        std::array::from_fn(|i| if mask >> i & 1 != 0 { x } else { a[i] })
     }
 }
 
@@ -234,6 +255,21 @@ pub(crate) struct ConvJob<'a> {
     pub co_pad: usize,
     pub act: Act,
     pub addend: Option<&'a [f32]>,
+    /// Applied after the activation (GRU fusion); only for `co > 1`.
+    pub epi: Epi<'a>,
+}
+
+/// A convolution epilogue step after the activation, over the output's pixel `px` and
+/// channel `c`.
+#[derive(Clone, Copy)]
+pub(crate) enum Epi<'a> {
+    /// Nothing more.
+    None,
+    /// `out[px][c] *= other[px * split + c - split]` for `c >= split` (the GRU's `r * h`).
+    MulUpper { other: &'a [f32], split: usize },
+    /// `out[px][c] = (1 - z) * old + z * out` with `z = z[px * z_stride + c]` and `old` the
+    /// value in the output buffer before the call (the GRU's state update, in place).
+    Blend { z: &'a [f32], z_stride: usize },
 }
 
 impl ConvJob<'_> {
@@ -260,6 +296,18 @@ impl ConvJob<'_> {
         assert!(oy0 + out.len() / row <= self.out_h);
         if let Some(a) = self.addend {
             assert!(a.len() >= self.out_h * row);
+        }
+        let px = self.out_h * self.out_w;
+        match self.epi {
+            Epi::None => {}
+            Epi::MulUpper { other, split } => {
+                assert!(self.co > 1 && split <= self.co);
+                assert!(other.len() >= px * split);
+            }
+            Epi::Blend { z, z_stride } => {
+                assert!(self.co > 1 && z_stride >= self.co);
+                assert!(z.len() >= (px - 1) * z_stride + self.co);
+            }
         }
         assert!(self.stride >= 1 && self.k >= 1);
     }
@@ -506,6 +554,39 @@ unsafe fn tile<S: Simd, const CV: usize, const NR: usize, const CHECK: bool>(
                 }
                 val = activate(s, job.act, val);
                 let op = out_row.as_mut_ptr().add(x * co + c0);
+                match job.epi {
+                    Epi::None => {}
+                    Epi::MulUpper { other, split } => {
+                        if c0 >= split {
+                            let hp = other.as_ptr().add(px * split + c0 - split);
+                            let hv = if n == lanes {
+                                s.load(hp)
+                            } else {
+                                load_partial(s, hp, n)
+                            };
+                            val = s.mul(val, hv);
+                        } else if c0 + n > split {
+                            let mut tmp = [0f32; 16];
+                            s.store(tmp.as_mut_ptr(), val);
+                            for (i, t) in tmp.iter_mut().enumerate().take(n) {
+                                if c0 + i >= split {
+                                    *t *= *other.as_ptr().add(px * split + c0 + i - split);
+                                }
+                            }
+                            val = s.load(tmp.as_ptr());
+                        }
+                    }
+                    Epi::Blend { z, z_stride } => {
+                        let zp = z.as_ptr().add(px * z_stride + c0);
+                        let (zv, old) = if n == lanes {
+                            (s.load(zp), s.load(op))
+                        } else {
+                            (load_partial(s, zp, n), load_partial(s, op, n))
+                        };
+                        let keep = s.mul(s.sub(s.splat(1.0), zv), old);
+                        val = s.add(keep, s.mul(zv, val));
+                    }
+                }
                 if n == lanes {
                     s.store(op, val);
                 } else {
@@ -555,6 +636,32 @@ unsafe fn cost_row<S: Simd>(s: S, row: &CostRow<'_>, top_cost: &mut [f32], top_d
     let mut by_d = [0f32; 1024];
     let mut best_c = [0f32; 1024];
     let mut best_d = [0u32; 1024];
+    if dq_pad <= 64 {
+        // Padding lanes (candidates d >= dq) of the reversed layout: j' < dq_pad - dq.
+        let pad = (1u64 << (dq_pad - row.dq)) - 1;
+        for x in 0..row.w {
+            let base = row.pre + x + 1 - dq_pad;
+            // SAFETY: as below: columns `base ..= pre + x` exist in every feature row of
+            // `right_t`, `left` holds `w * f`; `x * k .. (x + 1) * k` is inside the outputs.
+            unsafe {
+                let rp = row.right_t.as_ptr().add(base);
+                let lp = row.left.as_ptr().add(x * row.f);
+                let tc = &mut top_cost[x * row.k..(x + 1) * row.k];
+                let td = &mut top_disp[x * row.k..(x + 1) * row.k];
+                match nv {
+                    1 => topk_regs::<S, 1>(s, row, lp, rp, stride, pad, tc, td),
+                    2 => topk_regs::<S, 2>(s, row, lp, rp, stride, pad, tc, td),
+                    3 => topk_regs::<S, 3>(s, row, lp, rp, stride, pad, tc, td),
+                    4 => topk_regs::<S, 4>(s, row, lp, rp, stride, pad, tc, td),
+                    5 => topk_regs::<S, 5>(s, row, lp, rp, stride, pad, tc, td),
+                    6 => topk_regs::<S, 6>(s, row, lp, rp, stride, pad, tc, td),
+                    7 => topk_regs::<S, 7>(s, row, lp, rp, stride, pad, tc, td),
+                    _ => topk_regs::<S, 8>(s, row, lp, rp, stride, pad, tc, td),
+                }
+            }
+        }
+        return;
+    }
     for x in 0..row.w {
         // Column j' of `costs` is candidate d = dq_pad - 1 - j'.
         let base = row.pre + x + 1 - dq_pad;
@@ -619,6 +726,75 @@ unsafe fn cost_row<S: Simd>(s: S, row: &CostRow<'_>, top_cost: &mut [f32], top_d
     }
 }
 
+/// One column's dot products and top-K with all `NV * LANES <= 64` candidates held in
+/// registers: lane `j'` of the concatenated vectors is candidate `d = NV * LANES - 1 - j'`, so
+/// "lowest d on ties" is the highest set bit of the equality mask. Same values and the same
+/// selection as the store-and-reload path.
+///
+/// # Safety
+/// `l` readable for `row.f`, `r` readable for `(f-1)*stride + NV*LANES`; `NV * LANES <= 64`,
+/// `NV * LANES >= dq`; `tc`/`td` hold `row.k <= dq` values.
+#[expect(clippy::too_many_arguments, reason = "one call site per NV")]
+#[inline(always)]
+unsafe fn topk_regs<S: Simd, const NV: usize>(
+    s: S,
+    row: &CostRow<'_>,
+    l: *const f32,
+    r: *const f32,
+    stride: usize,
+    pad: u64,
+    tc: &mut [f32],
+    td: &mut [f32],
+) {
+    let lanes = S::LANES;
+    let dq_pad = NV * lanes;
+    let lane_bits = if lanes >= 32 {
+        u32::MAX
+    } else {
+        (1u32 << lanes) - 1
+    };
+    let mut acc = [s.splat(0.0); NV];
+    // SAFETY: offsets within the ranges stated in the function contract.
+    unsafe {
+        for c in 0..row.f {
+            let a = s.splat(*l.add(c));
+            let rp = r.add(c * stride);
+            for (v, accv) in acc.iter_mut().enumerate() {
+                *accv = s.fma(a, s.load(rp.add(v * lanes)), *accv);
+            }
+        }
+    }
+    let scale = s.splat(row.scale);
+    for (v, accv) in acc.iter_mut().enumerate() {
+        let m = (pad >> (v * lanes)) as u32 & lane_bits;
+        *accv = s.set_lanes(s.mul(*accv, scale), m, f32::NEG_INFINITY);
+    }
+    for (c_out, d_out) in tc.iter_mut().zip(td.iter_mut()).take(row.k) {
+        let mut mx = acc[0];
+        for accv in &acc[1..] {
+            mx = s.max(mx, *accv);
+        }
+        let best = s.hmax(mx);
+        let mut mask = 0u64;
+        for (v, accv) in acc.iter().enumerate() {
+            mask |= u64::from(s.eq_mask(*accv, best)) << (v * lanes);
+        }
+        // A NaN best matches nothing; take d = 0 then, as the reload path does.
+        let jp = if mask == 0 {
+            dq_pad - 1
+        } else {
+            63 - mask.leading_zeros() as usize
+        };
+        *c_out = best;
+        *d_out = (dq_pad - 1 - jp) as f32;
+        let hit = 1u64 << jp;
+        for (v, accv) in acc.iter_mut().enumerate() {
+            let m = (hit >> (v * lanes)) as u32 & lane_bits;
+            *accv = s.set_lanes(*accv, m, f32::NEG_INFINITY);
+        }
+    }
+}
+
 /// `out[v*LANES + i] = sum_c l[c] * r[c*stride + v*LANES + i]` for `NV` vectors.
 ///
 /// # Safety
@@ -645,6 +821,100 @@ unsafe fn dots<S: Simd, const NV: usize>(
         }
         for (v, accv) in acc.iter().enumerate() {
             s.store(out.add(v * S::LANES), *accv);
+        }
+    }
+}
+
+/// The sparse displacement encoding of a run of pixels (docs/model.md, the splat).
+///
+/// `cost`/`cand` are the pixels' top-K costs and candidate disparities `[n][k]`, `disp` their
+/// current disparity `[n]`; writes `[n][levels * (2 * radius + 1)]`. Each candidate adds
+/// `(1 - a) * cost` to bin `floor(r)` and `a * cost` to the next (`r = (cand - disp) / 2^l`,
+/// `a = r - floor(r)`), bins outside `-radius ..= radius` dropped; every bin sums its terms in
+/// candidate order, as the reference does.
+pub(crate) struct SplatJob<'a> {
+    pub cost: &'a [f32],
+    pub cand: &'a [f32],
+    pub disp: &'a [f32],
+    pub k: usize,
+    pub levels: usize,
+    pub radius: usize,
+}
+
+/// Accumulator slots of the splat (all levels, bins plus dump slots).
+const SPLAT_MAX_SLOTS: usize = 1024;
+
+impl SplatJob<'_> {
+    fn check(&self, out: &[f32]) {
+        let n = self.disp.len();
+        assert!(self.k >= 1 && self.levels >= 1 && self.levels <= 32 && self.radius <= 1 << 20);
+        assert!(self.cost.len() >= n * self.k && self.cand.len() >= n * self.k);
+        assert!(self.levels * (2 * self.radius + 6) <= SPLAT_MAX_SLOTS);
+        assert_eq!(out.len(), n * self.levels * (2 * self.radius + 1));
+    }
+}
+
+/// # Safety
+/// `job.check(out)` must have passed.
+#[inline(always)]
+unsafe fn splat_rows<S: Simd>(s: S, job: &SplatJob<'_>, out: &mut [f32]) {
+    let lanes = S::LANES;
+    let (k, radius) = (job.k, job.radius);
+    let bins = 2 * radius + 1;
+    let nc = job.levels * bins;
+    // Per level: slot `b + radius + 2` holds bin `b`; slots 0, 1 and the last three catch the
+    // terms that fall outside (floor(r) clamped to `-radius - 2 ..= radius + 1`).
+    let sb = bins + 5;
+    let lo = s.splat(-(radius as f32) - 2.0);
+    let hi = s.splat(radius as f32 + 1.0);
+    let off = s.splat(radius as f32 + 2.0);
+    let one = s.splat(1.0);
+    let mut acc = [0f32; SPLAT_MAX_SLOTS];
+    let mut w0 = [0f32; 16];
+    let mut w1 = [0f32; 16];
+    let mut slot = [0f32; 16];
+    for (px, px_out) in out.chunks_exact_mut(nc).enumerate() {
+        acc[..job.levels * sb].fill(0.0);
+        let d0 = s.splat(job.disp[px]);
+        let mut j0 = 0;
+        while j0 < k {
+            let n = (k - j0).min(lanes);
+            // SAFETY: `check` guarantees `k` values per pixel in `cost` and `cand`; `n` values
+            // from `px * k + j0` stay inside this pixel's row; the scratch arrays hold 16.
+            let (c, dd) = unsafe {
+                let cp = job.cost.as_ptr().add(px * k + j0);
+                let dp = job.cand.as_ptr().add(px * k + j0);
+                if n == lanes {
+                    (s.load(cp), s.sub(s.load(dp), d0))
+                } else {
+                    (load_partial(s, cp, n), s.sub(load_partial(s, dp, n), d0))
+                }
+            };
+            let mut inv = 1.0f32;
+            for l in 0..job.levels {
+                let r = s.mul(dd, s.splat(inv));
+                let b0 = s.floor(r);
+                let a = s.sub(r, b0);
+                // SAFETY: the scratch arrays hold 16 >= LANES values.
+                unsafe {
+                    s.store(w0.as_mut_ptr(), s.mul(s.sub(one, a), c));
+                    s.store(w1.as_mut_ptr(), s.mul(a, c));
+                    s.store(slot.as_mut_ptr(), s.add(s.min(s.max(b0, lo), hi), off));
+                }
+                let base = l * sb;
+                for i in 0..n {
+                    // `as usize` saturates (NaN gives 0); the `min` keeps the index in range
+                    // whatever the float was.
+                    let sl = base + (slot[i] as usize).min(sb - 2);
+                    acc[sl] += w0[i];
+                    acc[sl + 1] += w1[i];
+                }
+                inv *= 0.5;
+            }
+            j0 += n;
+        }
+        for l in 0..job.levels {
+            px_out[l * bins..(l + 1) * bins].copy_from_slice(&acc[l * sb + 2..l * sb + 2 + bins]);
         }
     }
 }
@@ -733,6 +1003,8 @@ pub(crate) struct Kernels {
     pub cost_row: fn(&CostRow<'_>, &mut [f32], &mut [f32]),
     /// Convex upsampling of one quarter row.
     pub upsample_row: fn(&UpRow<'_>, &mut [f32]),
+    /// The displacement splat of a run of pixels.
+    pub splat: fn(&SplatJob<'_>, &mut [f32]),
 }
 
 impl std::fmt::Debug for Kernels {
@@ -759,6 +1031,12 @@ fn upsample_row_portable(row: &UpRow<'_>, out: &mut [f32]) {
     unsafe { upsample_row(Portable, row, out) }
 }
 
+fn splat_portable(job: &SplatJob<'_>, out: &mut [f32]) {
+    job.check(out);
+    // SAFETY: `check` passed.
+    unsafe { splat_rows(Portable, job, out) }
+}
+
 impl Kernels {
     /// The table for `isa`, or `None` if this CPU lacks it.
     pub fn new(isa: Isa) -> Option<Self> {
@@ -771,6 +1049,7 @@ impl Kernels {
                 conv_rows: conv_rows_portable,
                 cost_row: cost_row_portable,
                 upsample_row: upsample_row_portable,
+                splat: splat_portable,
             }),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2Fma => Some(x86::avx2_kernels()),

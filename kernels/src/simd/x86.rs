@@ -2,7 +2,7 @@
 
 use std::arch::x86_64::*;
 
-use super::{ConvJob, CostRow, Kernels, Portable, Simd, UpRow};
+use super::{ConvJob, CostRow, Kernels, Portable, Simd, SplatJob, UpRow};
 use crate::Isa;
 
 /// Token for AVX2 + FMA; only constructed inside `#[target_feature(enable = "avx2,fma")]`
@@ -96,6 +96,21 @@ impl Simd for Avx2 {
         // SAFETY: AVX available (token).
         unsafe { _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(a, _mm256_set1_ps(x))) as u32 }
     }
+    #[inline(always)]
+    fn floor(self, a: __m256) -> __m256 {
+        // SAFETY: AVX available (token).
+        unsafe { _mm256_floor_ps(a) }
+    }
+    #[inline(always)]
+    fn set_lanes(self, a: __m256, mask: u32, x: f32) -> __m256 {
+        // SAFETY: AVX2 available (token).
+        unsafe {
+            let bits = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+            let sel = _mm256_and_si256(_mm256_set1_epi32(mask as i32), bits);
+            let sel = _mm256_castsi256_ps(_mm256_cmpeq_epi32(sel, bits));
+            _mm256_blendv_ps(a, _mm256_set1_ps(x), sel)
+        }
+    }
 }
 
 impl Simd for Avx512 {
@@ -174,6 +189,16 @@ impl Simd for Avx512 {
         // SAFETY: AVX-512F available (token).
         unsafe { u32::from(_mm512_cmpeq_ps_mask(a, _mm512_set1_ps(x))) }
     }
+    #[inline(always)]
+    fn floor(self, a: __m512) -> __m512 {
+        // SAFETY: AVX-512F available (token).
+        unsafe { _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(a) }
+    }
+    #[inline(always)]
+    fn set_lanes(self, a: __m512, mask: u32, x: f32) -> __m512 {
+        // SAFETY: AVX-512F available (token).
+        unsafe { _mm512_mask_mov_ps(a, mask as u16, _mm512_set1_ps(x)) }
+    }
 }
 
 #[target_feature(enable = "avx2,fma")]
@@ -210,6 +235,30 @@ unsafe fn upsample_row_avx2_tf(row: &UpRow<'_>, out: &mut [f32]) {
 unsafe fn upsample_row_avx512_tf(row: &UpRow<'_>, out: &mut [f32]) {
     // SAFETY: caller checked the row; AVX-512F enabled.
     unsafe { super::upsample_row(Avx512(()), row, out) }
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn splat_avx2_tf(job: &SplatJob<'_>, out: &mut [f32]) {
+    // SAFETY: caller checked the job; AVX2+FMA enabled.
+    unsafe { super::splat_rows(Avx2(()), job, out) }
+}
+
+#[target_feature(enable = "avx512f")]
+unsafe fn splat_avx512_tf(job: &SplatJob<'_>, out: &mut [f32]) {
+    // SAFETY: caller checked the job; AVX-512F enabled.
+    unsafe { super::splat_rows(Avx512(()), job, out) }
+}
+
+fn splat_avx2(job: &SplatJob<'_>, out: &mut [f32]) {
+    job.check(out);
+    // SAFETY: only reachable after AVX2+FMA detection; `check` passed.
+    unsafe { splat_avx2_tf(job, out) }
+}
+
+fn splat_avx512(job: &SplatJob<'_>, out: &mut [f32]) {
+    job.check(out);
+    // SAFETY: only reachable after AVX-512F detection; `check` passed.
+    unsafe { splat_avx512_tf(job, out) }
 }
 
 #[target_feature(enable = "avx2,fma")]
@@ -267,6 +316,7 @@ pub(super) fn avx2_kernels() -> Kernels {
         conv_rows: conv_rows_avx2,
         cost_row: cost_row_avx2,
         upsample_row: upsample_row_avx2,
+        splat: splat_avx2,
     }
 }
 
@@ -277,6 +327,7 @@ pub(super) fn avx512_kernels() -> Kernels {
         conv_rows: conv_rows_avx512,
         cost_row: cost_row_avx512,
         upsample_row: upsample_row_avx512,
+        splat: splat_avx512,
     }
 }
 
