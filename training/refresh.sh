@@ -21,7 +21,7 @@ fi
 if [ "${2:-}" != "--no-commit" ]; then
   steps="$("$VENV/bin/python" -c "import json,sys; from safetensors import safe_open; f=safe_open('models/$name.safetensors','pt'); m=f.metadata(); print(m.get('trained_steps','?'), m.get('trained_hours','?'))")"
   paths=("models/$name.safetensors" "$run/log.jsonl" "$run/ckpt.pt")
-  [ "$name" = "fast" ] && paths+=("tests/fixtures/golden.safetensors")
+  [ "$name" = "fast" ] && paths+=("tests/fixtures/golden.safetensors" "tests/fixtures/README.md")
   for i in 1 2 3 4 5; do [ -e .git/index.lock ] && sleep 1; done
   git add "${paths[@]}"
   git commit -q -m "models/$name: re-export best checkpoint (steps, hours: $steps), regenerate fixtures" -- "${paths[@]}"
