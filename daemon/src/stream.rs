@@ -392,6 +392,7 @@ impl RunningStream {
             slot: slot.clone(),
             stop: stop.clone(),
             last_sequence_by_camera: HashMap::new(),
+            highest_sequence_by_camera: HashMap::new(),
             telemetry: config.telemetry.clone(),
         };
         let worker = Worker {
@@ -516,7 +517,12 @@ struct Receiver {
     counters: Arc<Counters>,
     slot: Arc<Slot>,
     stop: Arc<AtomicBool>,
+    /// Sequence of each camera's last valid frame (the backwards check).
     last_sequence_by_camera: HashMap<u128, u64>,
+    /// Highest sequence taken from each camera, valid or not: frames
+    /// overwritten before the daemon took them are the gaps above it (an
+    /// invalid frame was taken and answered, so it is not a gap).
+    highest_sequence_by_camera: HashMap<u128, u64>,
     telemetry: Option<crate::telemetry::TelemetryHandle>,
 }
 
@@ -622,6 +628,21 @@ impl Receiver {
 
         let camera = sample.origin().value();
         let previous = self.last_sequence_by_camera.get(&camera).copied();
+        let highest = self.highest_sequence_by_camera.get(&camera).copied();
+        match highest {
+            Some(highest) if header.sequence <= highest => {}
+            _ => {
+                if let Some(highest) = highest
+                    && header.sequence > highest + 1
+                {
+                    self.counters
+                        .unseen
+                        .fetch_add(header.sequence - highest - 1, Ordering::Relaxed);
+                }
+                self.highest_sequence_by_camera
+                    .insert(camera, header.sequence);
+            }
+        }
         let result = validate_frame(&header, sample.payload().len(), &self.name, &self.limits)
             .and_then(|geometry| match previous {
                 Some(previous) if header.sequence <= previous => {
@@ -656,13 +677,6 @@ impl Receiver {
                 return;
             }
         };
-        if let Some(previous) = previous
-            && header.sequence > previous + 1
-        {
-            self.counters
-                .unseen
-                .fetch_add(header.sequence - previous - 1, Ordering::Relaxed);
-        }
         self.last_sequence_by_camera.insert(camera, header.sequence);
         let taken = Taken {
             sample,
