@@ -668,6 +668,24 @@ impl<S: Service> Camera<S> {
         &self.stream
     }
 
+    /// Waits until at least one daemon subscribes to the stream's frames, or
+    /// `timeout` passes; returns whether one did. The daemon creates a stream's
+    /// services before it subscribes, so a camera that sends right after
+    /// connecting calls this first to avoid sending to nobody.
+    pub fn wait_for_daemon(&self, timeout: Duration) -> bool {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        let start = Instant::now();
+        loop {
+            if self._frames.dynamic_config().number_of_subscribers() > 0 {
+                return true;
+            }
+            if start.elapsed() >= timeout {
+                return false;
+            }
+            std::thread::sleep(OPEN_RETRY_PERIOD);
+        }
+    }
+
     /// Sequence number the next [`Camera::loan`] assigns.
     pub fn next_sequence(&self) -> u64 {
         self.next_sequence

@@ -214,6 +214,8 @@ pub fn run_session<S: Service>(
         first.pair_bytes(),
         Some(options.wait_for_daemon),
     )?;
+    // Frames sent before the daemon subscribes would reach nobody.
+    camera.wait_for_daemon(options.wait_for_daemon);
     let mut summary = Summary::default();
     // Frames a daemon received and that await their answer: sequence -> (frame index).
     let mut outstanding: BTreeMap<u64, u64> = BTreeMap::new();

@@ -66,7 +66,7 @@ pub struct DaemonArgs {
     #[arg(long, value_name = "FRAMES", default_value_t = 4)]
     pub warm_max_gap: u64,
     /// Start cold when capture times are further apart than this.
-    #[arg(long, value_name = "MS", default_value_t = 500)]
+    #[arg(long, value_name = "MS", default_value_t = 1000)]
     pub warm_max_pause_ms: u64,
     /// Recompute a warm frame cold when its final residual exceeds this many
     /// times the stream's typical cold final residual.

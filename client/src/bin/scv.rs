@@ -196,6 +196,12 @@ fn send(domain: &str, args: SendArgs) -> anyhow::Result<()> {
     let subscriber = StreamSubscriber::connect(&node, &args.stream, true, Some(timeout))?;
     let spec = FrameSpec::packed(pair.width, pair.height, pair.pixel_format);
     let mut camera = Camera::connect(&node, &args.stream, spec.pair_bytes(), Some(timeout))?;
+    anyhow::ensure!(
+        camera.wait_for_daemon(timeout),
+        "no daemon subscribed to stream {} within {:?}",
+        args.stream,
+        timeout
+    );
     let mut frame = camera.loan(&spec)?;
     if args.reset {
         frame.header_mut().flags |= scv_client::protocol::FLAG_RESET_WARM_START;
