@@ -62,6 +62,26 @@ impl ModelConfig {
         max_disparity_px: 192,
     };
 
+    /// The `paper` preset of docs/model.md (SCV-like widths: 256-d features,
+    /// 128 hidden, 3x3 GRU).
+    pub const PAPER: Self = Self {
+        stem_channels: 64,
+        trunk_channels: 128,
+        res_blocks: 2,
+        feature_channels: 256,
+        hidden_channels: 128,
+        context_channels: 128,
+        motion_channels: 128,
+        gru_kernel: 3,
+        head_channels: 128,
+        upsample_channels: 128,
+        top_k: 8,
+        radius: 4,
+        levels: 5,
+        iters: 8,
+        max_disparity_px: 192,
+    };
+
     /// The `accurate` preset of docs/model.md.
     pub const ACCURATE: Self = Self {
         stem_channels: 32,

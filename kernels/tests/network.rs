@@ -168,6 +168,32 @@ fn engine_matches_reference_cold_and_warm_on_every_isa() {
     }
 }
 
+/// The `paper` preset (SCV widths) runs in the engine too, on every ISA.
+#[test]
+fn paper_preset_matches_reference_on_every_isa() {
+    let cfg = ModelConfig::PAPER;
+    let model = model(&cfg);
+    let (w, h) = (37, 21);
+    let (l, r) = synthetic_pair(w, h, 4, 3);
+    let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let cold = reference::forward(&model, &left, &right, 2, None);
+    for isa in isas() {
+        let mut e = engine(&model, isa, 2);
+        let mut out = vec![0.0; w * h];
+        let rep = e
+            .infer(left, right, &req(2, WarmStart::Cold), &mut out)
+            .unwrap();
+        assert_eq!(rep.iters_run, 2);
+        compare(
+            &format!("paper/{isa}/cold"),
+            e.internals().unwrap(),
+            &out,
+            &cold,
+        );
+    }
+}
+
 #[test]
 fn pixel_formats_and_strides_read_the_same_image() {
     let model = model(&ModelConfig::FAST);
