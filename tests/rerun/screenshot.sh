@@ -3,7 +3,7 @@
 # Chromium (software GL) and save a screenshot.
 #
 # Usage: screenshot.sh FILE.rrd OUT.png [WIDTHxHEIGHT] [VIRTUAL_TIME_MS]
-# Needs `rerun` (the venv's) and `chromium` on PATH; picks free ports itself.
+# Needs `rerun` (the venv's) and Chromium ($CHROMIUM, else `chromium` on PATH); picks free ports itself.
 set -euo pipefail
 rrd="$1"; out="$2"; size="${3:-1600x1000}"; budget="${4:-40000}"
 free_port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
@@ -22,7 +22,7 @@ for _ in $(seq 1 300); do
   sleep 0.1
 done
 url="http://127.0.0.1:${web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A${grpc_port}%2Fproxy&renderer=webgl"
-chromium --headless=new --no-sandbox --use-angle=swiftshader --enable-unsafe-swiftshader \
+"${CHROMIUM:-chromium}" --headless=new --no-sandbox --use-angle=swiftshader --enable-unsafe-swiftshader \
   --disable-background-networking --disable-component-update --disable-sync --no-first-run \
   --disable-quic --user-data-dir="$work/profile" --window-size="${size/x/,}" \
   --virtual-time-budget="$budget" --screenshot="$out" "$url" >"$work/chromium.log" 2>&1 || {

@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::OnceLock;
 
 /// The workspace root (the directory holding the root `Cargo.toml`).
 pub fn workspace_root() -> PathBuf {
@@ -12,26 +13,52 @@ pub fn workspace_root() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from("."))
 }
 
-/// The path of a workspace binary (`scvd`, `scv`) built in the same profile and
+/// The path of a workspace binary (`scvd`, `scv`, ...) in the same profile and
 /// target directory as the running test executable.
 ///
-/// Test executables live in `<target>/<profile>/deps/`; binaries in
-/// `<target>/<profile>/`. Run `cargo build --release --workspace --bins` first
-/// (the test command in the README does).
+/// Test executables live in `<target>/<profile>/deps/`, binaries in
+/// `<target>/<profile>/`. `cargo test` does not build other packages'
+/// binaries, so the first call runs `cargo build --workspace --bins` in the
+/// test's profile and target directory (a no-op when they are up to date).
 pub fn binary(name: &str) -> PathBuf {
+    static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
     let exe = std::env::current_exe().unwrap_or_else(|_| PathBuf::from(name));
     let profile_dir = exe
         .parent()
         .and_then(Path::parent)
         .map(Path::to_path_buf)
         .unwrap_or_else(|| PathBuf::from("."));
+    let built = BUILT.get_or_init(|| build_binaries(&profile_dir));
+    if let Err(err) = built {
+        panic!("building the workspace binaries failed: {err}");
+    }
     let path = profile_dir.join(name);
-    assert!(
-        path.exists(),
-        "binary {} not found; build it with `cargo build --release --workspace --bins`",
-        path.display()
-    );
+    assert!(path.exists(), "binary {} was not built", path.display());
     path
+}
+
+fn build_binaries(profile_dir: &Path) -> Result<(), String> {
+    let profile = profile_dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or_else(|| format!("no profile in {}", profile_dir.display()))?;
+    let target_dir = profile_dir
+        .parent()
+        .ok_or_else(|| format!("no target dir above {}", profile_dir.display()))?;
+    let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.current_dir(workspace_root())
+        .args(["build", "--workspace", "--bins", "--profile"])
+        .arg(if profile == "debug" { "dev" } else { profile })
+        .env("CARGO_TARGET_DIR", target_dir);
+    let status = cmd
+        .status()
+        .map_err(|e| format!("cargo could not be started: {e}"))?;
+    if status.success() {
+        Ok(())
+    } else {
+        Err(format!("cargo build exited with {status}"))
+    }
 }
 
 /// The pinned Python venv (`training/requirements.txt`): `$SCV_VENV` when the
@@ -63,3 +90,26 @@ pub fn rerun_cli() -> PathBuf {
 }
 
 pub mod procs;
+
+/// A Chromium for the Rerun web-viewer test: `chromium` on PATH, installed
+/// once with `.ci/chromium.sh` (Debian's package) when it is missing.
+pub fn chromium() -> PathBuf {
+    static FOUND: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    let found = FOUND.get_or_init(|| {
+        let out = Command::new(workspace_root().join(".ci/chromium.sh"))
+            .output()
+            .map_err(|e| format!(".ci/chromium.sh could not be started: {e}"))?;
+        if out.status.success() {
+            Ok(PathBuf::from(String::from_utf8_lossy(&out.stdout).trim()))
+        } else {
+            Err(format!(
+                ".ci/chromium.sh failed: {}",
+                String::from_utf8_lossy(&out.stderr)
+            ))
+        }
+    });
+    match found {
+        Ok(path) => path.clone(),
+        Err(err) => panic!("no Chromium for the viewer test: {err}"),
+    }
+}

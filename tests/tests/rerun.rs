@@ -2,8 +2,8 @@
 //! CLI and Python SDK check what is in it, and the web viewer in headless
 //! Chromium renders it (the screenshot must not be blank).
 //!
-//! Needs the venv (`.ci/venv.sh`) and `chromium` on PATH (`.ci/test`
-//! installs it). Every child runs under a watchdog.
+//! The venv (`.ci/venv.sh`) and Chromium (`.ci/chromium.sh`) are built or
+//! installed on first use. Every child runs under a watchdog.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -206,7 +206,11 @@ fn web_viewer_renders_a_recording() {
     for budget_ms in ["60000", "120000", "240000"] {
         let mut render =
             with_venv_path(scv_e2e::workspace_root().join("tests/rerun/screenshot.sh"));
-        render.arg(&rrd).arg(&shot).args(["1600x1000", budget_ms]);
+        render
+            .env("CHROMIUM", scv_e2e::chromium())
+            .arg(&rrd)
+            .arg(&shot)
+            .args(["1600x1000", budget_ms]);
         ok(render);
         let mut check = Command::new(scv_e2e::python());
         check
