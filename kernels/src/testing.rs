@@ -28,6 +28,13 @@ impl Rng {
         let u = (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
         lo + (hi - lo) * u
     }
+
+    /// `n` values uniform in `[-amplitude, amplitude)`.
+    pub fn vec(&mut self, n: usize, amplitude: f32) -> Vec<f32> {
+        (0..n)
+            .map(|_| self.uniform(-amplitude, amplitude))
+            .collect()
+    }
 }
 
 /// Tensors of a model: name to `(shape, values)`.

@@ -15,10 +15,6 @@ fn isas() -> Vec<Isa> {
     Isa::available()
 }
 
-fn random(rng: &mut Rng, n: usize, a: f32) -> Vec<f32> {
-    (0..n).map(|_| rng.uniform(-a, a)).collect()
-}
-
 struct Case {
     name: &'static str,
     cis: Vec<usize>,
@@ -100,10 +96,10 @@ fn conv2d_matches_reference_on_every_isa() {
         let inputs: Vec<Vec<f32>> = case
             .cis
             .iter()
-            .map(|&c| random(&mut rng, c * case.h * case.w, 1.0))
+            .map(|&c| rng.vec(c * case.h * case.w, 1.0))
             .collect();
-        let weight = random(&mut rng, case.co * ci * case.k * case.k, 0.5);
-        let bias = random(&mut rng, case.co, 0.5);
+        let weight = rng.vec(case.co * ci * case.k * case.k, 0.5);
+        let bias = rng.vec(case.co, 0.5);
         let p0 = Conv2d {
             inputs: inputs
                 .iter()
@@ -121,7 +117,7 @@ fn conv2d_matches_reference_on_every_isa() {
             addend: None,
         };
         let (oh, ow) = p0.out_size();
-        let addend = random(&mut rng, oh * ow * case.co, 1.0);
+        let addend = rng.vec(oh * ow * case.co, 1.0);
         let p = Conv2d {
             addend: case.addend.then_some(addend.as_slice()),
             ..p0
@@ -165,8 +161,8 @@ fn conv2d_matches_reference_on_every_isa() {
 fn conv2d_fails_on_wrong_weights() {
     // A deliberately wrong oracle input must be caught (the test can fail).
     let mut rng = Rng::new(3);
-    let x = random(&mut rng, 16 * 5 * 9, 1.0);
-    let w = random(&mut rng, 16 * 16 * 9, 0.5);
+    let x = rng.vec(16 * 5 * 9, 1.0);
+    let w = rng.vec(16 * 16 * 9, 0.5);
     let b = vec![0.0; 16];
     let p = Conv2d {
         inputs: vec![(&x, 16)],
@@ -190,7 +186,7 @@ fn conv2d_fails_on_wrong_weights() {
 }
 
 fn normalised(rng: &mut Rng, n: usize, f: usize) -> Vec<f32> {
-    let mut v = random(rng, n * f, 1.0);
+    let mut v = rng.vec(n * f, 1.0);
     for px in v.chunks_mut(f) {
         let norm = px.iter().map(|x| x * x).sum::<f32>().sqrt();
         px.iter_mut().for_each(|x| *x /= norm);
@@ -257,8 +253,8 @@ fn cost_topk_matches_reference_on_every_isa() {
 fn convex_upsample_matches_reference_on_every_isa() {
     let mut rng = Rng::new(5);
     for &(h, w, height, width) in &[(4, 6, 16, 24), (3, 5, 10, 17), (1, 1, 3, 2)] {
-        let mask = random(&mut rng, h * w * 144, 4.0);
-        let disp = random(&mut rng, h * w, 20.0);
+        let mask = rng.vec(h * w * 144, 4.0);
+        let disp = rng.vec(h * w, 20.0);
         let expected = reference::convex_upsample(
             &Map::from_hwc(144, h, w, &mask),
             &Map {
@@ -317,12 +313,12 @@ fn fused_gru_epilogues_match_reference_and_unfused_on_every_isa() {
         (20, 5, 2, 7, 3),
     ] {
         let n = h * w;
-        let hid = random(&mut rng, n * hc, 1.0);
-        let mot = random(&mut rng, n * m, 1.0);
+        let hid = rng.vec(n * hc, 1.0);
+        let mot = rng.vec(n * m, 1.0);
         let ci = hc + m;
-        let wzr = random(&mut rng, 2 * hc * ci * k * k, 0.3);
-        let bzr = random(&mut rng, 2 * hc, 0.3);
-        let ctx_zr = random(&mut rng, n * 2 * hc, 1.0);
+        let wzr = rng.vec(2 * hc * ci * k * k, 0.3);
+        let bzr = rng.vec(2 * hc, 0.3);
+        let ctx_zr = rng.vec(n * 2 * hc, 1.0);
         let pzr = Conv2d {
             inputs: vec![(&hid, hc), (&mot, m)],
             in_h: h,
@@ -349,9 +345,9 @@ fn fused_gru_epilogues_match_reference_and_unfused_on_every_isa() {
             }
         }
         let packed_zr = kernels::pack(&pzr);
-        let wq = random(&mut rng, hc * ci * k * k, 0.3);
-        let bq = random(&mut rng, hc, 0.3);
-        let ctx_q = random(&mut rng, n * hc, 1.0);
+        let wq = rng.vec(hc * ci * k * k, 0.3);
+        let bq = rng.vec(hc, 0.3);
+        let ctx_q = rng.vec(n * hc, 1.0);
         for isa in isas() {
             let mut zr = vec![f32::NAN; n * 2 * hc];
             let epi = kernels::GruEpilogue::MulUpper { h: &hid, split: hc };
@@ -420,7 +416,7 @@ fn splat_matches_reference_exactly_on_every_isa() {
     let mut rng = Rng::new(29);
     for &(h, w, k, levels, radius) in &[(3, 17, 8, 5, 4), (2, 9, 5, 3, 2), (1, 13, 19, 4, 6)] {
         let n = h * w;
-        let cost: Vec<f32> = random(&mut rng, n * k, 10.0);
+        let cost: Vec<f32> = rng.vec(n * k, 10.0);
         let disp: Vec<f32> = (0..n).map(|_| rng.uniform(-5.0, 60.0)).collect();
         // Candidates near the disparity, far away, and exact integer offsets (a == 0).
         let cand: Vec<f32> = (0..n * k)

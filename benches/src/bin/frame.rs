@@ -11,8 +11,25 @@ use std::time::{Duration, Instant};
 use scv_kernels::testing::{Rng, synthetic_pair};
 use scv_kernels::*;
 
-fn arg(name: &str) -> Option<String> {
-    std::env::args().skip_while(|a| a != name).nth(1)
+/// Whole-frame benchmark of the Rust engine, then sparse vs dense cost volume.
+#[derive(Debug, clap::Parser)]
+struct Args {
+    /// Timed runs per cell (the median is printed).
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+    /// Weights file (default: the shipped fast model).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Frame sizes, WIDTHxHEIGHT, comma separated.
+    #[arg(long, value_delimiter = ',', value_parser = parse_size,
+          default_value = "640x480,1242x375,1920x1080")]
+    sizes: Vec<(usize, usize)>,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    s.split_once('x')
+        .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+        .ok_or_else(|| format!("{s:?} is not WIDTHxHEIGHT"))
 }
 
 fn median(mut v: Vec<Duration>) -> f64 {
@@ -35,17 +52,11 @@ fn peak_rss_mib() -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
-    let reps: usize = arg("--reps").and_then(|v| v.parse().ok()).unwrap_or(5);
-    let model_path = arg("--model").map_or_else(
-        || PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/fast.safetensors"),
-        PathBuf::from,
-    );
-    let sizes: Vec<(usize, usize)> = arg("--sizes")
-        .unwrap_or_else(|| "640x480,1242x375,1920x1080".to_owned())
-        .split(',')
-        .filter_map(|s| s.split_once('x'))
-        .filter_map(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
-        .collect();
+    let Args { reps, model, sizes } = <Args as clap::Parser>::parse();
+    let reps = reps.max(1);
+    let model_path = model.unwrap_or_else(|| {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/fast.safetensors")
+    });
     let model = Arc::new(Model::load(&model_path)?);
     let isa = Isa::from_env_or_best()?;
     println!(

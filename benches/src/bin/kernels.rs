@@ -24,10 +24,6 @@ fn median_time(reps: usize, mut f: impl FnMut()) -> Duration {
     times[reps / 2]
 }
 
-fn random(rng: &mut Rng, n: usize) -> Vec<f32> {
-    (0..n).map(|_| rng.uniform(-1.0, 1.0)).collect()
-}
-
 struct Layer {
     name: &'static str,
     cis: Vec<usize>,
@@ -226,13 +222,14 @@ fn main() {
         let inputs: Vec<Vec<f32>> = layer
             .cis
             .iter()
-            .map(|&c| random(&mut rng, c * layer.h * layer.w))
+            .map(|&c| rng.vec(c * layer.h * layer.w, 1.0))
             .collect();
-        let weight: Vec<f32> = random(&mut rng, layer.co * ci * layer.k * layer.k)
+        let weight: Vec<f32> = rng
+            .vec(layer.co * ci * layer.k * layer.k, 1.0)
             .iter()
             .map(|v| v * 0.2)
             .collect();
-        let bias = random(&mut rng, layer.co);
+        let bias = rng.vec(layer.co, 1.0);
         let mut p = Conv2d {
             inputs: inputs
                 .iter()
@@ -250,7 +247,7 @@ fn main() {
             addend: None,
         };
         let (oh, ow) = p.out_size();
-        let addend = random(&mut rng, oh * ow * layer.co);
+        let addend = rng.vec(oh * ow * layer.co, 1.0);
         if layer.addend {
             p.addend = Some(&addend);
         }
@@ -310,8 +307,8 @@ fn main() {
             }
             v
         };
-        let fl = norm(random(&mut rng, h * w * f));
-        let fr = norm(random(&mut rng, h * w * f));
+        let fl = norm(rng.vec(h * w * f, 1.0));
+        let fr = norm(rng.vec(h * w * f, 1.0));
         let flops = 2.0 * (h * w * dq * f) as f64;
         let (ml, mr) = (Map::from_hwc(f, h, w, &fl), Map::from_hwc(f, h, w, &fr));
         let t_naive = median_time(1, || {
@@ -341,8 +338,9 @@ fn main() {
     // Sparse displacement splat of the top-K (once per GRU iteration).
     if wanted("splat") || wanted("gru") {
         let (k, levels, radius) = (c.top_k, c.levels, c.radius);
-        let cost = random(&mut rng, h * w * k);
-        let disp: Vec<f32> = random(&mut rng, h * w)
+        let cost = rng.vec(h * w * k, 1.0);
+        let disp: Vec<f32> = rng
+            .vec(h * w, 1.0)
             .iter()
             .map(|v| 24.0 + 20.0 * v)
             .collect();
@@ -379,8 +377,8 @@ fn main() {
     }
     // Convex upsampling (9-way softmax + weighted sum per output pixel).
     if wanted("upsample") {
-        let mask = random(&mut rng, h * w * 144);
-        let disp = random(&mut rng, h * w);
+        let mask = rng.vec(h * w * 144, 1.0);
+        let disp = rng.vec(h * w, 1.0);
         let (height, width) = (375, 1242);
         // Per output pixel: 9 exp (~15 flops each) + 9 max + 9 fma + 1 div, counted as 170 flops.
         let flops = 170.0 * (height * width) as f64;
