@@ -304,7 +304,7 @@ fn exp_matches_std_on_every_isa() {
 #[test]
 fn fused_gru_epilogues_match_reference_and_unfused_on_every_isa() {
     let mut rng = Rng::new(23);
-    // (hidden channels, motion channels, h, w, k): the fast and accurate GRU shapes, plus
+    // (hidden channels, motion channels, h, w, k): the fast GRU shape, a 3x3 GRU (paper), plus
     // channel counts that put the r/z split inside a vector.
     for &(hc, m, h, w, k) in &[
         (32, 31, 4, 23, 1),

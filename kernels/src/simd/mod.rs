@@ -55,6 +55,8 @@ pub(crate) trait Simd: Copy {
     fn floor(self, a: Self::V) -> Self::V;
     /// `a` with the lanes whose bit is set in `mask` replaced by `x`.
     fn set_lanes(self, a: Self::V, mask: u32, x: f32) -> Self::V;
+    /// `acc + x` in the lanes where `a == b`, `acc` (unchanged, bit for bit) elsewhere.
+    fn add_where_eq(self, acc: Self::V, a: Self::V, b: Self::V, x: Self::V) -> Self::V;
 }
 
 /// The portable tier: 8-lane arrays the compiler vectorises for the baseline target.
@@ -145,6 +147,10 @@ impl Simd for Portable {
     #[inline(always)]
     fn set_lanes(self, a: Self::V, mask: u32, x: f32) -> Self::V {
         std::array::from_fn(|i| if mask >> i & 1 != 0 { x } else { a[i] })
+    }
+    #[inline(always)]
+    fn add_where_eq(self, acc: Self::V, a: Self::V, b: Self::V, x: Self::V) -> Self::V {
+        std::array::from_fn(|i| if a[i] == b[i] { acc[i] + x[i] } else { acc[i] })
     }
 }
 
@@ -841,81 +847,149 @@ pub(crate) struct SplatJob<'a> {
     pub radius: usize,
 }
 
-/// Accumulator slots of the splat (all levels, bins plus dump slots).
+/// Accumulator slots of the splat (`levels * (2 * radius + 1)` at most).
 const SPLAT_MAX_SLOTS: usize = 1024;
+/// Candidates transposed per block in the splat.
+const SPLAT_BLOCK: usize = 16;
 
 impl SplatJob<'_> {
     fn check(&self, out: &[f32]) {
         let n = self.disp.len();
         assert!(self.k >= 1 && self.levels >= 1 && self.levels <= 32 && self.radius <= 1 << 20);
         assert!(self.cost.len() >= n * self.k && self.cand.len() >= n * self.k);
-        assert!(self.levels * (2 * self.radius + 6) <= SPLAT_MAX_SLOTS);
+        assert!(self.levels * (2 * self.radius + 1) <= SPLAT_MAX_SLOTS);
         assert_eq!(out.len(), n * self.levels * (2 * self.radius + 1));
+    }
+}
+
+/// One level of one candidate block of the splat, for [`splat_bins`].
+struct SplatLevel<'a, V> {
+    /// Current disparity of the group's pixels.
+    d0: V,
+    /// `2^-level`.
+    inv: V,
+    /// Candidate-major costs and candidate disparities, `kb` rows of LANES.
+    cbuf: &'a [f32],
+    dbuf: &'a [f32],
+    kb: usize,
+}
+
+/// Adds the block's terms to `NB` consecutive bins, the first being bin `bin0`.
+///
+/// # Safety
+/// `slots` holds `NB * LANES` values; `cbuf`/`dbuf` hold `kb * LANES`.
+#[inline(always)]
+unsafe fn splat_bins<S: Simd, const NB: usize>(
+    s: S,
+    lv: &SplatLevel<'_, S::V>,
+    slots: &mut [f32],
+    bin0: f32,
+) {
+    let lanes = S::LANES;
+    debug_assert!(slots.len() >= NB * lanes && lv.cbuf.len() >= lv.kb * lanes);
+    let one = s.splat(1.0);
+    // SAFETY (whole body): the loads and stores stay within `slots`, `cbuf` and `dbuf` as the
+    // function's contract states.
+    unsafe {
+        let mut a: [S::V; NB] = std::array::from_fn(|b| s.load(slots.as_ptr().add(b * lanes)));
+        for jj in 0..lv.kb {
+            let c = s.load(lv.cbuf.as_ptr().add(jj * lanes));
+            let dd = s.sub(s.load(lv.dbuf.as_ptr().add(jj * lanes)), lv.d0);
+            let r = s.mul(dd, lv.inv);
+            let fl = s.floor(r);
+            let frac = s.sub(r, fl);
+            let w0 = s.mul(s.sub(one, frac), c);
+            let w1 = s.mul(frac, c);
+            for (b, av) in a.iter_mut().enumerate() {
+                let bin = bin0 + b as f32;
+                *av = s.add_where_eq(*av, fl, s.splat(bin), w0);
+                *av = s.add_where_eq(*av, fl, s.splat(bin - 1.0), w1);
+            }
+        }
+        for (b, av) in a.iter().enumerate() {
+            s.store(slots.as_mut_ptr().add(b * lanes), *av);
+        }
     }
 }
 
 /// # Safety
 /// `job.check(out)` must have passed.
+///
+/// Pixels go in the lanes: a group of `LANES` pixels is transposed to candidate-major order,
+/// then every bin of every level compares each candidate's `floor(r)` with its own index and
+/// adds `(1 - a) * cost` (equal) or `a * cost` (one below) under that mask. Bins outside the
+/// range are never touched, so nothing is scattered; each bin still sums its terms in candidate
+/// order with the reference's products, so the result is bit-identical to it.
 #[inline(always)]
 unsafe fn splat_rows<S: Simd>(s: S, job: &SplatJob<'_>, out: &mut [f32]) {
     let lanes = S::LANES;
     let (k, radius) = (job.k, job.radius);
     let bins = 2 * radius + 1;
     let nc = job.levels * bins;
-    // Per level: slot `b + radius + 2` holds bin `b`; slots 0, 1 and the last three catch the
-    // terms that fall outside (floor(r) clamped to `-radius - 2 ..= radius + 1`).
-    let sb = bins + 5;
-    let lo = s.splat(-(radius as f32) - 2.0);
-    let hi = s.splat(radius as f32 + 1.0);
-    let off = s.splat(radius as f32 + 2.0);
-    let one = s.splat(1.0);
-    let mut acc = [0f32; SPLAT_MAX_SLOTS];
-    let mut w0 = [0f32; 16];
-    let mut w1 = [0f32; 16];
-    let mut slot = [0f32; 16];
-    for (px, px_out) in out.chunks_exact_mut(nc).enumerate() {
-        acc[..job.levels * sb].fill(0.0);
-        let d0 = s.splat(job.disp[px]);
+    let n = job.disp.len();
+    let mut acc = [0f32; SPLAT_MAX_SLOTS * 16];
+    let mut cbuf = [0f32; SPLAT_BLOCK * 16];
+    let mut dbuf = [0f32; SPLAT_BLOCK * 16];
+    let mut dtmp = [0f32; 16];
+    let mut g = 0;
+    while g < n {
+        let nv = (n - g).min(lanes);
+        acc[..nc * lanes].fill(0.0);
+        dtmp[..lanes].fill(0.0);
+        dtmp[..nv].copy_from_slice(&job.disp[g..g + nv]);
+        // SAFETY: `dtmp` holds 16 >= LANES values.
+        let d0 = unsafe { s.load(dtmp.as_ptr()) };
         let mut j0 = 0;
         while j0 < k {
-            let n = (k - j0).min(lanes);
-            // SAFETY: `check` guarantees `k` values per pixel in `cost` and `cand`; `n` values
-            // from `px * k + j0` stay inside this pixel's row; the scratch arrays hold 16.
-            let (c, dd) = unsafe {
-                let cp = job.cost.as_ptr().add(px * k + j0);
-                let dp = job.cand.as_ptr().add(px * k + j0);
-                if n == lanes {
-                    (s.load(cp), s.sub(s.load(dp), d0))
-                } else {
-                    (load_partial(s, cp, n), s.sub(load_partial(s, dp, n), d0))
+            let kb = (k - j0).min(SPLAT_BLOCK);
+            // Transpose: lane `i` of block row `jj` is candidate `j0 + jj` of pixel `g + i`;
+            // lanes past the group's end carry cost 0 and are never written out.
+            if nv < lanes {
+                cbuf.fill(0.0);
+                dbuf.fill(0.0);
+            }
+            let cost = &job.cost[g * k..(g + nv) * k];
+            let cand = &job.cand[g * k..(g + nv) * k];
+            for i in 0..nv {
+                let (cr, dr) = (
+                    &cost[i * k + j0..i * k + j0 + kb],
+                    &cand[i * k + j0..i * k + j0 + kb],
+                );
+                for jj in 0..kb {
+                    cbuf[jj * lanes + i] = cr[jj];
+                    dbuf[jj * lanes + i] = dr[jj];
                 }
-            };
+            }
             let mut inv = 1.0f32;
             for l in 0..job.levels {
-                let r = s.mul(dd, s.splat(inv));
-                let b0 = s.floor(r);
-                let a = s.sub(r, b0);
-                // SAFETY: the scratch arrays hold 16 >= LANES values.
-                unsafe {
-                    s.store(w0.as_mut_ptr(), s.mul(s.sub(one, a), c));
-                    s.store(w1.as_mut_ptr(), s.mul(a, c));
-                    s.store(slot.as_mut_ptr(), s.add(s.min(s.max(b0, lo), hi), off));
-                }
-                let base = l * sb;
-                for i in 0..n {
-                    // `as usize` saturates (NaN gives 0); the `min` keeps the index in range
-                    // whatever the float was.
-                    let sl = base + (slot[i] as usize).min(sb - 2);
-                    acc[sl] += w0[i];
-                    acc[sl + 1] += w1[i];
+                let lv = SplatLevel {
+                    d0,
+                    inv: s.splat(inv),
+                    cbuf: &cbuf,
+                    dbuf: &dbuf,
+                    kb,
+                };
+                let slots = &mut acc[l * bins * lanes..(l + 1) * bins * lanes];
+                if bins == 9 {
+                    // SAFETY: `slots` holds 9 * LANES values.
+                    unsafe { splat_bins::<S, 9>(s, &lv, slots, -(radius as f32)) };
+                } else {
+                    for (b0, chunk) in slots.chunks_mut(lanes).enumerate() {
+                        // SAFETY: every chunk holds LANES values.
+                        unsafe { splat_bins::<S, 1>(s, &lv, chunk, b0 as f32 - radius as f32) };
+                    }
                 }
                 inv *= 0.5;
             }
-            j0 += n;
+            j0 += kb;
         }
-        for l in 0..job.levels {
-            px_out[l * bins..(l + 1) * bins].copy_from_slice(&acc[l * sb + 2..l * sb + 2 + bins]);
+        for i in 0..nv {
+            let px_out = &mut out[(g + i) * nc..(g + i + 1) * nc];
+            for (ch, o) in px_out.iter_mut().enumerate() {
+                *o = acc[ch * lanes + i];
+            }
         }
+        g += nv;
     }
 }
 

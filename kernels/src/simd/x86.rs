@@ -111,6 +111,17 @@ impl Simd for Avx2 {
             _mm256_blendv_ps(a, _mm256_set1_ps(x), sel)
         }
     }
+    #[inline(always)]
+    fn add_where_eq(self, acc: __m256, a: __m256, b: __m256, x: __m256) -> __m256 {
+        // SAFETY: AVX available (token). Blending after the add keeps the other lanes' bits.
+        unsafe {
+            _mm256_blendv_ps(
+                acc,
+                _mm256_add_ps(acc, x),
+                _mm256_cmp_ps::<_CMP_EQ_OQ>(a, b),
+            )
+        }
+    }
 }
 
 impl Simd for Avx512 {
@@ -198,6 +209,11 @@ impl Simd for Avx512 {
     fn set_lanes(self, a: __m512, mask: u32, x: f32) -> __m512 {
         // SAFETY: AVX-512F available (token).
         unsafe { _mm512_mask_mov_ps(a, mask as u16, _mm512_set1_ps(x)) }
+    }
+    #[inline(always)]
+    fn add_where_eq(self, acc: __m512, a: __m512, b: __m512, x: __m512) -> __m512 {
+        // SAFETY: AVX-512F available (token).
+        unsafe { _mm512_mask_add_ps(acc, _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(a, b), acc, x) }
     }
 }
 
