@@ -93,9 +93,9 @@ class ScvConfig:
 PRESETS: dict[str, ScvConfig] = {
     "fast": ScvConfig(),
     "accurate": ScvConfig(
-        stem_channels=32, trunk_channels=64, res_blocks=2, feature_channels=64,
-        hidden_channels=64, context_channels=64, motion_channels=64, gru_kernel=3,
-        head_channels=64, upsample_channels=64),
+        stem_channels=24, trunk_channels=48, res_blocks=2, feature_channels=48,
+        hidden_channels=48, context_channels=48, motion_channels=48, gru_kernel=1,
+        head_channels=32, upsample_channels=48),
     "paper": ScvConfig(
         stem_channels=64, trunk_channels=128, res_blocks=2, feature_channels=256,
         hidden_channels=128, context_channels=128, motion_channels=128, gru_kernel=3,

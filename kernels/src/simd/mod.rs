@@ -888,8 +888,8 @@ unsafe fn splat_bins<S: Simd, const NB: usize>(
     let lanes = S::LANES;
     debug_assert!(slots.len() >= NB * lanes && lv.cbuf.len() >= lv.kb * lanes);
     let one = s.splat(1.0);
-    // SAFETY (whole body): the loads and stores stay within `slots`, `cbuf` and `dbuf` as the
-    // function's contract states.
+    // SAFETY: the loads and stores stay within `slots`, `cbuf` and `dbuf`, as the function's
+    // contract states.
     unsafe {
         let mut a: [S::V; NB] = std::array::from_fn(|b| s.load(slots.as_ptr().add(b * lanes)));
         for jj in 0..lv.kb {
