@@ -13,7 +13,7 @@
 //! ```
 
 use std::io::{Read as _, Write as _};
-use std::os::unix::net::{UnixListener, UnixStream};
+use std::os::unix::net::{UnixDatagram, UnixListener, UnixStream};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -275,6 +275,33 @@ fn socket_producer(path: &str, bytes: usize, args: &Args) -> anyhow::Result<()> 
     Ok(())
 }
 
+/// Wake-up floor consumer: a blocking read of 8-byte timestamps on a Unix datagram socket (the
+/// mechanism iceoryx2's events use underneath): what the OS alone costs to wake a sleeping
+/// process, with no payload at all.
+fn wake_consumer(path: &str, iterations: usize) -> anyhow::Result<()> {
+    let socket = UnixDatagram::bind(path)?;
+    println!("listening");
+    std::io::stdout().flush()?;
+    let mut stamp = [0u8; 8];
+    let mut latencies = Vec::with_capacity(iterations);
+    for _ in 0..iterations {
+        socket.recv(&mut stamp)?;
+        latencies.push(monotonic_nanos().saturating_sub(u64::from_le_bytes(stamp)));
+    }
+    print_latencies(latencies);
+    Ok(())
+}
+
+fn wake_producer(path: &str, args: &Args) -> anyhow::Result<()> {
+    let socket = UnixDatagram::unbound()?;
+    socket.connect(path)?;
+    for _ in 0..args.iterations {
+        socket.send(&monotonic_nanos().to_le_bytes())?;
+        std::thread::sleep(Duration::from_millis(args.gap_ms));
+    }
+    Ok(())
+}
+
 /// Runs one measurement: the consumer in a child process, the producer here.
 fn measure(
     args: &Args,
@@ -297,7 +324,7 @@ fn measure(
         .stdout(Stdio::piped())
         .spawn()?;
     let mut stdout = child.stdout.take().context("child stdout")?;
-    if role == "socket" {
+    if role == "socket" || role == "wake" {
         // Wait for "listening".
         let mut line = [0u8; 10];
         stdout.read_exact(&mut line)?;
@@ -329,6 +356,7 @@ fn main() -> anyhow::Result<()> {
         Some("frames") => return frames_consumer(&args.endpoint, args.iterations),
         Some("disparity") => return disparity_consumer(&args.endpoint, args.iterations),
         Some("socket") => return socket_consumer(&args.endpoint, args.bytes, args.iterations),
+        Some("wake") => return wake_consumer(&args.endpoint, args.iterations),
         Some(other) => anyhow::bail!("unknown role {other}"),
         None => {}
     }
@@ -336,11 +364,23 @@ fn main() -> anyhow::Result<()> {
         "hand-off latency, {} frames per cell, {} ms apart, consumer asleep until woken; p50 / p99 in us",
         args.iterations, args.gap_ms
     );
+    let us = |ns: u64| ns as f64 / 1000.0;
+    let wake_path = std::env::temp_dir().join(format!("bench{}wake.sock", std::process::id()));
+    std::fs::remove_file(&wake_path).ok();
+    let wake_str = wake_path.display().to_string();
+    let wake = measure(&args, "wake", 8, &wake_str, || {
+        wake_producer(&wake_str, &args)
+    })?;
+    std::fs::remove_file(&wake_path).ok();
+    println!(
+        "wake-up floor of this machine (8-byte Unix datagram to a sleeping process): p50 {:.1} / p99 {:.1}",
+        us(wake.0),
+        us(wake.1)
+    );
     println!(
         "{:<26} {:>10} {:>22} {:>22} {:>14}",
         "path", "bytes", "iceoryx2 p50/p99", "unix socket p50/p99", "p99 ratio"
     );
-    let us = |ns: u64| ns as f64 / 1000.0;
     for size in &args.sizes {
         let (width, height) = parse_size(size)?;
         let spec = FrameSpec::packed(width, height, PixelFormat::Rgb8);
