@@ -38,11 +38,23 @@ struct Layer {
     per_frame: usize,
 }
 
+/// Kernel throughput at the fast model's shapes (1242x375), every ISA and the naive reference,
+/// next to the machine's fp32 ceiling measured in the same run.
+#[derive(Debug, clap::Parser)]
+struct Args {
+    /// 3 timed runs per cell instead of 9.
+    #[arg(long)]
+    quick: bool,
+    /// Only the rows whose name contains this (e.g. `splat`, `gru`, `cost`).
+    #[arg(long)]
+    only: Option<String>,
+}
+
 fn main() {
-    let quick = std::env::args().any(|a| a == "--quick");
-    let only: Option<String> = std::env::args().skip_while(|a| a != "--only").nth(1);
+    let args = <Args as clap::Parser>::parse();
+    let only = args.only;
     let wanted = |name: &str| only.as_deref().is_none_or(|o| name.contains(o));
-    let reps = if quick { 3 } else { 9 };
+    let reps = if args.quick { 3 } else { 9 };
     let c = ModelConfig::FAST;
     let (h2, w2, h, w) = (188, 624, 94, 312);
     let (hc, m) = (c.hidden_channels, c.motion_channels);
@@ -189,13 +201,9 @@ fn main() {
     );
     let mut peaks = Vec::new();
     for isa in Isa::ALL {
-        match kernels::fma_peak(isa, 20_000_000 / isa.lanes()) {
+        match peak_gflops(isa) {
             None => println!("SKIPPED: {isa} not available"),
-            Some(_) => {
-                let best = (0..5)
-                    .filter_map(|_| kernels::fma_peak(isa, 20_000_000 / isa.lanes()))
-                    .map(|(f, s)| f / s / 1e9)
-                    .fold(0.0, f64::max);
+            Some(best) => {
                 println!("fp32 ceiling ({isa} FMA chains, 1 core): {best:.1} GFLOP/s");
                 peaks.push((isa, best));
             }
@@ -416,4 +424,28 @@ fn main() {
     println!(
         "sum of the kernels of one cold frame (8 iterations), best ISA, 1 thread: {frame_ms:.1} ms"
     );
+    // The probe again: on a shared machine a disturbed first probe shows as a ceiling that
+    // moved (and percentages over 100%); the table is only as good as the two agree.
+    let again = Isa::available()
+        .into_iter()
+        .filter_map(peak_gflops)
+        .fold(0.0, f64::max);
+    println!(
+        "fp32 ceiling re-measured after the table: {again:.1} GFLOP/s (the table used {ceiling:.1}{})",
+        if (again - ceiling).abs() > 0.1 * ceiling {
+            "; they differ by more than 10%: the machine was disturbed, rerun"
+        } else {
+            ""
+        }
+    );
+}
+
+/// Best of 15 runs of the FMA-chain probe for `isa` (GFLOP/s, one core), `None` if the CPU
+/// lacks it.
+fn peak_gflops(isa: Isa) -> Option<f64> {
+    kernels::fma_peak(isa, 1000)?;
+    (0..15)
+        .filter_map(|_| kernels::fma_peak(isa, 20_000_000 / isa.lanes()))
+        .map(|(f, s)| f / s / 1e9)
+        .reduce(f64::max)
 }
