@@ -60,7 +60,7 @@ class DisparityHeader(ctypes.Structure):
         ("publish_time_nanos", ctypes.c_uint64),
         ("compute_nanos", ctypes.c_uint64),
         ("final_residual", ctypes.c_float),
-        ("reserved", ctypes.c_uint32),
+        ("taken_sequence_delta", ctypes.c_uint32),
         ("stream", ctypes.c_uint8 * 32),
         ("message", ctypes.c_uint8 * 128),
     ]
@@ -71,6 +71,16 @@ class DisparityHeader(ctypes.Structure):
 
     def message_text(self) -> str:
         return bytes(self.message).split(b"\0", 1)[0].decode("utf-8", "replace")
+
+    def overwritten_sequences(self) -> range:
+        """Sequences of this answer's camera overwritten in the frames queue
+        (never taken, no answer of their own): the open interval
+        (sequence - taken_sequence_delta, sequence). Apply it only to answers
+        to your own frames (match sequence and frame_send_time_nanos)."""
+        delta = self.taken_sequence_delta
+        if delta == 0:
+            return range(self.sequence, self.sequence)
+        return range(max(self.sequence - delta + 1, 0), self.sequence)
 
 
 assert ctypes.sizeof(FrameHeader) == 88

@@ -57,7 +57,8 @@ def main():
                 f"sequence {header.sequence} {scv.STATUS_NAMES.get(header.status, '?')} "
                 f"{header.width}x{header.height} {scv.START_NAMES.get(header.start, '?')} "
                 f"iters {header.iterations} median {float(np.median(disparity)):.3f} px "
-                f"latency {latency_ms:.1f} ms",
+                f"latency {latency_ms:.1f} ms "
+                f"overwritten before it {len(header.overwritten_sequences())}",
                 flush=True,
             )
             del disparity

@@ -526,6 +526,13 @@ impl FrameSpec {
 
 /// A camera: publishes stereo pairs on a stream and wakes the daemon.
 ///
+/// Answers come on a [`StreamSubscriber`] opened `with_answers`. A camera
+/// that accounts for every frame keeps the [`Sent`] of each frame until
+/// one of two things happens: the answer it [`Sent::is_answered_by`]
+/// arrives, or an answer to a later frame of its own lists it in
+/// [`Sent::overwritten_sequences`] (overwritten in the frames queue, never
+/// taken, no answer of its own).
+///
 /// ```no_run
 /// use iceoryx2::prelude::ipc;
 /// use scv_client::ipc::{Camera, FrameSpec, create_node};
@@ -569,6 +576,32 @@ pub struct Sent {
     pub receivers: usize,
     /// When it was sent (`CLOCK_MONOTONIC` ns).
     pub send_time_nanos: u64,
+}
+
+impl Sent {
+    /// Whether `answer` answers this frame: same sequence and the same send
+    /// time echoed in `frame_send_time_nanos`. The answers service carries
+    /// the answers of every camera of the stream; this tells a camera's own
+    /// apart (two cameras would have to send the same sequence in the same
+    /// nanosecond to be confused).
+    pub fn is_answered_by(&self, answer: &DisparityHeader) -> bool {
+        answer.sequence == self.sequence && answer.frame_send_time_nanos == self.send_time_nanos
+    }
+
+    /// The sequences of this camera's frames that `answer` reports as
+    /// overwritten in the frames queue (never taken by the daemon, so never
+    /// answered): [`DisparityHeader::overwritten_sequences`] when `answer`
+    /// answers this frame ([`Sent::is_answered_by`]), else an empty range
+    /// (another camera's gap says nothing about this camera's frames).
+    /// Frames of this camera in the range that it did send each account for
+    /// one overwritten frame; sequences it skipped are not frames.
+    pub fn overwritten_sequences(&self, answer: &DisparityHeader) -> std::ops::Range<u64> {
+        if self.is_answered_by(answer) {
+            answer.overwritten_sequences()
+        } else {
+            self.sequence..self.sequence
+        }
+    }
 }
 
 /// A loaned frame: pixels are written straight into shared memory.

@@ -326,8 +326,15 @@ pub struct DisparityHeader {
     pub compute_nanos: u64,
     /// Mean |ΔD| of the last update iteration (quarter-resolution pixels).
     pub final_residual: f32,
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// This frame's sequence minus the highest sequence the daemon took
+    /// before from the same camera (same publisher), in sequence numbers;
+    /// 0 for a camera's first frame taken and for a frame whose sequence is
+    /// not above that one; saturates at `u32::MAX`. Every frame the camera
+    /// sent with a sequence strictly between `sequence - delta` and
+    /// `sequence` was overwritten in the frames queue and never taken (it
+    /// gets no other answer): see [`DisparityHeader::overwritten_sequences`].
+    /// (Offset 84 was `reserved`, always 0, in earlier builds of version 1.)
+    pub taken_sequence_delta: u32,
     /// Stream name, NUL padded.
     pub stream: [u8; STREAM_NAME_CAPACITY],
     /// Human-readable status message, NUL padded UTF-8 (empty for `Ok`).
@@ -352,7 +359,7 @@ impl Default for DisparityHeader {
             publish_time_nanos: 0,
             compute_nanos: 0,
             final_residual: 0.0,
-            reserved: 0,
+            taken_sequence_delta: 0,
             stream: [0; STREAM_NAME_CAPACITY],
             message: [0; MESSAGE_CAPACITY],
         }
@@ -388,6 +395,33 @@ impl DisparityHeader {
     /// Sets the message, truncated at a character boundary to fit.
     pub fn set_message(&mut self, text: &str) {
         self.message = write_padded(text);
+    }
+
+    /// The sequences of the answered camera's frames that were overwritten
+    /// in the frames queue before the daemon took them: the open interval
+    /// `(sequence - taken_sequence_delta, sequence)` as a half-open range
+    /// (empty when the delta is 0 or 1).
+    ///
+    /// Contract: the daemon takes a camera's frames in the order they were
+    /// sent, so a frame of **this answer's camera** sent with a sequence in
+    /// this range was never taken and gets no answer of its own; frames the
+    /// camera did not send (sequences it skipped) are simply absent. The
+    /// range says nothing about other cameras of the stream: apply it only
+    /// to an answer to one of your own frames (match the sequence and
+    /// `frame_send_time_nanos`, as [`crate::ipc::Sent::is_answered_by`]
+    /// does). A delta of `u32::MAX` (saturated) means at least that many.
+    pub fn overwritten_sequences(&self) -> std::ops::Range<u64> {
+        let delta = u64::from(self.taken_sequence_delta);
+        let start = if delta == 0 {
+            self.sequence
+        } else {
+            // The previously taken frame is `sequence - delta`; a delta above
+            // the sequence (never sent by a correct daemon) covers 0 too.
+            self.sequence
+                .checked_sub(delta)
+                .map_or(0, |previous| previous + 1)
+        };
+        start..self.sequence
     }
 }
 
@@ -940,6 +974,24 @@ mod tests {
             stream_of_service(&name.status_service(), "status"),
             Some(name)
         );
+    }
+
+    #[test]
+    fn overwritten_sequences_are_the_open_interval_below_the_sequence() {
+        let answer = |sequence, taken_sequence_delta| DisparityHeader {
+            sequence,
+            taken_sequence_delta,
+            ..DisparityHeader::default()
+        };
+        assert_eq!(answer(5, 0).overwritten_sequences(), 5..5);
+        assert_eq!(answer(5, 1).overwritten_sequences(), 5..5);
+        assert_eq!(answer(5, 5).overwritten_sequences(), 1..5);
+        assert_eq!(answer(10, 3).overwritten_sequences(), 8..10);
+        // A header that claims more than the sequence allows stays in range.
+        assert_eq!(answer(2, 9).overwritten_sequences(), 0..2);
+        assert_eq!(answer(0, 9).overwritten_sequences(), 0..0);
+        let far = answer(u64::MAX, u32::MAX).overwritten_sequences();
+        assert_eq!(far.end - far.start, u64::from(u32::MAX) - 1);
     }
 
     #[test]

@@ -10,7 +10,7 @@ use iceoryx2::prelude::*;
 
 use crate::clock::monotonic_nanos;
 use crate::images::ImagePair;
-use crate::ipc::{Camera, FrameSpec, IpcError, StreamSubscriber};
+use crate::ipc::{Camera, FrameSpec, IpcError, Sent, StreamSubscriber};
 use crate::protocol::{AnswerStatus, DisparityHeader, PixelFormat, StreamName};
 use crate::stats::percentile;
 use crate::synthetic::{SyntheticScene, end_point_error};
@@ -128,7 +128,12 @@ pub struct Summary {
     pub invalid: u64,
     /// Engine-error answers.
     pub failed: u64,
-    /// Frames a daemon received that got no answer before the timeout.
+    /// Frames overwritten in the daemon's frames queue before it took them
+    /// (newest wins), identified by a later answer's
+    /// `taken_sequence_delta`; they get no answer of their own.
+    pub overwritten: u64,
+    /// Frames a daemon received that got no outcome before the timeout
+    /// (0 while the daemon is alive).
     pub unanswered: u64,
     /// End-to-end latency of ok frames (capture -> answer here), ns.
     pub end_to_end_nanos: Vec<u64>,
@@ -143,6 +148,20 @@ pub struct Summary {
 }
 
 impl Summary {
+    /// Frames with a known outcome or loss: `ok + dropped + invalid +
+    /// failed + overwritten + sent_unreceived + unanswered`. Equals
+    /// [`Summary::sent`] after [`run_session`] returns (every frame sent is
+    /// counted exactly once).
+    pub fn accounted(&self) -> u64 {
+        self.ok
+            + self.dropped
+            + self.invalid
+            + self.failed
+            + self.overwritten
+            + self.sent_unreceived
+            + self.unanswered
+    }
+
     /// A multi-line human summary.
     pub fn render(&self) -> String {
         let p = |v: &[u64], q: f64| {
@@ -163,7 +182,7 @@ impl Summary {
             )
         };
         format!(
-            "frames sent {} (to no daemon: {}), answered ok {} (warm {}), dropped {}, invalid {}, failed {}, unanswered {}\n\
+            "frames sent {} (to no daemon: {}), answered ok {} (warm {}), dropped {}, invalid {}, failed {}, overwritten in the queue {}, unanswered {}\n\
              latency capture->disparity p50 {} p99 {}; compute p50 {}; latency minus compute p50 {} p99 {}\n\
              EPE {}",
             self.sent,
@@ -173,6 +192,7 @@ impl Summary {
             self.dropped,
             self.invalid,
             self.failed,
+            self.overwritten,
             self.unanswered,
             p(&self.end_to_end_nanos, 50.0),
             p(&self.end_to_end_nanos, 99.0),
@@ -217,8 +237,8 @@ pub fn run_session<S: Service>(
     // Frames sent before the daemon subscribes would reach nobody.
     camera.wait_for_daemon(options.wait_for_daemon);
     let mut summary = Summary::default();
-    // Frames a daemon received and that await their answer: sequence -> (frame index).
-    let mut outstanding: BTreeMap<u64, u64> = BTreeMap::new();
+    // Frames a daemon received and that await their outcome.
+    let mut outstanding = Ledger::default();
     let mut ground_truth = Vec::new();
     let period = (options.rate_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / options.rate_hz));
     let started = Instant::now();
@@ -249,7 +269,7 @@ pub fn run_session<S: Service>(
             if sent.receivers == 0 {
                 summary.sent_unreceived += 1;
             } else {
-                outstanding.insert(sent.sequence, index);
+                outstanding.insert(sent);
             }
             if outstanding.len() == 1 {
                 last_answer = Instant::now();
@@ -273,9 +293,10 @@ pub fn run_session<S: Service>(
         let mut answered = Vec::new();
         while let Some(header) = subscriber.receive_answer()? {
             let received = monotonic_nanos();
-            if outstanding.remove(&header.sequence).is_none() {
+            let Some(overwritten) = outstanding.settle(&header) else {
                 continue; // not ours (another camera) or already answered
-            }
+            };
+            summary.overwritten += overwritten;
             last_answer = Instant::now();
             let report = FrameReport {
                 header,
@@ -327,8 +348,113 @@ pub fn run_session<S: Service>(
     Ok(summary)
 }
 
+/// The frames of a session that a daemon received and that await their
+/// outcome, by sequence.
+#[derive(Debug, Default)]
+struct Ledger {
+    frames: BTreeMap<u64, Sent>,
+}
+
+impl Ledger {
+    fn insert(&mut self, sent: Sent) {
+        self.frames.insert(sent.sequence, sent);
+    }
+
+    fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    /// Settles the frame `answer` answers, and every waiting frame it
+    /// reports as overwritten in the frames queue. Returns `None` when the
+    /// answer is not to a waiting frame of this session (another camera's,
+    /// or a repeat), else the number of frames settled as overwritten.
+    fn settle(&mut self, answer: &DisparityHeader) -> Option<u64> {
+        let sent = self.frames.get(&answer.sequence)?;
+        if !sent.is_answered_by(answer) {
+            return None;
+        }
+        let overwritten = sent.overwritten_sequences(answer);
+        self.frames.remove(&answer.sequence);
+        let mut count = 0;
+        while let Some(sequence) = self
+            .frames
+            .range(overwritten.clone())
+            .next()
+            .map(|(s, _)| *s)
+        {
+            self.frames.remove(&sequence);
+            count += 1;
+        }
+        Some(count)
+    }
+}
+
 /// Sequence number of the session's first frame (sequences are assigned
 /// consecutively from the camera's start).
 fn camera_first_sequence<S: Service>(camera: &Camera<S>, sent: u64) -> u64 {
     camera.next_sequence().wrapping_sub(sent)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sent(sequence: u64) -> Sent {
+        Sent {
+            sequence,
+            receivers: 1,
+            send_time_nanos: 1_000 + sequence,
+        }
+    }
+
+    fn answer(sequence: u64, taken_sequence_delta: u32) -> DisparityHeader {
+        DisparityHeader {
+            sequence,
+            frame_send_time_nanos: 1_000 + sequence,
+            taken_sequence_delta,
+            ..DisparityHeader::default()
+        }
+    }
+
+    #[test]
+    fn an_answer_settles_its_frame_and_the_overwritten_ones_below_it() {
+        let mut ledger = Ledger::default();
+        for sequence in 0..8 {
+            ledger.insert(sent(sequence));
+        }
+        assert_eq!(ledger.settle(&answer(0, 0)), Some(0));
+        // 1..=4 overwritten in the queue, 5 taken.
+        assert_eq!(ledger.settle(&answer(5, 5)), Some(4));
+        assert_eq!(ledger.settle(&answer(6, 1)), Some(0));
+        // A repeat, and an answer to another camera's frame 7 (another send
+        // time) with a large delta, settle nothing.
+        assert_eq!(ledger.settle(&answer(6, 1)), None);
+        let other = DisparityHeader {
+            frame_send_time_nanos: 1,
+            ..answer(7, 7)
+        };
+        assert_eq!(ledger.settle(&other), None);
+        assert_eq!(ledger.len(), 1);
+        assert_eq!(ledger.settle(&answer(7, 1)), Some(0));
+        assert!(ledger.is_empty());
+    }
+
+    #[test]
+    fn frames_answered_out_of_order_are_not_counted_twice() {
+        let mut ledger = Ledger::default();
+        for sequence in [10, 11, 12, 13] {
+            ledger.insert(sent(sequence));
+        }
+        // 12 dropped (answered) before 11 is published; 13 reports 12 and
+        // 11 as taken (delta 1), 10 too.
+        assert_eq!(ledger.settle(&answer(10, 0)), Some(0));
+        assert_eq!(ledger.settle(&answer(12, 1)), Some(0));
+        assert_eq!(ledger.settle(&answer(11, 1)), Some(0));
+        assert_eq!(ledger.settle(&answer(13, 1)), Some(0));
+        assert!(ledger.is_empty());
+    }
 }

@@ -138,6 +138,14 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
 
 fn print_frame(report: &FrameReport) {
     let h = &report.header;
+    let overwritten = h.overwritten_sequences();
+    if !overwritten.is_empty() {
+        println!(
+            "frames {}..={} overwritten in the queue (never taken)",
+            overwritten.start,
+            overwritten.end - 1
+        );
+    }
     let status = h.answer_status().map_or("unknown", AnswerStatus::name);
     if h.answer_status() != Some(AnswerStatus::Ok) {
         println!("frame {:>5} {status}: {}", h.sequence, h.message_text());

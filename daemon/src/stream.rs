@@ -221,19 +221,30 @@ struct Taken {
     geometry: FrameGeometry,
     header: FrameHeader,
     receive_time_nanos: u64,
+    /// [`DisparityHeader::taken_sequence_delta`] of this frame.
+    taken_sequence_delta: u32,
     /// The frame comes from a camera the stream has not seen before.
     new_camera: bool,
 }
 
 impl Taken {
     fn base_answer(&self) -> DisparityHeader {
-        answer_for(&self.header, self.receive_time_nanos)
+        answer_for(
+            &self.header,
+            self.receive_time_nanos,
+            self.taken_sequence_delta,
+        )
     }
 }
 
-fn answer_for(header: &FrameHeader, receive_time_nanos: u64) -> DisparityHeader {
+fn answer_for(
+    header: &FrameHeader,
+    receive_time_nanos: u64,
+    taken_sequence_delta: u32,
+) -> DisparityHeader {
     DisparityHeader {
         sequence: header.sequence,
+        taken_sequence_delta,
         capture_time_nanos: header.capture_time_nanos,
         frame_send_time_nanos: header.send_time_nanos,
         receive_time_nanos,
@@ -628,20 +639,15 @@ impl Receiver {
 
         let camera = sample.origin().value();
         let previous = self.last_sequence_by_camera.get(&camera).copied();
-        let highest = self.highest_sequence_by_camera.get(&camera).copied();
-        match highest {
-            Some(highest) if header.sequence <= highest => {}
-            _ => {
-                if let Some(highest) = highest
-                    && header.sequence > highest + 1
-                {
-                    self.counters
-                        .unseen
-                        .fetch_add(header.sequence - highest - 1, Ordering::Relaxed);
-                }
-                self.highest_sequence_by_camera
-                    .insert(camera, header.sequence);
-            }
+        let gap = note_taken(
+            &mut self.highest_sequence_by_camera,
+            camera,
+            header.sequence,
+        );
+        if gap.overwritten_frames > 0 {
+            self.counters
+                .unseen
+                .fetch_add(gap.overwritten_frames, Ordering::Relaxed);
         }
         let result = validate_frame(&header, sample.payload().len(), &self.name, &self.limits)
             .and_then(|geometry| match previous {
@@ -669,7 +675,7 @@ impl Receiver {
                         format!("frame {} rejected: {error}", header.sequence),
                     );
                 }
-                let mut answer = answer_for(&header, receive_time_nanos);
+                let mut answer = answer_for(&header, receive_time_nanos, gap.taken_sequence_delta);
                 answer.status = AnswerStatus::InvalidFrame as u32;
                 answer.error_code = error.code();
                 answer.set_message(&error.to_string());
@@ -683,6 +689,7 @@ impl Receiver {
             geometry,
             header,
             receive_time_nanos,
+            taken_sequence_delta: gap.taken_sequence_delta,
             new_camera: previous.is_none(),
         };
         let replaced = match self.slot.state.lock() {
@@ -715,6 +722,36 @@ impl Receiver {
         if let Ok(outputs) = self.outputs.lock() {
             outputs.answer(answer);
         }
+    }
+}
+
+/// What taking a frame says about the frames its camera sent before it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct TakenGap {
+    /// [`DisparityHeader::taken_sequence_delta`]: the sequence minus the
+    /// highest sequence taken before from the camera, 0 for its first frame
+    /// or one not above it, saturated at `u32::MAX`.
+    taken_sequence_delta: u32,
+    /// Sequence numbers skipped between the two (not saturated): frames
+    /// overwritten in the queue if the camera numbers consecutively.
+    overwritten_frames: u64,
+}
+
+/// Records that a frame with `sequence` was taken from `camera` (valid or
+/// not: a taken frame is answered, so it is never a gap) and returns what
+/// lies between it and the camera's highest frame taken before.
+fn note_taken(highest_by_camera: &mut HashMap<u128, u64>, camera: u128, sequence: u64) -> TakenGap {
+    let highest = highest_by_camera.get(&camera).copied();
+    let delta = match highest {
+        None => 0,
+        Some(highest) => sequence.saturating_sub(highest),
+    };
+    if highest.is_none_or(|highest| sequence > highest) {
+        highest_by_camera.insert(camera, sequence);
+    }
+    TakenGap {
+        taken_sequence_delta: u32::try_from(delta).unwrap_or(u32::MAX),
+        overwritten_frames: delta.saturating_sub(1),
     }
 }
 
@@ -1059,6 +1096,32 @@ mod tests {
             reset_flag: false,
             new_camera: false,
         }
+    }
+
+    #[test]
+    fn taken_sequence_delta_counts_from_the_cameras_highest_frame_taken() {
+        let mut highest = HashMap::new();
+        let gap = |delta, overwritten| TakenGap {
+            taken_sequence_delta: delta,
+            overwritten_frames: overwritten,
+        };
+        // First frame of camera 1, then consecutive, then 3 overwritten.
+        assert_eq!(note_taken(&mut highest, 1, 7), gap(0, 0));
+        assert_eq!(note_taken(&mut highest, 1, 8), gap(1, 0));
+        assert_eq!(note_taken(&mut highest, 1, 12), gap(4, 3));
+        // Another camera starts afresh and does not disturb camera 1.
+        assert_eq!(note_taken(&mut highest, 2, 100), gap(0, 0));
+        assert_eq!(note_taken(&mut highest, 1, 13), gap(1, 0));
+        // A frame that goes backwards (answered invalid) or repeats has
+        // delta 0 and leaves the highest as it is.
+        assert_eq!(note_taken(&mut highest, 1, 5), gap(0, 0));
+        assert_eq!(note_taken(&mut highest, 1, 13), gap(0, 0));
+        assert_eq!(note_taken(&mut highest, 1, 15), gap(2, 1));
+        // Saturation.
+        assert_eq!(
+            note_taken(&mut highest, 1, 15 + (1 << 40)),
+            gap(u32::MAX, (1 << 40) - 1)
+        );
     }
 
     #[test]

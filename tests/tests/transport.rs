@@ -10,7 +10,7 @@ use std::time::Duration;
 use iceoryx2::node::Node;
 use iceoryx2::prelude::ipc;
 use scv_client::clock::monotonic_nanos;
-use scv_client::ipc::{Camera, FrameSpec, StreamSubscriber, read_status};
+use scv_client::ipc::{Camera, FrameSpec, Sent, StreamQos, StreamSubscriber, read_status};
 use scv_client::protocol::{
     AnswerStatus, DisparityHeader, FLAG_RESET_WARM_START, FrameHeader, PixelFormat, ResetReason,
     StartKind, StreamName, StreamStatus,
@@ -77,6 +77,11 @@ impl Client {
 
     /// Sends synthetic frame `index` with sequence `sequence`; `edit` may change the header.
     fn send_with(&mut self, sequence: u64, edit: impl FnOnce(&mut FrameHeader)) -> u64 {
+        self.send_tracked(sequence, edit).sequence
+    }
+
+    /// As [`Client::send_with`], returning what the camera sent.
+    fn send_tracked(&mut self, sequence: u64, edit: impl FnOnce(&mut FrameHeader)) -> Sent {
         self.camera.set_next_sequence(sequence);
         let mut frame = self.camera.loan(&self.spec).expect("loan");
         {
@@ -96,8 +101,7 @@ impl Client {
         } else {
             capture
         };
-        let sent = self.camera.send(frame, capture).expect("send");
-        sent.sequence
+        self.camera.send(frame, capture).expect("send")
     }
 
     fn set_size(&mut self, width: u32, height: u32) {
@@ -797,4 +801,198 @@ fn python_examples_publish_a_pair_and_subscribe_to_disparity() {
     let out = subscriber.stdout();
     assert!(out.contains("sequence 0 ok 128x96 cold"), "{out}");
     assert!(out.contains("sequence 1 ok 128x96 warm"), "{out}");
+}
+
+/// Whether every thread of process `pid` is stopped (SIGSTOP has taken
+/// effect: `kill` returns before the threads actually stop).
+fn all_threads_stopped(pid: u32) -> bool {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return false;
+    };
+    let mut any = false;
+    for task in tasks.flatten() {
+        let stat = std::fs::read_to_string(task.path().join("stat")).unwrap_or_default();
+        // The state follows the command name, which is in parentheses.
+        let state = stat
+            .rsplit_once(')')
+            .and_then(|(_, rest)| rest.split_whitespace().next());
+        if !matches!(state, Some("T" | "t")) {
+            return false;
+        }
+        any = true;
+    }
+    any
+}
+
+/// Stops `daemon` with SIGSTOP and waits until all its threads are stopped.
+fn stop_daemon(daemon: &Proc) {
+    daemon.signal("STOP");
+    assert!(
+        wait_for(LONG, || all_threads_stopped(daemon.pid())),
+        "the daemon did not stop"
+    );
+}
+
+#[test]
+fn frames_overwritten_while_the_daemon_is_stopped_are_named_by_the_next_answer() {
+    let domain = Domain::new("sigstop");
+    // The default frames queue (`--frame-queue` not given).
+    let daemon = daemon(&domain, &["s"], &[]);
+    let queue = StreamQos::default().frame_queue as u64;
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 96, 64);
+    assert!(client.camera.wait_for_daemon(LONG), "no daemon subscribed");
+    let mut sent = BTreeMap::new();
+    let mut answers = BTreeMap::new();
+
+    // Frame 0 taken and answered: the daemon is idle and its queue empty.
+    sent.insert(0, client.send_tracked(0, |_| {}));
+    client.answers_until(&mut answers, |a| a.contains_key(&0));
+
+    // While the daemon cannot run, the camera's queue keeps only the newest
+    // `queue` frames; the older ones are overwritten (safe overflow).
+    const SENT_WHILE_STOPPED: u64 = 6;
+    stop_daemon(&daemon);
+    for seq in 1..=SENT_WHILE_STOPPED {
+        let s = client.send_tracked(seq, |_| {});
+        assert_eq!(s.receivers, 1, "frame {seq} reached no daemon");
+        sent.insert(seq, s);
+    }
+    daemon.signal("CONT");
+    // The frames left in the queue are taken and answered (ok, or the older
+    // one dropped: newest wins) before the next frame is sent, so the count
+    // below does not depend on how fast the daemon resumes.
+    let kept = SENT_WHILE_STOPPED - queue + 1..=SENT_WHILE_STOPPED;
+    client.answers_until(&mut answers, |a| kept.clone().all(|s| a.contains_key(&s)));
+    let last = SENT_WHILE_STOPPED + 1;
+    sent.insert(last, client.send_tracked(last, |_| {}));
+    client.answers_until(&mut answers, |a| a.contains_key(&last));
+
+    // Every frame has exactly one outcome: one answer, or named overwritten
+    // by the answer to the next frame the daemon took from this camera.
+    let mut overwritten = Vec::new();
+    for (seq, got) in &answers {
+        assert_eq!(got.len(), 1, "frame {seq} answered {} times", got.len());
+        let answer = &got[0];
+        let mine = &sent[seq];
+        assert!(
+            mine.is_answered_by(answer),
+            "frame {seq}: not this camera's answer"
+        );
+        assert!(
+            matches!(
+                answer.answer_status(),
+                Some(AnswerStatus::Ok | AnswerStatus::Dropped)
+            ),
+            "frame {seq}: {:?} {}",
+            answer.answer_status(),
+            answer.message_text()
+        );
+        overwritten.extend(mine.overwritten_sequences(answer));
+    }
+    let expected_overwritten: Vec<u64> = (1..=SENT_WHILE_STOPPED - queue).collect();
+    assert_eq!(overwritten, expected_overwritten);
+    let answered: Vec<u64> = answers.keys().copied().collect();
+    let mut expected_answered = vec![0];
+    expected_answered.extend(kept.clone());
+    expected_answered.push(last);
+    assert_eq!(answered, expected_answered);
+    assert_eq!(
+        (answered.len() + overwritten.len()) as u64,
+        sent.len() as u64,
+        "a frame has no outcome"
+    );
+    // The deltas themselves: first frame 0, then the gap, then consecutive.
+    let delta = |seq: u64| answers[&seq][0].taken_sequence_delta;
+    assert_eq!(delta(0), 0);
+    assert_eq!(
+        u64::from(delta(*kept.start())),
+        SENT_WHILE_STOPPED - queue + 1
+    );
+    for seq in kept.clone().skip(1).chain([last]) {
+        assert_eq!(delta(seq), 1, "frame {seq}");
+    }
+    assert_eq!(answers[&last][0].answer_status(), Some(AnswerStatus::Ok));
+
+    // The daemon's own count agrees.
+    let status = status_until(&node, "s", |s| s.frames_taken == answered.len() as u64);
+    assert_eq!(status.frames_overwritten, overwritten.len() as u64);
+    assert_eq!(
+        status.frames_ok + status.frames_dropped,
+        answered.len() as u64
+    );
+}
+
+/// The number after `key` in `text` (`key 12`), if any.
+fn number_after(text: &str, key: &str) -> Option<u64> {
+    let rest = &text[text.find(key)? + key.len()..];
+    let digits: String = rest
+        .trim_start()
+        .chars()
+        .take_while(char::is_ascii_digit)
+        .collect();
+    digits.parse().ok()
+}
+
+#[test]
+fn scv_stream_accounts_for_frames_overwritten_while_the_daemon_is_stopped() {
+    let domain = Domain::new("stopcli");
+    let daemon = daemon(&domain, &["s"], &[]);
+    let node = domain.node("test");
+    drop(StreamSubscriber::connect(&node, &stream("s"), false, Some(LONG)).expect("served"));
+    let mut camera = Proc::spawn(
+        &domain,
+        "camera",
+        &scv_e2e::binary("scv"),
+        &[
+            "stream",
+            "--stream",
+            "s",
+            "--synthetic",
+            "--size",
+            "96x64",
+            "--rate",
+            "30",
+            "--frames",
+            "45",
+            "--wait",
+            "120",
+            "--quiet",
+        ],
+    );
+    status_until(&node, "s", |s| s.frames_ok >= 2);
+    // Stopped for a while (shorter than the session's 10 s answer timeout),
+    // the camera keeps sending into its queue of 2.
+    stop_daemon(&daemon);
+    std::thread::sleep(Duration::from_secs(3));
+    daemon.signal("CONT");
+    let exit = camera.wait_exit(LONG).expect("scv stream hung");
+    let out = camera.stdout();
+    assert!(exit.success(), "{out}{}", camera.stderr());
+    let field =
+        |key: &str| number_after(&out, key).unwrap_or_else(|| panic!("no {key:?} in {out}"));
+    let sent = field("frames sent");
+    let accounted = field("(to no daemon:")
+        + field("answered ok")
+        + field("dropped")
+        + field("invalid")
+        + field("failed")
+        + field("overwritten in the queue")
+        + field("unanswered");
+    assert_eq!(sent, 45, "{out}");
+    assert_eq!(accounted, sent, "{out}");
+    assert_eq!(field("unanswered"), 0, "{out}");
+    assert_eq!(field("(to no daemon:"), 0, "{out}");
+    let status = status_until(&node, "s", |s| {
+        s.frames_taken == sent - field("overwritten in the queue")
+    });
+    assert_eq!(
+        status.frames_overwritten,
+        field("overwritten in the queue"),
+        "{out}"
+    );
+    assert!(
+        status.frames_overwritten > 0,
+        "the camera sent fewer than 3 frames in the 3 s the daemon was stopped: {out}"
+    );
 }

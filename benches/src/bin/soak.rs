@@ -8,7 +8,10 @@
 //! of `scv/S/status`: frames replaced in the camera's queue before the
 //! daemon took them). `unaccounted` = sent - ok - error - dropped -
 //! overwritten must be 0, every frame must get at most one answer, and the
-//! frames without an answer must be exactly the overwritten ones. The
+//! frames without an answer must be exactly the overwritten ones: the ones
+//! the answers name through `taken_sequence_delta` (each stream has one
+//! camera, so every answer on it is that camera's), as many as the daemon
+//! counted. The
 //! daemon's RSS is sampled from `/proc/<pid>/status` every few seconds:
 //! memory must stay flat after warm-up.
 //!
@@ -27,7 +30,7 @@
 //! Exit status 1 when a frame is unaccounted for, answered twice, or the
 //! daemon does not exit 0 on SIGTERM.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -101,6 +104,9 @@ struct Tally {
     /// sequence -> answers by status (ok, dropped, invalid, failed).
     answers: Mutex<HashMap<u64, [u32; 4]>>,
     answers_seen: AtomicU64,
+    /// Sequences the answers report overwritten in the frames queue
+    /// (`DisparityHeader::overwritten_sequences`).
+    overwritten: Mutex<HashSet<u64>>,
     fast_maps: AtomicU64,
     slow_maps: AtomicU64,
     bad_maps: AtomicU64,
@@ -216,6 +222,12 @@ fn accountant_thread(
             tally.answers_seen.fetch_add(1, Ordering::Relaxed);
             if let Ok(mut answers) = tally.answers.lock() {
                 answers.entry(header.sequence).or_default()[slot] += 1;
+            }
+            let overwritten = header.overwritten_sequences();
+            if !overwritten.is_empty()
+                && let Ok(mut set) = tally.overwritten.lock()
+            {
+                set.extend(overwritten);
             }
         }
     }
@@ -473,9 +485,9 @@ fn main() -> anyhow::Result<()> {
     let mut failed = false;
     println!();
     println!(
-        "| stream | rate | sent | ok | error | dropped | overwritten | unaccounted | no answer (client) | answered twice | maps fast / slow |"
+        "| stream | rate | sent | ok | error | dropped | overwritten | overwritten (answers' delta) | unaccounted | no answer (client) | no answer, not overwritten | answered twice | maps fast / slow |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (i, stream) in streams.iter().enumerate() {
         let t = &tallies[i];
         let sent = t.sent.load(Ordering::Relaxed);
@@ -495,6 +507,16 @@ fn main() -> anyhow::Result<()> {
             .iter()
             .filter(|s| !answers.contains_key(s))
             .count() as u64;
+        let named = t.overwritten.lock().map(|o| o.clone()).unwrap_or_default();
+        let named_overwritten = named.len() as u64;
+        // Frames that reached the daemon and got neither an answer nor a
+        // mention as overwritten: must be none.
+        let vanished = delivered
+            .iter()
+            .filter(|s| !answers.contains_key(s) && !named.contains(s))
+            .count() as u64;
+        // A frame named overwritten must not have been answered.
+        let overwritten_and_answered = named.iter().filter(|s| answers.contains_key(s)).count();
         let overwritten = statuses[i].map_or(0, |s| s.frames_overwritten);
         let error = by[2] + by[3];
         let unaccounted = i128::from(sent)
@@ -503,7 +525,7 @@ fn main() -> anyhow::Result<()> {
             - i128::from(by[1])
             - i128::from(overwritten);
         println!(
-            "| {stream} | {} fps | {sent} | {} | {error} | {} | {overwritten} | {unaccounted} | {no_answer} | {twice} | {} / {} |",
+            "| {stream} | {} fps | {sent} | {} | {error} | {} | {overwritten} | {named_overwritten} | {unaccounted} | {no_answer} | {vanished} | {twice} | {} / {} |",
             args.rates[i],
             by[0],
             by[1],
@@ -540,6 +562,8 @@ fn main() -> anyhow::Result<()> {
             t.invalid_sent.load(Ordering::Relaxed)
         );
         failed |= unaccounted != 0 || twice != 0 || no_answer != overwritten || bad != 0;
+        failed |=
+            vanished != 0 || named_overwritten != overwritten || overwritten_and_answered != 0;
         failed |= unreceived != 0;
     }
 

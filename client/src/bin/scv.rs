@@ -186,6 +186,14 @@ fn describe(header: &DisparityHeader) -> String {
             header.message_text()
         ));
     }
+    let overwritten = header.overwritten_sequences();
+    if !overwritten.is_empty() {
+        line.push_str(&format!(
+            " [sequences {}..={} of its camera overwritten in the queue]",
+            overwritten.start,
+            overwritten.end - 1
+        ));
+    }
     line
 }
 
