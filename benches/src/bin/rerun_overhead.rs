@@ -91,11 +91,38 @@ fn process_cpu_seconds() -> f64 {
         .unwrap_or(0.0)
 }
 
+/// CPU seconds of every thread of this process that is not the main thread
+/// or an engine worker (`scv-kernel*`): the `scv-rerun` thread and the
+/// threads Rerun starts from it, from `/proc/self/task/*/schedstat` (time on
+/// the CPU, nanoseconds). Threads that exited are not seen, so this is read
+/// before the telemetry shuts down.
+fn logging_threads_cpu_seconds() -> f64 {
+    let pid = std::process::id().to_string();
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return 0.0;
+    };
+    let nanos: u64 = tasks
+        .filter_map(Result::ok)
+        .filter(|task| task.file_name().to_str() != Some(pid.as_str()))
+        .filter(|task| {
+            std::fs::read_to_string(task.path().join("comm"))
+                .is_ok_and(|comm| !comm.starts_with("scv-kernel"))
+        })
+        .filter_map(|task| std::fs::read_to_string(task.path().join("schedstat")).ok())
+        .filter_map(|stat| stat.split_whitespace().next()?.parse::<u64>().ok())
+        .sum();
+    #[expect(clippy::cast_precision_loss, reason = "nanoseconds of a short run")]
+    let seconds = nanos as f64 / 1e9;
+    seconds
+}
+
 /// One timed run.
 struct RoundResult {
     fps: f64,
     /// Process CPU per timed frame, milliseconds.
     cpu_ms_per_frame: f64,
+    /// CPU of the logging threads (`logging_threads_cpu_seconds`) per timed frame, milliseconds.
+    logging_ms_per_frame: f64,
     dropped: u64,
     logged: u64,
 }
@@ -260,24 +287,29 @@ fn main() -> anyhow::Result<()> {
             };
             run(args.warmup, &mut sequence)?;
             let cpu_before = process_cpu_seconds();
+            let logging_before = logging_threads_cpu_seconds();
             let elapsed = run(args.frames, &mut sequence)?;
             let cpu = process_cpu_seconds() - cpu_before;
+            let logging = logging_threads_cpu_seconds() - logging_before;
             #[expect(clippy::cast_precision_loss, reason = "small frame counts")]
-            let (fps, cpu_ms_per_frame) = (
+            let (fps, cpu_ms_per_frame, logging_ms_per_frame) = (
                 args.frames as f64 / elapsed.as_secs_f64(),
                 cpu * 1e3 / args.frames as f64,
+                logging * 1e3 / args.frames as f64,
             );
             let stats = telemetry
                 .map(|t| t.shutdown(Duration::from_secs(30)))
                 .unwrap_or_default();
             println!(
-                "  round {round} {mode:>6}: {fps:7.2} frames/s, {cpu_ms_per_frame:6.1} CPU ms/frame (dropped {}, logged {})",
+                "  round {round} {mode:>6}: {fps:7.2} frames/s, {cpu_ms_per_frame:6.1} CPU ms/frame, \
+                 {logging_ms_per_frame:5.1} of it logging threads (dropped {}, logged {})",
                 stats.dropped, stats.logged
             );
             if let Some(r) = results.get_mut(m) {
                 r.push(RoundResult {
                     fps,
                     cpu_ms_per_frame,
+                    logging_ms_per_frame,
                     dropped: stats.dropped,
                     logged: stats.logged,
                 });
@@ -298,6 +330,10 @@ fn main() -> anyhow::Result<()> {
         .iter()
         .map(|r| median(r.iter().map(|x| x.cpu_ms_per_frame).collect()))
         .collect();
+    let logging: Vec<f64> = results
+        .iter()
+        .map(|r| median(r.iter().map(|x| x.logging_ms_per_frame).collect()))
+        .collect();
     let (base_fps, base_cpu) = (
         fps.first().copied().unwrap_or(0.0),
         cpu.first().copied().unwrap_or(0.0),
@@ -305,15 +341,22 @@ fn main() -> anyhow::Result<()> {
     let base = args.modes.first().map_or("-", String::as_str);
     println!();
     println!(
-        "| mode | frames/s (median of {}) | vs {base} | CPU ms/frame (median) | extra CPU vs {base} | dropped / logged (all rounds) |",
+        "| mode | frames/s (median of {}) | vs {base} | CPU ms/frame (median) | extra CPU vs {base} | logging threads CPU ms/frame (median) | dropped / logged (all rounds) |",
         args.rounds
     );
-    println!("|---|---|---|---|---|---|");
-    for (((mode, fps), cpu), rounds) in args.modes.iter().zip(&fps).zip(&cpu).zip(&results) {
+    println!("|---|---|---|---|---|---|---|");
+    for ((((mode, fps), cpu), logging), rounds) in args
+        .modes
+        .iter()
+        .zip(&fps)
+        .zip(&cpu)
+        .zip(&logging)
+        .zip(&results)
+    {
         let dropped: u64 = rounds.iter().map(|r| r.dropped).sum();
         let logged: u64 = rounds.iter().map(|r| r.logged).sum();
         println!(
-            "| {mode} | {fps:.2} | {:+.1}% | {cpu:.0} | {:+.1}% | {dropped} / {logged} |",
+            "| {mode} | {fps:.2} | {:+.1}% | {cpu:.0} | {:+.1}% | {logging:.1} | {dropped} / {logged} |",
             (fps / base_fps - 1.0) * 100.0,
             (cpu / base_cpu - 1.0) * 100.0,
         );

@@ -12,8 +12,7 @@ use std::sync::atomic::Ordering;
 use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
 
-use image::ExtendedColorType;
-use image::codecs::jpeg::JpegEncoder;
+use jpeg_encoder::{ColorType, Encoder as JpegEncoder, EncodingError, SamplingFactor};
 use rerun::datatypes::{ChannelDatatype, TensorBuffer, TensorData};
 
 use super::record::{Calibration, FrameRecord, ImageFormat};
@@ -43,6 +42,17 @@ const LOGGER_NICE: i32 = 10;
 pub(super) struct LoggerOptions {
     pub jpeg_quality: u8,
     pub calibration: Option<Calibration>,
+    /// The depth image keeps every n-th pixel in x and y (at least 1).
+    pub depth_stride: usize,
+}
+
+/// Why an input image could not be JPEG-encoded.
+#[derive(Debug, thiserror::Error)]
+pub(super) enum JpegError {
+    #[error("{width}x{height} exceeds JPEG's 65535 x 65535 limit")]
+    TooLarge { width: usize, height: usize },
+    #[error(transparent)]
+    Encode(#[from] EncodingError),
 }
 
 /// What was already logged statically for one stream.
@@ -94,8 +104,8 @@ pub(super) struct Logger {
     /// Stream names in the order they appeared (the blueprint's tabs).
     stream_roots: Vec<String>,
     reported_dropped: u64,
-    /// BGR -> RGB conversion scratch.
-    rgb_scratch: Vec<u8>,
+    /// Size of the last JPEG, to size the next one's buffer in one allocation.
+    jpeg_capacity: usize,
 }
 
 impl Logger {
@@ -111,7 +121,7 @@ impl Logger {
             streams: HashMap::new(),
             stream_roots: Vec::new(),
             reported_dropped: 0,
-            rgb_scratch: Vec::new(),
+            jpeg_capacity: 0,
         };
         logger.log_static(
             "/telemetry/dropped_frames",
@@ -278,13 +288,17 @@ impl Logger {
                 height,
                 format,
                 self.options.jpeg_quality,
-                &mut self.rgb_scratch,
+                self.jpeg_capacity,
             ) {
-                Ok(jpeg) => self.log(
-                    &format!("{root}/input/{side}"),
-                    &rerun::EncodedImage::from_file_contents(jpeg)
-                        .with_media_type(rerun::MediaType::JPEG),
-                ),
+                Ok(jpeg) => {
+                    // A little headroom: the next frame's JPEG is rarely much larger.
+                    self.jpeg_capacity = jpeg.len() + jpeg.len() / 8 + 4096;
+                    self.log(
+                        &format!("{root}/input/{side}"),
+                        &rerun::EncodedImage::from_file_contents(jpeg)
+                            .with_media_type(rerun::MediaType::JPEG),
+                    );
+                }
                 Err(err) => self.log(
                     &format!("{root}/log"),
                     &rerun::TextLog::new(format!(
@@ -341,6 +355,8 @@ impl Logger {
             return;
         };
         let pinhole_path = format!("{root}/scene/camera");
+        let stride = self.options.depth_stride.max(1);
+        let (depth_width, depth_height) = (width.div_ceil(stride), height.div_ceil(stride));
         let state = self.streams.get_mut(&record.stream);
         let changed = state
             .as_ref()
@@ -349,27 +365,23 @@ impl Logger {
             if let Some(state) = state {
                 state.pinhole = Some((calibration, width, height));
             }
-            #[expect(clippy::cast_precision_loss, reason = "image sizes are small")]
-            let pinhole = rerun::Pinhole::from_focal_length_and_resolution(
-                [calibration.focal_length_px, calibration.focal_length_px],
-                [width as f32, height as f32],
-            )
-            .with_principal_point(calibration.principal_point_px)
-            .with_image_plane_distance(1.0);
-            self.log_static(&pinhole_path, &pinhole);
+            self.log_static(
+                &pinhole_path,
+                &depth_pinhole(&calibration, stride, depth_width, depth_height),
+            );
         }
         let focal_baseline = calibration.focal_length_px * calibration.baseline_meters;
-        let depth_mm: Vec<u8> = disparity
-            .iter()
-            .flat_map(|&d| depth_u16(focal_baseline, d).to_le_bytes())
-            .collect();
+        let depth_mm = depth_image(disparity, width, stride, focal_baseline);
         let far_mm = (f64::from(focal_baseline) / 2.0).min(65.0) * f64::from(DEPTH_STEPS_PER_METER);
         self.log(
             &format!("{pinhole_path}/depth"),
-            &rerun::DepthImage::from_gray16(depth_mm, resolution)
-                .with_meter(DEPTH_STEPS_PER_METER)
-                .with_colormap(rerun::components::Colormap::Turbo)
-                .with_depth_range([0.0, far_mm]),
+            &rerun::DepthImage::from_gray16(
+                depth_mm,
+                [dim_u32(depth_width), dim_u32(depth_height)],
+            )
+            .with_meter(DEPTH_STEPS_PER_METER)
+            .with_colormap(rerun::components::Colormap::Turbo)
+            .with_depth_range([0.0, far_mm]),
         );
         if record.internals.any()
             && let Some((pixels, iw, ih, format)) = record.left.get()
@@ -390,13 +402,10 @@ impl Logger {
         let (error, stats) = error_map(disparity, gt);
         self.log(
             &format!("{root}/output/error"),
-            &rerun::DepthImage::from_gray16(
-                quantize_u16(&error, DISPARITY_STEPS_PER_PX),
-                resolution,
-            )
-            .with_meter(DISPARITY_STEPS_PER_PX)
-            .with_colormap(rerun::components::Colormap::Inferno)
-            .with_depth_range([0.0, ERROR_RANGE_PX * f64::from(DISPARITY_STEPS_PER_PX)]),
+            &rerun::DepthImage::from_gray16(error, resolution)
+                .with_meter(DISPARITY_STEPS_PER_PX)
+                .with_colormap(rerun::components::Colormap::Inferno)
+                .with_depth_range([0.0, ERROR_RANGE_PX * f64::from(DISPARITY_STEPS_PER_PX)]),
         );
         if let Some((epe, bad)) = stats {
             self.log(
@@ -584,29 +593,41 @@ fn tensor(dims: [usize; 3], values: &[f32], names: [&str; 3]) -> TensorData {
 
 /// Little-endian bytes of f32 values.
 fn f32_bytes(values: &[f32]) -> Vec<u8> {
-    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+    let mut out = vec![0u8; values.len() * 4];
+    for (o, v) in out.chunks_exact_mut(4).zip(values) {
+        o.copy_from_slice(&v.to_le_bytes());
+    }
+    out
+}
+
+/// `round(v · scale)` clamped to u16; non-finite and negative values become 0.
+///
+/// Rounds half up with `+ 0.5` and a saturating cast rather than
+/// `f32::round`, which is a libm call without SSE4.1 in the baseline target
+/// and kept these loops from vectorising.
+#[inline]
+fn q16(v: f32, scale: f32) -> u16 {
+    if v.is_finite() && v > 0.0 {
+        #[expect(
+            clippy::cast_possible_truncation,
+            clippy::cast_sign_loss,
+            reason = "positive and finite; `as` saturates at u16::MAX"
+        )]
+        let q = (v * scale + 0.5) as u16;
+        q
+    } else {
+        0
+    }
 }
 
 /// `round(v · scale)` as little-endian u16 bytes; non-finite and negative
 /// values become 0, large ones saturate.
 pub(super) fn quantize_u16(values: &[f32], scale: f32) -> Vec<u8> {
-    values
-        .iter()
-        .flat_map(|&v| {
-            let q = if v.is_finite() && v > 0.0 {
-                #[expect(
-                    clippy::cast_possible_truncation,
-                    clippy::cast_sign_loss,
-                    reason = "clamped to the u16 range first"
-                )]
-                let q = (v * scale).round().min(f32::from(u16::MAX)) as u16;
-                q
-            } else {
-                0
-            };
-            q.to_le_bytes()
-        })
-        .collect()
+    let mut out = vec![0u8; values.len() * 2];
+    for (o, &v) in out.chunks_exact_mut(2).zip(values) {
+        o.copy_from_slice(&q16(v, scale).to_le_bytes());
+    }
+    out
 }
 
 /// Depth `f·B / d` in millimetres; 0 (unknown) for `d ≤ 0` or beyond 65.5 m.
@@ -614,7 +635,7 @@ fn depth_u16(focal_baseline: f32, disparity: f32) -> u16 {
     if !(disparity.is_finite() && disparity > 0.0) {
         return 0;
     }
-    let mm = (focal_baseline / disparity * DEPTH_STEPS_PER_METER).round();
+    let mm = focal_baseline / disparity * DEPTH_STEPS_PER_METER + 0.5;
     if mm.is_finite() && mm < f32::from(u16::MAX) {
         #[expect(
             clippy::cast_possible_truncation,
@@ -628,33 +649,88 @@ fn depth_u16(focal_baseline: f32, disparity: f32) -> u16 {
     }
 }
 
-/// `|d − gt|` where the ground truth is valid (finite, ≥ 0; otherwise 0) and
-/// `(mean error, fraction above 2 px)` over the valid pixels.
-pub(super) fn error_map(disparity: &[f32], gt: &[f32]) -> (Vec<f32>, Option<(f64, f64)>) {
+/// Depth in millimetres (little-endian u16 bytes) of every `stride`-th pixel
+/// in x and y of a `width`-wide disparity map.
+pub(super) fn depth_image(
+    disparity: &[f32],
+    width: usize,
+    stride: usize,
+    focal_baseline: f32,
+) -> Vec<u8> {
+    let stride = stride.max(1);
+    if width == 0 {
+        return Vec::new();
+    }
+    let height = disparity.len() / width;
+    let (out_w, out_h) = (width.div_ceil(stride), height.div_ceil(stride));
+    let mut out = vec![0u8; out_w * out_h * 2];
+    for (out_row, row) in out
+        .chunks_exact_mut(out_w * 2)
+        .zip(disparity.chunks_exact(width).step_by(stride))
+    {
+        for (o, &d) in out_row.chunks_exact_mut(2).zip(row.iter().step_by(stride)) {
+            o.copy_from_slice(&depth_u16(focal_baseline, d).to_le_bytes());
+        }
+    }
+    out
+}
+
+/// The camera of the depth image: the full-resolution pinhole scaled to the
+/// image that keeps every `stride`-th pixel (pixel `i` of it is pixel
+/// `stride·i` of the full image, so rays through pixel centres agree).
+#[expect(clippy::cast_precision_loss, reason = "image sizes are small")]
+fn depth_pinhole(
+    calibration: &Calibration,
+    stride: usize,
+    depth_width: usize,
+    depth_height: usize,
+) -> rerun::Pinhole {
+    let s = stride.max(1) as f32;
+    let f = calibration.focal_length_px / s;
+    // Full-resolution centre of pixel stride·i is stride·i + 0.5; here it is i + 0.5.
+    let offset = 0.5 - 0.5 / s;
+    let [cx, cy] = calibration.principal_point_px;
+    rerun::Pinhole::from_focal_length_and_resolution(
+        [f, f],
+        [depth_width as f32, depth_height as f32],
+    )
+    .with_principal_point([cx / s + offset, cy / s + offset])
+    .with_image_plane_distance(1.0)
+}
+
+/// `|d − gt|` in 1/256 px as little-endian u16 bytes, where the ground truth
+/// is valid (finite, ≥ 0; otherwise 0), and `(mean error, fraction above
+/// 2 px)` over the valid pixels.
+pub(super) fn error_map(disparity: &[f32], gt: &[f32]) -> (Vec<u8>, Option<(f64, f64)>) {
+    // f32 sums over blocks of this many pixels, added up in f64: cheap and
+    // accurate enough for a mean error.
+    const BLOCK: usize = 1024;
+    let mut out = vec![0u8; disparity.len().min(gt.len()) * 2];
     let mut sum = 0.0f64;
     let mut bad = 0usize;
     let mut valid = 0usize;
-    let error = disparity
-        .iter()
-        .zip(gt)
-        .map(|(&d, &g)| {
-            if g.is_finite() && g >= 0.0 && d.is_finite() {
-                let e = (d - g).abs();
-                sum += f64::from(e);
-                valid += 1;
-                bad += usize::from(e > BAD_THRESHOLD_PX);
-                e
-            } else {
-                0.0
-            }
-        })
-        .collect();
+    for ((o, d), g) in out
+        .chunks_mut(BLOCK * 2)
+        .zip(disparity.chunks(BLOCK))
+        .zip(gt.chunks(BLOCK))
+    {
+        let mut row_sum = 0.0f32;
+        for ((o, &d), &g) in o.chunks_exact_mut(2).zip(d).zip(g) {
+            let ok = g.is_finite() && g >= 0.0 && d.is_finite();
+            let e = if ok { (d - g).abs() } else { 0.0 };
+            row_sum += e;
+            valid += usize::from(ok);
+            bad += usize::from(e > BAD_THRESHOLD_PX);
+            o.copy_from_slice(&q16(e, DISPARITY_STEPS_PER_PX).to_le_bytes());
+        }
+        sum += f64::from(row_sum);
+    }
     #[expect(
         clippy::cast_precision_loss,
         reason = "pixel counts are far below 2^52"
     )]
     let stats = (valid > 0).then(|| (sum / valid as f64, bad as f64 / valid as f64));
-    (error, stats)
+    (out, stats)
 }
 
 /// Probability of the best candidate under a softmax over the K kept costs
@@ -714,31 +790,32 @@ fn point_cloud(
     (positions, colors)
 }
 
-/// JPEG bytes of a packed 8-bit image.
-fn encode_jpeg(
+/// JPEG bytes of a packed 8-bit image: grey as one channel, colour as
+/// YCbCr 4:2:0 (the usual camera and video subsampling; it halves the
+/// encoding time against 4:4:4). `jpeg-encoder` picks its AVX2 code at run
+/// time when the CPU has it.
+pub(super) fn encode_jpeg(
     data: &[u8],
     width: usize,
     height: usize,
     format: ImageFormat,
     quality: u8,
-    rgb_scratch: &mut Vec<u8>,
-) -> Result<Vec<u8>, image::ImageError> {
-    let mut out = Vec::with_capacity(data.len() / 8);
-    let (pixels, color) = match format {
-        ImageFormat::Gray8 => (data, ExtendedColorType::L8),
-        ImageFormat::Rgb8 => (data, ExtendedColorType::Rgb8),
-        ImageFormat::Bgr8 => {
-            rgb_scratch.clear();
-            rgb_scratch.extend(data.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]));
-            (rgb_scratch.as_slice(), ExtendedColorType::Rgb8)
-        }
+    capacity: usize,
+) -> Result<Vec<u8>, JpegError> {
+    let too_large = || JpegError::TooLarge { width, height };
+    let w = u16::try_from(width).map_err(|_| too_large())?;
+    let h = u16::try_from(height).map_err(|_| too_large())?;
+    let mut out = Vec::with_capacity(capacity.max(data.len() / 16));
+    let mut encoder = JpegEncoder::new(&mut out, quality);
+    let color = match format {
+        ImageFormat::Gray8 => ColorType::Luma,
+        ImageFormat::Rgb8 => ColorType::Rgb,
+        ImageFormat::Bgr8 => ColorType::Bgr,
     };
-    JpegEncoder::new_with_quality(&mut out, quality).encode(
-        pixels,
-        dim_u32(width),
-        dim_u32(height),
-        color,
-    )?;
+    if format != ImageFormat::Gray8 {
+        encoder.set_sampling_factor(SamplingFactor::R_4_2_0);
+    }
+    encoder.encode(data, w, h, color)?;
     Ok(out)
 }
 

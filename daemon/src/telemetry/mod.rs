@@ -191,6 +191,11 @@ pub struct RerunArgs {
     /// JPEG quality of the logged input images (1-100).
     #[arg(long, value_name = "Q", default_value_t = 80, value_parser = clap::value_parser!(u8).range(1..=100))]
     pub rerun_jpeg_quality: u8,
+    /// The depth image under the pinhole (the 3D view's point cloud) keeps
+    /// every N-th pixel in x and y: 2 logs a quarter of the pixels; 1 full
+    /// resolution.
+    #[arg(long, value_name = "N", default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=16))]
+    pub rerun_depth_stride: u32,
 }
 
 impl Default for RerunArgs {
@@ -203,6 +208,7 @@ impl Default for RerunArgs {
             rerun_calibration: None,
             rerun_lossless: false,
             rerun_jpeg_quality: 80,
+            rerun_depth_stride: 2,
         }
     }
 }
@@ -519,6 +525,7 @@ impl Telemetry {
         };
         let options = logger::LoggerOptions {
             jpeg_quality: args.rerun_jpeg_quality,
+            depth_stride: usize::try_from(args.rerun_depth_stride).unwrap_or(1).max(1),
             calibration: args.rerun_calibration,
         };
         let mode = args.rerun.clone();

@@ -192,11 +192,14 @@ fn clap_flags_parse() {
         "5",
         "--rerun-calibration",
         "700,620.5,187,0.54",
+        "--rerun-depth-stride",
+        "1",
     ])
     .unwrap();
     assert_eq!(cli.rerun.rerun, RerunMode::Save("out.rrd".into()));
     assert_eq!(cli.rerun.rerun_internals_every, 5);
     assert_eq!(cli.rerun.rerun_images_every, 1);
+    assert_eq!(cli.rerun.rerun_depth_stride, 1);
     assert_eq!(
         cli.rerun.rerun_calibration,
         Some(Calibration {
@@ -208,6 +211,8 @@ fn clap_flags_parse() {
     let defaults = Cli::try_parse_from(["scvd"]).unwrap();
     assert_eq!(defaults.rerun.rerun, RerunMode::Off);
     assert_eq!(defaults.rerun.rerun_internals_every, 10);
+    assert_eq!(defaults.rerun.rerun_depth_stride, 2);
+    assert!(Cli::try_parse_from(["scvd", "--rerun-depth-stride", "0"]).is_err());
     assert!(Cli::try_parse_from(["scvd", "--rerun", "save"]).is_err());
     assert!(Cli::try_parse_from(["scvd", "--rerun-images-every", "0"]).is_err());
     assert!(Cli::try_parse_from(["scvd", "--rerun-calibration", "1,2,3"]).is_err());
@@ -377,13 +382,47 @@ fn derived_maps() {
     assert!(p[1] > 0.999);
 
     let (error, stats) = logger::error_map(&[1.0, 5.0, 3.0], &[1.5, 1.0, f32::NAN]);
-    assert_eq!(error, [0.5, 4.0, 0.0]);
+    // 0.5 px, 4 px and unknown, in 1/256 px.
+    assert_eq!(error, [128, 0, 0, 4, 0, 0]);
     let (epe, bad) = stats.unwrap();
     assert!((epe - 2.25).abs() < 1e-9);
     assert!((bad - 0.5).abs() < 1e-9);
 
     let q = logger::quantize_u16(&[1.5, -1.0, f32::INFINITY, 1000.0], 256.0);
     assert_eq!(q, [128, 1, 0, 0, 0, 0, 255, 255]);
+    // Rounds to nearest: 0.3/256 px -> 0, 0.7/256 px -> 1.
+    assert_eq!(logger::quantize_u16(&[0.3, 0.7], 1.0), [0, 0, 1, 0]);
+
+    // Every 2nd pixel of a 3x3 map: (0,0), (2,0), (0,2), (2,2); f·B = 10 m·px.
+    let disparity = [10.0, 0.0, 20.0, 0.0, 0.0, 0.0, -1.0, 0.0, f32::NAN];
+    let depth = logger::depth_image(&disparity, 3, 2, 10.0);
+    assert_eq!(depth, [0xe8, 0x03, 0xf4, 0x01, 0, 0, 0, 0]); // 1000 mm, 500 mm, unknown x2
+    assert_eq!(logger::depth_image(&disparity, 3, 1, 10.0).len(), 18);
+}
+
+#[test]
+fn jpeg_of_each_format_decodes() {
+    let (w, h) = (37usize, 21usize);
+    let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
+    let grey: Vec<u8> = (0..w * h).map(|i| (i * 3 % 256) as u8).collect();
+    for (data, format, color) in [
+        (&rgb, ImageFormat::Rgb8, image::ColorType::Rgb8),
+        (&rgb, ImageFormat::Bgr8, image::ColorType::Rgb8),
+        (&grey, ImageFormat::Gray8, image::ColorType::L8),
+    ] {
+        let jpeg = logger::encode_jpeg(data, w, h, format, 80, 0).unwrap();
+        let decoded = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg)
+            .unwrap_or_else(|e| panic!("{format:?}: {e}"));
+        assert_eq!(
+            (decoded.width(), decoded.height(), decoded.color()),
+            (37, 21, color),
+            "{format:?}"
+        );
+    }
+    assert!(matches!(
+        logger::encode_jpeg(&[0; 70_000], 70_000, 1, ImageFormat::Gray8, 80, 0),
+        Err(logger::JpegError::TooLarge { .. })
+    ));
 }
 
 #[test]
