@@ -280,9 +280,14 @@ impl Daemon {
                 .map_err(|e| anyhow::anyhow!("WaitSet wait failed: {e:?}"))?;
             match result {
                 WaitSetRunResult::TerminationRequest => {
-                    return Ok("termination requested (SIGTERM)");
+                    return Ok("signal received (SIGINT or SIGTERM)");
                 }
-                WaitSetRunResult::Interrupt => return Ok("signal received (SIGINT or SIGTERM)"),
+                // An interrupted wait is no termination request by itself:
+                // SIGSTOP + SIGCONT (Ctrl-Z, a debugger, `kill -STOP`) make
+                // epoll_wait fail with EINTR too. SIGINT and SIGTERM set
+                // iceoryx2's termination flag, which the next wait reports
+                // as `TerminationRequest` before it sleeps.
+                WaitSetRunResult::Interrupt => {}
                 WaitSetRunResult::StopRequest | WaitSetRunResult::AllEventsHandled => {}
             }
             if ticked {

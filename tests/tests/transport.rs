@@ -921,6 +921,12 @@ fn frames_overwritten_while_the_daemon_is_stopped_are_named_by_the_next_answer()
         status.frames_ok + status.frames_dropped,
         answered.len() as u64
     );
+    // SIGSTOP + SIGCONT is no termination request (epoll_wait's EINTR).
+    assert!(
+        !daemon.stderr().contains("signal received"),
+        "{}",
+        daemon.stderr()
+    );
 }
 
 /// The number after `key` in `text` (`key 12`), if any.
@@ -994,5 +1000,10 @@ fn scv_stream_accounts_for_frames_overwritten_while_the_daemon_is_stopped() {
     assert!(
         status.frames_overwritten > 0,
         "the camera sent fewer than 3 frames in the 3 s the daemon was stopped: {out}"
+    );
+    assert!(
+        !daemon.stderr().contains("signal received"),
+        "{}",
+        daemon.stderr()
     );
 }
