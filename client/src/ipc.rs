@@ -190,7 +190,9 @@ fn service_name(name: &str) -> Result<ServiceName, IpcError> {
 pub struct StreamQos {
     /// Frames a camera may queue for the daemon (subscriber buffer). The
     /// daemon drains the queue continuously and answers every frame it
-    /// replaces with `dropped`, so 2 is enough.
+    /// replaces with `dropped`, so 2 is enough. Frames overwritten in the
+    /// queue before the daemon takes them (it could not run) are named by
+    /// the next answer's `taken_sequence_delta`.
     pub frame_queue: usize,
     /// Cameras (publishers) per stream.
     pub max_cameras: usize,

@@ -458,9 +458,10 @@ pub struct StreamStatus {
     pub frames_warm: u64,
     /// Ok answers computed cold.
     pub frames_cold: u64,
-    /// Frames lost in the frames queue before the daemon could take them
-    /// (detected from sequence gaps of one camera; 0 unless overloaded far
-    /// beyond the queue).
+    /// Frames lost in the frames queue before the daemon could take them:
+    /// the sum of `taken_sequence_delta - 1` over the answers with a delta
+    /// above 1 (sequence numbers skipped per camera; 0 unless the daemon
+    /// could not run for longer than the queue holds).
     pub frames_overwritten: u64,
     /// Sequence number of the last frame taken.
     pub last_sequence: u64,

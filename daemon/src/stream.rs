@@ -12,7 +12,10 @@
 //!   and write the disparity into a loaned disparity sample, and publishes.
 //!
 //! Every frame taken gets exactly one answer on `answers` (and `Ok` ones
-//! also on `disparity`). Per-frame errors are logged only here.
+//! also on `disparity`). Frames overwritten in the queue before the
+//! receiver took them are named by the next answer to the same camera
+//! (`taken_sequence_delta`, from `highest_sequence_by_camera`). Per-frame
+//! errors are logged only here.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
