@@ -61,6 +61,9 @@ struct Args {
     /// Log the internals every N frames.
     #[arg(long, default_value_t = 10)]
     internals_every: u32,
+    /// Log the images and maps every N frames (`--rerun-images-every`).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    images_every: u32,
     /// Modes to compare (the first is the baseline).
     #[arg(long, value_delimiter = ',', default_value = "off,save,serve")]
     modes: Vec<String>,
@@ -167,6 +170,7 @@ fn mode_args(
     Ok(RerunArgs {
         rerun,
         rerun_internals_every: args.internals_every,
+        rerun_images_every: args.images_every,
         ..RerunArgs::default()
     })
 }
@@ -210,7 +214,8 @@ fn main() -> anyhow::Result<()> {
 
     println!(
         "rerun_overhead: {width}x{height}, model {model_name}, isa {}, {} engine threads, {} cores, \
-         {} timed frames x {} rounds per mode, cold {} / warm {} iterations, internals every {}",
+         {} timed frames x {} rounds per mode, cold {} / warm {} iterations, internals every {}, \
+         images every {}",
         engine.isa().name(),
         engine.threads(),
         std::thread::available_parallelism().map_or(1, usize::from),
@@ -218,7 +223,8 @@ fn main() -> anyhow::Result<()> {
         args.rounds,
         args.cold_iters,
         args.warm_iters,
-        args.internals_every
+        args.internals_every,
+        args.images_every
     );
 
     let mut results: Vec<Vec<RoundResult>> = args.modes.iter().map(|_| Vec::new()).collect();

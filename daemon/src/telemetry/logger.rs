@@ -28,6 +28,9 @@ const DISPARITY_STEPS_PER_PX: f32 = 256.0;
 const DEPTH_STEPS_PER_METER: f32 = 1000.0;
 /// Upper end of the error map's colour range, in pixels.
 const ERROR_RANGE_PX: f64 = 8.0;
+/// The error map is quantised to u8 with this many steps per pixel: 1/16 px
+/// up to 15.94 px (larger errors saturate there, beyond the colour range).
+const ERROR_STEPS_PER_PX: f32 = 16.0;
 /// An error above this many pixels counts as "bad" in the `bad2_percent` series.
 const BAD_THRESHOLD_PX: f32 = 2.0;
 /// Every n-th pixel (in x and y) becomes a point of the colour point cloud.
@@ -402,10 +405,10 @@ impl Logger {
         let (error, stats) = error_map(disparity, gt);
         self.log(
             &format!("{root}/output/error"),
-            &rerun::DepthImage::from_gray16(error, resolution)
-                .with_meter(DISPARITY_STEPS_PER_PX)
+            &rerun::DepthImage::from_data_type_and_bytes(error, resolution, ChannelDatatype::U8)
+                .with_meter(ERROR_STEPS_PER_PX)
                 .with_colormap(rerun::components::Colormap::Inferno)
-                .with_depth_range([0.0, ERROR_RANGE_PX * f64::from(DISPARITY_STEPS_PER_PX)]),
+                .with_depth_range([0.0, ERROR_RANGE_PX * f64::from(ERROR_STEPS_PER_PX)]),
         );
         if let Some((epe, bad)) = stats {
             self.log(
@@ -502,7 +505,7 @@ impl Logger {
             self.log(
                 &format!("{root}/net/encoded_cost"),
                 &rerun::Tensor::new(
-                    TensorData::new(shape.to_vec(), TensorBuffer::F32(encoded.to_vec().into()))
+                    TensorData::new(shape.to_vec(), TensorBuffer::F16(to_f16(encoded).into()))
                         .with_dim_names(["level", "bin", "height", "width"]),
                 ),
             );
@@ -583,12 +586,26 @@ fn dim_u64(n: usize) -> u64 {
     u64::try_from(n).unwrap_or(u64::MAX)
 }
 
+/// An f16 tensor of f32 values.
+///
+/// The internals are logged as f16 (3 significant digits; quarter-resolution
+/// disparities to 1/32 px below 64 px): half the bytes for Rerun to encode
+/// and LZ4-compress, which on these incompressible floats was most of an
+/// internals frame's cost. The confidence map is computed from the f32 costs.
 fn tensor(dims: [usize; 3], values: &[f32], names: [&str; 3]) -> TensorData {
     TensorData::new(
         dims.map(dim_u64).to_vec(),
-        TensorBuffer::F32(values.to_vec().into()),
+        TensorBuffer::F16(to_f16(values).into()),
     )
     .with_dim_names(names)
+}
+
+/// f32 -> f16, with F16C when the CPU has it (`half` detects it at run time).
+fn to_f16(values: &[f32]) -> Vec<half::f16> {
+    use half::slice::HalfFloatSliceExt as _;
+    let mut out = vec![half::f16::ZERO; values.len()];
+    out.as_mut_slice().convert_from_f32_slice(values);
+    out
 }
 
 /// Little-endian bytes of f32 values.
@@ -698,30 +715,30 @@ fn depth_pinhole(
     .with_image_plane_distance(1.0)
 }
 
-/// `|d − gt|` in 1/256 px as little-endian u16 bytes, where the ground truth
+/// `|d − gt|` in 1/16 px as u8 (saturating at 255 = 15.94 px), where the ground truth
 /// is valid (finite, ≥ 0; otherwise 0), and `(mean error, fraction above
 /// 2 px)` over the valid pixels.
 pub(super) fn error_map(disparity: &[f32], gt: &[f32]) -> (Vec<u8>, Option<(f64, f64)>) {
     // f32 sums over blocks of this many pixels, added up in f64: cheap and
     // accurate enough for a mean error.
     const BLOCK: usize = 1024;
-    let mut out = vec![0u8; disparity.len().min(gt.len()) * 2];
+    let mut out = vec![0u8; disparity.len().min(gt.len())];
     let mut sum = 0.0f64;
     let mut bad = 0usize;
     let mut valid = 0usize;
     for ((o, d), g) in out
-        .chunks_mut(BLOCK * 2)
+        .chunks_mut(BLOCK)
         .zip(disparity.chunks(BLOCK))
         .zip(gt.chunks(BLOCK))
     {
         let mut row_sum = 0.0f32;
-        for ((o, &d), &g) in o.chunks_exact_mut(2).zip(d).zip(g) {
+        for ((o, &d), &g) in o.iter_mut().zip(d).zip(g) {
             let ok = g.is_finite() && g >= 0.0 && d.is_finite();
             let e = if ok { (d - g).abs() } else { 0.0 };
             row_sum += e;
             valid += usize::from(ok);
             bad += usize::from(e > BAD_THRESHOLD_PX);
-            o.copy_from_slice(&q16(e, DISPARITY_STEPS_PER_PX).to_le_bytes());
+            *o = u8::try_from(q16(e, ERROR_STEPS_PER_PX)).unwrap_or(u8::MAX);
         }
         sum += f64::from(row_sum);
     }

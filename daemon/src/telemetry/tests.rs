@@ -382,8 +382,10 @@ fn derived_maps() {
     assert!(p[1] > 0.999);
 
     let (error, stats) = logger::error_map(&[1.0, 5.0, 3.0], &[1.5, 1.0, f32::NAN]);
-    // 0.5 px, 4 px and unknown, in 1/256 px.
-    assert_eq!(error, [128, 0, 0, 4, 0, 0]);
+    // 0.5 px, 4 px and unknown, in 1/16 px.
+    assert_eq!(error, [8, 64, 0]);
+    // Saturates at 255/16 px.
+    assert_eq!(logger::error_map(&[100.0], &[0.0]).0, [255]);
     let (epe, bad) = stats.unwrap();
     assert!((epe - 2.25).abs() < 1e-9);
     assert!((bad - 0.5).abs() < 1e-9);
