@@ -62,7 +62,9 @@ pub struct DaemonArgs {
     /// Never start warm (every frame cold).
     #[arg(long)]
     pub no_warm_start: bool,
-    /// Start cold when more than this many frames passed since the state's frame.
+    /// Start cold when the camera's sequence jumped by more than this between two frames the
+    /// daemon took since the state's frame (frames the daemon dropped itself under newest-wins
+    /// do not count, so an overloaded stream stays warm).
     #[arg(long, value_name = "FRAMES", default_value_t = 4)]
     pub warm_max_gap: u64,
     /// Start cold when capture times are further apart than this.

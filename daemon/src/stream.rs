@@ -55,7 +55,8 @@ pub struct StreamConfig {
     pub warm_iters: usize,
     /// Whether warm starts are used at all.
     pub warm_start: bool,
-    /// Reset when more than this many frames passed since the state's frame.
+    /// Reset when the camera's sequence jumped by more than this between two frames the daemon
+    /// took since the state's frame (frames the daemon dropped itself, newest wins, do not count).
     pub warm_max_sequence_gap: u64,
     /// Reset when capture times are further apart than this.
     pub warm_max_pause: Duration,
@@ -226,6 +227,11 @@ struct Taken {
     receive_time_nanos: u64,
     /// [`DisparityHeader::taken_sequence_delta`] of this frame.
     taken_sequence_delta: u32,
+    /// The largest `taken_sequence_delta` among this frame and the frames it replaced in the
+    /// slot (newest wins): how far the camera's sequence jumped between two frames the daemon
+    /// took since the engine's last frame. Frames the daemon took and dropped itself do not
+    /// widen it, so an overloaded daemon keeps its warm start.
+    max_sequence_step: u64,
     /// The frame comes from a camera the stream has not seen before.
     new_camera: bool,
 }
@@ -693,10 +699,18 @@ impl Receiver {
             header,
             receive_time_nanos,
             taken_sequence_delta: gap.taken_sequence_delta,
+            max_sequence_step: u64::from(gap.taken_sequence_delta),
             new_camera: previous.is_none(),
         };
         let replaced = match self.slot.state.lock() {
-            Ok(mut state) => state.pending.replace(taken),
+            Ok(mut state) => {
+                let mut taken = taken;
+                if let Some(old) = &state.pending {
+                    taken.max_sequence_step = taken.max_sequence_step.max(old.max_sequence_step);
+                    taken.new_camera |= old.new_camera;
+                }
+                state.pending.replace(taken)
+            }
             Err(_) => None,
         };
         self.slot.ready.notify_one();
@@ -771,6 +785,8 @@ struct WarmTracker {
 #[derive(Debug, Clone, Copy)]
 struct FrameFacts {
     sequence: u64,
+    /// [`Taken::max_sequence_step`].
+    max_sequence_step: u64,
     width: u32,
     height: u32,
     capture_time_nanos: u64,
@@ -784,7 +800,7 @@ impl WarmTracker {
         if !config.warm_start {
             return Err(ResetReason::WarmDisabled);
         }
-        let Some((sequence, width, height, capture)) = self.last else {
+        let Some((_, width, height, capture)) = self.last else {
             return Err(ResetReason::FirstFrame);
         };
         if frame.new_camera {
@@ -799,7 +815,7 @@ impl WarmTracker {
         if (frame.width, frame.height) != (width, height) {
             return Err(ResetReason::SizeChanged);
         }
-        if frame.sequence.saturating_sub(sequence) > config.warm_max_sequence_gap {
+        if frame.max_sequence_step > config.warm_max_sequence_gap {
             return Err(ResetReason::SequenceGap);
         }
         let pause = frame.capture_time_nanos.abs_diff(capture);
@@ -872,6 +888,7 @@ impl Worker {
         };
         let facts = FrameFacts {
             sequence: taken.header.sequence,
+            max_sequence_step: taken.max_sequence_step,
             width: geometry.width,
             height: geometry.height,
             capture_time_nanos: taken.header.capture_time_nanos,
@@ -1093,6 +1110,7 @@ mod tests {
     fn facts(sequence: u64) -> FrameFacts {
         FrameFacts {
             sequence,
+            max_sequence_step: 1,
             width: 64,
             height: 32,
             capture_time_nanos: sequence * 33_000_000,
@@ -1137,9 +1155,16 @@ mod tests {
         );
         tracker.last = Some((10, 64, 32, 10 * 33_000_000));
         assert_eq!(tracker.decide(&facts(11), &cfg), Ok(()));
+        // Frames 11..=13 taken and dropped by the daemon itself (newest wins): still warm.
         assert_eq!(tracker.decide(&facts(14), &cfg), Ok(()));
+        // The camera's sequence jumped by 4, then by 5, between frames the daemon took.
+        let step = |max_sequence_step| FrameFacts {
+            max_sequence_step,
+            ..facts(15)
+        };
+        assert_eq!(tracker.decide(&step(4), &cfg), Ok(()));
         assert_eq!(
-            tracker.decide(&facts(15), &cfg),
+            tracker.decide(&step(5), &cfg),
             Err(ResetReason::SequenceGap)
         );
         let resized = FrameFacts {

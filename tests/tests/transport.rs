@@ -929,6 +929,109 @@ fn frames_overwritten_while_the_daemon_is_stopped_are_named_by_the_next_answer()
     );
 }
 
+#[test]
+fn an_overloaded_stream_stays_warm_when_the_daemon_drops_frames_itself() {
+    // Frames arrive several times faster than the engine computes them: the daemon takes
+    // every one and drops all but the newest (newest wins). Those drops are the daemon's own,
+    // not a jump in the camera's sequence, so the next computed frame starts warm; only a real
+    // jump between two frames the daemon took (a frame overwritten in the queue) resets it.
+    const MAX_GAP: u64 = 2;
+    let domain = Domain::new("overload");
+    let _daemon = daemon(
+        &domain,
+        &["s"],
+        &[
+            "--cold-iters",
+            "8",
+            "--warm-iters",
+            "8",
+            "--initial-size",
+            "640x480",
+            "--warm-max-gap",
+            "2",
+            "--warm-max-pause-ms",
+            "60000",
+            "--divergence-factor",
+            "1e9",
+        ],
+    );
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 640, 480);
+    assert!(client.camera.wait_for_daemon(LONG), "no daemon subscribed");
+    let mut answers = BTreeMap::new();
+    client.send(0);
+    client.answers_until(&mut answers, |a| a.contains_key(&0));
+    // Bursts of frames 1 ms apart (the engine needs far longer per frame), until one computed
+    // frame followed more than MAX_GAP of the daemon's own drops. Sequence steps above MAX_GAP
+    // (frames overwritten in the queue, if the receiver was starved) are allowed and checked.
+    let mut sent = 0;
+    let mut warm_after_own_drops = 0;
+    for _burst in 0..6 {
+        for _ in 0..20 {
+            sent += 1;
+            client.send(sent);
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        // Every frame is answered or named overwritten by a later answer's delta (the last
+        // frame sent is the newest, never overwritten).
+        client.answers_until(&mut answers, |a| {
+            let overwritten: u64 = a
+                .values()
+                .map(|h| u64::from(h[0].taken_sequence_delta.saturating_sub(1)))
+                .sum();
+            a.len() as u64 + overwritten == sent + 1
+        });
+        warm_after_own_drops = 0;
+        let mut previous_ok: Option<u64> = None;
+        for (&seq, got) in &answers {
+            assert_eq!(got.len(), 1, "frame {seq} answered {} times", got.len());
+            let h = &got[0];
+            if h.answer_status() != Some(AnswerStatus::Ok) {
+                assert_eq!(
+                    h.answer_status(),
+                    Some(AnswerStatus::Dropped),
+                    "frame {seq}"
+                );
+                continue;
+            }
+            if let Some(prev) = previous_ok {
+                // The largest step of the camera's sequence between frames the daemon took
+                // since the engine's last frame decides.
+                let step = answers
+                    .range(prev + 1..=seq)
+                    .map(|(_, h)| u64::from(h[0].taken_sequence_delta))
+                    .max()
+                    .unwrap_or(0);
+                let expected = if step > MAX_GAP {
+                    (Some(StartKind::Cold), Some(ResetReason::SequenceGap))
+                } else {
+                    (Some(StartKind::Warm), Some(ResetReason::None))
+                };
+                assert_eq!(
+                    (h.start_kind(), h.reset()),
+                    expected,
+                    "frame {seq} (previous computed {prev}, largest step {step})"
+                );
+                if step <= MAX_GAP && seq - prev > MAX_GAP {
+                    warm_after_own_drops += 1;
+                }
+            }
+            previous_ok = Some(seq);
+        }
+        if warm_after_own_drops > 0 {
+            break;
+        }
+    }
+    assert!(
+        warm_after_own_drops > 0,
+        "no computed frame followed more than {MAX_GAP} frames the daemon dropped itself: {:?}",
+        answers
+            .iter()
+            .map(|(s, h)| (*s, h[0].answer_status(), h[0].taken_sequence_delta))
+            .collect::<Vec<_>>()
+    );
+}
+
 /// The number after `key` in `text` (`key 12`), if any.
 fn number_after(text: &str, key: &str) -> Option<u64> {
     let rest = &text[text.find(key)? + key.len()..];
