@@ -25,8 +25,9 @@ pub struct InferArgs {
     /// convention; 0 = invalid) or `.npy` (f32, `[H, W]`).
     #[arg(long, short, value_name = "FILE")]
     pub output: Option<PathBuf>,
-    /// Weights file (default: `$SCV_MODEL`, else the shipped `models/fast.safetensors`).
-    #[arg(long, value_name = "FILE")]
+    /// Model weights: a .safetensors path, or the name of a shipped model (`fast`, `accurate`);
+    /// default: `$SCV_MODEL`, else `fast`.
+    #[arg(long, value_name = "PATH|NAME")]
     pub model: Option<PathBuf>,
     /// GRU iterations (default: the model's `iters`).
     #[arg(long)]
@@ -183,10 +184,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         right.width,
         right.height
     );
-    let model_path = args
-        .model
-        .clone()
-        .unwrap_or_else(crate::serve::default_model_path);
+    let model_path = crate::serve::model_path(args.model.as_deref());
     let model = Arc::new(Model::load(&model_path).with_context(|| {
         format!(
             "cannot load the model {} (give one with --model or $SCV_MODEL)",

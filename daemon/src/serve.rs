@@ -5,7 +5,7 @@
 //! status, clean up nodes of processes that died). Each stream runs its own
 //! receiver and worker threads ([`crate::stream`]).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -47,8 +47,9 @@ pub struct DaemonArgs {
     /// iceoryx2 domain: processes only meet within one domain ($SCV_DOMAIN).
     #[arg(long, default_value_t = ipc::default_domain())]
     pub domain: String,
-    /// Model weights (.safetensors); default: the shipped model.
-    #[arg(long, value_name = "PATH")]
+    /// Model weights: a .safetensors path, or the name of a shipped model (`fast`, `accurate`);
+    /// default: `$SCV_MODEL`, else `fast`.
+    #[arg(long, value_name = "PATH|NAME")]
     pub model: Option<PathBuf>,
     /// Engine threads per stream (0: the available cores divided among the streams).
     #[arg(long, default_value_t = 0)]
@@ -112,23 +113,38 @@ pub fn parse_size(value: &str) -> Result<(u32, u32), String> {
     Ok((parse(w)?, parse(h)?))
 }
 
-/// The shipped model: `$SCV_MODEL`, else `models/fast.safetensors` next to
-/// the installation (`<exe>/../../models`, for `target/release/scvd`), else
-/// in the source tree the binary was built from.
-pub fn default_model_path() -> PathBuf {
-    if let Some(path) = std::env::var_os("SCV_MODEL") {
-        return PathBuf::from(path);
+/// The weights a `--model` argument names: a path as given, or for a bare name without a
+/// directory or extension (`fast`, `accurate`) the shipped `models/<name>.safetensors`; with no
+/// argument `$SCV_MODEL`, else the shipped `fast`.
+pub fn model_path(arg: Option<&Path>) -> PathBuf {
+    match arg {
+        Some(p) if is_model_name(p) => shipped_model_path(&p.to_string_lossy()),
+        Some(p) => p.to_path_buf(),
+        None => match std::env::var_os("SCV_MODEL") {
+            Some(path) => PathBuf::from(path),
+            None => shipped_model_path("fast"),
+        },
     }
-    const FILE: &str = "models/fast.safetensors";
+}
+
+/// A bare name (`fast`): one component, no extension, not an existing file.
+fn is_model_name(p: &Path) -> bool {
+    p.components().count() == 1 && p.extension().is_none() && !p.exists()
+}
+
+/// `models/<name>.safetensors` next to the installation (`<exe>/../../models`, for
+/// `target/release/scvd`), else in the source tree the binary was built from.
+pub fn shipped_model_path(name: &str) -> PathBuf {
+    let file = format!("models/{name}.safetensors");
     let mut candidates = Vec::new();
     if let Ok(exe) = std::env::current_exe() {
         for up in exe.ancestors().skip(1).take(4) {
-            candidates.push(up.join(FILE));
+            candidates.push(up.join(&file));
         }
     }
     let source_tree = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("..")
-        .join(FILE);
+        .join(&file);
     candidates
         .into_iter()
         .find(|p| p.exists())
@@ -179,7 +195,7 @@ impl Daemon {
         args: &DaemonArgs,
         telemetry: Option<crate::telemetry::TelemetryHandle>,
     ) -> anyhow::Result<Self> {
-        let model_path = args.model.clone().unwrap_or_else(default_model_path);
+        let model_path = model_path(args.model.as_deref());
         let model = Arc::new(Model::load(&model_path).with_context(|| {
             format!(
                 "cannot load the model {} (give one with --model or $SCV_MODEL)",
@@ -334,5 +350,28 @@ impl Daemon {
         }
         anyhow::ensure!(clean, "a stream thread panicked");
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_bare_model_name_is_a_shipped_model_and_a_path_stays_a_path() {
+        let accurate = model_path(Some(Path::new("accurate")));
+        assert!(
+            accurate.ends_with("models/accurate.safetensors"),
+            "{}",
+            accurate.display()
+        );
+        assert_eq!(
+            model_path(Some(Path::new("w/my.safetensors"))),
+            PathBuf::from("w/my.safetensors")
+        );
+        assert_eq!(
+            model_path(Some(Path::new("my.safetensors"))),
+            PathBuf::from("my.safetensors")
+        );
     }
 }
