@@ -719,29 +719,49 @@ fn depth_pinhole(
 /// is valid (finite, ≥ 0; otherwise 0), and `(mean error, fraction above
 /// 2 px)` over the valid pixels.
 pub(super) fn error_map(disparity: &[f32], gt: &[f32]) -> (Vec<u8>, Option<(f64, f64)>) {
-    // f32 sums over blocks of this many pixels, added up in f64: cheap and
-    // accurate enough for a mean error.
-    const BLOCK: usize = 1024;
-    let mut out = vec![0u8; disparity.len().min(gt.len())];
-    let mut sum = 0.0f64;
-    let mut bad = 0usize;
-    let mut valid = 0usize;
+    /// Lanes of the partial sums and counts: independent accumulators let
+    /// the compiler vectorise the loop (one f32 sum would be a serial chain).
+    const LANES: usize = 8;
+    let n = disparity.len().min(gt.len());
+    let (disparity, gt) = (&disparity[..n], &gt[..n]);
+    let mut out = vec![0u8; n];
+    let mut sums = [0.0f32; LANES];
+    let mut bad = [0u32; LANES];
+    let mut valid = [0u32; LANES];
+    let mut total = (0.0f64, 0u64, 0u64);
+    // Blocks keep the f32 lane sums short (accurate) and the u32 counts small.
     for ((o, d), g) in out
-        .chunks_mut(BLOCK)
-        .zip(disparity.chunks(BLOCK))
-        .zip(gt.chunks(BLOCK))
+        .chunks_mut(4096)
+        .zip(disparity.chunks(4096))
+        .zip(gt.chunks(4096))
     {
-        let mut row_sum = 0.0f32;
-        for ((o, &d), &g) in o.iter_mut().zip(d).zip(g) {
-            let ok = g.is_finite() && g >= 0.0 && d.is_finite();
-            let e = if ok { (d - g).abs() } else { 0.0 };
-            row_sum += e;
-            valid += usize::from(ok);
-            bad += usize::from(e > BAD_THRESHOLD_PX);
-            *o = u8::try_from(q16(e, ERROR_STEPS_PER_PX)).unwrap_or(u8::MAX);
+        for ((o, d), g) in o
+            .chunks_mut(LANES)
+            .zip(d.chunks(LANES))
+            .zip(g.chunks(LANES))
+        {
+            for lane in 0..o.len().min(d.len()).min(g.len()) {
+                let (dv, gv) = (d[lane], g[lane]);
+                let ok = gv.is_finite() & (gv >= 0.0) & dv.is_finite();
+                let e = if ok { (dv - gv).abs() } else { 0.0 };
+                sums[lane] += e;
+                valid[lane] += u32::from(ok);
+                bad[lane] += u32::from(e > BAD_THRESHOLD_PX);
+                #[expect(
+                    clippy::cast_possible_truncation,
+                    clippy::cast_sign_loss,
+                    reason = "e is finite and >= 0; `as` saturates at 255"
+                )]
+                let q = (e * ERROR_STEPS_PER_PX + 0.5) as u8;
+                o[lane] = q;
+            }
         }
-        sum += f64::from(row_sum);
+        total.0 += sums.iter().map(|&v| f64::from(v)).sum::<f64>();
+        total.1 += valid.iter().map(|&v| u64::from(v)).sum::<u64>();
+        total.2 += bad.iter().map(|&v| u64::from(v)).sum::<u64>();
+        (sums, valid, bad) = ([0.0; LANES], [0; LANES], [0; LANES]);
     }
+    let (sum, valid, bad) = total;
     #[expect(
         clippy::cast_precision_loss,
         reason = "pixel counts are far below 2^52"
