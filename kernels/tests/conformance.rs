@@ -48,6 +48,18 @@ fn cases() -> Vec<Case> {
         c("3x3_stride2_odd", &[3], 16, 11, 17, 3, 2, Relu, false),
         c("3x3_single_output", &[16], 1, 6, 25, 3, 1, None, false),
         c(
+            "3x3_single_output_relu_addend",
+            &[32],
+            1,
+            5,
+            19,
+            3,
+            1,
+            Relu,
+            true,
+        ),
+        c("5x5_single_output_tanh", &[8], 1, 7, 14, 5, 1, Tanh, false),
+        c(
             "3x3_three_segments",
             &[32, 31, 1],
             64,

@@ -394,10 +394,98 @@ unsafe fn conv_rows<
 unsafe fn conv_single_output<S: Simd>(s: S, job: &ConvJob<'_>, oy: usize, out_row: &mut [f32]) {
     let lanes = S::LANES;
     let ci_total = job.ci_total();
+    // The pixel's sum over every tap and channel, one vector accumulator in (tap, channel)
+    // order, then bias, addend and activation.
+    let finish = |x: usize, acc: S::V| -> f32 {
+        let mut v = s.hsum(acc) + job.bias[0];
+        if let Some(add) = job.addend {
+            v += add[oy * job.out_w + x];
+        }
+        match job.act {
+            Act::None => v,
+            Act::Relu => v.max(0.0),
+            _ => {
+                let mut tmp = [0f32; 16];
+                // SAFETY: `tmp` holds 16 >= LANES values.
+                unsafe { s.store(tmp.as_mut_ptr(), activate(s, job.act, s.splat(v))) };
+                tmp[0]
+            }
+        }
+    };
+    // Interior fast path: one segment whose channels fill whole vectors, and a row whose taps
+    // all land inside the input: tap offsets precomputed, four pixels at a time (independent
+    // accumulators), the same operations per pixel in the same order as the general path.
+    const MAX_TAPS: usize = 64;
+    let fast = job.segs.len() == 1
+        && job.segs[0].channels.is_multiple_of(lanes)
+        && job.k * job.k * (job.segs[0].channels / lanes) <= MAX_TAPS
+        && oy * job.stride >= job.pad
+        && oy * job.stride - job.pad + job.k <= job.in_h;
+    let (x_lo, x_hi) = if fast {
+        let lo = job.pad.div_ceil(job.stride).min(job.out_w);
+        let hi = if job.in_w + job.pad >= job.k {
+            ((job.in_w + job.pad - job.k) / job.stride + 1).min(job.out_w)
+        } else {
+            0
+        };
+        (lo, hi.max(lo))
+    } else {
+        (0, 0)
+    };
+    let mut x_done = x_lo;
+    if fast && x_hi > x_lo {
+        let seg = &job.segs[0];
+        let mut offs = [(0usize, 0usize); MAX_TAPS];
+        let mut nt = 0;
+        for ky in 0..job.k {
+            for kx in 0..job.k {
+                let mut c0 = 0;
+                while c0 < seg.channels {
+                    offs[nt] = (
+                        (ky * job.in_w + kx) * seg.stride + c0,
+                        (ky * job.k + kx) * ci_total + c0,
+                    );
+                    nt += 1;
+                    c0 += lanes;
+                }
+            }
+        }
+        let row0 = (oy * job.stride - job.pad) * job.in_w;
+        // SAFETY: for x in x_lo..x_hi and this row every tap is inside the input (checked
+        // above), so `base(x) + offs[t].0 + LANES` stays within the segment's data (`check`);
+        // `weights_t` holds `k*k*ci_total` values.
+        unsafe {
+            let base = |x: usize| {
+                seg.data
+                    .as_ptr()
+                    .add((row0 + x * job.stride - job.pad) * seg.stride)
+            };
+            let wt = job.weights_t.as_ptr();
+            let mut x = x_lo;
+            while x + 4 <= x_hi {
+                let b = [base(x), base(x + 1), base(x + 2), base(x + 3)];
+                let mut acc = [s.splat(0.0); 4];
+                for &(io, wo) in &offs[..nt] {
+                    let w = s.load(wt.add(wo));
+                    for (a, bp) in acc.iter_mut().zip(&b) {
+                        *a = s.fma(s.load(bp.add(io)), w, *a);
+                    }
+                }
+                for (i, a) in acc.iter().enumerate() {
+                    out_row[x + i] = finish(x + i, *a);
+                }
+                x += 4;
+            }
+            x_done = x;
+        }
+    }
     // SAFETY: taps are range-checked per pixel; channel chunks stay within each segment's
     // `channels` (partial loads for tails); `weights_t` holds `k*k*ci_total` (checked).
     unsafe {
         for (x, o) in out_row.iter_mut().enumerate().take(job.out_w) {
+            if fast && x >= x_lo && x < x_done {
+                continue;
+            }
             let mut acc = s.splat(0.0);
             let mut ci_off = 0;
             for seg in job.segs {
@@ -437,13 +525,7 @@ unsafe fn conv_single_output<S: Simd>(s: S, job: &ConvJob<'_>, oy: usize, out_ro
                 }
                 ci_off += seg.channels;
             }
-            let mut v = s.hsum(acc) + job.bias[0];
-            if let Some(add) = job.addend {
-                v += add[oy * job.out_w + x];
-            }
-            let mut tmp = [0f32; 16];
-            s.store(tmp.as_mut_ptr(), activate(s, job.act, s.splat(v)));
-            *o = tmp[0];
+            *o = finish(x, acc);
         }
     }
 }

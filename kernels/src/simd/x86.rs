@@ -92,6 +92,16 @@ impl Simd for Avx2 {
         }
     }
     #[inline(always)]
+    fn hsum(self, a: __m256) -> f32 {
+        // SAFETY: AVX available (token).
+        unsafe {
+            let m = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps::<1>(a));
+            let m = _mm_add_ps(m, _mm_movehl_ps(m, m));
+            let m = _mm_add_ss(m, _mm_shuffle_ps::<0b01>(m, m));
+            _mm_cvtss_f32(m)
+        }
+    }
+    #[inline(always)]
     fn eq_mask(self, a: __m256, x: f32) -> u32 {
         // SAFETY: AVX available (token).
         unsafe { _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(a, _mm256_set1_ps(x))) as u32 }
@@ -194,6 +204,11 @@ impl Simd for Avx512 {
     fn hmax(self, a: __m512) -> f32 {
         // SAFETY: AVX-512F available (token).
         unsafe { _mm512_reduce_max_ps(a) }
+    }
+    #[inline(always)]
+    fn hsum(self, a: __m512) -> f32 {
+        // SAFETY: AVX-512F available (token).
+        unsafe { _mm512_reduce_add_ps(a) }
     }
     #[inline(always)]
     fn eq_mask(self, a: __m512, x: f32) -> u32 {
