@@ -739,6 +739,37 @@ struct Forward<'a> {
     threads: usize,
 }
 
+/// The convolution `pc` over `segs` (each an `in_h x in_w` HWC map), zero padding `k / 2`.
+fn conv_job<'a>(
+    pc: &'a PackedConv,
+    segs: &'a [Seg<'a>],
+    in_h: usize,
+    in_w: usize,
+    act: Act,
+    addend: Option<&'a [f32]>,
+    epi: Epi<'a>,
+) -> ConvJob<'a> {
+    let pad = pc.k / 2;
+    ConvJob {
+        segs,
+        in_h,
+        in_w,
+        out_h: (in_h + 2 * pad - pc.k) / pc.stride + 1,
+        out_w: (in_w + 2 * pad - pc.k) / pc.stride + 1,
+        k: pc.k,
+        stride: pc.stride,
+        pad,
+        weights: &pc.weights,
+        weights_t: &pc.weights_t,
+        bias: &pc.bias,
+        co: pc.co,
+        co_pad: pc.co_pad,
+        act,
+        addend,
+        epi,
+    }
+}
+
 /// Rows per parallel task for `rows` rows.
 fn band_rows(rows: usize, threads: usize) -> usize {
     rows.div_ceil(threads * 4).max(1)
@@ -1027,38 +1058,46 @@ impl Forward<'_> {
         let t = Instant::now();
         let nc = c.corr_channels();
         for it in 0..iters {
+            // Splat and c = relu(conv1x1(corr)) row by row: each row's 45 encoded channels are
+            // read back by the 1x1 convolution while still in cache.
             {
                 let (tc, td, disp) = (&s.top_cost, &s.top_disp, &state.disparity);
-                let kern = self.k.splat;
-                let levels = c.levels;
-                self.par_rows(&mut s.corr, w * nc, |y0, chunk| {
-                    let (p0, n) = (y0 * w, chunk.len() / nc);
-                    let job = SplatJob {
-                        cost: &tc[p0 * kk..(p0 + n) * kk],
-                        cand: &td[p0 * kk..(p0 + n) * kk],
-                        disp: &disp[p0..p0 + n],
-                        k: kk,
-                        levels,
-                        radius: c.radius,
-                    };
-                    kern(&job, chunk);
-                });
+                let (splat, conv_rows) = (self.k.splat, self.k.conv_rows);
+                let (levels, radius) = (c.levels, c.radius);
+                let pc = &p.corr;
+                let band = band_rows(h, self.threads);
+                let cm = pc.co;
+                s.corr
+                    .par_chunks_mut(band * w * nc)
+                    .zip(s.cbuf[..h * w * cm].par_chunks_mut(band * w * cm))
+                    .enumerate()
+                    .for_each(|(b, (corr, cout))| {
+                        for (r, (crow, orow)) in corr
+                            .chunks_exact_mut(w * nc)
+                            .zip(cout.chunks_exact_mut(w * cm))
+                            .enumerate()
+                        {
+                            let p0 = (b * band + r) * w;
+                            let job = SplatJob {
+                                cost: &tc[p0 * kk..(p0 + w) * kk],
+                                cand: &td[p0 * kk..(p0 + w) * kk],
+                                disp: &disp[p0..p0 + w],
+                                k: kk,
+                                levels,
+                                radius,
+                            };
+                            splat(&job, crow);
+                            let segs = [seg(crow, nc)];
+                            let job = conv_job(pc, &segs, 1, w, Act::Relu, None, Epi::None);
+                            conv_rows(&job, 0, orow);
+                        }
+                    });
             }
             if it == 0
                 && let Some(int) = internals.as_deref_mut()
             {
                 hwc_to_chw_into(&s.corr, np, nc, &mut int.corr_iter1);
             }
-            // c = relu(conv1x1(corr)); motion input [c, D].
-            self.conv(
-                &p.corr,
-                &[seg(&s.corr, nc)],
-                h,
-                w,
-                Act::Relu,
-                None,
-                &mut s.cbuf,
-            );
             let dseg = seg(&state.disparity, 1);
             self.conv(
                 &p.motion,
@@ -1069,40 +1108,101 @@ impl Forward<'_> {
                 None,
                 &mut s.mbuf,
             );
-            let mseg = seg(&s.mbuf, m - 1);
-            // [z, r * h] in one pass: sigmoid gates, the r half multiplied by h in the epilogue.
-            self.conv_epi(
-                &p.zr,
-                &[seg(&state.hidden, hc), mseg, dseg],
-                h,
-                w,
-                Act::Sigmoid,
-                Some(&s.zr_ctx),
-                Epi::MulUpper {
-                    other: &state.hidden,
-                    split: hc,
-                },
-                &mut s.zr,
-            );
-            // q = tanh(conv([r * h, m, D]) + ctx part), and h = (1 - z) h + z q in place.
-            let rh = Seg {
-                data: &s.zr[hc..],
-                stride: 2 * hc,
-                channels: hc,
-            };
-            self.conv_epi(
-                &p.q,
-                &[rh, mseg, dseg],
-                h,
-                w,
-                Act::Tanh,
-                Some(&s.q_ctx),
-                Epi::Blend {
-                    z: &s.zr,
-                    z_stride: 2 * hc,
-                },
-                &mut state.hidden,
-            );
+            if p.zr.k == 1 && p.q.k == 1 {
+                // 1x1 GRU: z/r gates and the candidate row by row, so each row's `[z, r * h]`
+                // is read back by the q convolution while still in cache. Row y's state is
+                // read by its gates before its update overwrites it; other rows are untouched.
+                let (mbuf, disp) = (&s.mbuf, &state.disparity);
+                let (zr_ctx, q_ctx) = (&s.zr_ctx, &s.q_ctx);
+                let conv_rows = self.k.conv_rows;
+                let (pzr, pq) = (&p.zr, &p.q);
+                let band = band_rows(h, self.threads);
+                state.hidden[..h * w * hc]
+                    .par_chunks_mut(band * w * hc)
+                    .zip(s.zr[..h * w * 2 * hc].par_chunks_mut(band * w * 2 * hc))
+                    .enumerate()
+                    .for_each(|(b, (hid, zr))| {
+                        for (r, (hrow, zrow)) in hid
+                            .chunks_exact_mut(w * hc)
+                            .zip(zr.chunks_exact_mut(w * 2 * hc))
+                            .enumerate()
+                        {
+                            let p0 = (b * band + r) * w;
+                            let mrow = &mbuf[p0 * (m - 1)..(p0 + w) * (m - 1)];
+                            let drow = &disp[p0..p0 + w];
+                            {
+                                let segs = [seg(hrow, hc), seg(mrow, m - 1), seg(drow, 1)];
+                                let job = conv_job(
+                                    pzr,
+                                    &segs,
+                                    1,
+                                    w,
+                                    Act::Sigmoid,
+                                    Some(&zr_ctx[p0 * 2 * hc..(p0 + w) * 2 * hc]),
+                                    Epi::MulUpper {
+                                        other: hrow,
+                                        split: hc,
+                                    },
+                                );
+                                conv_rows(&job, 0, zrow);
+                            }
+                            let rh = Seg {
+                                data: &zrow[hc..],
+                                stride: 2 * hc,
+                                channels: hc,
+                            };
+                            let segs = [rh, seg(mrow, m - 1), seg(drow, 1)];
+                            let job = conv_job(
+                                pq,
+                                &segs,
+                                1,
+                                w,
+                                Act::Tanh,
+                                Some(&q_ctx[p0 * hc..(p0 + w) * hc]),
+                                Epi::Blend {
+                                    z: zrow,
+                                    z_stride: 2 * hc,
+                                },
+                            );
+                            conv_rows(&job, 0, hrow);
+                        }
+                    });
+            } else {
+                let mseg = seg(&s.mbuf, m - 1);
+                // [z, r * h] in one pass: sigmoid gates, the r half multiplied by h in the epilogue.
+                self.conv_epi(
+                    &p.zr,
+                    &[seg(&state.hidden, hc), mseg, dseg],
+                    h,
+                    w,
+                    Act::Sigmoid,
+                    Some(&s.zr_ctx),
+                    Epi::MulUpper {
+                        other: &state.hidden,
+                        split: hc,
+                    },
+                    &mut s.zr,
+                );
+                // q = tanh(conv([r * h, m, D]) + ctx part), and h = (1 - z) h + z q in place.
+                let rh = Seg {
+                    data: &s.zr[hc..],
+                    stride: 2 * hc,
+                    channels: hc,
+                };
+                self.conv_epi(
+                    &p.q,
+                    &[rh, mseg, dseg],
+                    h,
+                    w,
+                    Act::Tanh,
+                    Some(&s.q_ctx),
+                    Epi::Blend {
+                        z: &s.zr,
+                        z_stride: 2 * hc,
+                    },
+                    &mut state.hidden,
+                );
+            }
             self.conv(
                 &p.head1,
                 &[seg(&state.hidden, hc)],
