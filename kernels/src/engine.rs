@@ -822,27 +822,8 @@ impl Forward<'_> {
         epi: Epi<'_>,
         out: &mut [f32],
     ) {
-        let pad = pc.k / 2;
-        let out_h = (in_h + 2 * pad - pc.k) / pc.stride + 1;
-        let out_w = (in_w + 2 * pad - pc.k) / pc.stride + 1;
-        let job = ConvJob {
-            segs,
-            in_h,
-            in_w,
-            out_h,
-            out_w,
-            k: pc.k,
-            stride: pc.stride,
-            pad,
-            weights: &pc.weights,
-            weights_t: &pc.weights_t,
-            bias: &pc.bias,
-            co: pc.co,
-            co_pad: pc.co_pad,
-            act,
-            addend,
-            epi,
-        };
+        let job = conv_job(pc, segs, in_h, in_w, act, addend, epi);
+        let (out_h, out_w) = (job.out_h, job.out_w);
         let kern = self.k.conv_rows;
         let out = &mut out[..out_h * out_w * pc.co];
         self.par_rows(out, out_w * pc.co, |oy0, chunk| kern(&job, oy0, chunk));
