@@ -393,7 +393,7 @@ def main(argv=None):
              f"{args.threads} thread(s)). Every number below was measured in that one run; "
              "StereoSGBM ran on the same images in the same run. Rerun the command to refresh.\n")
     L.append("```\nVENV=$(.ci/venv.sh)\n$VENV/bin/python training/eval.py " +
-             " ".join(f"--models {_rel(p)}" for p in args.models) +
+             "--models " + " ".join(str(_rel(p)) for p in args.models) +
              "\n```\n")
     L.append("## Models evaluated\n")
     L.append("| model | trained steps | trained hours (CPU) | params | file |")
@@ -475,9 +475,17 @@ def main(argv=None):
         L.append(f"| synthetic EPE and bad-3 >= 2x better than SGBM | {n} | {e_r:.2f}x / {b_r:.2f}x | "
                  f"{'yes' if min(e_r, b_r) >= 2 else 'no'} |")
         r8 = real_res[f"{n} (8 it)"]
-        L.append(f"| real pair: better EPE than SGBM (fast), bad-2 as close as possible | {n} | "
-                 f"EPE {r8['epe']:.2f} vs {real_res['sgbm']['epe']:.2f}, bad-2 {r8['bad2']:.1f}% vs "
-                 f"{real_res['sgbm']['bad2']:.1f}% | {'yes' if r8['epe'] < real_res['sgbm']['epe'] else 'no'} |")
+        s_r = real_res["sgbm"]
+        # `accurate` must beat SGBM in EPE and bad-2 on real pairs; `fast` in EPE (bad-2 as close
+        # as it gets).
+        if n == "accurate":
+            target = "real pair: better EPE and bad-2 than SGBM"
+            met = r8["epe"] < s_r["epe"] and r8["bad2"] < s_r["bad2"]
+        else:
+            target = "real pair: better EPE than SGBM, bad-2 as close as possible"
+            met = r8["epe"] < s_r["epe"]
+        L.append(f"| {target} | {n} | EPE {r8['epe']:.2f} vs {s_r['epe']:.2f}, bad-2 "
+                 f"{r8['bad2']:.1f}% vs {s_r['bad2']:.1f}% | {'yes' if met else 'no'} |")
         w2 = seq_res[n]["warm2"]["epe"] / seq_res[n]["cold8"]["epe"] - 1
         L.append(f"| warm 2 within 5% of cold 8 on sequences | {n} | {100 * w2:+.1f}% | "
                  f"{'yes' if w2 <= 0.05 else 'no'} |")
