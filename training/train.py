@@ -126,6 +126,21 @@ def validate(model, val, iters, real=None):
     return res
 
 
+def trim_log(log_path: Path, step: int) -> int:
+    """Drops the records of ``log_path`` past ``step`` (written after the checkpoint a resumed
+    run restarts from, so they would be logged twice) and returns how many; atomic."""
+    if not log_path.exists():
+        return 0
+    lines = [line for line in log_path.read_text().splitlines() if line.strip()]
+    keep = [line for line in lines if json.loads(line).get("step", 0) <= step]
+    if len(keep) == len(lines):
+        return 0
+    tmp = log_path.with_name(log_path.name + ".tmp")
+    tmp.write_text("".join(line + "\n" for line in keep))
+    os.replace(tmp, log_path)
+    return len(lines) - len(keep)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="fast", help="preset: fast, accurate, paper")
@@ -182,6 +197,9 @@ def main(argv=None):
         best = {"epe": ck.get("best_epe", math.inf), "step": ck.get("best_step", step),
                 "hours": ck.get("best_hours", hours), "model": ck.get("best_model")}
         print(f"resumed {ck_path} at step {step} ({hours:.3f} h), best val EPE {best['epe']:.3f}")
+        dropped = trim_log(log_path, step)
+        if dropped:
+            print(f"dropped {dropped} log records past the checkpoint's step {step} (they are redone)")
     elif ck_path.exists():
         raise SystemExit(f"{ck_path} exists; pass --resume to continue it or choose another --name")
 
