@@ -9,14 +9,14 @@ rrd="$1"; out="$2"; size="${3:-1600x1000}"; budget="${4:-40000}"
 free_port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
 grpc_port="$(free_port)"; web_port="$(free_port)"
 work="$(mktemp -d)"
-# Its own session (process group): the `rerun` entry point is a Python wrapper around the viewer
-# binary, so the whole group is stopped, or the binary outlives this script.
-setsid rerun --serve-web --web-viewer-port "$web_port" --port "$grpc_port" "$rrd" >"$work/rerun.log" 2>&1 &
+rerun --serve-web --web-viewer-port "$web_port" --port "$grpc_port" "$rrd" >"$work/rerun.log" 2>&1 &
 rerun_pid=$!
+# The `rerun` entry point is a Python wrapper that runs the viewer binary as its child: stop the
+# children first, or the binary outlives this script.
 cleanup() {
-  kill -- -"$rerun_pid" 2>/dev/null || kill "$rerun_pid" 2>/dev/null || true
+  pkill -TERM -P "$rerun_pid" 2>/dev/null || true
+  kill "$rerun_pid" 2>/dev/null || true
   wait "$rerun_pid" 2>/dev/null || true
-  sleep 0.5; kill -KILL -- -"$rerun_pid" 2>/dev/null || true
   rm -rf "$work"
 }
 trap cleanup EXIT

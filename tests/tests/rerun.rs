@@ -200,10 +200,11 @@ fn web_viewer_renders_a_recording() {
     let rrd = record_infer(&dir.0);
     let shot = dir.0.join("shot.png");
     // The viewer loads its wasm and the recording in real time, which on a
-    // busy machine can outlast Chromium's virtual-time budget: retry with
-    // longer budgets before judging the page.
+    // busy machine can outlast Chromium's virtual-time budget (a failed try
+    // shows the welcome page and takes about 10 s): retry, with longer
+    // budgets, before judging the page.
     let mut json = String::new();
-    for budget_ms in ["60000", "120000", "240000"] {
+    for budget_ms in ["60000", "120000", "120000", "240000", "240000", "480000"] {
         let mut render =
             with_venv_path(scv_e2e::workspace_root().join("tests/rerun/screenshot.sh"));
         render
