@@ -200,11 +200,12 @@ fn web_viewer_renders_a_recording() {
     let rrd = record_infer(&dir.0);
     let shot = dir.0.join("shot.png");
     // The viewer loads its wasm and the recording in real time, which on a
-    // busy machine can outlast Chromium's virtual-time budget (a failed try
-    // shows the welcome page and takes about 10 s): retry, with longer
-    // budgets, before judging the page.
+    // busy machine often outlasts Chromium's virtual-time budget (a failed
+    // try shows a blank or welcome page after about 10 s): retry, with
+    // longer budgets, for up to five minutes of real time before judging.
     let mut json = String::new();
-    for budget_ms in ["60000", "120000", "120000", "240000", "240000", "480000"] {
+    let started = std::time::Instant::now();
+    for budget_ms in ["60000", "120000", "240000"].iter().cycle() {
         let mut render =
             with_venv_path(scv_e2e::workspace_root().join("tests/rerun/screenshot.sh"));
         render
@@ -218,7 +219,9 @@ fn web_viewer_renders_a_recording() {
             .arg(scv_e2e::workspace_root().join("tests/rerun/check_screenshot.py"))
             .arg(&shot);
         json = ok(check);
-        if number(&json, "non_background_fraction") > 0.1 {
+        if number(&json, "non_background_fraction") > 0.1
+            || started.elapsed() > std::time::Duration::from_secs(300)
+        {
             break;
         }
     }
