@@ -28,9 +28,6 @@ for _ in $(seq 1 300); do
   if ! kill -0 "$rerun_pid" 2>/dev/null; then cat "$work/rerun.log" >&2; exit 1; fi
   sleep 0.1
 done
-# The ports open before the server has read the whole recording; give it a moment of real time
-# (Chromium's virtual-time budget below does not wait for it).
-sleep "${SCREENSHOT_SETTLE_S:-3}"
 url="http://127.0.0.1:${web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A${grpc_port}%2Fproxy&renderer=webgl"
 "${CHROMIUM:-chromium}" --headless=new --no-sandbox --use-angle=swiftshader --enable-unsafe-swiftshader \
   --disable-background-networking --disable-component-update --disable-sync --no-first-run \

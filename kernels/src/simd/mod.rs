@@ -319,6 +319,18 @@ impl ConvJob<'_> {
     }
 }
 
+/// The interior output columns `x_lo..x_hi`: every tap of their pixels lands inside the input
+/// row.
+fn interior_cols(job: &ConvJob<'_>) -> (usize, usize) {
+    let lo = job.pad.div_ceil(job.stride).min(job.out_w);
+    let hi = if job.in_w + job.pad >= job.k {
+        ((job.in_w + job.pad - job.k) / job.stride + 1).min(job.out_w)
+    } else {
+        0
+    };
+    (lo, hi.max(lo))
+}
+
 /// Computes output rows `oy0 ..` into `out` (whole rows of `out_w * co` values).
 ///
 /// # Safety
@@ -356,14 +368,7 @@ unsafe fn conv_rows<
         }
         return;
     }
-    // Interior output columns: every tap lands inside the input row.
-    let x_lo = job.pad.div_ceil(job.stride).min(job.out_w);
-    let x_hi = if job.in_w + job.pad >= job.k {
-        ((job.in_w + job.pad - job.k) / job.stride + 1).min(job.out_w)
-    } else {
-        0
-    }
-    .max(x_lo);
+    let (x_lo, x_hi) = interior_cols(job);
     for r in 0..rows {
         let oy = oy0 + r;
         let out_row = &mut out[r * job.out_w * job.co..(r + 1) * job.out_w * job.co];
@@ -421,17 +426,7 @@ unsafe fn conv_single_output<S: Simd>(s: S, job: &ConvJob<'_>, oy: usize, out_ro
         && job.k * job.k * (job.segs[0].channels / lanes) <= MAX_TAPS
         && oy * job.stride >= job.pad
         && oy * job.stride - job.pad + job.k <= job.in_h;
-    let (x_lo, x_hi) = if fast {
-        let lo = job.pad.div_ceil(job.stride).min(job.out_w);
-        let hi = if job.in_w + job.pad >= job.k {
-            ((job.in_w + job.pad - job.k) / job.stride + 1).min(job.out_w)
-        } else {
-            0
-        };
-        (lo, hi.max(lo))
-    } else {
-        (0, 0)
-    };
+    let (x_lo, x_hi) = if fast { interior_cols(job) } else { (0, 0) };
     let mut x_done = x_lo;
     if fast && x_hi > x_lo {
         let seg = &job.segs[0];
