@@ -7,6 +7,7 @@
 //! process). The daemon *creates* the services (it owns the QoS); clients
 //! only *open* them, waiting for the daemon when asked to.
 
+use std::cell::Cell;
 use std::fmt::Debug;
 use std::time::{Duration, Instant};
 
@@ -27,6 +28,7 @@ use crate::protocol::{
     StreamName, StreamStatus,
 };
 use crate::shm::bytes_sample;
+use crate::wait::{SpinPolicy, SpinStats, Waiter, Wake, port_fd};
 
 /// Domain used when none is given (`--domain`, `$SCV_DOMAIN`).
 pub const DEFAULT_DOMAIN: &str = "scv";
@@ -810,6 +812,8 @@ pub struct StreamSubscriber<S: Service> {
     disparity: Subscriber<S, [f32], DisparityHeader>,
     answers: Option<Subscriber<S, DisparityHeader, ()>>,
     listener: Listener<S>,
+    /// Arrival prediction and spin policy of [`StreamSubscriber::wait_spinning`].
+    waiter: Cell<Waiter>,
     _disparity_service: PubSubService<S, [f32], DisparityHeader>,
     _answers_service: Option<PubSubService<S, DisparityHeader, ()>>,
     _event: EventService<S>,
@@ -879,6 +883,7 @@ impl<S: Service> StreamSubscriber<S> {
             disparity,
             answers,
             listener,
+            waiter: Cell::new(Waiter::new(SpinPolicy::OFF)),
             _disparity_service: disparity_service,
             _answers_service: answers_service,
             _event: event,
@@ -905,10 +910,35 @@ impl<S: Service> StreamSubscriber<S> {
 
     /// The newest disparity sample, if one arrived.
     pub fn receive_disparity(&self) -> Result<Option<DisparitySample<S>>, IpcError> {
-        self.disparity.receive().map_err(|e| IpcError::Receive {
+        let sample = self.disparity.receive().map_err(|e| IpcError::Receive {
             service: self.stream.disparity_service(),
             details: format!("{e:?}"),
-        })
+        })?;
+        if let Some(sample) = &sample {
+            let now = monotonic_nanos();
+            let published = sample.user_header().publish_time_nanos;
+            let mut waiter = self.waiter.get();
+            waiter.observe(if published > 0 && published <= now {
+                published
+            } else {
+                now
+            });
+            self.waiter.set(waiter);
+        }
+        Ok(sample)
+    }
+
+    /// Lets [`StreamSubscriber::wait_spinning`] spin up to `policy` around
+    /// each predicted publication of a steady stream.
+    pub fn set_spin_policy(&mut self, policy: SpinPolicy) {
+        let mut waiter = self.waiter.get();
+        waiter.set_policy(policy);
+        self.waiter.set(waiter);
+    }
+
+    /// Counters of the spinning of [`StreamSubscriber::wait_spinning`].
+    pub fn spin_stats(&self) -> SpinStats {
+        self.waiter.get().stats()
     }
 
     /// The next answer header, if one arrived (requires `with_answers`).
@@ -921,6 +951,51 @@ impl<S: Service> StreamSubscriber<S> {
             details: format!("{e:?}"),
         })?;
         Ok(sample.map(|s| *s.payload()))
+    }
+}
+
+impl<S: Service> StreamSubscriber<S>
+where
+    Listener<S>: FileDescriptorBased,
+{
+    /// Like [`StreamSubscriber::wait`], but with the spin policy set by
+    /// [`StreamSubscriber::set_spin_policy`]: sleeps on the event until
+    /// shortly before the next predicted publication, then spins for a
+    /// bounded time on the disparity (and answers) queue ([`crate::wait`]).
+    /// With [`SpinPolicy::OFF`] it is a plain sleep on the event.
+    pub fn wait_spinning(&self, timeout: Duration) -> Result<bool, IpcError> {
+        let mut waiter = self.waiter.get();
+        let wake = waiter.wait(
+            port_fd(&self.listener),
+            timeout,
+            true,
+            || {
+                self.disparity.has_samples().unwrap_or(false)
+                    || self
+                        .answers
+                        .as_ref()
+                        .is_some_and(|a| a.has_samples().unwrap_or(false))
+            },
+            || {
+                self.listener.try_wait(|_| {}).ok();
+            },
+        );
+        self.waiter.set(waiter);
+        let event_error = |details: String| IpcError::Event {
+            service: self.stream.disparity_service(),
+            details,
+        };
+        match wake.map_err(|e| event_error(e.to_string()))? {
+            Wake::Event => {
+                // Consume the notifications, else the next wait sees them again.
+                self.listener
+                    .try_wait(|_| {})
+                    .map_err(|e| event_error(format!("{e:?}")))?;
+                Ok(true)
+            }
+            Wake::Spun => Ok(true),
+            Wake::Timeout => Ok(false),
+        }
     }
 }
 

@@ -13,6 +13,8 @@
 //! - [`synthetic`]: a deterministic moving stereo scene with exact ground truth.
 //! - [`pfm`], [`images`]: file formats for `scv send` and `scv stream`.
 //! - [`clock`]: the protocol clock (`CLOCK_MONOTONIC` nanoseconds).
+//! - [`wait`]: sleeping on an event with a bounded spin around the predicted
+//!   arrival of a periodic stream.
 
 pub mod clock;
 pub mod images;
@@ -23,3 +25,4 @@ pub mod session;
 mod shm;
 pub mod stats;
 pub mod synthetic;
+pub mod wait;

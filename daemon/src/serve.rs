@@ -96,6 +96,12 @@ pub struct DaemonArgs {
     /// How often per-stream status is published.
     #[arg(long, value_name = "MS", default_value_t = 1000)]
     pub status_period_ms: u64,
+    /// While a stream's engine is idle and its camera sends at a steady rate, spin up to this
+    /// long around each predicted frame instead of sleeping through it: the hand-off skips the
+    /// host's wake-up latency (tens of us). 0 sleeps only. Irregular or stopped cameras are
+    /// never spun for.
+    #[arg(long, value_name = "US", default_value_t = 250)]
+    pub spin_us: u64,
 }
 
 /// Parses `WIDTHxHEIGHT`.
@@ -252,6 +258,7 @@ impl Daemon {
                 threads,
                 initial_pixels: initial_width as usize * initial_height as usize,
                 telemetry: telemetry.clone(),
+                spin: scv_client::wait::SpinPolicy::from_micros(args.spin_us),
             };
             let footprint =
                 qos.footprint_bytes(initial_width, initial_height, PixelFormat::Rgb8, 1);

@@ -36,6 +36,7 @@ use scv_client::protocol::{
     FLAG_RESET_WARM_START, FrameError, FrameGeometry, FrameHeader, FrameLimits, PixelFormat,
     ResetReason, StartKind, StreamName, StreamStatus, validate_frame,
 };
+use scv_client::wait::{SpinPolicy, Waiter, Wake, port_fd};
 use scv_kernels::{Engine, EngineOptions, ImageRef, InferRequest, Model, WarmStart};
 
 use crate::alloc_count::{large_transport_allocations, outside_transport, transport_section};
@@ -73,6 +74,9 @@ pub struct StreamConfig {
     pub initial_pixels: usize,
     /// Rerun logging (`--rerun`), when on.
     pub telemetry: Option<crate::telemetry::TelemetryHandle>,
+    /// How long the receiver may spin around a steady camera's predicted
+    /// next frame while the engine is idle ([`scv_client::wait`]).
+    pub spin: SpinPolicy,
 }
 
 /// Counters shared by the stream's threads and the status publisher.
@@ -100,6 +104,10 @@ struct Window {
 
 /// Latency samples kept per status period (more are not recorded).
 const WINDOW_CAPACITY: usize = 4096;
+
+/// Longest sleep of the receiver before it re-checks its stop flag (a stop
+/// request also wakes it through the frames event).
+const RECEIVER_WAKE_PERIOD: Duration = Duration::from_secs(1);
 
 impl Counters {
     fn record_latency(&self, latency: u64, compute: u64, handoff: u64) {
@@ -274,6 +282,9 @@ struct SlotState {
 struct Slot {
     state: Mutex<SlotState>,
     ready: Condvar,
+    /// The worker is computing a frame (a frame taken now would wait for it,
+    /// so the receiver does not spin for it).
+    busy: AtomicBool,
 }
 
 /// A running stream.
@@ -414,6 +425,7 @@ impl RunningStream {
             last_sequence_by_camera: HashMap::new(),
             highest_sequence_by_camera: HashMap::new(),
             telemetry: config.telemetry.clone(),
+            waiter: Waiter::new(config.spin),
         };
         let worker = Worker {
             config: config.clone(),
@@ -544,6 +556,8 @@ struct Receiver {
     /// invalid frame was taken and answered, so it is not a gap).
     highest_sequence_by_camera: HashMap<u128, u64>,
     telemetry: Option<crate::telemetry::TelemetryHandle>,
+    /// Sleeps on the frames event, spinning around predicted arrivals.
+    waiter: Waiter,
 }
 
 impl Receiver {
@@ -564,27 +578,27 @@ impl Receiver {
     }
 
     fn wait_loop(&mut self, listener: &Listener<Ipc>) -> Result<(), String> {
-        let waitset = WaitSetBuilder::new()
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<Ipc>()
-            .map_err(|e| format!("cannot create the WaitSet: {e:?}"))?;
-        let guard = waitset
-            .attach_notification(listener)
-            .map_err(|e| format!("cannot attach the frames listener: {e:?}"))?;
         // Frames sent before the daemon attached are taken right away.
         self.drain();
         while !self.stop.load(Ordering::SeqCst) {
-            let mut woken = false;
-            waitset
-                .wait_and_process_once(|id| {
-                    if id.has_event_from(&guard) {
-                        woken = true;
-                    }
-                    CallbackProgression::Continue
-                })
-                .map_err(|e| format!("WaitSet wait failed: {e:?}"))?;
-            if woken {
-                // Consume the notifications, else the WaitSet reports them again.
+            // Spin for the next frame only while the engine is idle: a frame
+            // taken early would wait for the engine anyway.
+            let engine_idle = !self.slot.busy.load(Ordering::Acquire);
+            let (subscriber, stop) = (&self.subscriber, &self.stop);
+            let wake = self
+                .waiter
+                .wait(
+                    port_fd(listener),
+                    RECEIVER_WAKE_PERIOD,
+                    engine_idle,
+                    || subscriber.has_samples().unwrap_or(false) || stop.load(Ordering::SeqCst),
+                    || {
+                        listener.try_wait(|_| {}).ok();
+                    },
+                )
+                .map_err(|e| format!("waiting on the frames event failed: {e}"))?;
+            if wake == Wake::Event {
+                // Consume the notifications, else the next wait sees them again.
                 listener
                     .try_wait(|_| {})
                     .map_err(|e| format!("listener failed: {e:?}"))?;
@@ -639,6 +653,14 @@ impl Receiver {
     fn take(&mut self, sample: Sample<Ipc, [u8], FrameHeader>) {
         let receive_time_nanos = monotonic_nanos();
         let header = *sample.user_header();
+        let sent = header.send_time_nanos;
+        self.waiter.observe(
+            if sent > 0 && sent <= receive_time_nanos && receive_time_nanos - sent < 1_000_000_000 {
+                sent
+            } else {
+                receive_time_nanos
+            },
+        );
         self.counters.taken.fetch_add(1, Ordering::Relaxed);
         self.counters
             .last_sequence
@@ -866,7 +888,9 @@ impl Worker {
                     };
                 }
             };
+            self.slot.busy.store(true, Ordering::Release);
             self.process(taken);
+            self.slot.busy.store(false, Ordering::Release);
         }
     }
 
@@ -1104,6 +1128,7 @@ mod tests {
             threads: 1,
             initial_pixels: 16,
             telemetry: None,
+            spin: SpinPolicy::OFF,
         }
     }
 

@@ -1110,3 +1110,95 @@ fn scv_stream_accounts_for_frames_overwritten_while_the_daemon_is_stopped() {
         daemon.stderr()
     );
 }
+
+/// CPU time of the thread of process `pid` named `name`, in nanoseconds
+/// (`/proc/PID/task/TID/schedstat`).
+fn thread_cpu_nanos(pid: u32, name: &str) -> Option<u64> {
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).ok()?;
+    for task in tasks.flatten() {
+        let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
+        if comm.trim() == name {
+            let stat = std::fs::read_to_string(task.path().join("schedstat")).ok()?;
+            return stat.split_whitespace().next()?.parse().ok();
+        }
+    }
+    None
+}
+
+/// CPU time of every thread of process `pid`, in nanoseconds.
+fn process_cpu_nanos(pid: u32) -> u64 {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return 0;
+    };
+    tasks
+        .flatten()
+        .filter_map(|task| {
+            let stat = std::fs::read_to_string(task.path().join("schedstat")).ok()?;
+            stat.split_whitespace().next()?.parse::<u64>().ok()
+        })
+        .sum()
+}
+
+#[test]
+fn the_receiver_spins_only_around_a_steady_cameras_frames_and_an_idle_daemon_sleeps() {
+    let domain = Domain::new("spin");
+    // The default --spin-us (250 us per predicted frame); slow status ticks.
+    let daemon = daemon(&domain, &["s"], &["--status-period-ms", "1000"]);
+    let node = domain.node("test");
+    let scv = scv_e2e::binary("scv");
+    let frames = 40;
+    let before = {
+        assert!(
+            wait_for(LONG, || thread_cpu_nanos(daemon.pid(), "scv-rx-s")
+                .is_some()),
+            "no receiver thread"
+        );
+        thread_cpu_nanos(daemon.pid(), "scv-rx-s").unwrap_or(0)
+    };
+    let mut camera = Proc::spawn(
+        &domain,
+        "camera",
+        &scv,
+        &[
+            "stream",
+            "--stream",
+            "s",
+            "--synthetic",
+            "--size",
+            "128x96",
+            "--rate",
+            "40",
+            "--frames",
+            &frames.to_string(),
+            "--quiet",
+        ],
+    );
+    let exit = camera.wait_exit(LONG).expect("camera hung");
+    assert!(exit.success(), "{}{}", camera.stdout(), camera.stderr());
+    status_until(&node, "s", |s| s.frames_taken >= frames);
+    let streaming = thread_cpu_nanos(daemon.pid(), "scv-rx-s").unwrap_or(0) - before;
+    eprintln!(
+        "receiver CPU: {} us per frame while streaming",
+        streaming / frames / 1000
+    );
+    // A steady 40 fps camera: the receiver may spin up to 250 us per frame
+    // (plus taking and checking the frame); a spin that never ended would
+    // take the whole second.
+    assert!(
+        streaming < frames * 1_500_000,
+        "the receiver used {} ms of CPU for {frames} frames",
+        streaming / 1_000_000
+    );
+    // The camera stopped: nothing is predicted any more, the daemon sleeps.
+    std::thread::sleep(Duration::from_millis(200));
+    let idle_start = process_cpu_nanos(daemon.pid());
+    std::thread::sleep(Duration::from_millis(1500));
+    let idle = process_cpu_nanos(daemon.pid()) - idle_start;
+    eprintln!("idle daemon CPU: {} us in 1.5 s", idle / 1000);
+    assert!(
+        idle < 30_000_000,
+        "the idle daemon used {} ms of CPU in 1.5 s",
+        idle / 1_000_000
+    );
+    drop(daemon);
+}

@@ -2,7 +2,10 @@
 //! daemon -> subscriber (a disparity map) over the scv iceoryx2 services,
 //! side by side with a baseline that copies the same bytes through a Unix
 //! stream socket. Producer and consumer are separate processes; the
-//! consumer sleeps (WaitSet / blocking read) until woken, as the daemon does.
+//! consumer sleeps on the event (or a blocking read) until woken, as the
+//! daemon does. The iceoryx2 paths run twice: sleeping only, and with the
+//! bounded spin around the predicted arrival (`scv_client::wait`, the
+//! daemon's default `--spin-us` and a subscriber's `set_spin_policy`).
 //!
 //! Latency = from "frame ready in the producer's memory" (just before
 //! `send`/`write`) to "consumer holds the whole frame" (after `receive` /
@@ -28,6 +31,7 @@ use scv_client::ipc::{
 };
 use scv_client::protocol::{DisparityHeader, EVENT_ANSWER_READY, PixelFormat, StreamName};
 use scv_client::stats::percentile;
+use scv_client::wait::{SpinPolicy, SpinStats, Waiter, Wake, port_fd};
 
 /// Hand-off latency of the scv transport vs a Unix socket copy.
 #[derive(Debug, Parser)]
@@ -46,6 +50,15 @@ struct Args {
         default_value = "640x480,1242x375,1920x1080"
     )]
     sizes: Vec<String>,
+    /// Spin budget per predicted arrival of the spinning iceoryx2 column (the daemon's
+    /// `--spin-us` default).
+    #[arg(long, value_name = "US", default_value_t = 250)]
+    spin_us: u64,
+    /// Pin the consumer and the producer to these CPUs (`taskset`), e.g. `0,1`, as
+    /// latency-critical deployments do; unpinned, the scheduler may wake the producer on the
+    /// CPU where the consumer spins, which preempts the spin.
+    #[arg(long, value_name = "CONSUMER,PRODUCER", value_delimiter = ',')]
+    pin: Option<Vec<usize>>,
     /// Internal: run as the consumer child.
     #[arg(long, hide = true)]
     role: Option<String>,
@@ -75,18 +88,25 @@ fn summary(mut latencies: Vec<u64>) -> (u64, u64) {
 /// Sequence number of the last frame: the consumer stops.
 const END: u64 = u64::MAX;
 
-fn print_latencies(latencies: Vec<u64>) {
+fn print_latencies(latencies: Vec<u64>, spin: SpinStats) {
     let count = latencies.len();
     let (p50, p99) = summary(latencies);
-    println!("{p50} {p99} {count}");
+    let spun_per_frame = spin.spun_nanos / count.max(1) as u64;
+    println!(
+        "{p50} {p99} {count} {spun_per_frame} {} {} {}",
+        spin.hits,
+        spin.early,
+        spin.windows - spin.hits
+    );
 }
 
 fn stream() -> StreamName {
     StreamName::new("bench").unwrap_or_else(|_| unreachable!("valid literal"))
 }
 
-/// Consumer of frames: the daemon's side (creates the services, sleeps on a WaitSet).
-fn frames_consumer(domain: &str, iterations: usize) -> anyhow::Result<()> {
+/// Consumer of frames: the daemon's side (creates the services, waits like
+/// the daemon's receiver: [`Waiter`] on the frames event).
+fn frames_consumer(domain: &str, iterations: usize, spin: SpinPolicy) -> anyhow::Result<()> {
     let node = create_node::<ipc::Service>(domain, "bench-daemon")?;
     let qos = StreamQos::default();
     let s = stream();
@@ -100,30 +120,26 @@ fn frames_consumer(domain: &str, iterations: usize) -> anyhow::Result<()> {
         .listener_builder()
         .create()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let waitset = WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let guard = waitset
-        .attach_notification(&listener)
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let mut waiter = Waiter::new(spin);
     let mut latencies = Vec::with_capacity(iterations);
     let mut done = false;
     while !done {
-        waitset
-            .wait_and_process_once_with_timeout(
-                |id| {
-                    if id.has_event_from(&guard) {
-                        listener.try_wait(|_| {}).ok();
-                    }
-                    CallbackProgression::Continue
-                },
-                Duration::from_secs(10),
-            )
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let wake = waiter.wait(
+            port_fd(&listener),
+            Duration::from_secs(10),
+            true,
+            || subscriber.has_samples().unwrap_or(false),
+            || {
+                listener.try_wait(|_| {}).ok();
+            },
+        )?;
+        if wake == Wake::Event {
+            listener.try_wait(|_| {}).ok();
+        }
         while let Some(sample) = subscriber.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
             let now = monotonic_nanos();
             let header = sample.user_header();
+            waiter.observe(header.send_time_nanos.min(now));
             // Warm-up frames carry sequence 0, the end marker u64::MAX.
             match header.sequence {
                 0 => {}
@@ -132,7 +148,7 @@ fn frames_consumer(domain: &str, iterations: usize) -> anyhow::Result<()> {
             }
         }
     }
-    print_latencies(latencies);
+    print_latencies(latencies, waiter.stats());
     Ok(())
 }
 
@@ -224,14 +240,15 @@ fn disparity_producer(domain: &str, pixels: usize, args: &Args) -> anyhow::Resul
 }
 
 /// Consumer of disparity: a subscriber (the client library).
-fn disparity_consumer(domain: &str, iterations: usize) -> anyhow::Result<()> {
+fn disparity_consumer(domain: &str, iterations: usize, spin: SpinPolicy) -> anyhow::Result<()> {
     let node = create_node::<ipc::Service>(domain, "bench-subscriber")?;
-    let subscriber =
+    let mut subscriber =
         StreamSubscriber::connect(&node, &stream(), false, Some(Duration::from_secs(30)))?;
+    subscriber.set_spin_policy(spin);
     let mut latencies = Vec::with_capacity(iterations);
     let mut done = false;
     while !done {
-        subscriber.wait(Duration::from_secs(10))?;
+        subscriber.wait_spinning(Duration::from_secs(10))?;
         while let Some(sample) = subscriber.receive_disparity()? {
             let now = monotonic_nanos();
             let header = sample.user_header();
@@ -242,7 +259,7 @@ fn disparity_consumer(domain: &str, iterations: usize) -> anyhow::Result<()> {
             }
         }
     }
-    print_latencies(latencies);
+    print_latencies(latencies, subscriber.spin_stats());
     Ok(())
 }
 
@@ -260,7 +277,7 @@ fn socket_consumer(path: &str, bytes: usize, iterations: usize) -> anyhow::Resul
         conn.read_exact(&mut buffer)?;
         latencies.push(monotonic_nanos().saturating_sub(u64::from_le_bytes(stamp)));
     }
-    print_latencies(latencies);
+    print_latencies(latencies, SpinStats::default());
     Ok(())
 }
 
@@ -288,7 +305,7 @@ fn wake_consumer(path: &str, iterations: usize) -> anyhow::Result<()> {
         socket.recv(&mut stamp)?;
         latencies.push(monotonic_nanos().saturating_sub(u64::from_le_bytes(stamp)));
     }
-    print_latencies(latencies);
+    print_latencies(latencies, SpinStats::default());
     Ok(())
 }
 
@@ -302,15 +319,35 @@ fn wake_producer(path: &str, args: &Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// One measurement: latency percentiles in ns, and the consumer's spinning.
+struct Cell {
+    p50: u64,
+    p99: u64,
+    spun_per_frame_nanos: u64,
+    spin_hits: u64,
+    spin_early: u64,
+    spin_late: u64,
+}
+
 /// Runs one measurement: the consumer in a child process, the producer here.
 fn measure(
     args: &Args,
     role: &str,
     bytes: usize,
     endpoint: &str,
+    spin_us: u64,
     producer: impl FnOnce() -> anyhow::Result<()>,
-) -> anyhow::Result<(u64, u64)> {
-    let mut child = Command::new(std::env::current_exe()?)
+) -> anyhow::Result<Cell> {
+    let mut command = match &args.pin {
+        Some(cpus) => {
+            let mut c = Command::new("taskset");
+            c.args(["-c", &cpus[0].to_string()])
+                .arg(std::env::current_exe()?);
+            c
+        }
+        None => Command::new(std::env::current_exe()?),
+    };
+    let mut child = command
         .args([
             "--role",
             role,
@@ -320,6 +357,8 @@ fn measure(
             endpoint,
             "--iterations",
             &args.iterations.to_string(),
+            "--spin-us",
+            &spin_us.to_string(),
         ])
         .stdout(Stdio::piped())
         .spawn()?;
@@ -334,9 +373,21 @@ fn measure(
     stdout.read_to_string(&mut out)?;
     let status = child.wait()?;
     anyhow::ensure!(status.success(), "consumer {role} failed");
-    let mut parts = out.split_whitespace().map(str::parse::<u64>);
-    match (parts.next(), parts.next(), parts.next()) {
-        (Some(Ok(p50)), Some(Ok(p99)), Some(Ok(count))) => {
+    let parts: Vec<u64> = out
+        .split_whitespace()
+        .map(str::parse::<u64>)
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("consumer {role} printed {out:?}"))?;
+    match parts[..] {
+        [
+            p50,
+            p99,
+            count,
+            spun_per_frame_nanos,
+            spin_hits,
+            spin_early,
+            spin_late,
+        ] => {
             if count < args.iterations as u64 {
                 eprintln!(
                     "handoff: {role}: {} of {} frames were overwritten before the consumer ran (machine overloaded)",
@@ -344,7 +395,14 @@ fn measure(
                     args.iterations
                 );
             }
-            Ok((p50, p99))
+            Ok(Cell {
+                p50,
+                p99,
+                spun_per_frame_nanos,
+                spin_hits,
+                spin_early,
+                spin_late,
+            })
         }
         _ => anyhow::bail!("consumer {role} printed {out:?}"),
     }
@@ -352,9 +410,10 @@ fn measure(
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    let spin = SpinPolicy::from_micros(args.spin_us);
     match args.role.as_deref() {
-        Some("frames") => return frames_consumer(&args.endpoint, args.iterations),
-        Some("disparity") => return disparity_consumer(&args.endpoint, args.iterations),
+        Some("frames") => return frames_consumer(&args.endpoint, args.iterations, spin),
+        Some("disparity") => return disparity_consumer(&args.endpoint, args.iterations, spin),
         Some("socket") => return socket_consumer(&args.endpoint, args.bytes, args.iterations),
         Some("wake") => return wake_consumer(&args.endpoint, args.iterations),
         Some(other) => anyhow::bail!("unknown role {other}"),
@@ -364,22 +423,45 @@ fn main() -> anyhow::Result<()> {
         "hand-off latency, {} frames per cell, {} ms apart, consumer asleep until woken; p50 / p99 in us",
         args.iterations, args.gap_ms
     );
+    println!(
+        "iceoryx2 sleep: the consumer sleeps on the event; iceoryx2 spin: it also spins up to {} us around each predicted arrival (spin column: us spun per frame; frames caught spinning / early, during the sleep before the window / late, after it)",
+        args.spin_us
+    );
+    if let Some(cpus) = &args.pin {
+        anyhow::ensure!(cpus.len() == 2, "--pin takes two CPUs: CONSUMER,PRODUCER");
+        let status = Command::new("taskset")
+            .args(["-cp", &cpus[1].to_string(), &std::process::id().to_string()])
+            .stdout(Stdio::null())
+            .status()
+            .context("taskset (util-linux) is needed for --pin")?;
+        anyhow::ensure!(status.success(), "taskset could not pin the producer");
+        println!(
+            "pinned: consumer on CPU {}, producer on CPU {}",
+            cpus[0], cpus[1]
+        );
+    }
     let us = |ns: u64| ns as f64 / 1000.0;
     let wake_path = std::env::temp_dir().join(format!("bench{}wake.sock", std::process::id()));
     std::fs::remove_file(&wake_path).ok();
     let wake_str = wake_path.display().to_string();
-    let wake = measure(&args, "wake", 8, &wake_str, || {
+    let wake = measure(&args, "wake", 8, &wake_str, 0, || {
         wake_producer(&wake_str, &args)
     })?;
     std::fs::remove_file(&wake_path).ok();
     println!(
         "wake-up floor of this machine (8-byte Unix datagram to a sleeping process): p50 {:.1} / p99 {:.1}",
-        us(wake.0),
-        us(wake.1)
+        us(wake.p50),
+        us(wake.p99)
     );
     println!(
-        "{:<26} {:>10} {:>22} {:>22} {:>14}",
-        "path", "bytes", "iceoryx2 p50/p99", "unix socket p50/p99", "p99 ratio"
+        "{:<30} {:>10} {:>18} {:>18} {:>20} {:>20} {:>10}",
+        "path",
+        "bytes",
+        "iceoryx2 sleep",
+        "iceoryx2 spin",
+        "spin us, hit/early/late",
+        "unix socket",
+        "p99 ratio"
     );
     for size in &args.sizes {
         let (width, height) = parse_size(size)?;
@@ -389,31 +471,42 @@ fn main() -> anyhow::Result<()> {
             ("camera->daemon", "frames", spec.pair_bytes()),
             ("daemon->subscriber", "disparity", pixels * 4),
         ] {
-            let domain = format!("bench{}{role}{width}", std::process::id());
-            let iox = match role {
-                "frames" => measure(&args, role, bytes, &domain, || {
-                    frames_producer(&domain, &spec, &args)
-                })?,
-                _ => measure(&args, role, bytes, &domain, || {
-                    disparity_producer(&domain, pixels, &args)
-                })?,
-            };
-            let path: PathBuf = std::env::temp_dir().join(format!("{domain}.sock"));
+            let mut iox = Vec::new();
+            for (mode, spin_us) in [("sleep", 0), ("spin", args.spin_us)] {
+                let domain = format!("bench{}{role}{mode}{width}", std::process::id());
+                iox.push(match role {
+                    "frames" => measure(&args, role, bytes, &domain, spin_us, || {
+                        frames_producer(&domain, &spec, &args)
+                    })?,
+                    _ => measure(&args, role, bytes, &domain, spin_us, || {
+                        disparity_producer(&domain, pixels, &args)
+                    })?,
+                });
+            }
+            let path: PathBuf =
+                std::env::temp_dir().join(format!("bench{}{role}{width}.sock", std::process::id()));
             std::fs::remove_file(&path).ok();
             let path_str = path.display().to_string();
-            let sock = measure(&args, "socket", bytes, &path_str, || {
+            let sock = measure(&args, "socket", bytes, &path_str, 0, || {
                 socket_producer(&path_str, bytes, &args)
             })?;
             std::fs::remove_file(&path).ok();
+            let best_p99 = iox[0].p99.min(iox[1].p99).max(1);
             println!(
-                "{:<26} {:>10} {:>10.1} / {:>9.1} {:>10.1} / {:>9.1} {:>13.1}x",
+                "{:<30} {:>10} {:>8.1} / {:>7.1} {:>8.1} / {:>7.1} {:>6.1}, {:>4}/{:>3}/{:>3} {:>9.1} / {:>8.1} {:>9.1}x",
                 format!("{label} {size}"),
                 bytes,
-                us(iox.0),
-                us(iox.1),
-                us(sock.0),
-                us(sock.1),
-                sock.1 as f64 / iox.1.max(1) as f64
+                us(iox[0].p50),
+                us(iox[0].p99),
+                us(iox[1].p50),
+                us(iox[1].p99),
+                us(iox[1].spun_per_frame_nanos),
+                iox[1].spin_hits,
+                iox[1].spin_early,
+                iox[1].spin_late,
+                us(sock.p50),
+                us(sock.p99),
+                sock.p99 as f64 / best_p99 as f64
             );
         }
     }
