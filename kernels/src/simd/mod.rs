@@ -616,6 +616,15 @@ unsafe fn tile<S: Simd, const CV: usize, const NR: usize, const CHECK: bool>(
             ci_off += seg.channels;
         }
         let co = job.co;
+        let full = blk + CV * lanes <= co
+            && match job.epi {
+                Epi::MulUpper { split, .. } => split % lanes == 0,
+                _ => true,
+            };
+        if full {
+            epilogue_full::<S, CV, NR>(s, job, oy, x0, blk, &acc, out_row);
+            return;
+        }
         for (p, accp) in acc.iter().enumerate() {
             let x = x0 + p;
             let px = oy * job.out_w + x;
@@ -676,6 +685,88 @@ unsafe fn tile<S: Simd, const CV: usize, const NR: usize, const CHECK: bool>(
                     store_partial(s, op, val, n);
                 }
             }
+        }
+    }
+}
+
+/// The epilogue of a tile whose `CV` vectors are all inside `co` (and, for `MulUpper`, whose
+/// split falls on a vector boundary): the same operations in the same order as the general
+/// path in [`tile`], but each step over the whole tile, so the activations of independent
+/// vectors overlap instead of running one dependency chain after another.
+///
+/// # Safety
+/// As [`tile`], and `blk + CV * LANES <= job.co`.
+#[inline(always)]
+unsafe fn epilogue_full<S: Simd, const CV: usize, const NR: usize>(
+    s: S,
+    job: &ConvJob<'_>,
+    oy: usize,
+    x0: usize,
+    blk: usize,
+    acc: &[[S::V; CV]; NR],
+    out_row: &mut [f32],
+) {
+    let lanes = S::LANES;
+    let co = job.co;
+    let px0 = oy * job.out_w + x0;
+    // SAFETY: `blk + CV * lanes <= co <= co_pad` bounds every channel offset; pixels `x0..x0+NR`
+    // are inside the row (caller contract), so `px * co + c` is inside `out_row`, the addend and
+    // the `Blend` state, and `px * split + c - split` inside `other` (`c >= split`).
+    unsafe {
+        let mut bias = [s.splat(0.0); CV];
+        for (v, b) in bias.iter_mut().enumerate() {
+            *b = s.load(job.bias.as_ptr().add(blk + v * lanes));
+        }
+        // One pixel at a time, all steps on its CV vectors: CV independent chains per pixel
+        // and no dependency between pixels, with the activation and epilogue chosen once.
+        macro_rules! each_pixel {
+            (|$p:ident, $val:ident| $act:expr) => {
+                for ($p, accp) in acc.iter().enumerate() {
+                    let mut $val = *accp;
+                    for (a, b) in $val.iter_mut().zip(bias) {
+                        *a = s.add(*a, b);
+                    }
+                    if let Some(add) = job.addend {
+                        let ap = add.as_ptr().add((px0 + $p) * co + blk);
+                        for (v, a) in $val.iter_mut().enumerate() {
+                            *a = s.add(*a, s.load(ap.add(v * lanes)));
+                        }
+                    }
+                    for a in $val.iter_mut() {
+                        *a = $act(*a);
+                    }
+                    let op = out_row.as_mut_ptr().add((x0 + $p) * co + blk);
+                    match job.epi {
+                        Epi::None => {}
+                        Epi::MulUpper { other, split } => {
+                            for (v, a) in $val.iter_mut().enumerate() {
+                                let c0 = blk + v * lanes;
+                                if c0 >= split {
+                                    let hp = other.as_ptr().add((px0 + $p) * split + c0 - split);
+                                    *a = s.mul(*a, s.load(hp));
+                                }
+                            }
+                        }
+                        Epi::Blend { z, z_stride } => {
+                            let zp = z.as_ptr().add((px0 + $p) * z_stride + blk);
+                            for (v, a) in $val.iter_mut().enumerate() {
+                                let zv = s.load(zp.add(v * lanes));
+                                let keep = s.mul(s.sub(s.splat(1.0), zv), s.load(op.add(v * lanes)));
+                                *a = s.add(keep, s.mul(zv, *a));
+                            }
+                        }
+                    }
+                    for (v, a) in $val.iter().enumerate() {
+                        s.store(op.add(v * lanes), *a);
+                    }
+                }
+            };
+        }
+        match job.act {
+            Act::None => each_pixel!(|p, val| |a| a),
+            Act::Relu => each_pixel!(|p, val| |a| s.max(a, s.splat(0.0))),
+            Act::Sigmoid => each_pixel!(|p, val| |a| activate(s, Act::Sigmoid, a)),
+            Act::Tanh => each_pixel!(|p, val| |a| activate(s, Act::Tanh, a)),
         }
     }
 }
