@@ -244,6 +244,14 @@ impl PackedConv {
         }
     }
 
+    /// Writes all `co_pad` outputs (the padded ones are `act(0)`, i.e. 0 under ReLU): the
+    /// output map then has `co_pad` channels per pixel and every tile takes the full-vector
+    /// epilogue; consumers read the first `co` channels of each pixel.
+    fn with_padded_outputs(mut self) -> Self {
+        self.co = self.co_pad;
+        self
+    }
+
     /// A plain PyTorch `[co][ci][k][k]` tensor with output rows `co_range` and input columns
     /// `ci_map[i]` (original input index of packed input `i`); bias optional.
     fn from_torch(
@@ -363,7 +371,7 @@ impl Packed {
             ctx_h: conv("ctx.conv", c.trunk_channels, 1, 1, 0..hc),
             ctx_c: conv("ctx.conv", c.trunk_channels, 1, 1, hc..hc + cc),
             corr: conv("upd.corr", c.corr_channels(), 1, 1, 0..m),
-            motion: conv("upd.motion", m + 1, 3, 1, 0..m - 1),
+            motion: conv("upd.motion", m + 1, 3, 1, 0..m - 1).with_padded_outputs(),
             zr_ctx: zr_pick(&ctx_map, true),
             zr: zr_pick(&main_map, false),
             q_ctx: PackedConv::from_torch(qw, Some(qb), gin, g, 1, 0..hc, &ctx_map),
@@ -707,7 +715,7 @@ impl Engine {
             resize(&mut s.top_disp, p * c.top_k);
             resize(&mut s.corr, p * c.corr_channels());
             resize(&mut s.cbuf, p * c.motion_channels);
-            resize(&mut s.mbuf, p * (c.motion_channels - 1));
+            resize(&mut s.mbuf, p * motion_stride(&c));
             resize(&mut s.zr, p * 2 * c.hidden_channels);
             resize(&mut s.u, p * c.head_channels);
             resize(&mut s.delta, p);
@@ -950,6 +958,7 @@ impl Forward<'_> {
         let g = self.g;
         let p = self.p;
         let (hc, m, cc) = (c.hidden_channels, c.motion_channels, c.context_channels);
+        let ms = motion_stride(c);
         let np = g.pixels();
         let (h, w) = (g.h, g.w);
 
@@ -1109,10 +1118,14 @@ impl Forward<'_> {
                             .enumerate()
                         {
                             let p0 = (b * band + r) * w;
-                            let mrow = &mbuf[p0 * (m - 1)..(p0 + w) * (m - 1)];
+                            let mrow = Seg {
+                                data: &mbuf[p0 * ms..(p0 + w) * ms],
+                                stride: ms,
+                                channels: m - 1,
+                            };
                             let drow = &disp[p0..p0 + w];
                             {
-                                let segs = [seg(hrow, hc), seg(mrow, m - 1), seg(drow, 1)];
+                                let segs = [seg(hrow, hc), mrow, seg(drow, 1)];
                                 let job = conv_job(
                                     pzr,
                                     &segs,
@@ -1132,7 +1145,7 @@ impl Forward<'_> {
                                 stride: 2 * hc,
                                 channels: hc,
                             };
-                            let segs = [rh, seg(mrow, m - 1), seg(drow, 1)];
+                            let segs = [rh, mrow, seg(drow, 1)];
                             let job = conv_job(
                                 pq,
                                 &segs,
@@ -1149,7 +1162,11 @@ impl Forward<'_> {
                         }
                     });
             } else {
-                let mseg = seg(&s.mbuf, m - 1);
+                let mseg = Seg {
+                    data: &s.mbuf,
+                    stride: ms,
+                    channels: m - 1,
+                };
                 // [z, r * h] in one pass: sigmoid gates, the r half multiplied by h in the epilogue.
                 self.conv_epi(
                     &p.zr,
@@ -1263,6 +1280,12 @@ impl Forward<'_> {
 enum FeatSlot {
     Left,
     Right,
+}
+
+/// Channels per pixel of the motion features' buffer: `upd.motion`'s outputs padded to whole
+/// vectors ([`PackedConv::with_padded_outputs`]).
+fn motion_stride(c: &ModelConfig) -> usize {
+    (c.motion_channels - 1).div_ceil(16) * 16
 }
 
 fn seg(data: &[f32], channels: usize) -> Seg<'_> {
