@@ -1,4 +1,4 @@
-//! Whole-frame time of the Rust engine (cold 8 iterations / warm 2), 1 and 2 threads, at
+//! Whole-frame time of the Rust engine (cold 8 iterations / warm 2 / warm 1), 1 and 2 threads, at
 //! 640x480, 1242x375 and 1920x1080, with scratch and peak memory; then the sparse (top-K)
 //! versus dense cost volume: memory and time.
 //!
@@ -66,9 +66,9 @@ fn main() -> anyhow::Result<()> {
         peak_rss_mib()
     );
     println!(
-        "| size | threads | cold 8 ms | cold fps | warm 2 ms | warm fps | stages of a cold frame (enc/ctx/cost/iters/up ms) | scratch MiB |"
+        "| size | threads | cold 8 ms | cold fps | warm 2 ms | warm fps | warm 1 ms | warm 1 fps | stages of a cold frame (enc/ctx/cost/iters/up ms) | scratch MiB |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for &(w, h) in &sizes {
         let (l, r) = synthetic_pair(w, h, 20, 1);
         let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8)?;
@@ -105,13 +105,19 @@ fn main() -> anyhow::Result<()> {
             for _ in 0..reps {
                 tw.push(e.infer(left, right, &warm, &mut out)?.timings.total);
             }
-            let (c, wm) = (median(tc), median(tw));
+            let warm1 = InferRequest { iters: 1, ..warm };
+            let mut tw1 = Vec::new();
+            for _ in 0..reps {
+                tw1.push(e.infer(left, right, &warm1, &mut out)?.timings.total);
+            }
+            let (c, wm, wm1) = (median(tc), median(tw), median(tw1));
             let st = last.unwrap_or_default();
             let ms = |d: Duration| d.as_secs_f64() * 1e3;
             println!(
-                "| {w}x{h} | {threads} | {c:.1} | {:.1} | {wm:.1} | {:.1} | {:.1}/{:.1}/{:.1}/{:.1}/{:.1} | {:.1} |",
+                "| {w}x{h} | {threads} | {c:.1} | {:.1} | {wm:.1} | {:.1} | {wm1:.1} | {:.1} | {:.1}/{:.1}/{:.1}/{:.1}/{:.1} | {:.1} |",
                 1e3 / c,
                 1e3 / wm,
+                1e3 / wm1,
                 ms(st.encode),
                 ms(st.context),
                 ms(st.cost_volume),

@@ -44,6 +44,7 @@ const LOGGER_NICE: i32 = 10;
 #[derive(Debug, Clone, Copy)]
 pub(super) struct LoggerOptions {
     pub jpeg_quality: u8,
+    pub image_codec: super::ImageCodec,
     pub calibration: Option<Calibration>,
     /// The depth image keeps every n-th pixel in x and y (at least 1).
     pub depth_stride: usize,
@@ -285,6 +286,23 @@ impl Logger {
             let Some((data, width, height, format)) = image.get() else {
                 continue;
             };
+            if self.options.image_codec == super::ImageCodec::Raw {
+                let color_model = match format {
+                    ImageFormat::Gray8 => rerun::ColorModel::L,
+                    ImageFormat::Rgb8 => rerun::ColorModel::RGB,
+                    ImageFormat::Bgr8 => rerun::ColorModel::BGR,
+                };
+                self.log(
+                    &format!("{root}/input/{side}"),
+                    &rerun::Image::from_color_model_and_bytes(
+                        data.to_vec(),
+                        [dim_u32(width), dim_u32(height)],
+                        color_model,
+                        rerun::ChannelDatatype::U8,
+                    ),
+                );
+                continue;
+            }
             match encode_jpeg(
                 data,
                 width,

@@ -41,6 +41,15 @@ const QUEUE_CAPACITY: usize = 4;
 /// Records in the pool: the queue, the one being logged, and a few being filled.
 const POOL_SIZE: usize = QUEUE_CAPACITY + 4;
 
+/// How the input images are logged (`--rerun-image-codec`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ImageCodec {
+    /// JPEG at `--rerun-jpeg-quality`.
+    Jpeg,
+    /// The pixels as they came, uncompressed.
+    Raw,
+}
+
 /// Where Rerun data goes.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub enum RerunMode {
@@ -191,6 +200,12 @@ pub struct RerunArgs {
     /// JPEG quality of the logged input images (1-100).
     #[arg(long, value_name = "Q", default_value_t = 80, value_parser = clap::value_parser!(u8).range(1..=100))]
     pub rerun_jpeg_quality: u8,
+    /// How the input images are logged: `jpeg` (small, lossy: about 80 KB per 640x480 image),
+    /// or `raw` (the exact pixels, 3 bytes per pixel: for looking at matching at the pixel level
+    /// without compression artefacts; recordings grow about 10x and the logging thread copies
+    /// each image once more).
+    #[arg(long, value_enum, value_name = "CODEC", default_value_t = ImageCodec::Jpeg)]
+    pub rerun_image_codec: ImageCodec,
     /// The depth image under the pinhole (the 3D view's point cloud) keeps
     /// every N-th pixel in x and y: 2 logs a quarter of the pixels; 1 full
     /// resolution.
@@ -208,6 +223,7 @@ impl Default for RerunArgs {
             rerun_calibration: None,
             rerun_lossless: false,
             rerun_jpeg_quality: 80,
+            rerun_image_codec: ImageCodec::Jpeg,
             rerun_depth_stride: 2,
         }
     }
@@ -525,6 +541,7 @@ impl Telemetry {
         };
         let options = logger::LoggerOptions {
             jpeg_quality: args.rerun_jpeg_quality,
+            image_codec: args.rerun_image_codec,
             depth_stride: usize::try_from(args.rerun_depth_stride).unwrap_or(1).max(1),
             calibration: args.rerun_calibration,
         };

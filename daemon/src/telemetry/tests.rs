@@ -467,3 +467,48 @@ fn ground_truth_pairs_with_its_frame_in_either_order() {
         "{rows:?}"
     );
 }
+
+/// Component identifiers logged under `entity` (e.g. `Image:buffer`).
+fn components_of(path: &Path, entity: &str) -> std::collections::BTreeSet<String> {
+    let mut file = std::fs::File::open(path).unwrap();
+    let stores =
+        rerun::ChunkStore::from_rrd_reader(&rerun::ChunkStoreConfig::default(), &mut file).unwrap();
+    let mut out = std::collections::BTreeSet::new();
+    for store in stores.values() {
+        for chunk in store.iter_physical_chunks() {
+            if chunk.entity_path().to_string() == entity {
+                out.extend(chunk.components_identifiers().map(|c| c.to_string()));
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn input_images_are_jpeg_by_default_and_exact_pixels_with_the_raw_codec() {
+    for (codec, name) in [(ImageCodec::Jpeg, "jpeg.rrd"), (ImageCodec::Raw, "raw.rrd")] {
+        let path = temp_path(name);
+        let telemetry = Telemetry::start(
+            &RerunArgs {
+                rerun_image_codec: codec,
+                rerun_lossless: true,
+                ..args(RerunMode::Save(path.clone()))
+            },
+            "scvd test",
+        )
+        .unwrap()
+        .unwrap();
+        let mut record = telemetry.record().unwrap();
+        fill(&mut record, 0, false);
+        assert!(telemetry.submit(record));
+        let stats = telemetry.shutdown(Duration::from_secs(30));
+        assert_eq!((stats.logged, stats.log_errors), (1, 0));
+        let components = components_of(&path, "/cam0/input/left");
+        let (want, not) = match codec {
+            ImageCodec::Jpeg => ("EncodedImage:blob", "Image:buffer"),
+            ImageCodec::Raw => ("Image:buffer", "EncodedImage:blob"),
+        };
+        assert!(components.contains(want), "{codec:?}: {components:?}");
+        assert!(!components.contains(not), "{codec:?}: {components:?}");
+    }
+}
