@@ -128,6 +128,10 @@ struct WatchArgs {
     /// How long to wait for the daemon to serve the stream.
     #[arg(long, value_name = "SECONDS", default_value_t = 10.0)]
     wait: f64,
+    /// Spin up to this long around each predicted answer of a steady stream instead of only
+    /// sleeping on the event (skips the wake-up latency; costs that much CPU per frame).
+    #[arg(long, value_name = "US", default_value_t = 0)]
+    spin_us: u64,
 }
 
 #[derive(Debug, clap::Args)]
@@ -344,8 +348,9 @@ fn stream(domain: &str, args: StreamArgs) -> anyhow::Result<()> {
 
 fn watch(domain: &str, args: WatchArgs) -> anyhow::Result<()> {
     let node = create_node::<ipc::Service>(domain, "scv-watch")?;
-    let subscriber =
+    let mut subscriber =
         StreamSubscriber::connect(&node, &args.stream, true, Some(seconds(args.wait)?))?;
+    subscriber.set_spin_policy(scv_client::wait::SpinPolicy::from_micros(args.spin_us));
     let deadline = args
         .seconds
         .map(seconds)
@@ -356,7 +361,7 @@ fn watch(domain: &str, args: WatchArgs) -> anyhow::Result<()> {
         if args.count.is_some_and(|n| seen >= n) || deadline.is_some_and(|d| Instant::now() >= d) {
             return Ok(());
         }
-        subscriber.wait(Duration::from_millis(200))?;
+        subscriber.wait_spinning(Duration::from_millis(200))?;
         while let Some(header) = subscriber.receive_answer()? {
             let latency = monotonic_nanos().saturating_sub(header.capture_time_nanos);
             println!(
