@@ -54,6 +54,23 @@ fn daemon(domain: &Domain, streams: &[&str], extra: &[&str]) -> Proc {
     Proc::spawn(domain, "scvd", &scv_e2e::binary("scvd"), &refs)
 }
 
+/// Starts `scv stream --synthetic` on stream `name` at `size` and `rate` frames/s, plus `extra`.
+fn synthetic_camera(domain: &Domain, name: &str, size: &str, rate: &str, extra: &[&str]) -> Proc {
+    let mut args = vec![
+        "stream",
+        "--stream",
+        name,
+        "--synthetic",
+        "--size",
+        size,
+        "--rate",
+        rate,
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    Proc::spawn(domain, "camera", &scv_e2e::binary("scv"), &args)
+}
+
 struct Client {
     camera: Camera<ipc::Service>,
     subscriber: StreamSubscriber<ipc::Service>,
@@ -511,22 +528,7 @@ fn killed_camera_and_subscriber_do_not_stall_the_daemon() {
     let daemon = daemon(&domain, &["s"], &[]);
     let node = domain.node("test");
     let scv = scv_e2e::binary("scv");
-    let mut camera = Proc::spawn(
-        &domain,
-        "camera",
-        &scv,
-        &[
-            "stream",
-            "--stream",
-            "s",
-            "--synthetic",
-            "--size",
-            "128x96",
-            "--rate",
-            "50",
-            "--quiet",
-        ],
-    );
+    let mut camera = synthetic_camera(&domain, "s", "128x96", "50", &[]);
     let mut watcher = Proc::spawn(&domain, "watch", &scv, &["watch", "--stream", "s"]);
     status_until(&node, "s", |s| s.frames_ok >= 5);
     assert!(
@@ -1049,25 +1051,12 @@ fn scv_stream_accounts_for_frames_overwritten_while_the_daemon_is_stopped() {
     let daemon = daemon(&domain, &["s"], &[]);
     let node = domain.node("test");
     drop(StreamSubscriber::connect(&node, &stream("s"), false, Some(LONG)).expect("served"));
-    let mut camera = Proc::spawn(
+    let mut camera = synthetic_camera(
         &domain,
-        "camera",
-        &scv_e2e::binary("scv"),
-        &[
-            "stream",
-            "--stream",
-            "s",
-            "--synthetic",
-            "--size",
-            "96x64",
-            "--rate",
-            "30",
-            "--frames",
-            "45",
-            "--wait",
-            "120",
-            "--quiet",
-        ],
+        "s",
+        "96x64",
+        "30",
+        &["--frames", "45", "--wait", "120"],
     );
     status_until(&node, "s", |s| s.frames_ok >= 2);
     // Stopped for a while (shorter than the session's 10 s answer timeout),
@@ -1145,7 +1134,6 @@ fn the_receiver_spins_only_around_a_steady_cameras_frames_and_an_idle_daemon_sle
     // The default --spin-us (250 us per predicted frame); slow status ticks.
     let daemon = daemon(&domain, &["s"], &["--status-period-ms", "1000"]);
     let node = domain.node("test");
-    let scv = scv_e2e::binary("scv");
     let frames = 40;
     let before = {
         assert!(
@@ -1155,24 +1143,8 @@ fn the_receiver_spins_only_around_a_steady_cameras_frames_and_an_idle_daemon_sle
         );
         thread_cpu_nanos(daemon.pid(), "scv-rx-s").unwrap_or(0)
     };
-    let mut camera = Proc::spawn(
-        &domain,
-        "camera",
-        &scv,
-        &[
-            "stream",
-            "--stream",
-            "s",
-            "--synthetic",
-            "--size",
-            "128x96",
-            "--rate",
-            "40",
-            "--frames",
-            &frames.to_string(),
-            "--quiet",
-        ],
-    );
+    let frames_arg = frames.to_string();
+    let mut camera = synthetic_camera(&domain, "s", "128x96", "40", &["--frames", &frames_arg]);
     let exit = camera.wait_exit(LONG).expect("camera hung");
     assert!(exit.success(), "{}{}", camera.stdout(), camera.stderr());
     status_until(&node, "s", |s| s.frames_taken >= frames);
