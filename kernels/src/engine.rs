@@ -181,6 +181,18 @@ fn hwc_to_chw_into(src: &[f32], pixels: usize, channels: usize, dst: &mut Vec<f3
     }
 }
 
+/// `[h][channels][w]` (each row channel-major) to `[channels][h][w]`.
+fn rows_chw_to_chw_into(src: &[f32], h: usize, w: usize, channels: usize, dst: &mut Vec<f32>) {
+    dst.clear();
+    dst.resize(h * w * channels, 0.0);
+    for y in 0..h {
+        for c in 0..channels {
+            let row = &src[(y * channels + c) * w..(y * channels + c + 1) * w];
+            dst[(c * h + y) * w..(c * h + y + 1) * w].copy_from_slice(row);
+        }
+    }
+}
+
 fn hwc_to_chw(src: &[f32], pixels: usize, channels: usize) -> Vec<f32> {
     let mut out = vec![0.0; pixels * channels];
     for p in 0..pixels {
@@ -883,6 +895,7 @@ impl Forward<'_> {
                         data: col,
                         stride: 27,
                         channels: 27,
+                        channel_stride: 1,
                     }];
                     let job = ConvJob {
                         segs: &seg,
@@ -1077,7 +1090,13 @@ impl Forward<'_> {
                                 radius,
                             };
                             splat(&job, crow);
-                            let segs = [seg(crow, nc)];
+                            // The row's encoded costs, channel-major (`[nc][w]`).
+                            let segs = [Seg {
+                                data: crow,
+                                stride: 1,
+                                channels: nc,
+                                channel_stride: w,
+                            }];
                             let job = conv_job(pc, &segs, 1, w, Act::Relu, None, Epi::None);
                             conv_rows(&job, 0, orow);
                         }
@@ -1086,7 +1105,7 @@ impl Forward<'_> {
             if it == 0
                 && let Some(int) = internals.as_deref_mut()
             {
-                hwc_to_chw_into(&s.corr, np, nc, &mut int.corr_iter1);
+                rows_chw_to_chw_into(&s.corr, h, w, nc, &mut int.corr_iter1);
             }
             let dseg = seg(&state.disparity, 1);
             self.conv(
@@ -1122,6 +1141,7 @@ impl Forward<'_> {
                                 data: &mbuf[p0 * ms..(p0 + w) * ms],
                                 stride: ms,
                                 channels: m - 1,
+                                channel_stride: 1,
                             };
                             let drow = &disp[p0..p0 + w];
                             {
@@ -1144,6 +1164,7 @@ impl Forward<'_> {
                                 data: &zrow[hc..],
                                 stride: 2 * hc,
                                 channels: hc,
+                                channel_stride: 1,
                             };
                             let segs = [rh, mrow, seg(drow, 1)];
                             let job = conv_job(
@@ -1166,6 +1187,7 @@ impl Forward<'_> {
                     data: &s.mbuf,
                     stride: ms,
                     channels: m - 1,
+                    channel_stride: 1,
                 };
                 // [z, r * h] in one pass: sigmoid gates, the r half multiplied by h in the epilogue.
                 self.conv_epi(
@@ -1186,6 +1208,7 @@ impl Forward<'_> {
                     data: &s.zr[hc..],
                     stride: 2 * hc,
                     channels: hc,
+                    channel_stride: 1,
                 };
                 self.conv_epi(
                     &p.q,
@@ -1293,5 +1316,6 @@ fn seg(data: &[f32], channels: usize) -> Seg<'_> {
         data,
         stride: channels,
         channels,
+        channel_stride: 1,
     }
 }

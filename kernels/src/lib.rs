@@ -190,6 +190,7 @@ pub mod kernels {
                 data,
                 stride: c,
                 channels: c,
+                channel_stride: 1,
             })
             .collect();
         let (out_h, out_w) = p.out_size();
@@ -269,7 +270,7 @@ pub mod kernels {
     }
 
     /// The sparse displacement encoding of `n` pixels: `cost`/`cand` `[n*k]` (HWC top-K),
-    /// `disp [n]`; writes `out [n * levels * (2 * radius + 1)]` (HWC).
+    /// `disp [n]`; writes `out [levels * (2 * radius + 1)][n]` (channel-major).
     #[expect(clippy::too_many_arguments, reason = "mirrors the kernel's parameters")]
     pub fn splat(
         isa: Isa,

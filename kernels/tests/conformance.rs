@@ -449,7 +449,7 @@ fn splat_matches_reference_exactly_on_every_isa() {
             radius,
             levels,
         )
-        .to_hwc();
+        .data; // channel-major, as the kernel writes it
         for isa in isas() {
             let mut out = vec![f32::NAN; n * levels * (2 * radius + 1)];
             kernels::splat(isa, &cost, &cand, &disp, k, levels, radius, &mut out).unwrap();

@@ -230,13 +230,16 @@ unsafe fn store_partial<S: Simd>(s: S, p: *mut f32, v: S::V, n: usize) {
     }
 }
 
-/// One input of a convolution: an HWC map of `in_h x in_w` pixels, `channels` values per pixel
-/// at pixel stride `stride`. Several segments are concatenated along channels.
+/// One input of a convolution: a map of `in_h x in_w` pixels, `channels` values per pixel;
+/// pixel `p`'s channel `c` is `data[p * stride + c * channel_stride]` (HWC: `channel_stride`
+/// 1; one row stored channel-major: `stride` 1, `channel_stride` the row's width). Several
+/// segments are concatenated along channels.
 #[derive(Clone, Copy)]
 pub(crate) struct Seg<'a> {
     pub data: &'a [f32],
     pub stride: usize,
     pub channels: usize,
+    pub channel_stride: usize,
 }
 
 /// A convolution over HWC maps with zero padding, fused bias, optional addend and activation.
@@ -288,8 +291,14 @@ impl ConvJob<'_> {
     fn check(&self, oy0: usize, out: &[f32]) {
         let pixels = self.in_h * self.in_w;
         for seg in self.segs {
-            assert!(seg.channels <= seg.stride && pixels > 0);
-            assert!(seg.data.len() >= (pixels - 1) * seg.stride + seg.channels);
+            assert!(pixels > 0 && seg.channels > 0 && seg.channel_stride > 0);
+            assert!(seg.channel_stride > 1 || seg.channels <= seg.stride);
+            // The single-output path and the interior fast path read channels as vectors.
+            assert!(seg.channel_stride == 1 || self.co > 1);
+            assert!(
+                seg.data.len()
+                    > (pixels - 1) * seg.stride + (seg.channels - 1) * seg.channel_stride
+            );
         }
         assert!(self.co_pad.is_multiple_of(16) && self.co <= self.co_pad && self.co > 0);
         assert!(self.weights.len() >= self.k * self.k * self.ci_total() * self.co_pad);
@@ -604,8 +613,9 @@ unsafe fn tile<S: Simd, const CV: usize, const NR: usize, const CHECK: bool>(
                         for (v, w) in wv.iter_mut().enumerate() {
                             *w = s.load(wp.add(ci * co_pad + v * lanes));
                         }
+                        let ipc = ip.add(ci * seg.channel_stride);
                         for (p, accp) in acc.iter_mut().enumerate() {
-                            let a = s.splat(*ip.add(p * pstep + ci));
+                            let a = s.splat(*ipc.add(p * pstep));
                             for v in 0..CV {
                                 accp[v] = s.fma(a, wv[v], accp[v]);
                             }
@@ -1002,7 +1012,9 @@ unsafe fn dots<S: Simd, const NV: usize>(
 /// The sparse displacement encoding of a run of pixels (docs/model.md, the splat).
 ///
 /// `cost`/`cand` are the pixels' top-K costs and candidate disparities `[n][k]`, `disp` their
-/// current disparity `[n]`; writes `[n][levels * (2 * radius + 1)]`. Each candidate adds
+/// current disparity `[n]`; writes `[levels * (2 * radius + 1)][n]` (channel-major: a row's
+/// encoded costs are read by the 1x1 convolution that follows as a segment with channel stride
+/// `n`, and written here as whole vectors). Each candidate adds
 /// `(1 - a) * cost` to bin `floor(r)` and `a * cost` to the next (`r = (cand - disp) / 2^l`,
 /// `a = r - floor(r)`), bins outside `-radius ..= radius` dropped; every bin sums its terms in
 /// candidate order, as the reference does.
@@ -1151,10 +1163,15 @@ unsafe fn splat_rows<S: Simd>(s: S, job: &SplatJob<'_>, out: &mut [f32]) {
             }
             j0 += kb;
         }
-        for i in 0..nv {
-            let px_out = &mut out[(g + i) * nc..(g + i + 1) * nc];
-            for (ch, o) in px_out.iter_mut().enumerate() {
-                *o = acc[ch * lanes + i];
+        // Channel-major output: the group's lanes are consecutive pixels of channel `ch`.
+        for ch in 0..nc {
+            let src = &acc[ch * lanes..ch * lanes + nv];
+            let dst = &mut out[ch * n + g..ch * n + g + nv];
+            if nv == lanes {
+                // SAFETY: both slices hold exactly LANES values.
+                unsafe { s.store(dst.as_mut_ptr(), s.load(src.as_ptr())) };
+            } else {
+                dst.copy_from_slice(src);
             }
         }
         g += nv;
