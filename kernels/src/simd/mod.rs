@@ -823,26 +823,50 @@ unsafe fn cost_row<S: Simd>(s: S, row: &CostRow<'_>, top_cost: &mut [f32], top_d
     if dq_pad <= 64 {
         // Padding lanes (candidates d >= dq) of the reversed layout: j' < dq_pad - dq.
         let pad = (1u64 << (dq_pad - row.dq)) - 1;
-        for x in 0..row.w {
+        // Two columns at a time (their top-K chains overlap), then the odd one out.
+        let mut x = 0;
+        while x < row.w {
+            let cols = if x + 1 < row.w { 2 } else { 1 };
             let base = row.pre + x + 1 - dq_pad;
-            // SAFETY: as below: columns `base ..= pre + x` exist in every feature row of
-            // `right_t`, `left` holds `w * f`; `x * k .. (x + 1) * k` is inside the outputs.
+            // SAFETY: as below: columns `base ..= pre + x + cols - 1` exist in every feature row
+            // of `right_t`, `left` holds `w * f`; `x * k .. (x + cols) * k` is inside the outputs.
             unsafe {
                 let rp = row.right_t.as_ptr().add(base);
                 let lp = row.left.as_ptr().add(x * row.f);
-                let tc = &mut top_cost[x * row.k..(x + 1) * row.k];
-                let td = &mut top_disp[x * row.k..(x + 1) * row.k];
+                let tc = &mut top_cost[x * row.k..(x + cols) * row.k];
+                let td = &mut top_disp[x * row.k..(x + cols) * row.k];
+                macro_rules! run {
+                    ($nv:literal) => {
+                        if cols == 2 {
+                            let (tc0, tc1) = tc.split_at_mut(row.k);
+                            let (td0, td1) = td.split_at_mut(row.k);
+                            topk_regs::<S, $nv, 2>(
+                                s,
+                                row,
+                                [lp, lp.add(row.f)],
+                                [rp, rp.add(1)],
+                                stride,
+                                pad,
+                                [tc0, tc1],
+                                [td0, td1],
+                            )
+                        } else {
+                            topk_regs::<S, $nv, 1>(s, row, [lp], [rp], stride, pad, [tc], [td])
+                        }
+                    };
+                }
                 match nv {
-                    1 => topk_regs::<S, 1>(s, row, lp, rp, stride, pad, tc, td),
-                    2 => topk_regs::<S, 2>(s, row, lp, rp, stride, pad, tc, td),
-                    3 => topk_regs::<S, 3>(s, row, lp, rp, stride, pad, tc, td),
-                    4 => topk_regs::<S, 4>(s, row, lp, rp, stride, pad, tc, td),
-                    5 => topk_regs::<S, 5>(s, row, lp, rp, stride, pad, tc, td),
-                    6 => topk_regs::<S, 6>(s, row, lp, rp, stride, pad, tc, td),
-                    7 => topk_regs::<S, 7>(s, row, lp, rp, stride, pad, tc, td),
-                    _ => topk_regs::<S, 8>(s, row, lp, rp, stride, pad, tc, td),
+                    1 => run!(1),
+                    2 => run!(2),
+                    3 => run!(3),
+                    4 => run!(4),
+                    5 => run!(5),
+                    6 => run!(6),
+                    7 => run!(7),
+                    _ => run!(8),
                 }
             }
+            x += cols;
         }
         return;
     }
@@ -916,19 +940,19 @@ unsafe fn cost_row<S: Simd>(s: S, row: &CostRow<'_>, top_cost: &mut [f32], top_d
 /// selection as the store-and-reload path.
 ///
 /// # Safety
-/// `l` readable for `row.f`, `r` readable for `(f-1)*stride + NV*LANES`; `NV * LANES <= 64`,
-/// `NV * LANES >= dq`; `tc`/`td` hold `row.k <= dq` values.
+/// For every column: `l` readable for `row.f`, `r` readable for `(f-1)*stride + NV*LANES`;
+/// `NV * LANES <= 64`, `NV * LANES >= dq`; `tc`/`td` hold `row.k <= dq` values.
 #[expect(clippy::too_many_arguments, reason = "one call site per NV")]
 #[inline(always)]
-unsafe fn topk_regs<S: Simd, const NV: usize>(
+unsafe fn topk_regs<S: Simd, const NV: usize, const P: usize>(
     s: S,
     row: &CostRow<'_>,
-    l: *const f32,
-    r: *const f32,
+    l: [*const f32; P],
+    r: [*const f32; P],
     stride: usize,
     pad: u64,
-    tc: &mut [f32],
-    td: &mut [f32],
+    tc: [&mut [f32]; P],
+    td: [&mut [f32]; P],
 ) {
     let lanes = S::LANES;
     let dq_pad = NV * lanes;
@@ -937,44 +961,53 @@ unsafe fn topk_regs<S: Simd, const NV: usize>(
     } else {
         (1u32 << lanes) - 1
     };
-    let mut acc = [s.splat(0.0); NV];
-    // SAFETY: offsets within the ranges stated in the function contract.
+    // `P` columns side by side: each step is done for every column before the next step, so
+    // the columns' dependency chains (the dot products, then K rounds of max + knock-out)
+    // overlap; each column's operations are the same, in the same order, as with `P == 1`.
+    let mut acc = [[s.splat(0.0); NV]; P];
+    // SAFETY: offsets within the ranges stated in the function contract, for every column.
     unsafe {
         for c in 0..row.f {
-            let a = s.splat(*l.add(c));
-            let rp = r.add(c * stride);
-            for (v, accv) in acc.iter_mut().enumerate() {
-                *accv = s.fma(a, s.load(rp.add(v * lanes)), *accv);
+            for (accp, (&lp, &rp0)) in acc.iter_mut().zip(l.iter().zip(&r)) {
+                let a = s.splat(*lp.add(c));
+                let rp = rp0.add(c * stride);
+                for (v, accv) in accp.iter_mut().enumerate() {
+                    *accv = s.fma(a, s.load(rp.add(v * lanes)), *accv);
+                }
             }
         }
     }
     let scale = s.splat(row.scale);
-    for (v, accv) in acc.iter_mut().enumerate() {
-        let m = (pad >> (v * lanes)) as u32 & lane_bits;
-        *accv = s.set_lanes(s.mul(*accv, scale), m, f32::NEG_INFINITY);
+    for accp in acc.iter_mut() {
+        for (v, accv) in accp.iter_mut().enumerate() {
+            let m = (pad >> (v * lanes)) as u32 & lane_bits;
+            *accv = s.set_lanes(s.mul(*accv, scale), m, f32::NEG_INFINITY);
+        }
     }
-    for (c_out, d_out) in tc.iter_mut().zip(td.iter_mut()).take(row.k) {
-        let mut mx = acc[0];
-        for accv in &acc[1..] {
-            mx = s.max(mx, *accv);
-        }
-        let best = s.hmax(mx);
-        let mut mask = 0u64;
-        for (v, accv) in acc.iter().enumerate() {
-            mask |= u64::from(s.eq_mask(*accv, best)) << (v * lanes);
-        }
-        // A NaN best matches nothing; take d = 0 then, as the reload path does.
-        let jp = if mask == 0 {
-            dq_pad - 1
-        } else {
-            63 - mask.leading_zeros() as usize
-        };
-        *c_out = best;
-        *d_out = (dq_pad - 1 - jp) as f32;
-        let hit = 1u64 << jp;
-        for (v, accv) in acc.iter_mut().enumerate() {
-            let m = (hit >> (v * lanes)) as u32 & lane_bits;
-            *accv = s.set_lanes(*accv, m, f32::NEG_INFINITY);
+    for slot in 0..row.k {
+        for (p, accp) in acc.iter_mut().enumerate() {
+            let mut mx = accp[0];
+            for accv in &accp[1..] {
+                mx = s.max(mx, *accv);
+            }
+            let best = s.hmax(mx);
+            let mut mask = 0u64;
+            for (v, accv) in accp.iter().enumerate() {
+                mask |= u64::from(s.eq_mask(*accv, best)) << (v * lanes);
+            }
+            // A NaN best matches nothing; take d = 0 then, as the reload path does.
+            let jp = if mask == 0 {
+                dq_pad - 1
+            } else {
+                63 - mask.leading_zeros() as usize
+            };
+            tc[p][slot] = best;
+            td[p][slot] = (dq_pad - 1 - jp) as f32;
+            let hit = 1u64 << jp;
+            for (v, accv) in accp.iter_mut().enumerate() {
+                let m = (hit >> (v * lanes)) as u32 & lane_bits;
+                *accv = s.set_lanes(*accv, m, f32::NEG_INFINITY);
+            }
         }
     }
 }
