@@ -25,8 +25,8 @@ use iceoryx2::prelude::FileDescriptorBased;
 
 use crate::clock::monotonic_nanos;
 
-/// How long a [`Waiter`] may spin for one predicted arrival.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// How long a [`Waiter`] may spin for one predicted arrival (default: never).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SpinPolicy {
     /// The most time spun for one arrival; 0 never spins.
     pub max_spin_nanos: u64,
@@ -155,10 +155,8 @@ pub enum Wake {
 /// Counters of a [`Waiter`]'s spinning.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SpinStats {
-    /// Waits that planned a spin window.
-    pub planned: u64,
-    /// Of those, woken by the event while sleeping towards the window (the
-    /// sample came early).
+    /// Waits that planned a spin window but were woken by the sample's event
+    /// while sleeping towards it (the sample came early).
     pub early: u64,
     /// Waits that spun.
     pub windows: u64,
@@ -172,7 +170,7 @@ pub struct SpinStats {
 /// arrival, then spins on a readiness check (see the module docs).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Waiter {
-    policy: Option<SpinPolicy>,
+    policy: SpinPolicy,
     predictor: ArrivalPredictor,
     stats: SpinStats,
 }
@@ -181,19 +179,19 @@ impl Waiter {
     /// A waiter with `policy`.
     pub fn new(policy: SpinPolicy) -> Self {
         Self {
-            policy: Some(policy),
+            policy,
             ..Self::default()
         }
     }
 
     /// Changes the spin policy; what was learnt about the stream stays.
     pub fn set_policy(&mut self, policy: SpinPolicy) {
-        self.policy = Some(policy);
+        self.policy = policy;
     }
 
     /// The spin policy.
     pub fn policy(&self) -> SpinPolicy {
-        self.policy.unwrap_or(SpinPolicy::OFF)
+        self.policy
     }
 
     /// Records a sample's arrival (its sender's send time when the header
@@ -236,7 +234,6 @@ impl Waiter {
             None
         };
         if let Some((start, end)) = window {
-            self.stats.planned += 1;
             let sleep_until = start.saturating_sub(WAKE_LEAD_NANOS).min(deadline);
             precise_timer_slack();
             loop {
@@ -455,15 +452,22 @@ mod tests {
         assert_eq!(wake, Wake::Event);
     }
 
+    /// A waiter that saw 8 arrivals `period_nanos` apart, the last one now;
+    /// returns it and now.
+    fn steady_waiter(period_nanos: u64) -> (Waiter, u64) {
+        let mut waiter = Waiter::new(SpinPolicy::from_micros(2000));
+        let now = monotonic_nanos();
+        for i in (0..8).rev() {
+            waiter.observe(now - i * period_nanos);
+        }
+        (waiter, now)
+    }
+
     #[test]
     fn a_steady_stream_spins_and_hits() {
         let (rx, _tx) = UnixDatagram::pair().expect("socket pair");
-        let mut waiter = Waiter::new(SpinPolicy::from_micros(2000));
-        let now = monotonic_nanos();
-        // Arrivals every 1 ms ending now: the next is predicted in 1 ms.
-        for i in (0..8).rev() {
-            waiter.observe(now - i * 1_000_000);
-        }
+        // The next arrival is predicted in 1 ms.
+        let (mut waiter, now) = steady_waiter(1_000_000);
         let ready_at = now + 1_000_000;
         let wake = waiter
             .wait(
@@ -476,10 +480,7 @@ mod tests {
             .expect("poll");
         assert_eq!(wake, Wake::Spun);
         let stats = waiter.stats();
-        assert_eq!(
-            (stats.planned, stats.early, stats.windows, stats.hits),
-            (1, 0, 1, 1)
-        );
+        assert_eq!((stats.early, stats.windows, stats.hits), (0, 1, 1));
         assert!(stats.spun_nanos <= 2_000_000 + 1_000_000, "{stats:?}");
     }
 
@@ -487,11 +488,7 @@ mod tests {
     fn a_served_notification_is_consumed_and_the_sleep_goes_on() {
         let (rx, tx) = UnixDatagram::pair().expect("socket pair");
         rx.set_nonblocking(true).expect("nonblocking");
-        let mut waiter = Waiter::new(SpinPolicy::from_micros(2000));
-        let now = monotonic_nanos();
-        for i in (0..8).rev() {
-            waiter.observe(now - i * 3_000_000);
-        }
+        let (mut waiter, now) = steady_waiter(3_000_000);
         // The notification of the sample already taken by spinning.
         tx.send(&[1]).expect("send");
         let ready_at = now + 3_000_000;
