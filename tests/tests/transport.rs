@@ -76,6 +76,8 @@ struct Client {
     subscriber: StreamSubscriber<ipc::Service>,
     scene: SyntheticScene,
     spec: FrameSpec,
+    /// One rendered pair, copied by [`Client::send_cached`].
+    cached_pair: Vec<u8>,
 }
 
 impl Client {
@@ -89,7 +91,28 @@ impl Client {
             subscriber,
             scene: SyntheticScene::new(width, height),
             spec,
+            cached_pair: Vec::new(),
         }
+    }
+
+    /// Sends frame 0's pair again with sequence `sequence`: a copy instead of a render, so
+    /// that a burst of frames costs the camera far less CPU than the daemon's engine needs
+    /// per frame on any machine, however loaded.
+    fn send_cached(&mut self, sequence: u64) -> u64 {
+        let pair_bytes = self.spec.pair_bytes();
+        if self.cached_pair.len() != pair_bytes {
+            self.cached_pair = vec![0; pair_bytes];
+            let stride = self.spec.row_stride_bytes as usize;
+            let (left, right) = self.cached_pair.split_at_mut(self.spec.image_bytes());
+            self.scene.render(0, PixelFormat::Rgb8, stride, left, right);
+        }
+        self.camera.set_next_sequence(sequence);
+        let mut frame = self.camera.loan(&self.spec).expect("loan");
+        frame.payload_mut().copy_from_slice(&self.cached_pair);
+        self.camera
+            .send(frame, monotonic_nanos())
+            .expect("send")
+            .sequence
     }
 
     /// Sends synthetic frame `index` with sequence `sequence`; `edit` may change the header.
@@ -933,7 +956,7 @@ fn frames_overwritten_while_the_daemon_is_stopped_are_named_by_the_next_answer()
 
 #[test]
 fn an_overloaded_stream_stays_warm_when_the_daemon_drops_frames_itself() {
-    // Frames arrive several times faster than the engine computes them: the daemon takes
+    // Frames arrive many times faster than the engine computes them: the daemon takes
     // every one and drops all but the newest (newest wins). Those drops are the daemon's own,
     // not a jump in the camera's sequence, so the next computed frame starts warm; only a real
     // jump between two frames the daemon took (a frame overwritten in the queue) resets it.
@@ -944,9 +967,9 @@ fn an_overloaded_stream_stays_warm_when_the_daemon_drops_frames_itself() {
         &["s"],
         &[
             "--cold-iters",
-            "8",
+            "24",
             "--warm-iters",
-            "8",
+            "24",
             "--initial-size",
             "640x480",
             "--warm-max-gap",
@@ -963,15 +986,16 @@ fn an_overloaded_stream_stays_warm_when_the_daemon_drops_frames_itself() {
     let mut answers = BTreeMap::new();
     client.send(0);
     client.answers_until(&mut answers, |a| a.contains_key(&0));
-    // Bursts of frames 1 ms apart (the engine needs far longer per frame), until one computed
+    // Bursts of copied frames 1 ms apart (the engine needs some 100 times longer per frame,
+    // and a copy is some 1000 times cheaper than a frame's compute), until one computed
     // frame followed more than MAX_GAP of the daemon's own drops. Sequence steps above MAX_GAP
     // (frames overwritten in the queue, if the receiver was starved) are allowed and checked.
     let mut sent = 0;
     let mut warm_after_own_drops = 0;
-    for _burst in 0..6 {
+    for _burst in 0..10 {
         for _ in 0..20 {
             sent += 1;
-            client.send(sent);
+            client.send_cached(sent);
             std::thread::sleep(Duration::from_millis(1));
         }
         // Every frame is answered or named overwritten by a later answer's delta (the last
