@@ -139,7 +139,8 @@ fn is_model_name(p: &Path) -> bool {
 }
 
 /// `models/<name>.safetensors` next to the installation (`<exe>/../../models`, for
-/// `target/release/scvd`), else in the source tree the binary was built from.
+/// `target/release/scvd`), else in the source tree `cargo run` runs it from
+/// (`CARGO_MANIFEST_DIR` of this run), else in the one the binary was built from.
 pub fn shipped_model_path(name: &str) -> PathBuf {
     let file = format!("models/{name}.safetensors");
     let mut candidates = Vec::new();
@@ -147,6 +148,9 @@ pub fn shipped_model_path(name: &str) -> PathBuf {
         for up in exe.ancestors().skip(1).take(4) {
             candidates.push(up.join(&file));
         }
+    }
+    if let Some(dir) = std::env::var_os("CARGO_MANIFEST_DIR") {
+        candidates.push(PathBuf::from(dir).join("..").join(&file));
     }
     let source_tree = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("..")

@@ -13,8 +13,13 @@ use scv_kernels::reference;
 use scv_kernels::testing::{Tolerance, assert_close, max_abs_diff};
 use scv_kernels::*;
 
+/// The workspace root: cargo's `CARGO_MANIFEST_DIR` of this run (a target directory
+/// shared by several clones may hold a binary compiled in another one), else the
+/// compile-time one.
 fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+        .join("..")
 }
 
 struct Fixture {

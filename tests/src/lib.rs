@@ -6,8 +6,15 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 /// The workspace root (the directory holding the root `Cargo.toml`).
+///
+/// Cargo sets `CARGO_MANIFEST_DIR` for the test process it runs; that wins over
+/// the directory this crate was compiled in, so that a target directory shared by
+/// several clones (`.ci/run` keeps one outside the clone) never points a test at
+/// another clone's files.
 pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
+    let manifest_dir = std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from);
+    manifest_dir
         .parent()
         .map(Path::to_path_buf)
         .unwrap_or_else(|| PathBuf::from("."))

@@ -54,9 +54,7 @@ fn peak_rss_mib() -> f64 {
 fn main() -> anyhow::Result<()> {
     let Args { reps, model, sizes } = <Args as clap::Parser>::parse();
     let reps = reps.max(1);
-    let model_path = model.unwrap_or_else(|| {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/fast.safetensors")
-    });
+    let model_path = model.unwrap_or_else(scv_bench::shipped_fast_model);
     let model = Arc::new(Model::load(&model_path)?);
     let isa = Isa::from_env_or_best()?;
     println!(

@@ -131,7 +131,7 @@ struct RoundResult {
 }
 
 fn load_model(args: &Args) -> anyhow::Result<(Arc<Model>, String)> {
-    let shipped = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/fast.safetensors");
+    let shipped = scv_bench::shipped_fast_model();
     let path = args
         .model
         .clone()

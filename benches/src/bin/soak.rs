@@ -284,9 +284,10 @@ fn main() -> anyhow::Result<()> {
             .context("exe dir")?
             .join("scvd"),
     };
-    let model = args.model.clone().unwrap_or_else(|| {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/fast.safetensors")
-    });
+    let model = args
+        .model
+        .clone()
+        .unwrap_or_else(scv_bench::shipped_fast_model);
     let streams: Vec<StreamName> = (0..args.rates.len())
         .map(|i| StreamName::new(&format!("soak{i}")))
         .collect::<Result<_, _>>()
