@@ -64,6 +64,19 @@ def parse_schedule(s: str) -> list[tuple[int, int, int, int]]:
     return out
 
 
+def learning_rate(args, step: int) -> float:
+    """The lr of ``step``: linear warm-up, a halving every ``--lr-halflife`` steps, then
+    from ``--anneal-start`` a cosine decay over ``--anneal-steps`` steps to
+    ``--anneal-min-frac`` of that, held there afterwards."""
+    lr = args.lr * min(1.0, (step + 1) / args.warmup) * 0.5 ** (step / args.lr_halflife)
+    start = getattr(args, "anneal_start", None)
+    if start is None or step < start:
+        return lr
+    frac = min(1.0, (step - start) / max(1, args.anneal_steps))
+    lo = args.anneal_min_frac
+    return lr * (lo + (1.0 - lo) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
 def stage(schedule, step):
     cur = schedule[0]
     for st in schedule:
@@ -152,6 +165,10 @@ def main(argv=None):
     ap.add_argument("--lr", type=float, default=4e-4)
     ap.add_argument("--lr-halflife", type=float, default=30000, help="steps per halving of the lr")
     ap.add_argument("--warmup", type=int, default=200)
+    ap.add_argument("--anneal-start", type=int, default=None,
+                    help="step where a cosine lr decay begins (kept from the checkpoint on --resume)")
+    ap.add_argument("--anneal-steps", type=int, default=4000, help="length of the cosine decay")
+    ap.add_argument("--anneal-min-frac", type=float, default=0.03, help="lr fraction at its end")
     ap.add_argument("--wdecay", type=float, default=1e-5)
     ap.add_argument("--clip", type=float, default=1.0)
     ap.add_argument("--cv-weight", type=float, default=1.0, help="cost-volume cross-entropy weight")
@@ -194,6 +211,12 @@ def main(argv=None):
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         step, hours = ck["step"], ck["hours"]
+        ck_args = ck.get("args") or {}
+        if args.anneal_start is None and ck_args.get("anneal_start") is not None:
+            # A resumed run goes on with the decay it was started with.
+            for k in ("anneal_start", "anneal_steps", "anneal_min_frac"):
+                setattr(args, k, ck_args[k])
+            print(f"continuing the lr decay from step {args.anneal_start} over {args.anneal_steps} steps")
         best = {"epe": ck.get("best_epe", math.inf), "step": ck.get("best_step", step),
                 "hours": ck.get("best_hours", hours), "model": ck.get("best_model")}
         print(f"resumed {ck_path} at step {step} ({hours:.3f} h), best val EPE {best['epe']:.3f}")
@@ -255,7 +278,7 @@ def main(argv=None):
         if now - t_start >= budget or (args.max_steps is not None and step >= args.max_steps):
             break
         batch = next(it)
-        lr = args.lr * min(1.0, (step + 1) / args.warmup) * 0.5 ** (step / args.lr_halflife)
+        lr = learning_rate(args, step)
         for g in opt.param_groups:
             g["lr"] = lr
         frames = [to_t(f) for f in batch["frames"]]

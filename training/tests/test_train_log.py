@@ -1,4 +1,5 @@
-"""The run log of a resumed training run holds every step once."""
+"""The run log of a resumed training run holds every step once; the lr schedule."""
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -17,3 +18,21 @@ def test_trim_log_drops_the_records_past_the_checkpoint(tmp_path):
     # Nothing past the step: the file is left as it is.
     assert train.trim_log(log, 6) == 0
     assert train.trim_log(tmp_path / "missing.jsonl", 3) == 0
+
+
+def test_learning_rate_warms_up_halves_and_anneals_by_cosine():
+    args = argparse.Namespace(
+        lr=4e-4, warmup=200, lr_halflife=30000, anneal_start=None, anneal_steps=4000,
+        anneal_min_frac=0.03)
+    assert abs(train.learning_rate(args, 0) - 4e-4 / 200) < 1e-15
+    assert abs(train.learning_rate(args, 30000) - 2e-4) < 1e-12
+    args.anneal_start = 20000
+    before = train.learning_rate(args, 19999)
+    base = 4e-4 * 0.5 ** (20000 / 30000)
+    assert abs(train.learning_rate(args, 20000) - base) < 1e-12
+    mid = 4e-4 * 0.5 ** (22000 / 30000) * (0.03 + 0.97 * 0.5)
+    assert abs(train.learning_rate(args, 22000) - mid) < 1e-12
+    end = 4e-4 * 0.5 ** (24000 / 30000) * 0.03
+    assert abs(train.learning_rate(args, 24000) - end) < 1e-12
+    assert abs(train.learning_rate(args, 26000) - 4e-4 * 0.5 ** (26000 / 30000) * 0.03) < 1e-12
+    assert before > train.learning_rate(args, 21000) > train.learning_rate(args, 23000)
