@@ -403,7 +403,10 @@ struct Scratch {
     width: usize,
     height: usize,
     stem_out: Vec<f32>,
+    /// One im2col row of the stem per band.
     stem_cols: Vec<f32>,
+    /// Per band, three mapped input rows (a ring; each behind one zero pixel).
+    stem_rows: Vec<f32>,
     trunk: [Vec<f32>; 3],
     feat_l: Vec<f32>,
     feat_r: Vec<f32>,
@@ -556,6 +559,7 @@ impl Engine {
         let bufs = [
             &s.stem_out,
             &s.stem_cols,
+            &s.stem_rows,
             &s.trunk[0],
             &s.trunk[1],
             &s.trunk[2],
@@ -713,7 +717,9 @@ impl Engine {
             s.width = g.width;
             s.height = g.height;
             resize(&mut s.stem_out, g.h2 * g.w2 * c.stem_channels);
-            resize(&mut s.stem_cols, g.h2 * g.w2 * 27);
+            let bands = g.h2.div_ceil(band_rows(g.h2, self.threads));
+            resize(&mut s.stem_cols, bands * g.w2 * 27);
+            resize(&mut s.stem_rows, bands * 3 * stem_row_len(g));
             for t in &mut s.trunk {
                 resize(t, p * c.trunk_channels);
             }
@@ -791,6 +797,11 @@ fn conv_job<'a>(
 }
 
 /// Rows per parallel task for `rows` rows.
+/// Floats of one mapped stem input row: a zero pixel, then the padded width's RGB triples.
+fn stem_row_len(g: Geom) -> usize {
+    3 * (2 * g.w2 + 1)
+}
+
 fn band_rows(rows: usize, threads: usize) -> usize {
     rows.div_ceil(threads * 4).max(1)
 }
@@ -860,35 +871,45 @@ impl Forward<'_> {
         for (v, l) in lut.iter_mut().enumerate() {
             *l = 2.0 * (v as f32 / 255.0) - 1.0;
         }
-        let (hp, wp) = (2 * g.h2, 2 * g.w2);
         let cols_row = g.w2 * 27;
         let stem_row = g.w2 * p.stem.co;
+        let row_len = stem_row_len(g);
         let band = band_rows(g.h2, self.threads);
         let kern = self.k.conv_rows;
         s.stem_out
             .par_chunks_mut(band * stem_row)
-            .zip(s.stem_cols.par_chunks_mut(band * cols_row))
+            .zip(s.stem_cols.par_chunks_mut(cols_row))
+            .zip(s.stem_rows.par_chunks_mut(3 * row_len))
             .enumerate()
-            .for_each(|(b, (out, cols))| {
+            .for_each(|(b, ((out, col), ring))| {
                 let rows = out.len() / stem_row;
+                // Input row held by each ring slot (i64::MIN: none yet). Output row `oy` reads
+                // input rows 2 oy - 1 ..= 2 oy + 1, in slots (iy + 1) mod 3: three distinct
+                // slots, one of them carried over from the previous output row.
+                let mut held = [i64::MIN; 3];
                 for r in 0..rows {
                     let oy = b * band + r;
-                    let col = &mut cols[r * cols_row..(r + 1) * cols_row];
-                    for ox in 0..g.w2 {
-                        for ky in 0..3 {
-                            let iy = (2 * oy + ky) as isize - 1;
-                            for kx in 0..3 {
-                                let ix = (2 * ox + kx) as isize - 1;
-                                let dst = &mut col[ox * 27 + (ky * 3 + kx) * 3..][..3];
-                                if iy < 0 || ix < 0 || iy >= hp as isize || ix >= wp as isize {
-                                    dst.fill(0.0);
-                                } else {
-                                    let px = img.rgb_clamped(ix as usize, iy as usize);
-                                    for ch in 0..3 {
-                                        dst[ch] = lut[px[ch] as usize];
-                                    }
-                                }
+                    for ky in 0..3 {
+                        let iy = (2 * oy + ky) as i64 - 1;
+                        let slot = (iy + 1).rem_euclid(3) as usize;
+                        if held[slot] != iy {
+                            let buf = &mut ring[slot * row_len..(slot + 1) * row_len];
+                            // Pixel -1 is the convolution's zero padding; row -1 too.
+                            buf[..3].fill(0.0);
+                            if iy < 0 {
+                                buf.fill(0.0);
+                            } else {
+                                img.map_row_rgb_clamped(iy as usize, &lut, &mut buf[3..]);
                             }
+                            held[slot] = iy;
+                        }
+                    }
+                    for ky in 0..3 {
+                        let slot = (2 * oy + ky) % 3;
+                        let buf = &ring[slot * row_len..(slot + 1) * row_len];
+                        // Window columns 2 ox - 1 ..= 2 ox + 1 are buffer pixels 2 ox ..= 2 ox + 2.
+                        for (ox, dst) in col.chunks_exact_mut(27).enumerate() {
+                            dst[ky * 9..ky * 9 + 9].copy_from_slice(&buf[6 * ox..6 * ox + 9]);
                         }
                     }
                     let seg = [Seg {
