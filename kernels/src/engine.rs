@@ -796,12 +796,12 @@ fn conv_job<'a>(
     }
 }
 
-/// Rows per parallel task for `rows` rows.
 /// Floats of one mapped stem input row: a zero pixel, then the padded width's RGB triples.
 fn stem_row_len(g: Geom) -> usize {
     3 * (2 * g.w2 + 1)
 }
 
+/// Rows per parallel task for `rows` rows.
 fn band_rows(rows: usize, threads: usize) -> usize {
     rows.div_ceil(threads * 4).max(1)
 }
@@ -1129,37 +1129,37 @@ impl Forward<'_> {
                 rows_chw_to_chw_into(&s.corr, h, w, nc, &mut int.corr_iter1);
             }
             let dseg = seg(&state.disparity, 1);
-            self.conv(
-                &p.motion,
-                &[seg(&s.cbuf, m), dseg],
-                h,
-                w,
-                Act::Relu,
-                None,
-                &mut s.mbuf,
-            );
             if p.zr.k == 1 && p.q.k == 1 {
-                // 1x1 GRU: z/r gates and the candidate row by row, so each row's `[z, r * h]`
-                // is read back by the q convolution while still in cache. Row y's state is
-                // read by its gates before its update overwrites it; other rows are untouched.
-                let (mbuf, disp) = (&s.mbuf, &state.disparity);
+                // 1x1 GRU: motion features, z/r gates and the candidate row by row, so each
+                // row's motion features and `[z, r * h]` are read back while still in cache.
+                // Row y's state is read by its gates before its update overwrites it; other
+                // rows are untouched. The motion convolution reads the encoded costs and the
+                // disparity, which no task writes here.
+                let (cbuf, disp) = (&s.cbuf, &state.disparity);
                 let (zr_ctx, q_ctx) = (&s.zr_ctx, &s.q_ctx);
                 let conv_rows = self.k.conv_rows;
                 let (pzr, pq) = (&p.zr, &p.q);
                 let band = band_rows(h, self.threads);
+                let motion_segs = [seg(cbuf, m), seg(disp, 1)];
+                let motion_job =
+                    conv_job(&p.motion, &motion_segs, h, w, Act::Relu, None, Epi::None);
                 state.hidden[..h * w * hc]
                     .par_chunks_mut(band * w * hc)
                     .zip(s.zr[..h * w * 2 * hc].par_chunks_mut(band * w * 2 * hc))
+                    .zip(s.mbuf[..h * w * ms].par_chunks_mut(band * w * ms))
                     .enumerate()
-                    .for_each(|(b, (hid, zr))| {
-                        for (r, (hrow, zrow)) in hid
+                    .for_each(|(b, ((hid, zr), mb))| {
+                        for (r, ((hrow, zrow), mrow_out)) in hid
                             .chunks_exact_mut(w * hc)
                             .zip(zr.chunks_exact_mut(w * 2 * hc))
+                            .zip(mb.chunks_exact_mut(w * ms))
                             .enumerate()
                         {
-                            let p0 = (b * band + r) * w;
+                            let y = b * band + r;
+                            let p0 = y * w;
+                            conv_rows(&motion_job, y, mrow_out);
                             let mrow = Seg {
-                                data: &mbuf[p0 * ms..(p0 + w) * ms],
+                                data: mrow_out,
                                 stride: ms,
                                 channels: m - 1,
                                 channel_stride: 1,
@@ -1204,6 +1204,15 @@ impl Forward<'_> {
                         }
                     });
             } else {
+                self.conv(
+                    &p.motion,
+                    &[seg(&s.cbuf, m), dseg],
+                    h,
+                    w,
+                    Act::Relu,
+                    None,
+                    &mut s.mbuf,
+                );
                 let mseg = Seg {
                     data: &s.mbuf,
                     stride: ms,
