@@ -403,9 +403,7 @@ struct Scratch {
     width: usize,
     height: usize,
     stem_out: Vec<f32>,
-    /// One im2col row of the stem per band.
-    stem_cols: Vec<f32>,
-    /// Per band, three mapped input rows (a ring; each behind one zero pixel).
+    /// Per band, the stem's window of three mapped input rows (each behind one zero pixel).
     stem_rows: Vec<f32>,
     trunk: [Vec<f32>; 3],
     feat_l: Vec<f32>,
@@ -558,7 +556,6 @@ impl Engine {
         let s = &self.scratch;
         let bufs = [
             &s.stem_out,
-            &s.stem_cols,
             &s.stem_rows,
             &s.trunk[0],
             &s.trunk[1],
@@ -718,7 +715,6 @@ impl Engine {
             s.height = g.height;
             resize(&mut s.stem_out, g.h2 * g.w2 * c.stem_channels);
             let bands = g.h2.div_ceil(band_rows(g.h2, self.threads));
-            resize(&mut s.stem_cols, bands * g.w2 * 27);
             resize(&mut s.stem_rows, bands * 3 * stem_row_len(g));
             for t in &mut s.trunk {
                 resize(t, p * c.trunk_channels);
@@ -865,67 +861,65 @@ impl Forward<'_> {
         let c = self.cfg;
         let g = self.g;
         let p = self.p;
-        // Stem: gather each output pixel's 3x3x3 window from the u8 image (virtual replicate
-        // padding to the multiple of 8, zero padding of the convolution), then a 1x1 product.
+        // Stem: a 3x3 stride-2 convolution read from u8 rows mapped three at a time (virtual
+        // replicate padding to the multiple of 8, zero padding of the convolution).
         let mut lut = [0f32; 256];
         for (v, l) in lut.iter_mut().enumerate() {
             *l = 2.0 * (v as f32 / 255.0) - 1.0;
         }
-        let cols_row = g.w2 * 27;
         let stem_row = g.w2 * p.stem.co;
         let row_len = stem_row_len(g);
+        let in_w = row_len / 3;
         let band = band_rows(g.h2, self.threads);
         let kern = self.k.conv_rows;
         s.stem_out
             .par_chunks_mut(band * stem_row)
-            .zip(s.stem_cols.par_chunks_mut(cols_row))
             .zip(s.stem_rows.par_chunks_mut(3 * row_len))
             .enumerate()
-            .for_each(|(b, ((out, col), ring))| {
+            .for_each(|(b, (out, window))| {
+                // `window` holds input rows 2 oy - 1 ..= 2 oy + 1 of output row `oy`, each
+                // behind one zero pixel (the convolution's left padding; row -1 is all zero),
+                // so the stem is a 3x3 stride-2 convolution without padding over it. The
+                // packed 1x1 weights over the 27 window values `(ky * 3 + kx) * 3 + c` are
+                // laid out exactly as those of that convolution.
+                let mut map_row = |iy: i64, dst: &mut [f32]| {
+                    dst[..3].fill(0.0);
+                    if iy < 0 {
+                        dst.fill(0.0);
+                    } else {
+                        img.map_row_rgb_clamped(iy as usize, &lut, &mut dst[3..]);
+                    }
+                };
                 let rows = out.len() / stem_row;
-                // Input row held by each ring slot (i64::MIN: none yet). Output row `oy` reads
-                // input rows 2 oy - 1 ..= 2 oy + 1, in slots (iy + 1) mod 3: three distinct
-                // slots, one of them carried over from the previous output row.
-                let mut held = [i64::MIN; 3];
                 for r in 0..rows {
                     let oy = b * band + r;
-                    for ky in 0..3 {
-                        let iy = (2 * oy + ky) as i64 - 1;
-                        let slot = (iy + 1).rem_euclid(3) as usize;
-                        if held[slot] != iy {
-                            let buf = &mut ring[slot * row_len..(slot + 1) * row_len];
-                            // Pixel -1 is the convolution's zero padding; row -1 too.
-                            buf[..3].fill(0.0);
-                            if iy < 0 {
-                                buf.fill(0.0);
-                            } else {
-                                img.map_row_rgb_clamped(iy as usize, &lut, &mut buf[3..]);
-                            }
-                            held[slot] = iy;
+                    let top = 2 * oy as i64 - 1;
+                    if r == 0 {
+                        for (ky, dst) in window.chunks_exact_mut(row_len).enumerate() {
+                            map_row(top + ky as i64, dst);
                         }
-                    }
-                    for ky in 0..3 {
-                        let slot = (2 * oy + ky) % 3;
-                        let buf = &ring[slot * row_len..(slot + 1) * row_len];
-                        // Window columns 2 ox - 1 ..= 2 ox + 1 are buffer pixels 2 ox ..= 2 ox + 2.
-                        for (ox, dst) in col.chunks_exact_mut(27).enumerate() {
-                            dst[ky * 9..ky * 9 + 9].copy_from_slice(&buf[6 * ox..6 * ox + 9]);
-                        }
+                    } else {
+                        // Row 2 oy - 1 was the previous window's last row.
+                        window.copy_within(2 * row_len..3 * row_len, 0);
+                        let (_, next) = window.split_at_mut(row_len);
+                        let (mid, last) = next.split_at_mut(row_len);
+                        map_row(top + 1, mid);
+                        map_row(top + 2, last);
                     }
                     let seg = [Seg {
-                        data: col,
-                        stride: 27,
-                        channels: 27,
+                        data: window,
+                        stride: 3,
+                        channels: 3,
                         channel_stride: 1,
                     }];
                     let job = ConvJob {
                         segs: &seg,
-                        in_h: 1,
-                        in_w: g.w2,
+                        in_h: 3,
+                        in_w,
                         out_h: 1,
                         out_w: g.w2,
-                        k: 1,
-                        stride: 1,
+                        k: 3,
+                        stride: 2,
                         pad: 0,
                         weights: &p.stem.weights,
                         weights_t: &[],
@@ -964,7 +958,17 @@ impl Forward<'_> {
         self.conv(&p.head, &[seg(t0, c1)], g.h, g.w, Act::None, None, feat);
         self.par_rows(feat, g.w * f, |_, chunk| {
             for px in chunk.chunks_exact_mut(f) {
-                let norm = px.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
+                // Eight interleaved partial sums (vectorisable; the naive reference sums in
+                // channel order, a difference of a few ulp).
+                let mut partial = [0f32; 8];
+                let mut lanes = px.chunks_exact(8);
+                for lane in &mut lanes {
+                    for (acc, v) in partial.iter_mut().zip(lane) {
+                        *acc += v * v;
+                    }
+                }
+                let tail: f32 = lanes.remainder().iter().map(|v| v * v).sum();
+                let norm = (partial.iter().sum::<f32>() + tail).sqrt().max(1e-6);
                 for v in px {
                     *v /= norm;
                 }
