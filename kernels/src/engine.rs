@@ -421,6 +421,7 @@ struct Scratch {
     u: Vec<f32>,
     delta: Vec<f32>,
     v: Vec<f32>,
+    /// One quarter row of upsampling-mask channels per band.
     mask: Vec<f32>,
 }
 
@@ -734,7 +735,10 @@ impl Engine {
             resize(&mut s.u, p * c.head_channels);
             resize(&mut s.delta, p);
             resize(&mut s.v, p * c.upsample_channels);
-            resize(&mut s.mask, p * 144);
+            resize(
+                &mut s.mask,
+                g.h.div_ceil(band_rows(g.h, self.threads)) * g.w * 144,
+            );
         }
         let st = &mut self.state;
         if st.width != g.width || st.height != g.height || st.disparity.len() != p {
@@ -1301,30 +1305,31 @@ impl Forward<'_> {
             None,
             &mut s.v,
         );
-        self.conv(
-            &p.up2,
-            &[seg(&s.v, c.upsample_channels)],
-            h,
-            w,
-            Act::None,
-            None,
-            &mut s.mask,
-        );
-        let kern = self.k.upsample_row;
-        let (mask, disp) = (&s.mask, &state.disparity);
+        // The mask head and the convex upsampling quarter row by quarter row: each row's 144
+        // mask channels are read back while still in cache.
+        let (kern, conv_rows) = (self.k.upsample_row, self.k.conv_rows);
+        let disp = &state.disparity;
         let width = g.width;
-        out.par_chunks_mut(4 * width)
+        let band = band_rows(h, self.threads);
+        let v_seg = [seg(&s.v, c.upsample_channels)];
+        let mask_job = conv_job(&p.up2, &v_seg, h, w, Act::None, None, Epi::None);
+        out.par_chunks_mut(band * 4 * width)
+            .zip(s.mask.par_chunks_mut(w * 144))
             .enumerate()
-            .for_each(|(y, chunk)| {
-                let row = UpRow {
-                    mask: &mask[y * w * 144..(y + 1) * w * 144],
-                    disp,
-                    h,
-                    w,
-                    y,
-                    width,
-                };
-                kern(&row, chunk);
+            .for_each(|(b, (rows, mask))| {
+                for (r, chunk) in rows.chunks_mut(4 * width).enumerate() {
+                    let y = b * band + r;
+                    conv_rows(&mask_job, y, mask);
+                    let row = UpRow {
+                        mask,
+                        disp,
+                        h,
+                        w,
+                        y,
+                        width,
+                    };
+                    kern(&row, chunk);
+                }
             });
         report.timings.upsample = t.elapsed();
         if let Some(int) = internals {
