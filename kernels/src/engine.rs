@@ -886,7 +886,7 @@ impl Forward<'_> {
                 // so the stem is a 3x3 stride-2 convolution without padding over it. The
                 // packed 1x1 weights over the 27 window values `(ky * 3 + kx) * 3 + c` are
                 // laid out exactly as those of that convolution.
-                let mut map_row = |iy: i64, dst: &mut [f32]| {
+                let map_row = |iy: i64, dst: &mut [f32]| {
                     dst[..3].fill(0.0);
                     if iy < 0 {
                         dst.fill(0.0);

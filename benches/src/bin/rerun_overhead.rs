@@ -3,6 +3,11 @@
 //! `Telemetry` code as `scvd` (the daemon's module, compiled in here), images
 //! every frame and internals every `--internals-every` frames.
 //!
+//! `--rate FPS` paces the frames like a camera (a fixed schedule, below the
+//! engine's capacity) instead of running them back to back: then what counts is
+//! each frame's latency (inference plus the hand-off to the logger), printed as
+//! p50/p99 per mode, while the logging threads use the idle time between frames.
+//!
 //! Modes run interleaved (`--rounds` times each, in turn) so that machine
 //! noise hits all of them alike; the median round of each is reported.
 //!
@@ -64,6 +69,9 @@ struct Args {
     /// Log the images and maps every N frames (`--rerun-images-every`).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     images_every: u32,
+    /// Camera rate, frames/s: frames start on a fixed schedule instead of back to back.
+    #[arg(long)]
+    rate: Option<f64>,
     /// Modes to compare (the first is the baseline).
     #[arg(long, value_delimiter = ',', default_value = "off,save,serve")]
     modes: Vec<String>,
@@ -128,6 +136,8 @@ struct RoundResult {
     logging_ms_per_frame: f64,
     dropped: u64,
     logged: u64,
+    /// Per timed frame: inference plus the hand-off to the logger.
+    latencies: Vec<Duration>,
 }
 
 fn load_model(args: &Args) -> anyhow::Result<(Arc<Model>, String)> {
@@ -234,9 +244,19 @@ fn main() -> anyhow::Result<()> {
             let telemetry = Telemetry::start(&mode_args(mode, &dir, round, &args)?, "scv-bench")?;
             let handle = telemetry.as_ref().map(Telemetry::handle);
             let mut first = true;
-            let mut run = |n: u64, sequence: &mut u64| -> anyhow::Result<Duration> {
+            let period = args.rate.map(|fps| Duration::from_secs_f64(1.0 / fps.max(1e-3)));
+            let mut run = |n: u64,
+                           sequence: &mut u64,
+                           latencies: &mut Vec<Duration>|
+             -> anyhow::Result<Duration> {
                 let start = Instant::now();
+                let mut next = start;
                 for _ in 0..n {
+                    if let Some(period) = period {
+                        std::thread::sleep(next.saturating_duration_since(Instant::now()));
+                        next += period;
+                    }
+                    let frame_start = Instant::now();
                     let seq = *sequence;
                     *sequence += 1;
                     let Some((left, right, gt)) =
@@ -288,13 +308,15 @@ fn main() -> anyhow::Result<()> {
                             calibration: Some(calibration),
                         });
                     }
+                    latencies.push(frame_start.elapsed());
                 }
                 Ok(start.elapsed())
             };
-            run(args.warmup, &mut sequence)?;
+            run(args.warmup, &mut sequence, &mut Vec::new())?;
             let cpu_before = process_cpu_seconds();
             let logging_before = logging_threads_cpu_seconds();
-            let elapsed = run(args.frames, &mut sequence)?;
+            let mut latencies = Vec::with_capacity(usize::try_from(args.frames).unwrap_or(0));
+            let elapsed = run(args.frames, &mut sequence, &mut latencies)?;
             let cpu = process_cpu_seconds() - cpu_before;
             let logging = logging_threads_cpu_seconds() - logging_before;
             #[expect(clippy::cast_precision_loss, reason = "small frame counts")]
@@ -318,6 +340,7 @@ fn main() -> anyhow::Result<()> {
                     logging_ms_per_frame,
                     dropped: stats.dropped,
                     logged: stats.logged,
+                    latencies,
                 });
             }
         }
@@ -346,11 +369,32 @@ fn main() -> anyhow::Result<()> {
     );
     let base = args.modes.first().map_or("-", String::as_str);
     println!();
+    // Latency percentiles over every timed frame of every round.
+    let percentile = |rounds: &[RoundResult], q: f64| {
+        let mut all: Vec<f64> = rounds
+            .iter()
+            .flat_map(|r| r.latencies.iter().map(|d| d.as_secs_f64() * 1e3))
+            .collect();
+        all.sort_by(f64::total_cmp);
+        #[expect(
+            clippy::cast_possible_truncation,
+            clippy::cast_sign_loss,
+            clippy::cast_precision_loss,
+            reason = "an index into a short list"
+        )]
+        let i = ((all.len().saturating_sub(1)) as f64 * q).round() as usize;
+        all.get(i).copied().unwrap_or(0.0)
+    };
+    let base_p50 = results.first().map_or(0.0, |r| percentile(r, 0.5));
+    match args.rate {
+        Some(rate) => println!("camera-paced at {rate} frames/s"),
+        None => println!("frames back to back"),
+    }
     println!(
-        "| mode | frames/s (median of {}) | vs {base} | CPU ms/frame (median) | extra CPU vs {base} | logging threads CPU ms/frame (median) | dropped / logged (all rounds) |",
+        "| mode | frames/s (median of {}) | vs {base} | frame latency p50 / p99 ms (all rounds) | p50 vs {base} | CPU ms/frame (median) | extra CPU vs {base} | logging threads CPU ms/frame (median) | dropped / logged (all rounds) |",
         args.rounds
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|");
     for ((((mode, fps), cpu), logging), rounds) in args
         .modes
         .iter()
@@ -361,9 +405,11 @@ fn main() -> anyhow::Result<()> {
     {
         let dropped: u64 = rounds.iter().map(|r| r.dropped).sum();
         let logged: u64 = rounds.iter().map(|r| r.logged).sum();
+        let (p50, p99) = (percentile(rounds, 0.5), percentile(rounds, 0.99));
         println!(
-            "| {mode} | {fps:.2} | {:+.1}% | {cpu:.0} | {:+.1}% | {logging:.1} | {dropped} / {logged} |",
+            "| {mode} | {fps:.2} | {:+.1}% | {p50:.1} / {p99:.1} | {:+.1}% | {cpu:.0} | {:+.1}% | {logging:.1} | {dropped} / {logged} |",
             (fps / base_fps - 1.0) * 100.0,
+            (p50 / base_p50 - 1.0) * 100.0,
             (cpu / base_cpu - 1.0) * 100.0,
         );
     }

@@ -37,8 +37,9 @@ const BAD_THRESHOLD_PX: f32 = 2.0;
 const POINT_STRIDE: usize = 4;
 /// How long `finish` waits when no shutdown deadline was given.
 const DEFAULT_FLUSH: Duration = Duration::from_secs(5);
-/// Nice value of the logging thread: inference threads win the CPU.
-const LOGGER_NICE: i32 = 10;
+/// Nice value of the logging thread and the Rerun threads it starts: inference
+/// threads win the CPU.
+const LOGGER_NICE: i32 = 19;
 
 /// Settings fixed at start.
 #[derive(Debug, Clone, Copy)]
