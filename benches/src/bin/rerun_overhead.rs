@@ -244,7 +244,9 @@ fn main() -> anyhow::Result<()> {
             let telemetry = Telemetry::start(&mode_args(mode, &dir, round, &args)?, "scv-bench")?;
             let handle = telemetry.as_ref().map(Telemetry::handle);
             let mut first = true;
-            let period = args.rate.map(|fps| Duration::from_secs_f64(1.0 / fps.max(1e-3)));
+            let period = args
+                .rate
+                .map(|fps| Duration::from_secs_f64(1.0 / fps.max(1e-3)));
             let mut run = |n: u64,
                            sequence: &mut u64,
                            latencies: &mut Vec<Duration>|
