@@ -40,6 +40,9 @@ def main():
     parser.add_argument("--count", type=int, default=1)
     parser.add_argument("--first-sequence", type=int, default=0)
     parser.add_argument("--interval", type=float, default=0.2, help="seconds between frames")
+    parser.add_argument("--wait", type=float, default=10.0,
+                        help="seconds to wait for a daemon to subscribe before sending (frames sent "
+                             "before that reach nobody)")
     args = parser.parse_args()
 
     left, right = load_pair(args)
@@ -56,6 +59,10 @@ def main():
     event = scv.open_with_retry(lambda: node.service_builder(name).event().open())
     publisher = service.publisher_builder().initial_max_slice_len(2 * image_bytes).create()
     notifier = event.notifier_builder().default_event_id(iox2.EventId.new(scv.EVENT_FRAME_READY)).create()
+    # scvd creates a stream's services before it subscribes to them.
+    deadline = time.monotonic() + args.wait
+    while service.dynamic_config.number_of_subscribers == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
 
     for i in range(args.count):
         sample = publisher.loan_slice_uninit(2 * image_bytes)

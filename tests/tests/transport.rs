@@ -86,6 +86,12 @@ impl Client {
         let subscriber = StreamSubscriber::connect(node, &s, true, Some(LONG)).expect("subscriber");
         let spec = FrameSpec::packed(width, height, PixelFormat::Rgb8);
         let camera = Camera::connect(node, &s, spec.pair_bytes(), Some(LONG)).expect("camera");
+        // The daemon creates the services before it subscribes: a frame sent in between
+        // reaches nobody (and a test waiting for its answer would wait in vain).
+        assert!(
+            camera.wait_for_daemon(LONG),
+            "no daemon subscribed to {name}"
+        );
         Self {
             camera,
             subscriber,
@@ -866,7 +872,6 @@ fn frames_overwritten_while_the_daemon_is_stopped_are_named_by_the_next_answer()
     let queue = StreamQos::default().frame_queue as u64;
     let node = domain.node("test");
     let mut client = Client::connect(&node, "s", 96, 64);
-    assert!(client.camera.wait_for_daemon(LONG), "no daemon subscribed");
     let mut sent = BTreeMap::new();
     let mut answers = BTreeMap::new();
 
@@ -982,7 +987,6 @@ fn an_overloaded_stream_stays_warm_when_the_daemon_drops_frames_itself() {
     );
     let node = domain.node("test");
     let mut client = Client::connect(&node, "s", 640, 480);
-    assert!(client.camera.wait_for_daemon(LONG), "no daemon subscribed");
     let mut answers = BTreeMap::new();
     client.send(0);
     client.answers_until(&mut answers, |a| a.contains_key(&0));
