@@ -73,13 +73,13 @@ fn main() {
     };
     let layers = vec![
         l(
-            "enc.stem (27->16 gemm)",
-            &[27],
+            "enc.stem 3x3/2 3->16",
+            &[3],
             16,
-            h2,
-            w2,
-            1,
-            1,
+            2 * h2,
+            2 * w2,
+            3,
+            2,
             Relu,
             false,
             2,
