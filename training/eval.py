@@ -44,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from scv import data as sdata  # noqa: E402
 from scv.config import PRESETS, ScvConfig  # noqa: E402
 from scv.export import load_model  # noqa: E402
-from scv.metrics import accumulate, disparity_metrics  # noqa: E402
+from scv.metrics import accumulate, disparity_metrics, errors_by_range  # noqa: E402
 from scv.model import count_params, ScvStereo  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -152,10 +152,12 @@ def eval_stills(models, samples, iters, max_iters):
     res = {"sgbm": [], **{n: [] for n in models}}
     curve = {n: [[] for _ in range(max_iters)] for n in models}
     times = {"sgbm": 0.0, **{n: 0.0 for n in models}}
+    pairs = {"sgbm": [], **{n: [] for n in models}}
     for s in samples:
         d, dt = sgbm(s["left"], s["right"], 192)
         times["sgbm"] += dt
         res["sgbm"].append(disparity_metrics(d, s["disp"]))
+        pairs["sgbm"].append((d, s["disp"]))
         for n, m in models.items():
             t0 = time.perf_counter()
             out = run_model(m, s["left"], s["right"], max_iters, all_iters=True)
@@ -163,9 +165,11 @@ def eval_stills(models, samples, iters, max_iters):
             for i, p in enumerate(out["disp_full"]):
                 curve[n][i].append(disparity_metrics(p[0].numpy(), s["disp"]))
             res[n].append(curve[n][iters - 1][-1])
+            pairs[n].append((out["disp_full"][iters - 1][0].numpy(), s["disp"]))
     return ({k: accumulate(v) for k, v in res.items()},
             {n: [accumulate(c) for c in cs] for n, cs in curve.items()},
-            {k: v / len(samples) for k, v in times.items()})
+            {k: v / len(samples) for k, v in times.items()},
+            pairs)
 
 
 def eval_sequences(models, seqs, cold_iters=8, warm=(1, 2, 4)):
@@ -254,6 +258,19 @@ def learning_curve(name):
 # ---------------------------------------------------------------------------
 # Report
 # ---------------------------------------------------------------------------
+
+def range_table(caption, pairs_by_method, edges):
+    """Markdown lines: one column per ground-truth disparity range, one row per method."""
+    bins = {k: errors_by_range(v, edges) for k, v in pairs_by_method.items()}
+    first = next(iter(bins.values()))
+    head = [f"{b['lo']:g}-{b['hi']:g} px ({b['n']:,} px)" for b in first]
+    lines = [caption, "", "| method | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+    for k, bs in bins.items():
+        cells = [f"{b['epe']:.2f} / {b['bias']:+.2f} / {b['bad2']:.0f}%" if b["n"] else "-" for b in bs]
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    lines.append("")
+    return lines
+
 
 def fmt_row(name, m, extra=()):
     return "| " + " | ".join([name, f"{m['epe']:.2f}", f"{m['bad1']:.1f}", f"{m['bad2']:.1f}",
@@ -363,7 +380,7 @@ def main(argv=None):
         metas[meta["name"]] = meta
 
     stills = [sdata.make_sample(sdata.val_seed(1000 + i), sh, sw) for i in range(args.n_stills)]
-    still_res, curves, times = eval_stills(models, stills, 8, args.max_iters)
+    still_res, curves, times, still_pairs = eval_stills(models, stills, 8, args.max_iters)
     seqs = [sdata.render_sequence(sdata.val_seed(2000 + i), args.seq_len, 128, 256, motion=1.5, cut_prob=0.1)
             for i in range(args.n_seqs)]
     seq_res = eval_sequences(models, seqs)
@@ -423,6 +440,11 @@ def main(argv=None):
     for n, cs in curves.items():
         L.append(f"- `{n}`: " + ", ".join(f"{i + 1}: {c['epe']:.2f}" for i, c in enumerate(cs)))
     L.append("")
+    L.extend(range_table("By ground-truth disparity (held-out stills, all pixels with ground truth, 8 "
+                         "iterations): EPE / mean signed error (prediction - truth; negative = too far) / "
+                         "bad-2.", {"StereoSGBM": still_pairs["sgbm"], **{n: still_pairs[n] for n in models}},
+                         [0, 10, 20, 40, 60, 80, 120, 192]))
+    L.append("")
     L.append(f"## Held-out sequences ({args.n_seqs} x {args.seq_len} frames, 128x256, ~1.5 px/frame motion, "
              "10% scene cuts)\n")
     L.append("Frames after a reset only (the first frame and frames right after a cut are cold in every "
@@ -443,6 +465,10 @@ def main(argv=None):
     for k, v in real_res.items():
         label = "StereoSGBM (64 disp., filled)" if k == "sgbm" else k
         L.append(fmt_row(label, v, (f"{1000 * v['seconds']:.0f} ms",)))
+    L.append("")
+    L.extend(range_table("By ground-truth disparity (motorcycle, 8 iterations): EPE / mean signed error "
+                         "(prediction - truth) / bad-2.",
+                         {k: [(v, mc["disp"])] for k, v in real_preds.items()}, [0, 10, 20, 30, 40, 50, 60, 70]))
     L.append(f"\n![motorcycle](accuracy/{files['mc']})\n")
     L.append("## Candidates (compute at 1248x384)\n")
     L.append("GFLOP counted from the layer shapes (2 per multiply-add; `eval.gflops`). "

@@ -38,3 +38,27 @@ def accumulate(rows: list[dict]) -> dict:
     out = {k: sum(r[k] * r["n"] for r in rows if r["n"]) / n for k in ("epe", "bad1", "bad2", "bad3", "d1")}
     out["n"] = n
     return out
+
+
+def errors_by_range(pairs: list[tuple[np.ndarray, np.ndarray]], edges: list[float]) -> list[dict]:
+    """Error by ground-truth disparity range over several ``(pred, gt)`` pairs: for each bin
+    ``edges[i] <= gt < edges[i + 1]`` (finite gt only) the pixel count ``n``, ``epe``, the mean
+    signed error ``bias`` (pred - gt; negative = too far) and ``bad2`` in percent."""
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        n, abs_sum, signed_sum, bad2 = 0, 0.0, 0.0, 0
+        for pred, gt in pairs:
+            pred = np.asarray(pred, np.float64)
+            gt = np.asarray(gt, np.float64)
+            sel = np.isfinite(gt) & (gt >= lo) & (gt < hi)
+            e = pred[sel] - gt[sel]
+            e = np.where(np.isfinite(e), e, 1e6)
+            n += int(sel.sum())
+            abs_sum += float(np.abs(e).sum())
+            signed_sum += float(e.sum())
+            bad2 += int((np.abs(e) > 2).sum())
+        nan = float("nan")
+        out.append({"lo": lo, "hi": hi, "n": n,
+                    "epe": abs_sum / n if n else nan, "bias": signed_sum / n if n else nan,
+                    "bad2": 100.0 * bad2 / n if n else nan})
+    return out

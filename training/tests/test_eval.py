@@ -42,3 +42,14 @@ def test_sgbm_runs_and_is_dense():
     s = sd.make_sample(sd.val_seed(5), 64, 128)
     d, dt = ev.sgbm(s["left"], s["right"], 64)
     assert d.shape == (64, 128) and np.all(d >= 0) and dt >= 0
+
+
+def test_errors_by_range_bins_by_ground_truth():
+    from scv.metrics import errors_by_range
+    gt = np.array([[1.0, 5.0, np.nan, 15.0]])
+    pred = np.array([[2.0, 2.0, 0.0, 14.0]])
+    bins = errors_by_range([(pred, gt)], [0, 10, 20, 30])
+    assert [b["n"] for b in bins] == [2, 1, 0]
+    assert bins[0]["epe"] == 2.0 and bins[0]["bias"] == -1.0 and bins[0]["bad2"] == 50.0
+    assert bins[1]["epe"] == 1.0 and bins[1]["bias"] == -1.0 and bins[1]["bad2"] == 0.0
+    assert np.isnan(bins[2]["epe"])
