@@ -426,6 +426,7 @@ impl RunningStream {
             highest_sequence_by_camera: HashMap::new(),
             telemetry: config.telemetry.clone(),
             waiter: Waiter::new(config.spin),
+            carried: None,
         };
         let worker = Worker {
             config: config.clone(),
@@ -558,6 +559,10 @@ struct Receiver {
     telemetry: Option<crate::telemetry::TelemetryHandle>,
     /// Sleeps on the frames event, spinning around predicted arrivals.
     waiter: Waiter,
+    /// What a waiting frame released before a newer one was received (its
+    /// `max_sequence_step` and `new_camera`): the next valid frame taken
+    /// inherits it, as it would have by replacing that frame in the slot.
+    carried: Option<(u64, bool)>,
 }
 
 impl Receiver {
@@ -627,6 +632,7 @@ impl Receiver {
                         .ok()
                         .and_then(|mut s| s.pending.take());
                     if let Some(taken) = replaced {
+                        self.carry(&taken);
                         self.answer_dropped(taken, "replaced by a newer frame (newest wins)");
                     }
                 }
@@ -715,14 +721,15 @@ impl Receiver {
             }
         };
         self.last_sequence_by_camera.insert(camera, header.sequence);
+        let (carried_step, carried_new_camera) = self.carried.take().unwrap_or((0, false));
         let taken = Taken {
             sample,
             geometry,
             header,
             receive_time_nanos,
             taken_sequence_delta: gap.taken_sequence_delta,
-            max_sequence_step: u64::from(gap.taken_sequence_delta),
-            new_camera: previous.is_none(),
+            max_sequence_step: u64::from(gap.taken_sequence_delta).max(carried_step),
+            new_camera: previous.is_none() || carried_new_camera,
         };
         let replaced = match self.slot.state.lock() {
             Ok(mut state) => {
@@ -739,6 +746,16 @@ impl Receiver {
         if let Some(old) = replaced {
             self.answer_dropped(old, "replaced by a newer frame (newest wins)");
         }
+    }
+
+    /// Remembers what a waiting frame dropped without a successor in the slot
+    /// knew of the stream's sequence, for the next frame taken.
+    fn carry(&mut self, taken: &Taken) {
+        let (step, new_camera) = self.carried.unwrap_or((0, false));
+        self.carried = Some((
+            step.max(taken.max_sequence_step),
+            new_camera || taken.new_camera,
+        ));
     }
 
     fn answer_dropped(&self, taken: Taken, why: &str) {

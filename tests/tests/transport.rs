@@ -236,20 +236,27 @@ fn every_frame_gets_one_answer_newest_wins_and_transport_allocates_nothing() {
     let mut client = Client::connect(&node, "s", 128, 96);
 
     let mut answers = BTreeMap::new();
-    let burst =
-        |client: &mut Client, first: u64, answers: &mut BTreeMap<u64, Vec<DisparityHeader>>| {
-            // Faster than the engine: the daemon must drop stale frames.
-            for seq in first..first + 30 {
-                client.send(seq);
-                std::thread::sleep(Duration::from_millis(1));
-            }
-            // The newest frame of the burst is never replaced.
-            client.answers_until(answers, |a| a.contains_key(&(first + 29)));
-        };
+    let burst = |client: &mut Client,
+                 first: u64,
+                 last: u64,
+                 answers: &mut BTreeMap<u64, Vec<DisparityHeader>>| {
+        // Faster than the engine: the daemon must drop stale frames.
+        for seq in first..=last {
+            client.send(seq);
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        // The newest frame of the burst is never replaced.
+        client.answers_until(answers, |a| a.contains_key(&last));
+    };
     let accounted = |s: &StreamStatus| s.frames_ok + s.frames_dropped + s.frames_overwritten;
-    burst(&mut client, 0, &mut answers);
+    // The daemon counts a frame overwritten in its queue from the sequence step to the next
+    // frame it takes from that camera; frames overwritten before it took any have no such
+    // step (the camera's session counts them as unanswered). Frame 0 goes alone.
+    client.send(0);
+    client.answers_until(&mut answers, |a| a.contains_key(&0));
+    burst(&mut client, 1, 29, &mut answers);
     let after_first = status_until(&node, "s", |s| accounted(s) >= 30);
-    burst(&mut client, 30, &mut answers);
+    burst(&mut client, 30, 59, &mut answers);
     let after_second = status_until(&node, "s", |s| accounted(s) >= 60);
     client.answers_until(&mut answers, |a| {
         a.len() as u64 + after_second.frames_overwritten >= 60
