@@ -3,6 +3,8 @@
 # regenerate the golden fixtures from it, run the training test suite, and commit
 # models + fixtures + run log + checkpoint together (only those paths) if the tests pass.
 #   training/refresh.sh [name] [--no-commit]
+# WHICH=last exports the latest weights instead of the best-validation ones (the end of a
+# cosine lr decay, --anneal-start/--anneal-steps of train.py).
 set -euo pipefail
 name="${1:-fast}"
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -12,7 +14,7 @@ run="training/runs/$name"
 # Snapshot the checkpoint first: the background run rewrites ckpt.pt atomically every few minutes.
 cp "$run/ckpt.pt" "$run/ckpt.snapshot.tmp"
 (cd training && "$VENV/bin/python" -m scv.export --ckpt "runs/$name/ckpt.snapshot.tmp" \
-    --out "../models/$name.safetensors" --which best)
+    --out "../models/$name.safetensors" --which "${WHICH:-best}")
 rm -f "$run/ckpt.snapshot.tmp"
 if [ "$name" = "fast" ]; then
   "$VENV/bin/python" tests/fixtures/make_fixtures.py
