@@ -523,7 +523,16 @@ def main(argv=None):
              "target at gt/4 on non-occluded pixels; crops grow 8x64x128 -> 6x96x192 (step 800) -> "
              "4x128x256 (2,500) -> 4x160x320 (8,000); scene difficulty ramps over 3,000 steps; 30% of the "
              "steps are 3-frame sequences (frame 0 cold with 8 iterations, frames 1-2 warm with 2, state "
-             "carried detached). One torch thread plus one data process on the shared 2-core machine.\n")
+             "carried detached). One torch thread plus one data process on the shared 2-core machine. "
+             "At the end a cosine decay of the lr to 3% (`--anneal-start/--anneal-steps`; fast from step "
+             "18,130 over 4,000 steps, accurate from 10,573 over 2,600), then the low lr until the time "
+             "budget ran out. The shipped weights are each run's last (`WHICH=last training/refresh.sh`): "
+             "a rule fixed before this evaluation, since the best-validation pick on the 12-pair "
+             "validation set is mostly noise once the lr is low. The decay's effect (this table against "
+             "the evaluation of 2026-12-14 00:30, best-validation weights of the runs before the decay, "
+             "fast step 14,964 and accurate step 8,508): held-out EPE 3.16 -> 2.66 (fast) and 3.16 -> "
+             "2.25 (accurate), motorcycle EPE 1.69 -> 1.56 and 1.78 -> 1.57, bad-2 13.0 -> 12.1% and "
+             "14.8 -> 12.7%.\n")
     abl = ablations(list(models))
     if abl:
         L.append("## Ablations (same data stream, seeds and schedule; compared at equal steps)\n")
