@@ -44,21 +44,23 @@ def errors_by_range(pairs: list[tuple[np.ndarray, np.ndarray]], edges: list[floa
     """Error by ground-truth disparity range over several ``(pred, gt)`` pairs: for each bin
     ``edges[i] <= gt < edges[i + 1]`` (finite gt only) the pixel count ``n``, ``epe``, the mean
     signed error ``bias`` (pred - gt; negative = too far) and ``bad2`` in percent."""
+    gts, errs = [], []
+    for pred, gt in pairs:
+        gt = np.asarray(gt, np.float64).ravel()
+        v = np.isfinite(gt)
+        e = np.asarray(pred, np.float64).ravel()[v] - gt[v]
+        gts.append(gt[v])
+        errs.append(np.where(np.isfinite(e), e, 1e6))
+    g = np.concatenate(gts) if gts else np.zeros(0)
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    which = np.digitize(g, edges) - 1  # bin i holds edges[i] <= gt < edges[i + 1]
     out = []
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        n, abs_sum, signed_sum, bad2 = 0, 0.0, 0.0, 0
-        for pred, gt in pairs:
-            pred = np.asarray(pred, np.float64)
-            gt = np.asarray(gt, np.float64)
-            sel = np.isfinite(gt) & (gt >= lo) & (gt < hi)
-            e = pred[sel] - gt[sel]
-            e = np.where(np.isfinite(e), e, 1e6)
-            n += int(sel.sum())
-            abs_sum += float(np.abs(e).sum())
-            signed_sum += float(e.sum())
-            bad2 += int((np.abs(e) > 2).sum())
+    for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        b = e[which == i]
+        n = int(b.size)
         nan = float("nan")
         out.append({"lo": lo, "hi": hi, "n": n,
-                    "epe": abs_sum / n if n else nan, "bias": signed_sum / n if n else nan,
-                    "bad2": 100.0 * bad2 / n if n else nan})
+                    "epe": float(np.abs(b).mean()) if n else nan,
+                    "bias": float(b.mean()) if n else nan,
+                    "bad2": 100.0 * float((np.abs(b) > 2).mean()) if n else nan})
     return out
