@@ -106,12 +106,14 @@ class StepData(torch.utils.data.Dataset):
         if self.is_seq(i):
             T = a.seq_len
             seqs = [sdata.render_sequence(sdata.train_seed(i * 64 + b), T, H, W, max_disp=a.max_disp,
-                                          motion=a.motion, cut_prob=0.0, difficulty=difficulty)
+                                          motion=a.motion, cut_prob=0.0, difficulty=difficulty,
+                                          large_disp_frac=a.large_disp_frac)
                     for b in range(max(1, B // 2))]
             frames = [sdata.stack([s[t] for s in seqs]) for t in range(T)]
             return {"kind": "seq", "frames": frames}
         samples = [sdata.make_sample(sdata.train_seed(i * 64 + b), H, W, max_disp=a.max_disp,
-                                     difficulty=difficulty) for b in range(B)]
+                                     difficulty=difficulty, large_disp_frac=a.large_disp_frac)
+                   for b in range(B)]
         return {"kind": "still", "frames": [sdata.stack(samples)]}
 
 
@@ -179,6 +181,9 @@ def main(argv=None):
     ap.add_argument("--motion", type=float, default=1.5, help="sequence motion, px/frame")
     ap.add_argument("--difficulty0", type=float, default=0.5, help="initial scene difficulty (0..1]")
     ap.add_argument("--curriculum-steps", type=int, default=3000)
+    ap.add_argument("--large-disp-frac", type=float, default=0.0,
+                    help="fraction of scenes whose largest disparity is drawn from the upper half "
+                         "of the range instead of log-uniformly (more near objects)")
     ap.add_argument("--max-disp", type=float, default=None, help="default: the config's")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (1 is fastest on the shared 2-core box: measured 0.6 s/step "

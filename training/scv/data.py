@@ -243,12 +243,21 @@ def _shape_mask(layer: Layer, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def random_scene(rng, height: int, width: int, max_disp: float = 191.0,
-                 n_frames: int = 1, motion: float = 0.0, difficulty: float = 1.0) -> Scene:
+                 n_frames: int = 1, motion: float = 0.0, difficulty: float = 1.0,
+                 large_disp_frac: float = 0.0) -> Scene:
     """Sample a scene. ``motion`` (px/frame) scales the velocities for sequences;
-    ``difficulty`` in (0, 1] scales the disparity range and object count (curriculum)."""
+    ``difficulty`` in (0, 1] scales the disparity range and object count (curriculum).
+
+    The scene's largest disparity is log-uniform between 6 px and the cap, so most scenes
+    are shallow; with probability ``large_disp_frac`` it is instead uniform in the upper
+    half of the cap (deep scenes with near objects). ``large_disp_frac == 0`` draws no
+    extra random number, so existing seeds render the same scenes."""
     H, W = height, width
     cap = min(max_disp, 0.8 * W) * max(0.05, difficulty)
-    dmax = math.exp(rng.uniform(math.log(min(6.0, cap)), math.log(max(cap, 6.01))))
+    if large_disp_frac > 0 and rng.random() < large_disp_frac:
+        dmax = rng.uniform(0.5, 1.0) * max(cap, 6.01)
+    else:
+        dmax = math.exp(rng.uniform(math.log(min(6.0, cap)), math.log(max(cap, 6.01))))
     margin = int(motion * n_frames * 1.5) + 24
     sc = Scene(H, W)
     if motion > 0:
@@ -420,16 +429,19 @@ def render_frame(sc: Scene, t: float, rng, photometric: bool = True,
 
 
 def make_sample(seed: int, height: int = 128, width: int = 256, max_disp: float = 192.0,
-                photometric: bool = True, difficulty: float = 1.0, clean: bool = False) -> dict:
-    """One still stereo pair, fully determined by ``seed``."""
+                photometric: bool = True, difficulty: float = 1.0, clean: bool = False,
+                large_disp_frac: float = 0.0) -> dict:
+    """One still stereo pair, fully determined by ``seed`` (and the arguments)."""
     rng = np.random.default_rng(seed)
-    sc = random_scene(rng, height, width, max_disp=max_disp - 1, difficulty=difficulty)
+    sc = random_scene(rng, height, width, max_disp=max_disp - 1, difficulty=difficulty,
+                      large_disp_frac=large_disp_frac)
     return render_frame(sc, 0.0, rng, photometric=photometric, max_disp=max_disp, clean=clean)
 
 
 def render_sequence(seed: int, n_frames: int, height: int = 128, width: int = 256,
                     max_disp: float = 192.0, motion: float = 1.5, cut_prob: float = 0.1,
-                    photometric: bool = True, difficulty: float = 1.0) -> list[dict]:
+                    photometric: bool = True, difficulty: float = 1.0,
+                    large_disp_frac: float = 0.0) -> list[dict]:
     """A smooth sequence of ``n_frames`` frames; each frame dict also has ``reset`` (bool):
     True on frame 0 and after a scene cut (the warm-start state must be dropped)."""
     rng = np.random.default_rng(seed)
@@ -440,7 +452,7 @@ def render_sequence(seed: int, n_frames: int, height: int = 128, width: int = 25
         if reset:
             mo = motion * rng.uniform(0.3, 1.0)
             sc = random_scene(rng, height, width, max_disp=max_disp - 1, n_frames=n_frames,
-                              motion=mo, difficulty=difficulty)
+                              motion=mo, difficulty=difficulty, large_disp_frac=large_disp_frac)
             t0 = t
         fr = render_frame(sc, float(t - t0), rng, photometric=photometric, max_disp=max_disp)
         fr["reset"] = bool(reset)

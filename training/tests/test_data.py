@@ -34,6 +34,24 @@ def test_formats_and_range():
     assert all(np.nanmax(d) < 192 for d in mx)
 
 
+def test_large_disparity_fraction_shifts_the_range_only_when_asked():
+    # 0 draws no extra random number: the seeds of the validation and held-out sets are unchanged.
+    a = sd.make_sample(sd.val_seed(3), 64, 128)
+    b = sd.make_sample(sd.val_seed(3), 64, 128, large_disp_frac=0.0)
+    assert a["left"].tobytes() == b["left"].tobytes() and a["disp"].tobytes() == b["disp"].tobytes()
+
+    def share_above(frac, px=48.0):
+        d = np.concatenate([sd.make_sample(sd.train_seed(i), 64, 256, large_disp_frac=frac)["disp"].ravel()
+                            for i in range(16)])
+        d = d[np.isfinite(d)]
+        return float(np.mean(d > px))
+
+    lo, hi = share_above(0.0), share_above(1.0)
+    assert hi > 2 * lo and hi > 0.15, (lo, hi)
+    s = sd.render_sequence(7, 3, 48, 96, large_disp_frac=1.0)
+    assert all(np.nanmax(f["disp"]) < 192 for f in s)
+
+
 def warp_right_to_left(right, disp):
     H, W = disp.shape
     X, Y = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
