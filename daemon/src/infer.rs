@@ -209,6 +209,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             threads: args.threads,
             isa: args.isa,
             thread_name: "scv-kernel-infer".to_owned(),
+            ..Default::default()
         },
     )
     .context("cannot start the inference engine")?;

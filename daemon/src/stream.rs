@@ -397,6 +397,7 @@ impl RunningStream {
                 threads: config.threads,
                 isa: None,
                 thread_name: format!("scv-kernel-{name}"),
+                ..Default::default()
             },
         )
         .map_err(|source| StreamError::Engine {

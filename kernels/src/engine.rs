@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use rayon::prelude::*;
 
-use crate::simd::{Act, ConvJob, CostRow, Epi, Kernels, Seg, SplatJob, UpRow};
+use crate::simd::{self, Act, ConvJob, CostRow, Epi, Kernels, Seg, SplatJob, UpRow};
 use crate::{EngineError, ImageRef, InferError, Isa, MAX_ITERS, Model, ModelConfig};
 
 /// How an engine is built.
@@ -18,6 +18,9 @@ pub struct EngineOptions {
     pub isa: Option<Isa>,
     /// Prefix of the pool's thread names (`<prefix>-<n>`); empty gives `scv-kernel`.
     pub thread_name: String,
+    /// Run every 3x3 stride-1 convolution directly instead of by Winograd F(4, 3) along rows
+    /// (the baseline of the benchmarks; about 1e-6 relative apart).
+    pub direct_convolutions: bool,
 }
 
 /// Where the recurrent state of a frame comes from.
@@ -208,6 +211,11 @@ struct PackedConv {
     weights: Vec<f32>,
     /// `[tap][ci]` for single-output convolutions, else empty.
     weights_t: Vec<f32>,
+    /// Winograd F(4, 3) weights for 3x3 stride-1 convolutions within the kernel's limits,
+    /// else empty.
+    wino: Vec<f32>,
+    /// The 2-D Winograd F(4x4, 3x3) weights of the same convolutions, else empty.
+    wino2: Vec<f32>,
     bias: Vec<f32>,
     co: usize,
     co_pad: usize,
@@ -245,9 +253,19 @@ impl PackedConv {
         } else {
             Vec::new()
         };
+        let (wino, wino2) = if simd::wino_shape_ok(k, stride, ci, co, co_pad) {
+            (
+                simd::wino_weights(&weights, ci, co_pad),
+                simd::wino2_weights(&weights, ci, co_pad),
+            )
+        } else {
+            (Vec::new(), Vec::new())
+        };
         Self {
             weights,
             weights_t,
+            wino,
+            wino2,
             bias,
             co,
             co_pad,
@@ -305,6 +323,38 @@ struct Packed {
     up1: PackedConv,
     up2: PackedConv,
     scale: f32,
+}
+
+impl Packed {
+    /// Drops every Winograd transform, so all convolutions run directly.
+    fn without_winograd(mut self) -> Self {
+        let mut all = vec![
+            &mut self.stem,
+            &mut self.down,
+            &mut self.head,
+            &mut self.ctx_h,
+            &mut self.ctx_c,
+            &mut self.corr,
+            &mut self.motion,
+            &mut self.zr_ctx,
+            &mut self.zr,
+            &mut self.q_ctx,
+            &mut self.q,
+            &mut self.head1,
+            &mut self.head2,
+            &mut self.up1,
+            &mut self.up2,
+        ];
+        for (a, b) in &mut self.res {
+            all.push(a);
+            all.push(b);
+        }
+        for pc in all {
+            pc.wino = Vec::new();
+            pc.wino2 = Vec::new();
+        }
+        self
+    }
 }
 
 fn tensor<'m>(model: &'m Model, name: &str) -> &'m [f32] {
@@ -516,7 +566,10 @@ impl Engine {
             .thread_name(move |i| format!("{prefix}-{i}"))
             .build()?;
         let cfg = *model.config();
-        let packed = Packed::new(&model);
+        let mut packed = Packed::new(&model);
+        if options.direct_convolutions {
+            packed = packed.without_winograd();
+        }
         Ok(Self {
             model,
             cfg,
@@ -787,6 +840,8 @@ fn conv_job<'a>(
         pad,
         weights: &pc.weights,
         weights_t: &pc.weights_t,
+        wino: &pc.wino,
+        wino2: &pc.wino2,
         bias: &pc.bias,
         co: pc.co,
         co_pad: pc.co_pad,
@@ -927,6 +982,8 @@ impl Forward<'_> {
                         pad: 0,
                         weights: &p.stem.weights,
                         weights_t: &[],
+                        wino: &[],
+                        wino2: &[],
                         bias: &p.stem.bias,
                         co: p.stem.co,
                         co_pad: p.stem.co_pad,
@@ -1157,15 +1214,20 @@ impl Forward<'_> {
                     .zip(s.mbuf[..h * w * ms].par_chunks_mut(band * w * ms))
                     .enumerate()
                     .for_each(|(b, ((hid, zr), mb))| {
-                        for (r, ((hrow, zrow), mrow_out)) in hid
+                        let rows = mb.len() / (w * ms);
+                        for (r, (hrow, zrow)) in hid
                             .chunks_exact_mut(w * hc)
                             .zip(zr.chunks_exact_mut(w * 2 * hc))
-                            .zip(mb.chunks_exact_mut(w * ms))
                             .enumerate()
                         {
                             let y = b * band + r;
                             let p0 = y * w;
-                            conv_rows(&motion_job, y, mrow_out);
+                            // Motion features four rows at a time (the 2-D Winograd tile).
+                            if r % 4 == 0 {
+                                let n = (rows - r).min(4);
+                                conv_rows(&motion_job, y, &mut mb[r * w * ms..(r + n) * w * ms]);
+                            }
+                            let mrow_out = &mb[r * w * ms..(r + 1) * w * ms];
                             let mrow = Seg {
                                 data: mrow_out,
                                 stride: ms,

@@ -113,17 +113,41 @@ pub mod kernels {
         }
     }
 
-    /// Weights packed once for [`conv2d`] (`[tap][ci][co_pad]`).
+    /// Weights packed once for [`conv2d`] (`[tap][ci][co_pad]`, plus the Winograd transform
+    /// where it applies).
     #[derive(Debug, Clone)]
     pub struct PackedWeights {
         weights: Vec<f32>,
         weights_t: Vec<f32>,
+        wino: Vec<f32>,
+        wino2: Vec<f32>,
         bias: Vec<f32>,
         co_pad: usize,
     }
 
-    /// Packs a problem's weights.
+    impl PackedWeights {
+        /// Whether [`conv2d`] runs this convolution as Winograd F(4, 3) along rows (3x3,
+        /// stride 1, within the kernel's channel limits), as the engine does.
+        pub fn is_winograd(&self) -> bool {
+            !self.wino.is_empty()
+        }
+    }
+
+    /// Packs a problem's weights as the engine does: 3x3 stride-1 convolutions within the
+    /// limits run as Winograd F(4, 3), all others directly.
     pub fn pack(p: &Conv2d<'_>) -> PackedWeights {
+        let mut packed = pack_direct(p);
+        let ci: usize = p.inputs.iter().map(|i| i.1).sum();
+        if simd::wino_shape_ok(p.k, p.stride, ci, p.co, packed.co_pad) {
+            packed.wino = simd::wino_weights(&packed.weights, ci, packed.co_pad);
+            packed.wino2 = simd::wino2_weights(&packed.weights, ci, packed.co_pad);
+        }
+        packed
+    }
+
+    /// Packs a problem's weights for the direct convolution only (the baseline of the
+    /// Winograd path).
+    pub fn pack_direct(p: &Conv2d<'_>) -> PackedWeights {
         let ci: usize = p.inputs.iter().map(|i| i.1).sum();
         let co_pad = p.co.div_ceil(16) * 16;
         let k = p.k;
@@ -145,6 +169,8 @@ pub mod kernels {
         PackedWeights {
             weights,
             weights_t,
+            wino: Vec::new(),
+            wino2: Vec::new(),
             bias,
             co_pad,
         }
@@ -205,6 +231,8 @@ pub mod kernels {
             pad: p.k / 2,
             weights: &packed.weights,
             weights_t: &packed.weights_t,
+            wino: &packed.wino,
+            wino2: &packed.wino2,
             bias: &packed.bias,
             co: p.co,
             co_pad: packed.co_pad,

@@ -46,6 +46,7 @@ fn internals_are_reused_across_frames() {
             threads: 1,
             isa: None,
             thread_name: "scv-reuse".into(),
+            ..Default::default()
         },
     )
     .unwrap();

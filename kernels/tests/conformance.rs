@@ -97,12 +97,30 @@ fn cases() -> Vec<Case> {
         ),
         c("single_output_stride2", &[16], 1, 8, 12, 3, 2, None, false),
         c("5x5", &[7], 18, 6, 13, 5, 1, Tanh, false),
+        // Winograd F(4, 3) edges: several groups of 24 tiles, a ragged last tile, a
+        // one-channel segment, fewer columns than a tile, a reduction too large for it.
+        c("3x3_motion_like", &[32, 1], 31, 5, 107, 3, 1, Relu, false),
+        c("3x3_head_like", &[32], 16, 4, 50, 3, 1, Relu, false),
+        c("3x3_narrow", &[16], 32, 6, 3, 3, 1, None, true),
+        c("3x3_one_row", &[8, 3], 24, 1, 9, 3, 1, Tanh, false),
+        c(
+            "3x3_beyond_winograd_limit",
+            &[80],
+            16,
+            3,
+            11,
+            3,
+            1,
+            Relu,
+            false,
+        ),
     ]
 }
 
 #[test]
 fn conv2d_matches_reference_on_every_isa() {
     let mut rng = Rng::new(7);
+    let mut winograd_cases = 0;
     for case in cases() {
         let ci: usize = case.cis.iter().sum();
         let inputs: Vec<Vec<f32>> = case
@@ -156,17 +174,25 @@ fn conv2d_matches_reference_on_every_isa() {
         });
         let expected = y.to_hwc();
         let packed = kernels::pack(&p);
+        let expect_wino = case.k == 3 && case.stride == 1 && case.co > 1 && 3 * ci <= 192;
+        assert_eq!(packed.is_winograd(), expect_wino, "{}", case.name);
+        winograd_cases += usize::from(expect_wino);
+        let direct = kernels::pack_direct(&p);
+        assert!(!direct.is_winograd());
         for isa in isas() {
-            let mut out = vec![f32::NAN; oh * ow * case.co];
-            kernels::conv2d(isa, &p, &packed, &mut out).unwrap();
-            assert_close(
-                &format!("{} on {isa}", case.name),
-                &out,
-                &expected,
-                Tolerance::F32Accum,
-            );
+            for (path, pw) in [("engine packing", &packed), ("direct", &direct)] {
+                let mut out = vec![f32::NAN; oh * ow * case.co];
+                kernels::conv2d(isa, &p, pw, &mut out).unwrap();
+                assert_close(
+                    &format!("{} ({path}) on {isa}", case.name),
+                    &out,
+                    &expected,
+                    Tolerance::F32Accum,
+                );
+            }
         }
     }
+    assert!(winograd_cases >= 8, "{winograd_cases} Winograd cases");
 }
 
 #[test]
@@ -356,7 +382,9 @@ fn fused_gru_epilogues_match_reference_and_unfused_on_every_isa() {
                 *v *= hid[p * hc + c - hc];
             }
         }
-        let packed_zr = kernels::pack(&pzr);
+        // A fused GRU epilogue always runs the direct convolution: compare it with the
+        // unfused direct one bit for bit.
+        let packed_zr = kernels::pack_direct(&pzr);
         let wq = rng.vec(hc * ci * k * k, 0.3);
         let bq = rng.vec(hc, 0.3);
         let ctx_q = rng.vec(n * hc, 1.0);
@@ -392,7 +420,7 @@ fn fused_gru_epilogues_match_reference_and_unfused_on_every_isa() {
                 act: Activation::Tanh,
                 addend: Some(&ctx_q),
             };
-            let packed_q = kernels::pack(&pq);
+            let packed_q = kernels::pack_direct(&pq);
             let xq = Map::cat(&[&Map::from_hwc(hc, h, w, &rh), &Map::from_hwc(m, h, w, &mot)]);
             let q_ref = reference::conv2d(&xq, &wq, &bq, hc, k, 1).to_hwc();
             let blend_ref: Vec<f32> = (0..n * hc)

@@ -190,12 +190,15 @@ fn engine_matches_golden_fixtures_cold_and_warm_on_every_isa() {
             eprintln!("SKIPPED: ISA {isa} is not available on this CPU");
             continue;
         }
-        for threads in [1, 2] {
+        // The engine's Winograd 3x3 convolutions, and the direct ones as well.
+        for (threads, direct_convolutions) in [(1, false), (2, false), (2, true)] {
+            let conv = if direct_convolutions { " direct" } else { "" };
             let mut e = Engine::new(
                 model.clone(),
                 EngineOptions {
                     threads,
                     isa: Some(isa),
+                    direct_convolutions,
                     ..Default::default()
                 },
             )
@@ -205,7 +208,7 @@ fn engine_matches_golden_fixtures_cold_and_warm_on_every_isa() {
                 .infer(img(la), img(ra), &req(8, WarmStart::Cold), &mut out)
                 .unwrap();
             check_frame(
-                &format!("{isa}/{threads}t a (cold)"),
+                &format!("{isa}/{threads}t{conv} a (cold)"),
                 &fx,
                 "a",
                 e.internals().unwrap(),
@@ -225,7 +228,7 @@ fn engine_matches_golden_fixtures_cold_and_warm_on_every_isa() {
                 .infer(img(lb), img(rb), &req(2, WarmStart::Previous), &mut out)
                 .unwrap();
             check_frame(
-                &format!("{isa}/{threads}t b (warm, previous)"),
+                &format!("{isa}/{threads}t{conv} b (warm, previous)"),
                 &fx,
                 "b",
                 e.internals().unwrap(),
@@ -253,6 +256,7 @@ fn engine_matches_golden_fixtures_cold_and_warm_on_every_isa() {
                 EngineOptions {
                     threads,
                     isa: Some(isa),
+                    direct_convolutions,
                     ..Default::default()
                 },
             )
@@ -267,7 +271,7 @@ fn engine_matches_golden_fixtures_cold_and_warm_on_every_isa() {
                 )
                 .unwrap();
             check_frame(
-                &format!("{isa}/{threads}t b (warm, explicit)"),
+                &format!("{isa}/{threads}t{conv} b (warm, explicit)"),
                 &fx,
                 "b",
                 fresh.internals().unwrap(),

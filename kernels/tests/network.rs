@@ -17,6 +17,7 @@ fn engine(model: &Arc<Model>, isa: Isa, threads: usize) -> Engine {
             threads,
             isa: Some(isa),
             thread_name: "scv-test".into(),
+            ..Default::default()
         },
     )
     .unwrap()
@@ -449,6 +450,7 @@ fn api_errors() {
                 threads: 1,
                 isa: Some(isa),
                 thread_name: String::new(),
+                ..Default::default()
             },
         );
         assert_eq!(r.is_ok(), isa.is_available());
@@ -464,6 +466,7 @@ fn pool_threads_are_named() {
             threads: 2,
             isa: None,
             thread_name: "scv-kernel-cam0".into(),
+            ..Default::default()
         },
     )
     .unwrap();

@@ -24,6 +24,10 @@ struct Args {
     #[arg(long, value_delimiter = ',', value_parser = parse_size,
           default_value = "640x480,1242x375,1920x1080")]
     sizes: Vec<(usize, usize)>,
+    /// Only the engine's Winograd 3x3 convolutions (default: also the direct baseline, side by
+    /// side, with the ratios).
+    #[arg(long)]
+    no_baseline: bool,
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize), String> {
@@ -52,7 +56,17 @@ fn peak_rss_mib() -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
-    let Args { reps, model, sizes } = <Args as clap::Parser>::parse();
+    let Args {
+        reps,
+        model,
+        sizes,
+        no_baseline,
+    } = <Args as clap::Parser>::parse();
+    let convs: &[bool] = if no_baseline {
+        &[false]
+    } else {
+        &[false, true]
+    };
     let reps = reps.max(1);
     let model_path = model.unwrap_or_else(scv_bench::shipped_fast_model);
     let model = Arc::new(Model::load(&model_path)?);
@@ -64,21 +78,26 @@ fn main() -> anyhow::Result<()> {
         peak_rss_mib()
     );
     println!(
-        "| size | threads | cold 8 ms | cold fps | warm 2 ms | warm fps | warm 1 ms | warm 1 fps | stages of a cold frame (enc/ctx/cost/iters/up ms) | scratch MiB |"
+        "| size | threads | 3x3 conv | cold 8 ms | cold fps | warm 2 ms | warm fps | warm 1 ms | warm 1 fps | stages of a cold frame (enc/ctx/cost/iters/up ms) | scratch MiB |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut ratios = Vec::new();
     for &(w, h) in &sizes {
         let (l, r) = synthetic_pair(w, h, 20, 1);
         let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8)?;
         let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8)?;
         let mut out = vec![0f32; w * h];
-        for threads in [1, 2] {
+        for (threads, &direct_convolutions) in [1, 2]
+            .into_iter()
+            .flat_map(|t| convs.iter().map(move |d| (t, d)))
+        {
             let mut e = Engine::new(
                 model.clone(),
                 EngineOptions {
                     threads,
                     isa: Some(isa),
                     thread_name: "scv-bench".into(),
+                    direct_convolutions,
                 },
             )?;
             let cold = InferRequest {
@@ -109,10 +128,16 @@ fn main() -> anyhow::Result<()> {
                 tw1.push(e.infer(left, right, &warm1, &mut out)?.timings.total);
             }
             let (c, wm, wm1) = (median(tc), median(tw), median(tw1));
+            ratios.push((w, h, threads, c, wm, wm1));
             let st = last.unwrap_or_default();
             let ms = |d: Duration| d.as_secs_f64() * 1e3;
             println!(
-                "| {w}x{h} | {threads} | {c:.1} | {:.1} | {wm:.1} | {:.1} | {wm1:.1} | {:.1} | {:.1}/{:.1}/{:.1}/{:.1}/{:.1} | {:.1} |",
+                "| {w}x{h} | {threads} | {} | {c:.1} | {:.1} | {wm:.1} | {:.1} | {wm1:.1} | {:.1} | {:.1}/{:.1}/{:.1}/{:.1}/{:.1} | {:.1} |",
+                if direct_convolutions {
+                    "direct"
+                } else {
+                    "winograd"
+                },
                 1e3 / c,
                 1e3 / wm,
                 1e3 / wm1,
@@ -122,6 +147,18 @@ fn main() -> anyhow::Result<()> {
                 ms(st.iterations),
                 ms(st.upsample),
                 e.scratch_bytes() as f64 / (1 << 20) as f64
+            );
+        }
+    }
+    if !no_baseline {
+        println!("\nWinograd / direct time (same run; below 1 = Winograd faster):");
+        for pair in ratios.chunks_exact(2) {
+            let ((w, h, t, c, wm, wm1), (_, _, _, dc, dwm, dwm1)) = (pair[0], pair[1]);
+            println!(
+                "  {w}x{h} {t} thread(s): cold 8 {:.3}, warm 2 {:.3}, warm 1 {:.3}",
+                c / dc,
+                wm / dwm,
+                wm1 / dwm1
             );
         }
     }

@@ -196,6 +196,7 @@ fn main() -> anyhow::Result<()> {
             threads: args.threads,
             isa: None,
             thread_name: "scv-kernel-bench".to_owned(),
+            ..Default::default()
         },
     )?;
     let scene = SyntheticScene::new(u32::try_from(width)?, u32::try_from(height)?);
