@@ -260,7 +260,20 @@ fn main() {
             p.addend = Some(&addend);
         }
         let flops = 2.0 * p.macs() as f64;
-        let packed = kernels::pack(&p);
+        let engine_packing = kernels::pack(&p);
+        // 3x3 stride-1 layers run as Winograd in the engine: the direct convolution is shown
+        // above it as the baseline (same flop count, so GFLOP/s are direct-equivalent).
+        let mut variants = Vec::new();
+        if engine_packing.is_winograd() {
+            variants.push((
+                format!("{} direct", layer.name),
+                kernels::pack_direct(&p),
+                false,
+            ));
+            variants.push((format!("{} Winograd", layer.name), engine_packing, true));
+        } else {
+            variants.push((layer.name.to_owned(), engine_packing, true));
+        }
         let mut out = vec![0.0; oh * ow * layer.co];
         let x = Map::cat(
             &inputs
@@ -281,28 +294,32 @@ fn main() {
                 layer.stride,
             ));
         });
-        let mut cols = Vec::new();
-        let mut best = Duration::MAX;
-        for isa in Isa::available() {
-            let t = median_time(reps, || {
-                kernels::conv2d(isa, &p, &packed, &mut out);
-                std::hint::black_box(&out);
-            });
-            best = best.min(t);
-            cols.push(format!("{:.1}", flops / t.as_secs_f64() / 1e9));
+        for (name, packed, in_engine) in &variants {
+            let mut cols = Vec::new();
+            let mut best = Duration::MAX;
+            for isa in Isa::available() {
+                let t = median_time(reps, || {
+                    kernels::conv2d(isa, &p, packed, &mut out);
+                    std::hint::black_box(&out);
+                });
+                best = best.min(t);
+                cols.push(format!("{:.1}", flops / t.as_secs_f64() / 1e9));
+            }
+            let best_gf = flops / best.as_secs_f64() / 1e9;
+            if *in_engine {
+                frame_ms += best.as_secs_f64() * 1e3 * layer.per_frame as f64;
+            }
+            println!(
+                "| {} | {:.0} | {:.2} | {} | {:.0}% | {:.2} x{} |",
+                name,
+                flops / 1e6,
+                flops / t_naive.as_secs_f64() / 1e9,
+                cols.join(" | "),
+                100.0 * best_gf / ceiling,
+                best.as_secs_f64() * 1e3,
+                layer.per_frame
+            );
         }
-        let best_gf = flops / best.as_secs_f64() / 1e9;
-        frame_ms += best.as_secs_f64() * 1e3 * layer.per_frame as f64;
-        println!(
-            "| {} | {:.0} | {:.2} | {} | {:.0}% | {:.2} x{} |",
-            layer.name,
-            flops / 1e6,
-            flops / t_naive.as_secs_f64() / 1e9,
-            cols.join(" | "),
-            100.0 * best_gf / ceiling,
-            best.as_secs_f64() * 1e3,
-            layer.per_frame
-        );
     }
     // Cost volume: dot products over 48 candidates + top-8.
     if wanted("cost") {
