@@ -126,15 +126,16 @@ pub mod kernels {
     }
 
     impl PackedWeights {
-        /// Whether [`conv2d`] runs this convolution as Winograd F(4, 3) along rows (3x3,
-        /// stride 1, within the kernel's channel limits), as the engine does.
+        /// Whether [`conv2d`] runs this convolution by Winograd (3x3, stride 1, within the
+        /// kernel's channel limits: F(4x4, 3x3) for runs of four output rows, F(4, 3) along
+        /// the leftover rows), as the engine does.
         pub fn is_winograd(&self) -> bool {
             !self.wino.is_empty()
         }
     }
 
     /// Packs a problem's weights as the engine does: 3x3 stride-1 convolutions within the
-    /// limits run as Winograd F(4, 3), all others directly.
+    /// limits run by Winograd, all others directly.
     pub fn pack(p: &Conv2d<'_>) -> PackedWeights {
         let mut packed = pack_direct(p);
         let ci: usize = p.inputs.iter().map(|i| i.1).sum();
