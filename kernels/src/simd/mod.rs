@@ -1097,8 +1097,10 @@ unsafe fn conv_single_output<S: Simd>(s: S, job: &ConvJob<'_>, oy: usize, out_ro
     let ci_total = job.ci_total();
     // The pixel's sum over every tap and channel, one vector accumulator in (tap, channel)
     // order, then bias, addend and activation.
-    let finish = |x: usize, acc: S::V| -> f32 {
-        let mut v = s.hsum(acc) + job.bias[0];
+    // (The horizontal sum stays out of the closure: closures do not inherit the caller's
+    // target features, so vector code in them would not inline.)
+    let finish = |x: usize, sum: f32| -> f32 {
+        let mut v = sum + job.bias[0];
         if let Some(add) = job.addend {
             v += add[oy * job.out_w + x];
         }
@@ -1163,7 +1165,7 @@ unsafe fn conv_single_output<S: Simd>(s: S, job: &ConvJob<'_>, oy: usize, out_ro
                     }
                 }
                 for (i, a) in acc.iter().enumerate() {
-                    out_row[x + i] = finish(x + i, *a);
+                    out_row[x + i] = finish(x + i, s.hsum(*a));
                 }
                 x += 4;
             }
@@ -1216,7 +1218,7 @@ unsafe fn conv_single_output<S: Simd>(s: S, job: &ConvJob<'_>, oy: usize, out_ro
                 }
                 ci_off += seg.channels;
             }
-            *o = finish(x, acc);
+            *o = finish(x, s.hsum(acc));
         }
     }
 }

@@ -207,8 +207,18 @@ impl Simd for Avx512 {
     }
     #[inline(always)]
     fn hsum(self, a: __m512) -> f32 {
-        // SAFETY: AVX-512F available (token).
-        unsafe { _mm512_reduce_add_ps(a) }
+        // Halves, then quarters, then pairs (what `_mm512_reduce_add_ps` does, written out so
+        // that it inlines: the intrinsic stays an out-of-line call here).
+        // SAFETY: AVX-512F available (token); AVX and SSE are implied by it.
+        unsafe {
+            let lo = _mm512_castps512_ps256(a);
+            let hi = _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(a)));
+            let h = _mm256_add_ps(lo, hi);
+            let m = _mm_add_ps(_mm256_castps256_ps128(h), _mm256_extractf128_ps::<1>(h));
+            let m = _mm_add_ps(m, _mm_movehl_ps(m, m));
+            let m = _mm_add_ss(m, _mm_shuffle_ps::<0b01>(m, m));
+            _mm_cvtss_f32(m)
+        }
     }
     #[inline(always)]
     fn eq_mask(self, a: __m512, x: f32) -> u32 {
