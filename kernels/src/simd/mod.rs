@@ -561,11 +561,7 @@ unsafe fn wino_rows<
     oy0: usize,
     out: &mut [f32],
 ) {
-    let lanes = S::LANES;
     let kdim = 3 * job.ci_total();
-    let nv_total = job.co.div_ceil(lanes);
-    let nblocks = nv_total.div_ceil(MAXCV);
-    let cv_per = nv_total.div_ceil(nblocks);
     let rows = out.len() / (job.out_w * job.co);
     let tiles = job.out_w.div_ceil(4);
     // V[j][t][k] at `(j * WINO_NT + t) * kdim + k`; M[j][t][c] at `(j * WINO_NT + t) * co_pad
@@ -606,25 +602,14 @@ unsafe fn wino_rows<
             // (`wino_applies` bounds both); `check` validated the job's own buffers.
             unsafe {
                 wino_input(s, job, oy, t0, nt, kdim, vp);
-                let mut v0 = 0;
-                while v0 < nv_total {
-                    let cv = cv_per.min(nv_total - v0);
-                    let blk = v0 * lanes;
-                    let g = WinoGemm {
-                        u: job.wino,
-                        positions: 6,
-                        group: WINO_NT,
-                        kdim,
-                        co_pad: job.co_pad,
-                    };
-                    match cv {
-                        1 => wino_gemm::<S, 1, NR1>(s, &g, blk, nt, vp, mp),
-                        2 => wino_gemm::<S, 2, NR2>(s, &g, blk, nt, vp, mp),
-                        3 => wino_gemm::<S, 3, NR3>(s, &g, blk, nt, vp, mp),
-                        _ => wino_gemm::<S, 4, NR4>(s, &g, blk, nt, vp, mp),
-                    }
-                    v0 += cv;
-                }
+                let g = WinoGemm {
+                    u: job.wino,
+                    positions: 6,
+                    group: WINO_NT,
+                    kdim,
+                    co_pad: job.co_pad,
+                };
+                wino_gemm_blocks::<S, MAXCV, NR1, NR2, NR3, NR4>(s, &g, job.co, nt, vp, mp);
                 wino_output(s, job, oy, t0, nt, mp, out_row);
             }
             t0 += nt;
@@ -764,6 +749,48 @@ unsafe fn wino_gemm<S: Simd, const CV: usize, const NR: usize>(
     }
 }
 
+/// [`wino_gemm`] over every output vector covering `co`, in blocks of at most `MAXCV` vectors
+/// (split evenly, as the direct convolution splits them).
+///
+/// # Safety
+/// As [`wino_gemm`] for every block.
+#[inline(always)]
+unsafe fn wino_gemm_blocks<
+    S: Simd,
+    const MAXCV: usize,
+    const NR1: usize,
+    const NR2: usize,
+    const NR3: usize,
+    const NR4: usize,
+>(
+    s: S,
+    g: &WinoGemm<'_>,
+    co: usize,
+    nt: usize,
+    vp: *const f32,
+    mp: *mut f32,
+) {
+    let lanes = S::LANES;
+    let nv_total = co.div_ceil(lanes);
+    let nblocks = nv_total.div_ceil(MAXCV);
+    let cv_per = nv_total.div_ceil(nblocks);
+    let mut v0 = 0;
+    while v0 < nv_total {
+        let cv = cv_per.min(nv_total - v0);
+        let blk = v0 * lanes;
+        // SAFETY: forwarded contract; `blk + cv * LANES <= nv_total * LANES <= co_pad`.
+        unsafe {
+            match cv {
+                1 => wino_gemm::<S, 1, NR1>(s, g, blk, nt, vp, mp),
+                2 => wino_gemm::<S, 2, NR2>(s, g, blk, nt, vp, mp),
+                3 => wino_gemm::<S, 3, NR3>(s, g, blk, nt, vp, mp),
+                _ => wino_gemm::<S, 4, NR4>(s, g, blk, nt, vp, mp),
+            }
+        }
+        v0 += cv;
+    }
+}
+
 /// `NR` tiles times `CV` output vectors of one transformed position: `kdim` rank-1 updates.
 ///
 /// # Safety
@@ -896,11 +923,7 @@ unsafe fn wino2_rows4<
     vp: *mut f32,
     mp: *mut f32,
 ) {
-    let lanes = S::LANES;
     let ci = job.ci_total();
-    let nv_total = job.co.div_ceil(lanes);
-    let nblocks = nv_total.div_ceil(MAXCV);
-    let cv_per = nv_total.div_ceil(nblocks);
     let tiles = job.out_w.div_ceil(4);
     let g = WinoGemm {
         u: job.wino2,
@@ -916,18 +939,7 @@ unsafe fn wino2_rows4<
         // (`wino_applies` bounds `ci` and `co_pad`); `check` validated the job's buffers.
         unsafe {
             wino2_input(s, job, oy, t0, nt, vp);
-            let mut v0 = 0;
-            while v0 < nv_total {
-                let cv = cv_per.min(nv_total - v0);
-                let blk = v0 * lanes;
-                match cv {
-                    1 => wino_gemm::<S, 1, NR1>(s, &g, blk, nt, vp, mp),
-                    2 => wino_gemm::<S, 2, NR2>(s, &g, blk, nt, vp, mp),
-                    3 => wino_gemm::<S, 3, NR3>(s, &g, blk, nt, vp, mp),
-                    _ => wino_gemm::<S, 4, NR4>(s, &g, blk, nt, vp, mp),
-                }
-                v0 += cv;
-            }
+            wino_gemm_blocks::<S, MAXCV, NR1, NR2, NR3, NR4>(s, &g, job.co, nt, vp, mp);
             wino2_output(s, job, oy, t0, nt, mp, out);
         }
         t0 += nt;
