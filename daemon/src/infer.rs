@@ -38,6 +38,10 @@ pub struct InferArgs {
     /// Instruction set: scalar | avx2 | avx512 (default: `$SCV_ISA`, else the best available).
     #[arg(long)]
     pub isa: Option<Isa>,
+    /// Run 3x3 convolutions directly instead of by Winograd (a numerical and speed baseline;
+    /// results differ by rounding only).
+    #[arg(long)]
+    pub direct_convolutions: bool,
     /// Run the pair N times and print the median per-frame compute time.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub repeat: u32,
@@ -209,7 +213,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             threads: args.threads,
             isa: args.isa,
             thread_name: "scv-kernel-infer".to_owned(),
-            ..Default::default()
+            direct_convolutions: args.direct_convolutions,
         },
     )
     .context("cannot start the inference engine")?;
