@@ -28,6 +28,7 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -44,7 +45,8 @@ from scv.loss import cost_volume_ce, sequence_loss  # noqa: E402
 from scv.metrics import accumulate, disparity_metrics  # noqa: E402
 from scv.model import ScvStereo, count_params  # noqa: E402
 
-RUNS = Path(__file__).resolve().parent / "runs"
+# Runs live in training/runs/<name>; SCV_RUNS_DIR moves them (tests).
+RUNS = Path(os.environ.get("SCV_RUNS_DIR") or Path(__file__).resolve().parent / "runs")
 
 # (first step, batch, height, width): small crops early, larger later.
 DEFAULT_SCHEDULE = "0:8x64x128,800:6x96x192,2500:4x128x256,8000:4x160x320"
@@ -265,6 +267,19 @@ def main(argv=None):
     log({"type": "start", "step": step, "hours": hours, "params": count_params(model),
          "args": vars(args), "torch": torch.__version__})
     budget = args.minutes * 60.0
+    # SIGTERM / SIGINT end the run after the current step, with the final validation and
+    # checkpoint (a clean stop at any time; a second signal kills as usual).
+    stop = {"requested": False}
+
+    def request_stop(signum, _frame):
+        if stop["requested"]:
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+        stop["requested"] = True
+        print(f"signal {signum}: stopping after this step", flush=True)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, request_stop)
     t_start = time.time()
     t_last = t_start
     last_ckpt = last_val = t_start
@@ -280,7 +295,8 @@ def main(argv=None):
     it = iter(loader)
     while True:
         now = time.time()
-        if now - t_start >= budget or (args.max_steps is not None and step >= args.max_steps):
+        if (now - t_start >= budget or stop["requested"]
+                or (args.max_steps is not None and step >= args.max_steps)):
             break
         batch = next(it)
         lr = learning_rate(args, step)

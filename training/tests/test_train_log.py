@@ -36,3 +36,38 @@ def test_learning_rate_warms_up_halves_and_anneals_by_cosine():
     assert abs(train.learning_rate(args, 24000) - end) < 1e-12
     assert abs(train.learning_rate(args, 26000) - 4e-4 * 0.5 ** (26000 / 30000) * 0.03) < 1e-12
     assert before > train.learning_rate(args, 21000) > train.learning_rate(args, 23000)
+
+
+def test_sigterm_stops_a_run_with_its_final_checkpoint(tmp_path):
+    """A signal ends the run after the current step: final validation, checkpoint, end record."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    env = dict(os.environ, SCV_RUNS_DIR=str(tmp_path), PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, str(Path(train.__file__)), "--config", "fast", "--name", "sig",
+           "--minutes", "10", "--no-progress", "--val-size", "1", "--schedule", "0:1x32x64",
+           "--log-every", "1"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    log = tmp_path / "sig" / "log.jsonl"
+    deadline = time.time() + 120
+    try:
+        # Wait for a few training steps, then ask it to stop.
+        while time.time() < deadline:
+            if log.exists() and sum('"train"' in line for line in log.read_text().splitlines()) >= 2:
+                break
+            assert proc.poll() is None, proc.stdout.read()
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    assert "stopping after this step" in out
+    recs = [json.loads(line) for line in log.read_text().splitlines()]
+    assert recs[-1]["type"] == "end"
+    ck = train.load_checkpoint(tmp_path / "sig" / "ckpt.pt")
+    assert ck["step"] == recs[-1]["step"] >= 2
