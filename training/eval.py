@@ -533,6 +533,19 @@ def main(argv=None):
              "fast step 14,964 and accurate step 8,508): held-out EPE 3.16 -> 2.66 (fast) and 3.16 -> "
              "2.25 (accurate), motorcycle EPE 1.69 -> 1.56 and 1.78 -> 1.57, bad-2 13.0 -> 12.1% and "
              "14.8 -> 12.7%.\n")
+    L.append("Then (2026-12-14, session 5) both runs were fine-tuned with more deep scenes: "
+             "`--large-disp-frac 0.4` (40% of the scenes draw their largest disparity from the upper "
+             "half of the range instead of log-uniformly), the lr restarted at 1.2e-4 x the schedule and "
+             "decayed by cosine again (fast from step 24,214 over 4,000 steps, accurate from 14,565 over "
+             "3,000; 1.8 h of wall time each). The rule, fixed before evaluating: a model takes the "
+             "fine-tuned weights only if its held-out synthetic EPE improves. Held-out results of that "
+             "comparison (same evaluation code, 06:05-06:16): `accurate` 2.25 -> 2.05 EPE, bad-2 9.0 -> "
+             "8.9%, motorcycle 1.57 -> 1.53 / 12.7 -> 12.1% (shipped: the table above); `fast` 2.66 -> "
+             "2.78 EPE, bad-2 10.9 -> 12.0%, motorcycle 1.56 -> 1.60 / 12.1 -> 12.1% (not shipped; the "
+             "run is kept as `fast-bigdisp`). In both, the large disparities improved (fast 80-120 px "
+             "29.8 -> 22.7 px EPE, accurate 22.8 -> 13.2) while the small ones got a positive bias "
+             "(fast 0-10 px +0.61 -> +1.30 px, accurate +0.54 -> +0.80): the small model traded more of "
+             "the common case for the rare one.\n")
     abl = ablations(list(models))
     if abl:
         L.append("## Ablations (same data stream, seeds and schedule; compared at equal steps)\n")
