@@ -473,8 +473,9 @@ def main(argv=None):
     L.append("## Candidates (compute at 1248x384)\n")
     L.append("GFLOP counted from the layer shapes (2 per multiply-add; `eval.gflops`). "
              "Validation EPE / real bad-2 only for trained models. The 10 frames/s budget of `fast` on "
-             "2 cores is about 10-15 GFLOP per frame (shared notes: ~180 GFLOP/s for dense 3x3 "
-             "convolutions in PyTorch on this machine).\n")
+             "2 cores: the Rust engine (docs/performance.md, Winograd 3x3 convolutions) runs `fast` "
+             "(15.9 GFLOP) cold at about 78 ms and `accurate` (41.5 GFLOP) at about 145 ms at 1242x375 "
+             "on 2 threads, so about 20 GFLOP per frame of this network's mix fit in 100 ms.\n")
     L.append("| config | params | GFLOP cold 8 it | GFLOP warm 2 it | GFLOP/iteration | encoders | "
              "synthetic EPE | real EPE | real bad-2 |")
     L.append("|---|---|---|---|---|---|---|---|---|")
