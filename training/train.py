@@ -119,6 +119,13 @@ class StepData(torch.utils.data.Dataset):
         return {"kind": "still", "frames": [sdata.stack(samples)]}
 
 
+def ignore_stop_signals(_worker_id):
+    """Data workers leave SIGTERM / SIGINT to the training process (which stops cleanly and
+    then ends them), so a signal sent to the whole process group stops the run cleanly too."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def to_t(batch):
     return {k: v if torch.is_tensor(v) else torch.from_numpy(v) for k, v in batch.items()}
 
@@ -243,6 +250,7 @@ def main(argv=None):
     loader = torch.utils.data.DataLoader(
         torch.utils.data.Subset(ds, range(step, step + 10_000_000)), batch_size=None, shuffle=False,
         num_workers=args.workers, prefetch_factor=4 if args.workers else None,
+        worker_init_fn=ignore_stop_signals,
         persistent_workers=False)
     val = validation_set(args.val_size, 128, 256, args.max_disp)
     real = sdata.motorcycle()

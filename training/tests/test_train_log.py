@@ -50,7 +50,7 @@ def test_sigterm_stops_a_run_with_its_final_checkpoint(tmp_path):
            "--minutes", "10", "--no-progress", "--val-size", "1", "--schedule", "0:1x32x64",
            "--log-every", "1"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+                            text=True, start_new_session=True)
     log = tmp_path / "sig" / "log.jsonl"
     deadline = time.time() + 120
     try:
@@ -60,7 +60,8 @@ def test_sigterm_stops_a_run_with_its_final_checkpoint(tmp_path):
                 break
             assert proc.poll() is None, proc.stdout.read()
             time.sleep(0.2)
-        proc.send_signal(signal.SIGTERM)
+        # The whole process group, data worker included (as `pkill -f` or a terminal does).
+        os.killpg(proc.pid, signal.SIGTERM)
         out, _ = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
