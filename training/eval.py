@@ -546,7 +546,11 @@ def main(argv=None):
              "run is kept as `fast-bigdisp`). In both, the large disparities improved (fast 80-120 px "
              "29.8 -> 22.7 px EPE, accurate 22.8 -> 13.2) while the small ones got a positive bias "
              "(fast 0-10 px +0.61 -> +1.30 px, accurate +0.54 -> +0.80): the small model traded more of "
-             "the common case for the rare one.\n")
+             "the common case for the rare one. A milder share for `fast` (`--large-disp-frac 0.15`, "
+             "lr restart as above, decay over 2,000 steps from 24,214, 2 torch threads, 06:18-06:45, "
+             "to step 26,225) passed the same rule: held-out EPE 2.66 -> 2.51, bad-2 10.9 -> 10.9%, "
+             "motorcycle 1.56 -> 1.57 / 12.1 -> 11.9%, sequences warm 2 vs cold 8 -4.2%: shipped (the "
+             "`fast` run's log holds it after step 24,214).\n")
     abl = ablations(list(models))
     if abl:
         L.append("## Ablations (same data stream, seeds and schedule; compared at equal steps)\n")
