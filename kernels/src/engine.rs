@@ -18,8 +18,8 @@ pub struct EngineOptions {
     pub isa: Option<Isa>,
     /// Prefix of the pool's thread names (`<prefix>-<n>`); empty gives `scv-kernel`.
     pub thread_name: String,
-    /// Run every 3x3 stride-1 convolution directly instead of by Winograd F(4, 3) along rows
-    /// (the baseline of the benchmarks; about 1e-6 relative apart).
+    /// Run every 3x3 stride-1 convolution directly instead of by Winograd (F(4x4, 3x3), F(4, 3)
+    /// for leftover rows): the baseline of the benchmarks; results differ by rounding only.
     pub direct_convolutions: bool,
 }
 
@@ -211,8 +211,7 @@ struct PackedConv {
     weights: Vec<f32>,
     /// `[tap][ci]` for single-output convolutions, else empty.
     weights_t: Vec<f32>,
-    /// Winograd F(4, 3) weights for 3x3 stride-1 convolutions within the kernel's limits,
-    /// else empty.
+    /// Winograd F(4, 3) weights (see [`PackedConv::with_winograd`]), else empty.
     wino: Vec<f32>,
     /// The 2-D Winograd F(4x4, 3x3) weights of the same convolutions, else empty.
     wino2: Vec<f32>,
@@ -253,19 +252,11 @@ impl PackedConv {
         } else {
             Vec::new()
         };
-        let (wino, wino2) = if simd::wino_shape_ok(k, stride, ci, co, co_pad) {
-            (
-                simd::wino_weights(&weights, ci, co_pad),
-                simd::wino2_weights(&weights, ci, co_pad),
-            )
-        } else {
-            (Vec::new(), Vec::new())
-        };
         Self {
             weights,
             weights_t,
-            wino,
-            wino2,
+            wino: Vec::new(),
+            wino2: Vec::new(),
             bias,
             co,
             co_pad,
@@ -279,6 +270,20 @@ impl PackedConv {
     /// epilogue; consumers read the first `co` channels of each pixel.
     fn with_padded_outputs(mut self) -> Self {
         self.co = self.co_pad;
+        self
+    }
+
+    /// Adds the Winograd transforms when `enabled` and the shape takes them (3x3, stride 1,
+    /// within the kernel's channel limits); the convolution then runs by Winograd wherever it
+    /// is called without a GRU epilogue.
+    fn with_winograd(mut self, enabled: bool) -> Self {
+        let ci = self.weights.len() / (self.k * self.k * self.co_pad);
+        if enabled
+            && let Some((wino, wino2)) =
+                simd::wino_transforms(&self.weights, self.k, self.stride, ci, self.co, self.co_pad)
+        {
+            (self.wino, self.wino2) = (wino, wino2);
+        }
         self
     }
 
@@ -325,51 +330,24 @@ struct Packed {
     scale: f32,
 }
 
-impl Packed {
-    /// Drops every Winograd transform, so all convolutions run directly.
-    fn without_winograd(mut self) -> Self {
-        let mut all = vec![
-            &mut self.stem,
-            &mut self.down,
-            &mut self.head,
-            &mut self.ctx_h,
-            &mut self.ctx_c,
-            &mut self.corr,
-            &mut self.motion,
-            &mut self.zr_ctx,
-            &mut self.zr,
-            &mut self.q_ctx,
-            &mut self.q,
-            &mut self.head1,
-            &mut self.head2,
-            &mut self.up1,
-            &mut self.up2,
-        ];
-        for (a, b) in &mut self.res {
-            all.push(a);
-            all.push(b);
-        }
-        for pc in all {
-            pc.wino = Vec::new();
-            pc.wino2 = Vec::new();
-        }
-        self
-    }
-}
-
 fn tensor<'m>(model: &'m Model, name: &str) -> &'m [f32] {
     // Model validation guarantees every tensor of the configuration exists.
     model.tensor_data(name).unwrap_or_default()
 }
 
 impl Packed {
-    fn new(model: &Model) -> Self {
+    /// Packs every layer; `winograd` adds the Winograd transforms to the plain convolutions
+    /// that take them (the GRU's, fused with their epilogues, always run directly).
+    fn new(model: &Model, winograd: bool) -> Self {
         let c = *model.config();
         let conv = |name: &str, ci: usize, k: usize, stride: usize, co: std::ops::Range<usize>| {
             let w = tensor(model, &format!("{name}.weight"));
             let b = tensor(model, &format!("{name}.bias"));
             let map: Vec<usize> = (0..ci).collect();
             PackedConv::from_torch(w, Some(b), ci, k, stride, co, &map)
+        };
+        let plain = |name: &str, ci: usize, k: usize, stride: usize, co: std::ops::Range<usize>| {
+            conv(name, ci, k, stride, co).with_winograd(winograd)
         };
         let stem_w = tensor(model, "enc.stem.weight");
         let stem_b = tensor(model, "enc.stem.bias");
@@ -415,8 +393,8 @@ impl Packed {
             .map(|i| {
                 let t = c.trunk_channels;
                 (
-                    conv(&format!("enc.res{i}.conv1"), t, 3, 1, 0..t),
-                    conv(&format!("enc.res{i}.conv2"), t, 3, 1, 0..t),
+                    plain(&format!("enc.res{i}.conv1"), t, 3, 1, 0..t),
+                    plain(&format!("enc.res{i}.conv2"), t, 3, 1, 0..t),
                 )
             })
             .collect();
@@ -427,21 +405,23 @@ impl Packed {
             .exp();
         Self {
             stem,
-            down: conv("enc.down", c.stem_channels, 3, 2, 0..c.trunk_channels),
+            down: plain("enc.down", c.stem_channels, 3, 2, 0..c.trunk_channels),
             res,
-            head: conv("enc.head", c.trunk_channels, 1, 1, 0..c.feature_channels),
-            ctx_h: conv("ctx.conv", c.trunk_channels, 1, 1, 0..hc),
-            ctx_c: conv("ctx.conv", c.trunk_channels, 1, 1, hc..hc + cc),
-            corr: conv("upd.corr", c.corr_channels(), 1, 1, 0..m),
-            motion: conv("upd.motion", m + 1, 3, 1, 0..m - 1).with_padded_outputs(),
+            head: plain("enc.head", c.trunk_channels, 1, 1, 0..c.feature_channels),
+            ctx_h: plain("ctx.conv", c.trunk_channels, 1, 1, 0..hc),
+            ctx_c: plain("ctx.conv", c.trunk_channels, 1, 1, hc..hc + cc),
+            corr: plain("upd.corr", c.corr_channels(), 1, 1, 0..m),
+            motion: conv("upd.motion", m + 1, 3, 1, 0..m - 1)
+                .with_padded_outputs()
+                .with_winograd(winograd),
             zr_ctx: zr_pick(&ctx_map, true),
             zr: zr_pick(&main_map, false),
             q_ctx: PackedConv::from_torch(qw, Some(qb), gin, g, 1, 0..hc, &ctx_map),
             q: PackedConv::from_torch(qw, None, gin, g, 1, 0..hc, &main_map),
-            head1: conv("upd.head1", hc, 3, 1, 0..c.head_channels),
-            head2: conv("upd.head2", c.head_channels, 3, 1, 0..1),
-            up1: conv("up.conv1", hc, 3, 1, 0..c.upsample_channels),
-            up2: conv("up.conv2", c.upsample_channels, 1, 1, 0..144),
+            head1: plain("upd.head1", hc, 3, 1, 0..c.head_channels),
+            head2: plain("upd.head2", c.head_channels, 3, 1, 0..1),
+            up1: plain("up.conv1", hc, 3, 1, 0..c.upsample_channels),
+            up2: plain("up.conv2", c.upsample_channels, 1, 1, 0..144),
             scale,
         }
     }
@@ -566,10 +546,7 @@ impl Engine {
             .thread_name(move |i| format!("{prefix}-{i}"))
             .build()?;
         let cfg = *model.config();
-        let mut packed = Packed::new(&model);
-        if options.direct_convolutions {
-            packed = packed.without_winograd();
-        }
+        let packed = Packed::new(&model, !options.direct_convolutions);
         Ok(Self {
             model,
             cfg,
@@ -856,9 +833,11 @@ fn stem_row_len(g: Geom) -> usize {
     3 * (2 * g.w2 + 1)
 }
 
-/// Rows per parallel task for `rows` rows.
+/// Rows per parallel task for `rows` rows: about four tasks per thread, in whole multiples of
+/// four rows, so that the Winograd F(4x4, 3x3) tiles (rows `4i .. 4i + 4`) never straddle two
+/// tasks and every row takes the same path, hence the same bits, at any thread count.
 fn band_rows(rows: usize, threads: usize) -> usize {
-    rows.div_ceil(threads * 4).max(1)
+    rows.div_ceil(threads * 4).next_multiple_of(4).max(4)
 }
 
 impl Forward<'_> {

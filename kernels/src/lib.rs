@@ -139,9 +139,10 @@ pub mod kernels {
     pub fn pack(p: &Conv2d<'_>) -> PackedWeights {
         let mut packed = pack_direct(p);
         let ci: usize = p.inputs.iter().map(|i| i.1).sum();
-        if simd::wino_shape_ok(p.k, p.stride, ci, p.co, packed.co_pad) {
-            packed.wino = simd::wino_weights(&packed.weights, ci, packed.co_pad);
-            packed.wino2 = simd::wino2_weights(&packed.weights, ci, packed.co_pad);
+        if let Some((wino, wino2)) =
+            simd::wino_transforms(&packed.weights, p.k, p.stride, ci, p.co, packed.co_pad)
+        {
+            (packed.wino, packed.wino2) = (wino, wino2);
         }
         packed
     }

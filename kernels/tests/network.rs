@@ -356,7 +356,9 @@ fn warm_previous_equals_explicit_state_over_a_sequence() {
 #[test]
 fn output_is_deterministic_per_isa_and_thread_count() {
     let model = model(&ModelConfig::FAST);
-    let (w, h) = (72, 40);
+    // 34 quarter rows: the 2-D Winograd tiles and single leftover rows both occur, and the
+    // thread counts below split the rows into different bands.
+    let (w, h) = (72, 136);
     let (l, r) = synthetic_pair(w, h, 5, 9);
     let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
     let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();

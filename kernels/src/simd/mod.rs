@@ -458,13 +458,31 @@ const WINO_G: [[f64; 3]; 6] = [
 
 /// Whether a 3x3 convolution of `ci` inputs and `co` outputs (`co_pad` padded) at `stride`
 /// takes the Winograd path when its weights are packed.
-pub(crate) fn wino_shape_ok(k: usize, stride: usize, ci: usize, co: usize, co_pad: usize) -> bool {
+fn wino_shape_ok(k: usize, stride: usize, ci: usize, co: usize, co_pad: usize) -> bool {
     k == 3 && stride == 1 && co > 1 && 3 * ci <= WINO_MAX_K && co_pad <= WINO_MAX_CO
+}
+
+/// The `(F(4, 3), F(4x4, 3x3))` weights ([`wino_weights`], [`wino2_weights`]) of a convolution
+/// packed directly as `[tap][ci][co_pad]`, or `None` when its shape does not take Winograd.
+pub(crate) fn wino_transforms(
+    direct: &[f32],
+    k: usize,
+    stride: usize,
+    ci: usize,
+    co: usize,
+    co_pad: usize,
+) -> Option<(Vec<f32>, Vec<f32>)> {
+    wino_shape_ok(k, stride, ci, co, co_pad).then(|| {
+        (
+            wino_weights(direct, ci, co_pad),
+            wino2_weights(direct, ci, co_pad),
+        )
+    })
 }
 
 /// Winograd weights `U[j][ky][ci][co_pad] = sum over kx of G[j][kx] w[ky][kx][ci][co]` from
 /// the direct packing `[tap = ky * 3 + kx][ci][co_pad]` (computed in f64, rounded once).
-pub(crate) fn wino_weights(direct: &[f32], ci: usize, co_pad: usize) -> Vec<f32> {
+fn wino_weights(direct: &[f32], ci: usize, co_pad: usize) -> Vec<f32> {
     assert!(direct.len() >= 9 * ci * co_pad);
     let mut u = vec![0f32; 6 * 3 * ci * co_pad];
     for (j, g) in WINO_G.iter().enumerate() {
@@ -484,7 +502,7 @@ pub(crate) fn wino_weights(direct: &[f32], ci: usize, co_pad: usize) -> Vec<f32>
 
 /// 2-D Winograd weights `U[j1 * 6 + j2][ci][co_pad] = sum over (ky, kx) of G[j1][ky]
 /// G[j2][kx] w[ky][kx][ci][co]` from the direct packing (computed in f64, rounded once).
-pub(crate) fn wino2_weights(direct: &[f32], ci: usize, co_pad: usize) -> Vec<f32> {
+fn wino2_weights(direct: &[f32], ci: usize, co_pad: usize) -> Vec<f32> {
     assert!(direct.len() >= 9 * ci * co_pad);
     let mut u = vec![0f32; 36 * ci * co_pad];
     for (j1, g1) in WINO_G.iter().enumerate() {
@@ -575,9 +593,18 @@ unsafe fn wino_rows<
     let vp = vbuf.as_mut_ptr().cast::<f32>();
     let mp = mbuf.as_mut_ptr().cast::<f32>();
     let row_len = job.out_w * job.co;
+    let g = WinoGemm {
+        u: job.wino,
+        positions: 6,
+        group: WINO_NT,
+        kdim,
+        co_pad: job.co_pad,
+    };
     let mut r = 0;
     while r < rows {
-        if r + 4 <= rows {
+        // 2-D tiles cover output rows `4i .. 4i + 4` (fixed by the row index, not by where the
+        // call starts, so a row's result does not depend on how callers split the rows).
+        if (oy0 + r).is_multiple_of(4) && r + 4 <= rows {
             // SAFETY: forwarded caller contract; four whole output rows.
             unsafe {
                 wino2_rows4::<S, MAXCV, NR1, NR2, NR3, NR4>(
@@ -602,13 +629,6 @@ unsafe fn wino_rows<
             // (`wino_applies` bounds both); `check` validated the job's own buffers.
             unsafe {
                 wino_input(s, job, oy, t0, nt, kdim, vp);
-                let g = WinoGemm {
-                    u: job.wino,
-                    positions: 6,
-                    group: WINO_NT,
-                    kdim,
-                    co_pad: job.co_pad,
-                };
                 wino_gemm_blocks::<S, MAXCV, NR1, NR2, NR3, NR4>(s, &g, job.co, nt, vp, mp);
                 wino_output(s, job, oy, t0, nt, mp, out_row);
             }
