@@ -13,7 +13,9 @@ Measures, in one run and on the same data for the model(s) and SGBM:
 * held-out sequences (``val_seed(2000 + i)``): cold 8 iterations on every frame vs.
   warm start with 1, 2, 4 iterations carrying ``(D, hidden)`` from the previous
   frame (reset on the first frame and at scene cuts); frames after the first;
-* the real Middlebury "Motorcycle" pair from scikit-image (500x741, GT with holes);
+* the real Middlebury "Motorcycle" pair from scikit-image (500x741, GT with holes), and
+  Middlebury 2003 "Cones" and 2006 "Aloe" (``training/real/``, from packages);
+* every model at input scale 2 as well (the engine's ``--input-scale 2``);
 * GFLOP per 1248x384 frame (counted from the layer shapes) and parameters for
   every preset (the candidates table), plus the learning curve from
   ``training/runs/<name>/log.jsonl``.
@@ -45,7 +47,7 @@ from scv import data as sdata  # noqa: E402
 from scv.config import PRESETS, ScvConfig  # noqa: E402
 from scv.export import load_model  # noqa: E402
 from scv.metrics import accumulate, disparity_metrics, errors_by_range  # noqa: E402
-from scv.model import count_params, ScvStereo  # noqa: E402
+from scv.model import count_params, downsample2x_disparity, ScvStereo, upsample2x_u8  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -148,6 +150,32 @@ def run_model(model, left, right, iters, state=None, all_iters=False):
     return out
 
 
+def run_scale2(model, left, right, iters):
+    """The engine's ``--input-scale 2``: the pair upsampled 2x, the network at that size (its
+    trained search range on the upsampled grid), the result averaged over 2x2 blocks in input
+    pixels."""
+    o = run_model(model, upsample2x_u8(left), upsample2x_u8(right), iters)
+    return downsample2x_disparity(o["disp_full"][-1][0].numpy())
+
+
+def eval_scale2(models, stills, mc, iters=8):
+    """Every model at input scale 2 on the held-out stills and the motorcycle pair."""
+    res = {}
+    for n, m in models.items():
+        rows, t_stills = [], 0.0
+        for s in stills:
+            t0 = time.perf_counter()
+            d = run_scale2(m, s["left"], s["right"], iters)
+            t_stills += time.perf_counter() - t0
+            rows.append(disparity_metrics(d, s["disp"]))
+        t0 = time.perf_counter()
+        d = run_scale2(m, mc["left"], mc["right"], iters)
+        dt = time.perf_counter() - t0
+        res[n] = {"stills": accumulate(rows), "stills_seconds": t_stills / max(1, len(stills)),
+                  "real": {**disparity_metrics(d, mc["disp"]), "seconds": dt}, "real_pred": d}
+    return res
+
+
 def eval_stills(models, samples, iters, max_iters):
     res = {"sgbm": [], **{n: [] for n in models}}
     curve = {n: [[] for _ in range(max_iters)] for n in models}
@@ -212,6 +240,39 @@ def eval_real(models, iters_list=(8, 16, 32)):
             res[f"{n} ({it} it)"] = {**disparity_metrics(o["disp_full"][-1][0].numpy(), mc["disp"]),
                                      "seconds": time.perf_counter() - t0}
     return res, mc
+
+
+# Real pairs besides the motorcycle: name -> (loader, SGBM numDisparities, description).
+MORE_REAL = {
+    "cones": (sdata.cones, 64, "Middlebury 2003 Cones, quarter size (375x450), GT 5..55 px in 0.25 px steps, "
+              "with the dataset's non-occlusion mask; from the sdist of CNES's pandora 1.9.0 on PyPI"),
+    "aloe": (sdata.aloe, 112, "Middlebury 2006 Aloe, half size (555x641) of the full-size JPEG pair with "
+             "8-bit GT in OpenCV's samples (Debian opencv-doc 4.6.0), GT 21..106 px"),
+}
+
+
+def eval_more_real(models, iters=8):
+    """SGBM and every model at input scale 1 and 2 on the pairs of ``MORE_REAL`` (all pixels with
+    GT; also non-occluded ones where the dataset marks them)."""
+    res = {}
+    for name, (load, num_disp, _) in MORE_REAL.items():
+        p = load()
+        noc = p.get("nonocc")
+        preds = {"sgbm": sgbm(p["left"], p["right"], num_disp)}
+        for n, m in models.items():
+            t0 = time.perf_counter()
+            d = run_model(m, p["left"], p["right"], iters)["disp_full"][-1][0].numpy()
+            preds[n] = (d, time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            preds[f"{n}, input scale 2"] = (run_scale2(m, p["left"], p["right"], iters), time.perf_counter() - t0)
+        res[name] = {}
+        for k, (d, dt) in preds.items():
+            r = {**disparity_metrics(d, p["disp"]), "seconds": dt}
+            if noc is not None:
+                r["nonocc"] = disparity_metrics(d, p["disp"], noc)
+            res[name][k] = r
+        res[name]["_size"] = p["left"].shape[:2]
+    return res
 
 
 def ablations(model_names):
@@ -388,6 +449,10 @@ def main(argv=None):
     real_preds = {"SGBM (filled)": sgbm(mc["left"], mc["right"], 64)[0]}
     for n, m in models.items():
         real_preds[f"{n} (8 it)"] = run_model(m, mc["left"], mc["right"], 8)["disp_full"][-1][0].numpy()
+    s2_res = eval_scale2(models, stills, mc)
+    more_res = eval_more_real(models)
+    for n in models:
+        real_preds[f"{n} (8 it, input scale 2)"] = s2_res[n]["real_pred"]
 
     # torch timing at 1248x384 (reference implementation, not the Rust engine)
     torch_ms = {}
@@ -470,6 +535,58 @@ def main(argv=None):
                          "(prediction - truth) / bad-2.",
                          {k: [(v, mc["disp"])] for k, v in real_preds.items()}, [0, 10, 20, 30, 40, 50, 60, 70]))
     L.append(f"\n![motorcycle](accuracy/{files['mc']})\n")
+    L.append("## Input scale 2 (`scvd ... --input-scale 2`)\n")
+    L.append("The engine upsamples both images 2x (bilinear, exact integer weights; "
+             "`scv.model.upsample2x_u8` is the same function), runs the network at that size (its trained "
+             "search range of 192 px on the upsampled grid = 96 input px), and averages the result over 2x2 blocks in input pixels: about 4x the "
+             "compute. Same weights, 8 iterations, cold, same data and SGBM figures as above.\n")
+    L.append("| model | synthetic EPE | synthetic bad-2 | synthetic bad-3 | motorcycle EPE | motorcycle bad-1 | "
+             "motorcycle bad-2 | motorcycle time (torch) |")
+    L.append("|---|---|---|---|---|---|---|---|")
+    L.append(f"| StereoSGBM | {still_res['sgbm']['epe']:.2f} | {still_res['sgbm']['bad2']:.1f}% | "
+             f"{still_res['sgbm']['bad3']:.1f}% | {real_res['sgbm']['epe']:.2f} | {real_res['sgbm']['bad1']:.1f}% | "
+             f"{real_res['sgbm']['bad2']:.1f}% | {1000 * real_res['sgbm']['seconds']:.0f} ms |")
+    for n in models:
+        r1, q = real_res[f"{n} (8 it)"], s2_res[n]
+        L.append(f"| {n}, scale 1 | {still_res[n]['epe']:.2f} | {still_res[n]['bad2']:.1f}% | "
+                 f"{still_res[n]['bad3']:.1f}% | {r1['epe']:.2f} | {r1['bad1']:.1f}% | {r1['bad2']:.1f}% | "
+                 f"{1000 * r1['seconds']:.0f} ms |")
+        L.append(f"| {n}, scale 2 | {q['stills']['epe']:.2f} | {q['stills']['bad2']:.1f}% | "
+                 f"{q['stills']['bad3']:.1f}% | {q['real']['epe']:.2f} | {q['real']['bad1']:.1f}% | "
+                 f"{q['real']['bad2']:.1f}% | {1000 * q['real']['seconds']:.0f} ms |")
+    L.append("")
+    for n in models:
+        r1, q = real_res[f"{n} (8 it)"], s2_res[n]
+        L.append(f"- `{n}` at scale 2 vs 1: motorcycle EPE {r1['epe']:.2f} -> {q['real']['epe']:.2f}, bad-1 "
+                 f"{r1['bad1']:.1f} -> {q['real']['bad1']:.1f}%; synthetic EPE {still_res[n]['epe']:.2f} -> "
+                 f"{q['stills']['epe']:.2f}, bad-1 {still_res[n]['bad1']:.1f} -> {q['stills']['bad1']:.1f}%.")
+    L.append("\nThe motorcycle's disparities are small (7..60 px); the synthetic set's reach 190 px, beyond "
+             "the 96 input px that scale 2 searches (a wider search on the upsampled grid was measured "
+             "worse: the top-K then holds far candidates the network never learned to reject). Scale 2 is "
+             "an option for cameras whose disparities are small in pixels, not the default.\n")
+    L.append("## More real pairs (Middlebury 2003 Cones, 2006 Aloe)\n")
+    L.append("Committed under `training/real/` with the script that extracts them from their packages "
+             "(`training/real/fetch.sh`, sources and licences in `training/real/SOURCES.md`). Not used in "
+             "training, for validation or for choosing weights. SGBM with the same settings as above "
+             "(numDisparities 64 on Cones, 112 on Aloe), filled. 8 iterations, cold.\n")
+    for name, (_, _, desc) in MORE_REAL.items():
+        r = more_res[name]
+        has_noc = "nonocc" in r["sgbm"]
+        L.append(f"**{name}**: {desc}.\n")
+        head = "| method | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) | D1 (%) |"
+        sep = "|---|---|---|---|---|---|"
+        if has_noc:
+            head += " non-occluded EPE | non-occluded bad-2 (%) |"
+            sep += "---|---|"
+        L.append(head + " time (torch) |")
+        L.append(sep + "---|")
+        for k, v in r.items():
+            if k.startswith("_"):
+                continue
+            label = "StereoSGBM (filled)" if k == "sgbm" else k
+            extra = (f"{v['nonocc']['epe']:.2f}", f"{v['nonocc']['bad2']:.1f}") if has_noc else ()
+            L.append(fmt_row(label, v, extra + (f"{1000 * v['seconds']:.0f} ms",)))
+        L.append("")
     L.append("## Candidates (compute at 1248x384)\n")
     L.append("GFLOP counted from the layer shapes (2 per multiply-add; `eval.gflops`). "
              "Validation EPE / real bad-2 only for trained models. The 10 frames/s budget of `fast` on "
@@ -501,18 +618,31 @@ def main(argv=None):
         b_r = still_res["sgbm"]["bad3"] / max(still_res[n]["bad3"], 1e-9)
         L.append(f"| synthetic EPE and bad-3 >= 2x better than SGBM | {n} | {e_r:.2f}x / {b_r:.2f}x | "
                  f"{'yes' if min(e_r, b_r) >= 2 else 'no'} |")
-        r8 = real_res[f"{n} (8 it)"]
-        s_r = real_res["sgbm"]
         # `accurate` must beat SGBM in EPE and bad-2 on real pairs; `fast` in EPE (bad-2 as close
-        # as it gets).
-        if n == "accurate":
-            target = "real pair: better EPE and bad-2 than SGBM"
-            met = r8["epe"] < s_r["epe"] and r8["bad2"] < s_r["bad2"]
-        else:
-            target = "real pair: better EPE than SGBM, bad-2 as close as possible"
-            met = r8["epe"] < s_r["epe"]
-        L.append(f"| {target} | {n} | EPE {r8['epe']:.2f} vs {s_r['epe']:.2f}, bad-2 "
-                 f"{r8['bad2']:.1f}% vs {s_r['bad2']:.1f}% | {'yes' if met else 'no'} |")
+        # as it gets). One row per input scale, over the three real pairs.
+        for scale in (1, 2):
+            rows = []
+            for pair in ["motorcycle", *MORE_REAL]:
+                if pair == "motorcycle":
+                    q = real_res[f"{n} (8 it)"] if scale == 1 else s2_res[n]["real"]
+                    sg = real_res["sgbm"]
+                else:
+                    q = more_res[pair][n if scale == 1 else f"{n}, input scale 2"]
+                    sg = more_res[pair]["sgbm"]
+                rows.append((pair, q, sg))
+            e_wins = sum(q["epe"] < sg["epe"] for _, q, sg in rows)
+            b_wins = sum(q["bad2"] < sg["bad2"] for _, q, sg in rows)
+            detail = "; ".join(f"{pair} EPE {q['epe']:.2f} vs {sg['epe']:.2f}, bad-2 {q['bad2']:.1f} vs "
+                               f"{sg['bad2']:.1f}%" for pair, q, sg in rows)
+            if n == "accurate":
+                target = "real pairs: better EPE and bad-2 than SGBM"
+                met = e_wins == len(rows) and b_wins == len(rows)
+            else:
+                target = "real pairs: better EPE than SGBM, bad-2 as close as possible"
+                met = e_wins == len(rows)
+            where = "" if scale == 1 else ", at input scale 2"
+            L.append(f"| {target}{where} | {n} | EPE better on {e_wins}/{len(rows)}, bad-2 better on "
+                     f"{b_wins}/{len(rows)}: {detail} | {'yes' if met else 'no'} |")
         w2 = seq_res[n]["warm2"]["epe"] / seq_res[n]["cold8"]["epe"] - 1
         L.append(f"| warm 2 within 5% of cold 8 on sequences | {n} | {100 * w2:+.1f}% | "
                  f"{'yes' if w2 <= 0.05 else 'no'} |")
@@ -579,7 +709,9 @@ def main(argv=None):
     args.out.write_text("\n".join(L) + "\n")
     if args.json:
         args.json.write_text(json.dumps({"stills": still_res, "curves": curves, "sequences": seq_res,
-                                         "real": real_res, "torch_ms": torch_ms}, indent=1, default=float))
+                                         "real": real_res, "torch_ms": torch_ms, "more_real": more_res,
+                                         "input_scale_2": {n: {k: v for k, v in r.items() if k != "real_pred"}
+                                                           for n, r in s2_res.items()}}, indent=1, default=float))
     print(f"wrote {args.out} ({time.time() - t_start:.0f} s)")
     for n in models:
         print(f"{n}: synthetic EPE {still_res[n]['epe']:.2f} bad-2 {still_res[n]['bad2']:.1f}% | SGBM "

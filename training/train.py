@@ -109,12 +109,14 @@ class StepData(torch.utils.data.Dataset):
             T = a.seq_len
             seqs = [sdata.render_sequence(sdata.train_seed(i * 64 + b), T, H, W, max_disp=a.max_disp,
                                           motion=a.motion, cut_prob=0.0, difficulty=difficulty,
-                                          large_disp_frac=a.large_disp_frac)
+                                          large_disp_frac=a.large_disp_frac,
+                                          max_yjitter_px=a.max_yjitter_px, supersample=a.supersample)
                     for b in range(max(1, B // 2))]
             frames = [sdata.stack([s[t] for s in seqs]) for t in range(T)]
             return {"kind": "seq", "frames": frames}
         samples = [sdata.make_sample(sdata.train_seed(i * 64 + b), H, W, max_disp=a.max_disp,
-                                     difficulty=difficulty, large_disp_frac=a.large_disp_frac)
+                                     difficulty=difficulty, large_disp_frac=a.large_disp_frac,
+                                     max_yjitter_px=a.max_yjitter_px, supersample=a.supersample)
                    for b in range(B)]
         return {"kind": "still", "frames": [sdata.stack(samples)]}
 
@@ -193,6 +195,12 @@ def main(argv=None):
     ap.add_argument("--large-disp-frac", type=float, default=0.0,
                     help="fraction of scenes whose largest disparity is drawn from the upper half "
                          "of the range instead of log-uniformly (more near objects)")
+    ap.add_argument("--max-yjitter-px", type=float, default=0.0,
+                    help="half of the scenes get a vertical misalignment of the right view uniform "
+                         "in +-this many px (residual rectification error); 0 keeps every seed's scene")
+    ap.add_argument("--supersample", type=int, default=1,
+                    help="render each pixel as the mean of s x s samples over its area (camera-like "
+                         "anti-aliasing; about s^2 times the rendering cost); 1 = point samples")
     ap.add_argument("--max-disp", type=float, default=None, help="default: the config's")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (1 is fastest on the shared 2-core box: measured 0.6 s/step "

@@ -7,7 +7,8 @@ use std::time::Duration;
 
 use anyhow::{Context as _, bail, ensure};
 use scv_kernels::{
-    Engine, EngineOptions, ImageRef, InferReport, InferRequest, Isa, Model, PixelFormat, WarmStart,
+    Engine, EngineOptions, ImageRef, InferReport, InferRequest, InputScale, Isa, Model,
+    PixelFormat, WarmStart,
 };
 
 use crate::telemetry::{FrameView, Telemetry};
@@ -42,6 +43,11 @@ pub struct InferArgs {
     /// results differ by rounding only).
     #[arg(long)]
     pub direct_convolutions: bool,
+    /// Run the network on the pair upsampled this many times (1 or 2). 2 gives finer sub-pixel
+    /// disparity where disparities are small in pixels, for about 4x the compute and half the
+    /// search range in input pixels (docs/accuracy.md).
+    #[arg(long, value_name = "1|2", default_value = "1", value_parser = crate::serve::parse_input_scale)]
+    pub input_scale: InputScale,
     /// Run the pair N times and print the median per-frame compute time.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub repeat: u32,
@@ -214,6 +220,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             isa: args.isa,
             thread_name: "scv-kernel-infer".to_owned(),
             direct_convolutions: args.direct_convolutions,
+            input_scale: args.input_scale,
         },
     )
     .context("cannot start the inference engine")?;

@@ -15,7 +15,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use scv_client::ipc::{self, StreamQos};
 use scv_client::protocol::{FrameLimits, PixelFormat, StreamName};
-use scv_kernels::Model;
+use scv_kernels::{InputScale, Model};
 
 use crate::stream::{Ipc, RunningStream, StreamConfig};
 
@@ -57,6 +57,11 @@ pub struct DaemonArgs {
     /// Update iterations of a cold start (0: the model's default).
     #[arg(long, default_value_t = 0)]
     pub cold_iters: usize,
+    /// Run the network on the frames upsampled this many times (1 or 2). 2 gives finer
+    /// sub-pixel disparity where disparities are small in pixels, for about 4x the compute and
+    /// half the search range in input pixels (docs/accuracy.md).
+    #[arg(long, value_name = "1|2", default_value = "1", value_parser = parse_input_scale)]
+    pub input_scale: InputScale,
     /// Update iterations of a warm start.
     #[arg(long, default_value_t = 3)]
     pub warm_iters: usize,
@@ -102,6 +107,15 @@ pub struct DaemonArgs {
     /// never spun for.
     #[arg(long, value_name = "US", default_value_t = 250)]
     pub spin_us: u64,
+}
+
+/// Parses an input scale factor, `1` or `2`.
+pub fn parse_input_scale(value: &str) -> Result<InputScale, String> {
+    value
+        .parse::<usize>()
+        .ok()
+        .and_then(InputScale::from_factor)
+        .ok_or_else(|| format!("the input scale must be 1 or 2, not {value:?}"))
 }
 
 /// Parses `WIDTHxHEIGHT`.
@@ -260,6 +274,7 @@ impl Daemon {
                 },
                 qos,
                 threads,
+                input_scale: args.input_scale,
                 initial_pixels: initial_width as usize * initial_height as usize,
                 telemetry: telemetry.clone(),
                 spin: scv_client::wait::SpinPolicy::from_micros(args.spin_us),

@@ -37,7 +37,7 @@ use scv_client::protocol::{
     ResetReason, StartKind, StreamName, StreamStatus, validate_frame,
 };
 use scv_client::wait::{SpinPolicy, Waiter, Wake, port_fd};
-use scv_kernels::{Engine, EngineOptions, ImageRef, InferRequest, Model, WarmStart};
+use scv_kernels::{Engine, EngineOptions, ImageRef, InferRequest, InputScale, Model, WarmStart};
 
 use crate::alloc_count::{large_transport_allocations, outside_transport, transport_section};
 
@@ -70,6 +70,8 @@ pub struct StreamConfig {
     pub qos: StreamQos,
     /// Engine threads.
     pub threads: usize,
+    /// Resolution the network runs at, relative to the frames.
+    pub input_scale: InputScale,
     /// Disparity values the disparity segment is first sized for (grows).
     pub initial_pixels: usize,
     /// Rerun logging (`--rerun`), when on.
@@ -397,6 +399,7 @@ impl RunningStream {
                 threads: config.threads,
                 isa: None,
                 thread_name: format!("scv-kernel-{name}"),
+                input_scale: config.input_scale,
                 ..Default::default()
             },
         )
@@ -1144,6 +1147,7 @@ mod tests {
             limits: FrameLimits::default(),
             qos: StreamQos::default(),
             threads: 1,
+            input_scale: InputScale::One,
             initial_pixels: 16,
             telemetry: None,
             spin: SpinPolicy::OFF,

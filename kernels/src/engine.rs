@@ -21,6 +21,45 @@ pub struct EngineOptions {
     /// Run every 3x3 stride-1 convolution directly instead of by Winograd (F(4x4, 3x3), F(4, 3)
     /// for leftover rows): the baseline of the benchmarks; results differ by rounding only.
     pub direct_convolutions: bool,
+    /// Resolution the network runs at, relative to the input images.
+    pub input_scale: InputScale,
+}
+
+/// Resolution the network runs at, relative to the input images.
+///
+/// With [`InputScale::Two`] the engine upsamples both images 2x (bilinear, see
+/// `image::upsample2x_rows`), runs the network at that size, and averages the result back over
+/// each 2x2 block in input pixels: four times the compute for finer sub-pixel matching on images
+/// whose disparities are small in pixels. The network keeps its trained search range on the
+/// upsampled grid, so it covers `max_disparity_px / 2` input pixels (a wider range there finds
+/// spurious far candidates the network never learned to reject). Warm state and [`Internals`]
+/// live on the upsampled grid (quarter resolution of the upsampled images = 1/8 of the input).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+pub enum InputScale {
+    /// The network sees the images as they are.
+    #[default]
+    One,
+    /// The network sees the images upsampled 2x in each direction.
+    Two,
+}
+
+impl InputScale {
+    /// The factor (1 or 2).
+    pub fn factor(self) -> usize {
+        match self {
+            Self::One => 1,
+            Self::Two => 2,
+        }
+    }
+
+    /// `1` or `2`.
+    pub fn from_factor(factor: usize) -> Option<Self> {
+        match factor {
+            1 => Some(Self::One),
+            2 => Some(Self::Two),
+            _ => None,
+        }
+    }
 }
 
 /// Where the recurrent state of a frame comes from.
@@ -145,6 +184,9 @@ pub struct StageTimings {
     pub iterations: Duration,
     /// Mask head and convex upsampling.
     pub upsample: Duration,
+    /// Upsampling of the input pair and averaging of the output with [`InputScale::Two`]
+    /// (zero at [`InputScale::One`]).
+    pub resample: Duration,
     /// The whole call.
     pub total: Duration,
 }
@@ -504,6 +546,11 @@ pub struct Engine {
     state_valid: bool,
     internals: Option<Internals>,
     internals_valid: bool,
+    input_scale: InputScale,
+    /// The upsampled pair and the network's output at the upsampled size ([`InputScale::Two`]).
+    up_left: Vec<u8>,
+    up_right: Vec<u8>,
+    up_out: Vec<f32>,
 }
 
 impl std::fmt::Debug for Engine {
@@ -559,7 +606,16 @@ impl Engine {
             state_valid: false,
             internals: None,
             internals_valid: false,
+            input_scale: options.input_scale,
+            up_left: Vec::new(),
+            up_right: Vec::new(),
+            up_out: Vec::new(),
         })
+    }
+
+    /// The resolution the network runs at, relative to the input.
+    pub fn input_scale(&self) -> InputScale {
+        self.input_scale
     }
 
     /// The model this engine runs.
@@ -609,13 +665,17 @@ impl Engine {
             &s.mask,
             &self.state.disparity,
             &self.state.hidden,
+            &self.up_out,
         ];
-        bufs.iter().map(|b| b.capacity() * 4).sum()
+        bufs.iter().map(|b| b.capacity() * 4).sum::<usize>()
+            + self.up_left.capacity()
+            + self.up_right.capacity()
     }
 
-    /// Whether [`WarmStart::Previous`] is usable for a frame of this size.
+    /// Whether [`WarmStart::Previous`] is usable for a frame of this (input) size.
     pub fn has_state_for(&self, width: usize, height: usize) -> bool {
-        self.state_valid && self.state.width == width && self.state.height == height
+        let f = self.input_scale.factor();
+        self.state_valid && self.state.width == width * f && self.state.height == height * f
     }
 
     /// Internals of the last frame run with `capture_internals`.
@@ -658,13 +718,96 @@ impl Engine {
                 max: MAX_ITERS,
             });
         }
+        if self.input_scale == InputScale::Two {
+            return self.infer_upsampled(left, right, request, out, t_start);
+        }
+        self.infer_native(left, right, request, out, t_start)
+    }
+
+    /// [`InputScale::Two`]: upsample the pair, run at that size, average the output back.
+    fn infer_upsampled(
+        &mut self,
+        left: ImageRef<'_>,
+        right: ImageRef<'_>,
+        request: &InferRequest<'_>,
+        out: &mut [f32],
+        t_start: Instant,
+    ) -> Result<InferReport, InferError> {
+        let (width, height) = (left.width(), left.height());
+        let stride = crate::image::upsampled_stride(width, left.format());
+        let t = Instant::now();
+        let mut up_left = std::mem::take(&mut self.up_left);
+        let mut up_right = std::mem::take(&mut self.up_right);
+        let mut up_out = std::mem::take(&mut self.up_out);
+        up_left.resize(stride * 2 * height, 0);
+        up_right.resize(
+            crate::image::upsampled_stride(width, right.format()) * 2 * height,
+            0,
+        );
+        up_out.resize(4 * width * height, 0.0);
+        let band = band_rows(2 * height, self.threads).max(2);
+        self.pool.install(|| {
+            for (img, dst) in [(left, &mut up_left), (right, &mut up_right)] {
+                let row_bytes = crate::image::upsampled_stride(width, img.format());
+                dst.par_chunks_mut(band * row_bytes)
+                    .enumerate()
+                    .for_each(|(i, chunk)| {
+                        let y0 = i * band;
+                        let rows = y0..y0 + chunk.len() / row_bytes;
+                        crate::image::upsample2x_rows(img, rows, chunk);
+                    });
+            }
+        });
+        let mut resample = t.elapsed();
+        let result = (|| {
+            let l = ImageRef::new(&up_left, 2 * width, 2 * height, stride, left.format())?;
+            let r_stride = crate::image::upsampled_stride(width, right.format());
+            let r = ImageRef::new(&up_right, 2 * width, 2 * height, r_stride, right.format())?;
+            let mut report = self.infer_native(l, r, request, &mut up_out, t_start)?;
+            let t = Instant::now();
+            let rows = band_rows(height, self.threads);
+            let src = &up_out;
+            self.pool.install(|| {
+                out.par_chunks_mut(rows * width)
+                    .enumerate()
+                    .for_each(|(i, chunk)| {
+                        let src = &src[i * rows * 4 * width..];
+                        crate::image::downsample2x_disparity_rows(src, width, chunk);
+                    });
+            });
+            resample += t.elapsed();
+            report.timings.resample = resample;
+            report.timings.total = t_start.elapsed();
+            Ok(report)
+        })();
+        self.up_left = up_left;
+        self.up_right = up_right;
+        self.up_out = up_out;
+        result
+    }
+
+    fn infer_native(
+        &mut self,
+        left: ImageRef<'_>,
+        right: ImageRef<'_>,
+        request: &InferRequest<'_>,
+        out: &mut [f32],
+        t_start: Instant,
+    ) -> Result<InferReport, InferError> {
+        let (width, height) = (left.width(), left.height());
         let geom = Geom::new(width, height, &self.cfg);
         let hc = self.cfg.hidden_channels;
         match request.warm {
             WarmStart::Cold => {}
             WarmStart::Previous => {
-                if !self.has_state_for(width, height) {
-                    return Err(InferError::NoPreviousState { width, height });
+                let ok =
+                    self.state_valid && self.state.width == width && self.state.height == height;
+                if !ok {
+                    let f = self.input_scale.factor();
+                    return Err(InferError::NoPreviousState {
+                        width: width / f,
+                        height: height / f,
+                    });
                 }
             }
             WarmStart::Explicit(s) => {

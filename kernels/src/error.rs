@@ -219,6 +219,9 @@ pub enum InferError {
         /// Right height.
         right_height: usize,
     },
+    /// The 2x upsampled input is too large to describe (`InputScale::Two`).
+    #[error("the input upsampled 2x for the network is not a valid image: {0}")]
+    Upsampled(#[from] ImageError),
     /// The output slice has the wrong length.
     #[error("output buffer holds {found} values, expected width*height = {expected}")]
     OutputLength {

@@ -164,9 +164,129 @@ impl<'a> ImageRef<'a> {
     }
 }
 
+/// Row stride of [`upsample2x_into`]'s output for an image of `width` pixels.
+pub(crate) fn upsampled_stride(width: usize, format: PixelFormat) -> usize {
+    2 * width * format.bytes_per_pixel()
+}
+
+/// Writes rows `rows` of `src` upsampled 2x in both directions (same pixel format, row stride
+/// [`upsampled_stride`]) into `dst`, which holds exactly those output rows.
+///
+/// Output pixel `(X, Y)` samples the input at `(X / 2 - 1/4, Y / 2 - 1/4)` bilinearly with
+/// replicate padding (OpenCV's `INTER_LINEAR` grid), in exact integer arithmetic: the nearest
+/// input pixel weighs `9/16`, its horizontal and vertical neighbours towards the sample
+/// `3/16` each, the diagonal one `1/16`, rounded half up. `training/scv/model.py`
+/// (`upsample2x_u8`) computes the same bytes.
+pub(crate) fn upsample2x_rows(src: ImageRef<'_>, rows: std::ops::Range<usize>, dst: &mut [u8]) {
+    let (w, h) = (src.width, src.height);
+    let bpp = src.format.bytes_per_pixel();
+    let stride = upsampled_stride(w, src.format);
+    let row = |y: usize| -> &[u8] {
+        let start = y * src.row_stride_bytes;
+        src.bytes.get(start..start + w * bpp).unwrap_or(&[])
+    };
+    for (out_row, yo) in dst.chunks_exact_mut(stride).zip(rows) {
+        let y0 = (yo / 2).min(h - 1);
+        let yn = if yo % 2 == 0 {
+            y0.saturating_sub(1)
+        } else {
+            (y0 + 1).min(h - 1)
+        };
+        let (near, far) = (row(y0), row(yn));
+        if near.len() < w * bpp || far.len() < w * bpp {
+            return;
+        }
+        for x0 in 0..w {
+            let left = x0.saturating_sub(1);
+            let right = (x0 + 1).min(w - 1);
+            for c in 0..bpp {
+                // Vertical blends (x16 / 4 = weights 3 and 1), then horizontal ones.
+                let v = |x: usize| 3 * u32::from(near[x * bpp + c]) + u32::from(far[x * bpp + c]);
+                let (centre, l, r) = (v(x0), v(left), v(right));
+                out_row[(2 * x0) * bpp + c] = ((3 * centre + l + 8) >> 4) as u8;
+                out_row[(2 * x0 + 1) * bpp + c] = ((3 * centre + r + 8) >> 4) as u8;
+            }
+        }
+    }
+}
+
+/// Averages each 2x2 block of `src` (`2 * width` wide, row-major) into `dst` (`width` wide) and
+/// halves it: a disparity in upsampled pixels becomes one in input pixels.
+pub(crate) fn downsample2x_disparity_rows(src: &[f32], width: usize, dst: &mut [f32]) {
+    for (y, out_row) in dst.chunks_exact_mut(width).enumerate() {
+        let top = &src[2 * y * 2 * width..(2 * y + 1) * 2 * width];
+        let bottom = &src[(2 * y + 1) * 2 * width..(2 * y + 2) * 2 * width];
+        for (x, o) in out_row.iter_mut().enumerate() {
+            *o = (top[2 * x] + top[2 * x + 1] + bottom[2 * x] + bottom[2 * x + 1]) * 0.125;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The 2x upsampling from its definition: bilinear samples at `(X / 2 - 1/4, Y / 2 - 1/4)`
+    /// with replicate padding, in floating point, rounded half up.
+    #[test]
+    fn upsampling_matches_bilinear_samples_on_the_opencv_grid() {
+        for format in [PixelFormat::Rgb8, PixelFormat::Bgr8, PixelFormat::Gray8] {
+            for (width, height) in [(1usize, 1usize), (5, 3), (2, 7)] {
+                let bpp = format.bytes_per_pixel();
+                let stride = width * bpp + 2;
+                let bytes: Vec<u8> = (0..stride * height).map(|i| (i * 97 % 256) as u8).collect();
+                let img = ImageRef::new(&bytes, width, height, stride, format).unwrap();
+                let out_stride = upsampled_stride(width, format);
+                let mut out = vec![0u8; out_stride * 2 * height];
+                upsample2x_rows(img, 0..2 * height, &mut out);
+                let at = |x: isize, y: isize, c: usize| -> f64 {
+                    let x = x.clamp(0, width as isize - 1) as usize;
+                    let y = y.clamp(0, height as isize - 1) as usize;
+                    f64::from(bytes[y * stride + x * bpp + c])
+                };
+                for yo in 0..2 * height {
+                    for xo in 0..2 * width {
+                        let (sx, sy) = (xo as f64 / 2.0 - 0.25, yo as f64 / 2.0 - 0.25);
+                        let (x0, y0) = (sx.floor() as isize, sy.floor() as isize);
+                        let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
+                        for c in 0..bpp {
+                            let v = (1.0 - fy)
+                                * ((1.0 - fx) * at(x0, y0, c) + fx * at(x0 + 1, y0, c))
+                                + fy * ((1.0 - fx) * at(x0, y0 + 1, c)
+                                    + fx * at(x0 + 1, y0 + 1, c));
+                            let expected = (v + 0.5).floor() as u8;
+                            assert_eq!(
+                                out[yo * out_stride + xo * bpp + c],
+                                expected,
+                                "{format:?} {width}x{height} ({xo}, {yo}) channel {c}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn downsampling_averages_blocks_and_halves() {
+        let src: Vec<f32> = (0..4 * 6).map(|i| i as f32).collect(); // 6 wide, 4 high
+        let mut dst = vec![0f32; 3 * 2];
+        downsample2x_disparity_rows(&src, 3, &mut dst);
+        let expected: Vec<f32> = (0..2)
+            .flat_map(|y| {
+                let src = &src;
+                (0..3).map(move |x| {
+                    let i = |yy: usize, xx: usize| src[yy * 6 + xx];
+                    (i(2 * y, 2 * x)
+                        + i(2 * y, 2 * x + 1)
+                        + i(2 * y + 1, 2 * x)
+                        + i(2 * y + 1, 2 * x + 1))
+                        / 8.0
+                })
+            })
+            .collect();
+        assert_eq!(dst, expected);
+    }
 
     #[test]
     fn mapped_rows_equal_the_clamped_pixels_in_every_format() {

@@ -38,8 +38,8 @@ pub mod testing;
 
 pub use config::ModelConfig;
 pub use engine::{
-    Engine, EngineOptions, InferReport, InferRequest, Internals, StageTimings, WarmStart,
-    WarmState, quarter_size,
+    Engine, EngineOptions, InferReport, InferRequest, InputScale, Internals, StageTimings,
+    WarmStart, WarmState, quarter_size,
 };
 pub use error::{EngineError, ImageError, InferError, WeightsError};
 pub use image::{ImageRef, PixelFormat};

@@ -475,3 +475,124 @@ fn pool_threads_are_named() {
     assert_eq!(e.threads(), 2);
     let _ = Map::zeros(1, 1, 1);
 }
+
+/// 2x upsampling of an RGB image from its definition: bilinear samples at
+/// `(X / 2 - 1/4, Y / 2 - 1/4)`, replicate padding, rounded half up.
+fn upsample2x_naive(src: &[u8], w: usize, h: usize) -> Vec<u8> {
+    let at = |x: isize, y: isize, c: usize| -> f64 {
+        let x = x.clamp(0, w as isize - 1) as usize;
+        let y = y.clamp(0, h as isize - 1) as usize;
+        f64::from(src[(y * w + x) * 3 + c])
+    };
+    let mut out = vec![0u8; 4 * w * h * 3];
+    for yo in 0..2 * h {
+        for xo in 0..2 * w {
+            let (sx, sy) = (xo as f64 / 2.0 - 0.25, yo as f64 / 2.0 - 0.25);
+            let (x0, y0) = (sx.floor() as isize, sy.floor() as isize);
+            let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
+            for c in 0..3 {
+                let v = (1.0 - fy) * ((1.0 - fx) * at(x0, y0, c) + fx * at(x0 + 1, y0, c))
+                    + fy * ((1.0 - fx) * at(x0, y0 + 1, c) + fx * at(x0 + 1, y0 + 1, c));
+                out[(yo * 2 * w + xo) * 3 + c] = (v + 0.5).floor() as u8;
+            }
+        }
+    }
+    out
+}
+
+/// `InputScale::Two` equals the reference network run on the 2x-upsampled pair, averaged over
+/// 2x2 blocks and halved; warm start and internals live on the upsampled grid.
+#[test]
+fn input_scale_two_is_the_network_on_the_upsampled_pair() {
+    let model = model(&ModelConfig::FAST);
+    let (w, h) = (37, 21);
+    let (l, r) = synthetic_pair(w, h, 5, 3);
+    let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let (l2, r2) = (upsample2x_naive(&l, w, h), upsample2x_naive(&r, w, h));
+    let left2 = ImageRef::new(&l2, 2 * w, 2 * h, 6 * w, PixelFormat::Rgb8).unwrap();
+    let right2 = ImageRef::new(&r2, 2 * w, 2 * h, 6 * w, PixelFormat::Rgb8).unwrap();
+    let cold = reference::forward(&model, &left2, &right2, 3, None);
+    let warm = reference::forward(
+        &model,
+        &left2,
+        &right2,
+        2,
+        Some((&cold.disp_iters[2], &cold.hidden_final)),
+    );
+    let down = |full: &[f32]| -> Vec<f32> {
+        let mut o = vec![0f32; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let i = |yy: usize, xx: usize| full[yy * 2 * w + xx];
+                o[y * w + x] = (i(2 * y, 2 * x)
+                    + i(2 * y, 2 * x + 1)
+                    + i(2 * y + 1, 2 * x)
+                    + i(2 * y + 1, 2 * x + 1))
+                    / 8.0;
+            }
+        }
+        o
+    };
+    let tol = Tolerance::Custom {
+        abs: 2e-3,
+        rel: 2e-3,
+    };
+    for isa in isas() {
+        let mut e = Engine::new(
+            model.clone(),
+            EngineOptions {
+                threads: 2,
+                isa: Some(isa),
+                input_scale: InputScale::Two,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(e.input_scale(), InputScale::Two);
+        let mut out = vec![0.0; w * h];
+        assert!(!e.has_state_for(w, h));
+        let rep = e
+            .infer(left, right, &req(3, WarmStart::Cold), &mut out)
+            .unwrap();
+        assert!(rep.timings.resample > std::time::Duration::ZERO);
+        let int = e.internals().unwrap();
+        let (qh, qw) = quarter_size(2 * h, 2 * w);
+        assert_eq!((int.quarter_height, int.quarter_width), (qh, qw));
+        // Internals against the reference on the upsampled grid (the engine's upsampled output is
+        // not exposed, so its place in `compare` takes the reference's own; the real output is
+        // checked after averaging below).
+        compare(&format!("scale2/{isa}/cold"), int, &cold.disp_full, &cold);
+        assert_close(
+            &format!("scale2/{isa}/cold output"),
+            &out,
+            &down(&cold.disp_full),
+            tol,
+        );
+        assert!(e.has_state_for(w, h));
+        assert!(!e.has_state_for(2 * w, 2 * h));
+        e.infer(left, right, &req(2, WarmStart::Previous), &mut out)
+            .unwrap();
+        assert_close(
+            &format!("scale2/{isa}/warm output"),
+            &out,
+            &down(&warm.disp_full),
+            tol,
+        );
+        // A frame of another size has no previous state, named in input pixels.
+        let (l3, r3) = synthetic_pair(w + 4, h, 5, 4);
+        let left3 = ImageRef::new(&l3, w + 4, h, 3 * (w + 4), PixelFormat::Rgb8).unwrap();
+        let right3 = ImageRef::new(&r3, w + 4, h, 3 * (w + 4), PixelFormat::Rgb8).unwrap();
+        let mut out3 = vec![0.0; (w + 4) * h];
+        let err = e
+            .infer(left3, right3, &req(2, WarmStart::Previous), &mut out3)
+            .unwrap_err();
+        assert_eq!(
+            err,
+            InferError::NoPreviousState {
+                width: w + 4,
+                height: h
+            }
+        );
+    }
+}

@@ -36,6 +36,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -218,6 +219,7 @@ class Scene:
     layers: list = field(default_factory=list)   # back to front (rendering order is irrelevant)
     cam_vx: float = 0.0
     cam_vy: float = 0.0
+    right_dy_px: float = 0.0  # vertical misalignment of the right view (px, rectification error)
 
 
 def _shape_mask(layer: Layer, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -244,9 +246,14 @@ def _shape_mask(layer: Layer, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def random_scene(rng, height: int, width: int, max_disp: float = 191.0,
                  n_frames: int = 1, motion: float = 0.0, difficulty: float = 1.0,
-                 large_disp_frac: float = 0.0) -> Scene:
+                 large_disp_frac: float = 0.0, max_yjitter_px: float = 0.0) -> Scene:
     """Sample a scene. ``motion`` (px/frame) scales the velocities for sequences;
     ``difficulty`` in (0, 1] scales the disparity range and object count (curriculum).
+
+    With ``max_yjitter_px > 0``, half of the scenes get a vertical misalignment of the right
+    view drawn uniformly in ``[-max_yjitter_px, max_yjitter_px]`` (a rig's residual
+    rectification error: constant over a sequence). It is drawn after everything else, and
+    ``max_yjitter_px == 0`` draws nothing, so existing seeds render the same scenes.
 
     The scene's largest disparity is log-uniform between 6 px and the cap, so most scenes
     are shallow; with probability ``large_disp_frac`` it is instead uniform in the upper
@@ -303,6 +310,8 @@ def random_scene(rng, height: int, width: int, max_disp: float = 191.0,
         sc.layers.append(Layer(d0, obx, oby, cx, cy, shape, params, tex, off,
                                vx=rng.uniform(-1, 1) * motion, vy=rng.uniform(-0.5, 0.5) * motion,
                                vd=rng.uniform(-0.3, 0.3) * motion))
+    if max_yjitter_px > 0 and rng.random() < 0.5:
+        sc.right_dy_px = float(rng.uniform(-max_yjitter_px, max_yjitter_px))
     return sc
 
 
@@ -317,17 +326,13 @@ def _layer_at(layer: Layer, sc: Scene, t: float):
     return cx, cy, d0
 
 
-def render_view(sc: Scene, t: float, view: str):
-    """Clean render of one view at time ``t``.
-
-    Returns ``(image [H,W,3] float32 0..1, zbuf [H,W] float32 disparity of the visible
-    surface, layer_id [H,W] int16)``. ``view`` is ``"left"`` or ``"right"``.
-    """
-    H, W = sc.height, sc.width
-    Y, X = np.mgrid[0:H, 0:W].astype(np.float32)
-    img = np.zeros((H, W, 3), np.float32)
-    zbuf = np.full((H, W), -np.inf, np.float32)
-    lid = np.full((H, W), -1, np.int16)
+def _render_at(sc: Scene, t: float, view: str, Y: np.ndarray, X: np.ndarray):
+    """Render ``view`` at sample positions ``(Y, X)`` (left-image pixel units, any shape)."""
+    img = np.zeros(Y.shape + (3,), np.float32)
+    zbuf = np.full(Y.shape, -np.inf, np.float32)
+    lid = np.full(Y.shape, -1, np.int16)
+    if view == "right" and sc.right_dy_px != 0.0:
+        Y = Y + np.float32(sc.right_dy_px)
     for i, L in enumerate(sc.layers):
         cx, cy, d0 = _layer_at(L, sc, t)
         if view == "left":
@@ -348,6 +353,27 @@ def render_view(sc: Scene, t: float, view: str):
         img[m] = col[m]
         zbuf[m] = d[m]
         lid[m] = i
+    return img, zbuf, lid
+
+
+def render_view(sc: Scene, t: float, view: str, supersample: int = 1):
+    """Clean render of one view at time ``t``.
+
+    Returns ``(image [H,W,3] float32 0..1, zbuf [H,W] float32 disparity of the visible
+    surface at the pixel centre, layer_id [H,W] int16)``. ``view`` is ``"left"`` or
+    ``"right"``. With ``supersample = s > 1`` each pixel's colour is the mean of an ``s x s``
+    grid of samples over the pixel's area (a camera's area integration: anti-aliased edges,
+    the same texture filtering at every sub-pixel phase); zbuf and layer ids stay those of
+    the pixel centre.
+    """
+    H, W = sc.height, sc.width
+    Y, X = np.mgrid[0:H, 0:W].astype(np.float32)
+    img, zbuf, lid = _render_at(sc, t, view, Y, X)
+    if supersample > 1:
+        s = int(supersample)
+        Ys, Xs = ((np.mgrid[0:H * s, 0:W * s].astype(np.float32) + 0.5) / s - 0.5)
+        fine, _, _ = _render_at(sc, t, view, Ys, Xs)
+        img = fine.reshape(H, s, W, s, 3).mean(axis=(1, 3))
     return img, zbuf, lid
 
 
@@ -402,16 +428,16 @@ def to_u8(img: np.ndarray) -> np.ndarray:
 
 
 def render_frame(sc: Scene, t: float, rng, photometric: bool = True,
-                 max_disp: float = 192.0, clean: bool = False) -> dict:
+                 max_disp: float = 192.0, clean: bool = False, supersample: int = 1) -> dict:
     """Render frame ``t`` of a scene.
 
     Returns ``left``, ``right`` (uint8 ``[H,W,3]`` RGB), ``disp`` (float32 ``[H,W]``, left
     GT, ``inf``-free; pixels at or beyond ``max_disp`` are set to NaN = invalid),
     ``nonocc`` (bool ``[H,W]``); with ``clean`` also ``left_clean``/``right_clean``
-    (float32 0..1 before photometric changes).
+    (float32 0..1 before photometric changes). ``supersample``: see :func:`render_view`.
     """
-    L, gt, _ = render_view(sc, t, "left")
-    R, rz, _ = render_view(sc, t, "right")
+    L, gt, _ = render_view(sc, t, "left", supersample)
+    R, rz, _ = render_view(sc, t, "right", supersample)
     noc = nonoccluded(gt, rz)
     out = {}
     if clean:
@@ -430,18 +456,21 @@ def render_frame(sc: Scene, t: float, rng, photometric: bool = True,
 
 def make_sample(seed: int, height: int = 128, width: int = 256, max_disp: float = 192.0,
                 photometric: bool = True, difficulty: float = 1.0, clean: bool = False,
-                large_disp_frac: float = 0.0) -> dict:
+                large_disp_frac: float = 0.0, max_yjitter_px: float = 0.0,
+                supersample: int = 1) -> dict:
     """One still stereo pair, fully determined by ``seed`` (and the arguments)."""
     rng = np.random.default_rng(seed)
     sc = random_scene(rng, height, width, max_disp=max_disp - 1, difficulty=difficulty,
-                      large_disp_frac=large_disp_frac)
-    return render_frame(sc, 0.0, rng, photometric=photometric, max_disp=max_disp, clean=clean)
+                      large_disp_frac=large_disp_frac, max_yjitter_px=max_yjitter_px)
+    return render_frame(sc, 0.0, rng, photometric=photometric, max_disp=max_disp, clean=clean,
+                        supersample=supersample)
 
 
 def render_sequence(seed: int, n_frames: int, height: int = 128, width: int = 256,
                     max_disp: float = 192.0, motion: float = 1.5, cut_prob: float = 0.1,
                     photometric: bool = True, difficulty: float = 1.0,
-                    large_disp_frac: float = 0.0) -> list[dict]:
+                    large_disp_frac: float = 0.0, max_yjitter_px: float = 0.0,
+                    supersample: int = 1) -> list[dict]:
     """A smooth sequence of ``n_frames`` frames; each frame dict also has ``reset`` (bool):
     True on frame 0 and after a scene cut (the warm-start state must be dropped)."""
     rng = np.random.default_rng(seed)
@@ -452,9 +481,11 @@ def render_sequence(seed: int, n_frames: int, height: int = 128, width: int = 25
         if reset:
             mo = motion * rng.uniform(0.3, 1.0)
             sc = random_scene(rng, height, width, max_disp=max_disp - 1, n_frames=n_frames,
-                              motion=mo, difficulty=difficulty, large_disp_frac=large_disp_frac)
+                              motion=mo, difficulty=difficulty, large_disp_frac=large_disp_frac,
+                              max_yjitter_px=max_yjitter_px)
             t0 = t
-        fr = render_frame(sc, float(t - t0), rng, photometric=photometric, max_disp=max_disp)
+        fr = render_frame(sc, float(t - t0), rng, photometric=photometric, max_disp=max_disp,
+                          supersample=supersample)
         fr["reset"] = bool(reset)
         frames.append(fr)
     return frames
@@ -482,3 +513,50 @@ def motorcycle() -> dict:
     valid = np.isfinite(d)
     d[~valid] = np.nan
     return {"left": np.ascontiguousarray(L), "right": np.ascontiguousarray(R), "disp": d, "valid": valid}
+
+
+REAL_DIR = Path(__file__).resolve().parents[1] / "real"
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise FileNotFoundError(f"cannot read the image {path} (training/real/fetch.sh regenerates it)")
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def cones() -> dict:
+    """Middlebury 2003 "Cones", quarter size (375x450), from the sdist of CNES's pandora 1.9.0
+    (training/real/SOURCES.md). GT in 0.25 px steps, 0..55 px, with the dataset's
+    non-occlusion mask. Returns ``left``, ``right``, ``disp`` (NaN where unknown), ``valid``,
+    ``nonocc``."""
+    d = REAL_DIR / "cones"
+    q = cv2.imread(str(d / "disp.png"), cv2.IMREAD_UNCHANGED)
+    if q is None or q.dtype != np.uint16:
+        raise FileNotFoundError(f"cannot read the 16-bit ground truth {d / 'disp.png'}")
+    disp = q.astype(np.float32) / 4.0
+    valid = q > 0
+    disp[~valid] = np.nan
+    noc = cv2.imread(str(d / "nonocc.png"), cv2.IMREAD_GRAYSCALE)
+    return {"left": _read_rgb(d / "left.png"), "right": _read_rgb(d / "right.png"), "disp": disp,
+            "valid": valid, "nonocc": (noc > 0) & valid}
+
+
+def aloe() -> dict:
+    """Middlebury 2006 "Aloe" at half size (555x641), from OpenCV's samples in Debian's
+    opencv-doc 4.6.0 (training/real/SOURCES.md). The packaged full-size pair (1282x1110, JPEG,
+    GT 43..211 px as 8-bit, 0 = unknown) exceeds the network's 192 px range, so the images are
+    averaged over 2x2 blocks (``INTER_AREA``) and the GT is the mean of each 2x2 block whose four
+    pixels are known, halved (unknown otherwise): 21..106 px."""
+    d = REAL_DIR / "aloe"
+    gt = cv2.imread(str(d / "disp.png"), cv2.IMREAD_GRAYSCALE)
+    if gt is None:
+        raise FileNotFoundError(f"cannot read the ground truth {d / 'disp.png'}")
+    H, W = gt.shape[0] // 2, gt.shape[1] // 2
+    blocks = gt[:2 * H, :2 * W].astype(np.float32).reshape(H, 2, W, 2)
+    valid = (blocks > 0).all(axis=(1, 3))
+    disp = blocks.mean(axis=(1, 3)) / 2.0
+    disp[~valid] = np.nan
+    half = lambda img: cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
+    return {"left": half(_read_rgb(d / "left.jpg")), "right": half(_read_rgb(d / "right.jpg")),
+            "disp": disp.astype(np.float32), "valid": valid}

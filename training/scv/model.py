@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -362,3 +363,34 @@ class ScvStereo(nn.Module):
 
 def count_params(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+def upsample2x_u8(img: np.ndarray) -> np.ndarray:
+    """``[H, W, C]`` uint8 upsampled 2x in both directions, as the Rust engine's
+    ``InputScale::Two`` does (kernels/src/image.rs): output pixel ``(X, Y)`` samples the input
+    bilinearly at ``(X / 2 - 1/4, Y / 2 - 1/4)`` with replicate padding (OpenCV's
+    ``INTER_LINEAR`` grid) in exact integer arithmetic, weights 9/16, 3/16, 3/16, 1/16, rounded
+    half up."""
+    if img.dtype != np.uint8 or img.ndim != 3:
+        raise ValueError(f"expected an [H, W, C] uint8 image, got {img.dtype} {img.shape}")
+    a = img.astype(np.uint32)
+    H, W, C = a.shape
+    up = np.concatenate([a[:1], a[:-1]], 0)
+    down = np.concatenate([a[1:], a[-1:]], 0)
+    v = np.empty((2 * H, W, C), np.uint32)
+    v[0::2] = 3 * a + up
+    v[1::2] = 3 * a + down
+    left = np.concatenate([v[:, :1], v[:, :-1]], 1)
+    right = np.concatenate([v[:, 1:], v[:, -1:]], 1)
+    out = np.empty((2 * H, 2 * W, C), np.uint32)
+    out[:, 0::2] = (3 * v + left + 8) >> 4
+    out[:, 1::2] = (3 * v + right + 8) >> 4
+    return out.astype(np.uint8)
+
+
+def downsample2x_disparity(disp: np.ndarray) -> np.ndarray:
+    """``[2H, 2W]`` disparity in upsampled pixels -> ``[H, W]`` in input pixels: the mean of
+    each 2x2 block, halved (the engine's ``InputScale::Two`` output)."""
+    H, W = disp.shape[0] // 2, disp.shape[1] // 2
+    return disp[:2 * H, :2 * W].reshape(H, 2, W, 2).mean(axis=(1, 3)) * 0.5
+

@@ -93,3 +93,50 @@ def test_motorcycle_pair_available():
     assert m["disp"].shape == (500, 741)
     assert 0.8 < m["valid"].mean() < 1.0
     assert 0 < np.nanmin(m["disp"]) and np.nanmax(m["disp"]) < 100
+
+
+def test_real_pairs_load_with_their_documented_sizes_and_ranges():
+    c = sd.cones()
+    assert c["left"].shape == (375, 450, 3) and c["left"].dtype == np.uint8
+    assert c["right"].shape == c["left"].shape
+    gt = c["disp"][c["valid"]]
+    assert 5.0 <= gt.min() and gt.max() <= 55.0
+    assert np.all(gt * 4 == np.round(gt * 4))            # quarter-pixel steps
+    assert 0.8 < c["nonocc"].mean() < c["valid"].mean()
+    a = sd.aloe()
+    assert a["left"].shape == (555, 641, 3) and a["right"].shape == (555, 641, 3)
+    gt = a["disp"][a["valid"]]
+    assert 21.0 <= gt.min() and gt.max() <= 106.0 and 0.9 < a["valid"].mean()
+    assert np.all(np.isnan(a["disp"][~a["valid"]]))
+
+
+def test_realism_options_keep_seeds_and_do_what_they_say():
+    base = sd.make_sample(sd.train_seed(7), 64, 128)
+    same = sd.make_sample(sd.train_seed(7), 64, 128, max_yjitter_px=0.0, supersample=1)
+    for k in ("left", "right", "disp"):
+        np.testing.assert_array_equal(np.nan_to_num(base[k]), np.nan_to_num(same[k]))
+    # Supersampling: same scene and GT; each pixel is the mean of the s x s samples over its area.
+    rng = np.random.default_rng(sd.train_seed(3))
+    sc = sd.random_scene(rng, 32, 48)
+    img1, z1, _ = sd.render_view(sc, 0.0, "left")
+    img2, z2, _ = sd.render_view(sc, 0.0, "left", supersample=2)
+    np.testing.assert_array_equal(z1, z2)
+    Y, X = np.mgrid[0:64, 0:96].astype(np.float32)
+    fine, _, _ = sd._render_at(sc, 0.0, "left", (Y + 0.5) / 2 - 0.5, (X + 0.5) / 2 - 0.5)
+    np.testing.assert_allclose(img2, fine.reshape(32, 2, 48, 2, 3).mean(axis=(1, 3)), atol=1e-6)
+    assert np.abs(img1 - img2).mean() > 1e-3
+    # Vertical misalignment: about half of the scenes, within the bound; the right view moves,
+    # the left view and the GT do not.
+    dys = []
+    for i in range(200):
+        r = np.random.default_rng(sd.train_seed(i))
+        dys.append(sd.random_scene(r, 16, 32, max_yjitter_px=0.6).right_dy_px)
+    dys = np.array(dys)
+    assert 0.35 < (dys != 0).mean() < 0.65 and np.abs(dys).max() <= 0.6
+    sc.right_dy_px = 0.0
+    r0 = sd.render_view(sc, 0.0, "right")[0]
+    sc.right_dy_px = 1.0
+    r1 = sd.render_view(sc, 0.0, "right")[0]
+    l1 = sd.render_view(sc, 0.0, "left")[0]
+    np.testing.assert_array_equal(l1, img1)
+    np.testing.assert_allclose(r1[:-2], r0[1:-1], atol=1e-5)   # row y shows the scene at y + 1

@@ -1,9 +1,11 @@
 """Model-level contract: padding/cropping, convex upsampling, warm start."""
 import numpy as np
+import pytest
 import torch
 
 from scv.config import ScvConfig, preset
-from scv.model import ScvStereo, convex_upsample, pad_to_multiple, splat
+from scv.model import (ScvStereo, convex_upsample, downsample2x_disparity,
+                       pad_to_multiple, splat, upsample2x_u8)
 
 
 def small_model(seed=0, **kw):
@@ -122,3 +124,32 @@ def test_training_mode_upsamples_every_iteration_and_presets_build():
     for name in ("fast", "accurate", "paper"):
         cfg = preset(name)
         assert ScvConfig.from_json(cfg.to_json()) == cfg
+
+
+def test_upsample2x_u8_is_bilinear_on_the_opencv_grid():
+    """Bilinear samples at (X/2 - 1/4, Y/2 - 1/4) with replicate padding, rounded half up (the
+    Rust engine's InputScale::Two computes the same bytes: kernels/src/image.rs)."""
+    rng = np.random.default_rng(3)
+    for h, w, c in [(1, 1, 3), (5, 3, 3), (4, 7, 1)]:
+        img = rng.integers(0, 256, (h, w, c), dtype=np.uint8)
+        out = upsample2x_u8(img)
+        assert out.shape == (2 * h, 2 * w, c) and out.dtype == np.uint8
+        f = img.astype(np.float64)
+        for yo in range(2 * h):
+            for xo in range(2 * w):
+                sx, sy = xo / 2 - 0.25, yo / 2 - 0.25
+                x0, y0 = int(np.floor(sx)), int(np.floor(sy))
+                fx, fy = sx - x0, sy - y0
+                at = lambda x, y: f[min(max(y, 0), h - 1), min(max(x, 0), w - 1)]
+                v = (1 - fy) * ((1 - fx) * at(x0, y0) + fx * at(x0 + 1, y0)) \
+                    + fy * ((1 - fx) * at(x0, y0 + 1) + fx * at(x0 + 1, y0 + 1))
+                np.testing.assert_array_equal(out[yo, xo], np.floor(v + 0.5).astype(np.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        upsample2x_u8(np.zeros((2, 2, 3), np.float32))
+
+
+def test_downsample2x_disparity_averages_blocks_and_halves():
+    d = np.arange(24, dtype=np.float32).reshape(4, 6)
+    out = downsample2x_disparity(d)
+    assert out.shape == (2, 3)
+    assert out[1, 2] == pytest.approx((d[2, 4] + d[2, 5] + d[3, 4] + d[3, 5]) / 8)

@@ -98,6 +98,7 @@ fn main() -> anyhow::Result<()> {
                     isa: Some(isa),
                     thread_name: "scv-bench".into(),
                     direct_convolutions,
+                    ..Default::default()
                 },
             )?;
             let cold = InferRequest {

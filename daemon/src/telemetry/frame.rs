@@ -79,7 +79,7 @@ impl FrameRecord {
         self.set_residuals(frame.report.residuals());
         let t = &frame.report.timings;
         self.timings = StageTimings {
-            encoder: Some(t.encode + t.context),
+            encoder: Some(t.resample + t.encode + t.context),
             cost_volume: Some(t.cost_volume),
             iterations: Some(t.iterations),
             upsampling: Some(t.upsample),
