@@ -324,6 +324,78 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
+    #[derive(Debug, clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: InferArgs,
+    }
+
+    /// `--input-scale 2` end to end on the shipped `fast` model: the output has the input's size
+    /// and is finite; `--input-scale 3` is refused by name.
+    #[test]
+    fn input_scale_two_runs_end_to_end_and_three_is_refused() {
+        use clap::Parser;
+        let dir = std::env::temp_dir().join(format!("scvd-infer-scale-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (w, h) = (48u32, 32u32);
+        // A textured pair with a 4 px shift.
+        let texture = |x: u32, y: u32| -> [u8; 3] {
+            let v = (x.wrapping_mul(2_654_435_761) ^ y.wrapping_mul(40_503)) >> 7;
+            [
+                (v & 255) as u8,
+                ((v >> 8) & 255) as u8,
+                ((v >> 16) & 255) as u8,
+            ]
+        };
+        let l: Vec<u8> = (0..h)
+            .flat_map(|y| (0..w).flat_map(move |x| texture(x + 4, y)))
+            .collect();
+        let r: Vec<u8> = (0..h)
+            .flat_map(|y| (0..w).flat_map(move |x| texture(x, y)))
+            .collect();
+        let (lp, rp, out) = (dir.join("l.png"), dir.join("r.png"), dir.join("d.npy"));
+        image::RgbImage::from_raw(w, h, l)
+            .unwrap()
+            .save(&lp)
+            .unwrap();
+        image::RgbImage::from_raw(w, h, r)
+            .unwrap()
+            .save(&rp)
+            .unwrap();
+        let model = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/fast.safetensors");
+        let argv = |scale: &str| {
+            vec![
+                "infer".to_owned(),
+                "--left".into(),
+                lp.display().to_string(),
+                "--right".into(),
+                rp.display().to_string(),
+                "--output".into(),
+                out.display().to_string(),
+                "--model".into(),
+                model.into(),
+                "--threads".into(),
+                "1".into(),
+                "--input-scale".into(),
+                scale.into(),
+            ]
+        };
+        let err = Cli::try_parse_from(argv("3")).unwrap_err().to_string();
+        assert!(err.contains("must be 1 or 2"), "{err}");
+        run(Cli::try_parse_from(argv("2")).unwrap().args).unwrap();
+        let bytes = std::fs::read(&out).unwrap();
+        let hlen = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+        let header = std::str::from_utf8(&bytes[10..10 + hlen]).unwrap();
+        assert!(header.contains(&format!("({h}, {w})")), "{header}");
+        let values: Vec<f32> = bytes[10 + hlen..]
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        assert_eq!(values.len(), (w * h) as usize);
+        assert!(values.iter().all(|v| v.is_finite()));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
     #[test]
     fn npy_header_is_aligned_and_parsable() {
         let out = encode_output(&OutputKind::Npy, &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 3, 2).unwrap();
