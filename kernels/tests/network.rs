@@ -571,8 +571,11 @@ fn input_scale_two_is_the_network_on_the_upsampled_pair() {
         );
         assert!(e.has_state_for(w, h));
         assert!(!e.has_state_for(2 * w, 2 * h));
+        let scratch = e.scratch_bytes();
         e.infer(left, right, &req(2, WarmStart::Previous), &mut out)
             .unwrap();
+        // The upsampled pair and output are sized once per frame size, like the rest.
+        assert_eq!(e.scratch_bytes(), scratch);
         assert_close(
             &format!("scale2/{isa}/warm output"),
             &out,
