@@ -272,7 +272,33 @@ def eval_more_real(models, iters=8):
                 r["nonocc"] = disparity_metrics(d, p["disp"], noc)
             res[name][k] = r
         res[name]["_size"] = p["left"].shape[:2]
+        res[name]["_pair"] = p
+        res[name]["_preds"] = {k: d for k, (d, _) in preds.items()}
     return res
+
+
+def real_pairs_figure(outdir, more_res):
+    """One row per pair of ``MORE_REAL``: left image, GT, then every method's disparity."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = list(more_res.items())
+    ncol = 2 + len(rows[0][1]["_preds"])
+    fig, axs = plt.subplots(len(rows), ncol, figsize=(2.6 * ncol, 2.3 * len(rows)), dpi=90, squeeze=False)
+    for r, (name, res) in enumerate(rows):
+        p = res["_pair"]
+        vmax = float(np.nanmax(p["disp"]))
+        panels = [(f"{name}: left", p["left"]), ("ground truth", p["disp"])]
+        panels += [("StereoSGBM (filled)" if k == "sgbm" else k, d) for k, d in res["_preds"].items()]
+        for a, (t, im) in zip(axs[r], panels):
+            a.imshow(im, cmap=None if im.ndim == 3 else "magma", vmin=0, vmax=vmax)
+            a.set_title(t, fontsize=8)
+            a.axis("off")
+    fig.tight_layout()
+    outdir.mkdir(parents=True, exist_ok=True)
+    fig.savefig(outdir / "real_pairs.png")
+    plt.close(fig)
+    return "real_pairs.png"
 
 
 def ablations(model_names):
@@ -569,6 +595,7 @@ def main(argv=None):
              "(`training/real/fetch.sh`, sources and licences in `training/real/SOURCES.md`). Not used in "
              "training, for validation or for choosing weights. SGBM with the same settings as above "
              "(numDisparities 64 on Cones, 112 on Aloe), filled. 8 iterations, cold.\n")
+    L.append(f"![real pairs](accuracy/{real_pairs_figure(asset_dir, more_res)})\n")
     for name, (_, _, desc) in MORE_REAL.items():
         r = more_res[name]
         has_noc = "nonocc" in r["sgbm"]
@@ -709,7 +736,9 @@ def main(argv=None):
     args.out.write_text("\n".join(L) + "\n")
     if args.json:
         args.json.write_text(json.dumps({"stills": still_res, "curves": curves, "sequences": seq_res,
-                                         "real": real_res, "torch_ms": torch_ms, "more_real": more_res,
+                                         "real": real_res, "torch_ms": torch_ms,
+                                         "more_real": {p: {k: v for k, v in r.items() if not k.startswith("_")}
+                                                       for p, r in more_res.items()},
                                          "input_scale_2": {n: {k: v for k, v in r.items() if k != "real_pred"}
                                                            for n, r in s2_res.items()}}, indent=1, default=float))
     print(f"wrote {args.out} ({time.time() - t_start:.0f} s)")
