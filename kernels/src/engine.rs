@@ -734,21 +734,22 @@ impl Engine {
         t_start: Instant,
     ) -> Result<InferReport, InferError> {
         let (width, height) = (left.width(), left.height());
-        let stride = crate::image::upsampled_stride(width, left.format());
+        let l_stride = crate::image::upsampled_stride(width, left.format());
+        let r_stride = crate::image::upsampled_stride(width, right.format());
         let t = Instant::now();
+        // Taken out of `self` for the call below and put back whatever it returns.
         let mut up_left = std::mem::take(&mut self.up_left);
         let mut up_right = std::mem::take(&mut self.up_right);
         let mut up_out = std::mem::take(&mut self.up_out);
-        up_left.resize(stride * 2 * height, 0);
-        up_right.resize(
-            crate::image::upsampled_stride(width, right.format()) * 2 * height,
-            0,
-        );
+        up_left.resize(l_stride * 2 * height, 0);
+        up_right.resize(r_stride * 2 * height, 0);
         up_out.resize(4 * width * height, 0.0);
         let band = band_rows(2 * height, self.threads).max(2);
         self.pool.install(|| {
-            for (img, dst) in [(left, &mut up_left), (right, &mut up_right)] {
-                let row_bytes = crate::image::upsampled_stride(width, img.format());
+            for (img, dst, row_bytes) in [
+                (left, &mut up_left, l_stride),
+                (right, &mut up_right, r_stride),
+            ] {
                 dst.par_chunks_mut(band * row_bytes)
                     .enumerate()
                     .for_each(|(i, chunk)| {
@@ -760,8 +761,7 @@ impl Engine {
         });
         let mut resample = t.elapsed();
         let result = (|| {
-            let l = ImageRef::new(&up_left, 2 * width, 2 * height, stride, left.format())?;
-            let r_stride = crate::image::upsampled_stride(width, right.format());
+            let l = ImageRef::new(&up_left, 2 * width, 2 * height, l_stride, left.format())?;
             let r = ImageRef::new(&up_right, 2 * width, 2 * height, r_stride, right.format())?;
             let mut report = self.infer_native(l, r, request, &mut up_out, t_start)?;
             let t = Instant::now();
