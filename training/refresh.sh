@@ -14,7 +14,7 @@ run="training/runs/$name"
 # Snapshot the checkpoint first: the background run rewrites ckpt.pt atomically every few minutes.
 cp "$run/ckpt.pt" "$run/ckpt.snapshot.tmp"
 (cd training && "$VENV/bin/python" -m scv.export --ckpt "runs/$name/ckpt.snapshot.tmp" \
-    --out "../models/$name.safetensors" --which "${WHICH:-best}")
+    --out "../models/$name.safetensors" --which "${WHICH:-best}" --name "$name")
 rm -f "$run/ckpt.snapshot.tmp"
 if [ "$name" = "fast" ]; then
   "$VENV/bin/python" tests/fixtures/make_fixtures.py
