@@ -645,6 +645,11 @@ def main(argv=None):
         b_r = still_res["sgbm"]["bad3"] / max(still_res[n]["bad3"], 1e-9)
         L.append(f"| synthetic EPE and bad-3 >= 2x better than SGBM | {n} | {e_r:.2f}x / {b_r:.2f}x | "
                  f"{'yes' if min(e_r, b_r) >= 2 else 'no'} |")
+        q2 = s2_res[n]["stills"]
+        e_r2 = still_res["sgbm"]["epe"] / q2["epe"]
+        b_r2 = still_res["sgbm"]["bad3"] / max(q2["bad3"], 1e-9)
+        L.append(f"| synthetic EPE and bad-3 >= 2x better than SGBM, at input scale 2 | {n} | {e_r2:.2f}x / "
+                 f"{b_r2:.2f}x | {'yes' if min(e_r2, b_r2) >= 2 else 'no'} |")
         # `accurate` must beat SGBM in EPE and bad-2 on real pairs; `fast` in EPE (bad-2 as close
         # as it gets). One row per input scale, over the three real pairs.
         for scale in (1, 2):
@@ -708,6 +713,22 @@ def main(argv=None):
              "to step 26,225) passed the same rule: held-out EPE 2.66 -> 2.51, bad-2 10.9 -> 10.9%, "
              "motorcycle 1.56 -> 1.57 / 12.1 -> 11.9%, sequences warm 2 vs cold 8 -4.2%: shipped (the "
              "`fast` run's log holds it after step 24,214).\n")
+    L.append("Then (2026-12-14, session 6) both were fine-tuned on more camera-like renders: "
+             "`--supersample 2` (each pixel the mean of 2x2 samples over its area: anti-aliased edges and "
+             "the same texture filtering at every sub-pixel phase) and `--max-yjitter-px 0.6` (half of the "
+             "scenes with the right view shifted vertically by up to 0.6 px, a residual rectification "
+             "error; the motorcycle pair's error rises from bad-1 22% to 25-37% when its right image is "
+             "shifted by 0.5 px), each with its model's large-disparity share (fast 0.15, accurate 0.4), "
+             "the lr restarted at 1.2e-4 x the schedule and decayed by cosine again (fast from step 26,225 "
+             "over 2,600 steps, accurate from 17,670 over 1,800; 95 min each, side by side on the 2 cores). "
+             "The rule, fixed before evaluating (`training/runs/RULE-2026-12-14.txt`): a model takes the "
+             "fine-tuned weights only if its held-out synthetic EPE is at most 3% worse and its motorcycle "
+             "EPE improves; Cones and Aloe were not used. `eval.py` comparison (08:50-08:53): `accurate` "
+             "(step 19,894, 10.93 h) synthetic 2.05 -> 1.98 EPE, bad-2 8.9 -> 8.7%, motorcycle 1.533 -> "
+             "1.521 (bad-2 12.1 -> 12.2%), Aloe 1.86 -> 1.62, Cones 1.09 -> 1.08, warm 2 vs cold 8 -2.3%: "
+             "shipped (the table above; the `accurate` run's log holds it after step 17,670); `fast` "
+             "(step 29,291) synthetic 2.51 -> 2.59 (+3.2%), motorcycle 1.568 -> 1.579: not shipped, kept "
+             "as the ablation run `fast-real`.\n")
     abl = ablations(list(models))
     if abl:
         L.append("## Ablations (same data stream, seeds and schedule; compared at equal steps)\n")
