@@ -301,6 +301,12 @@ def real_pairs_figure(outdir, more_res):
     return "real_pairs.png"
 
 
+def train_defaults() -> dict:
+    """Every ``train.py`` flag with its default value."""
+    import train
+    return vars(train.build_parser().parse_args([]))
+
+
 def ablations(model_names):
     """Rows comparing every other run in training/runs with its model's run at the same step."""
     rows = []
@@ -321,8 +327,10 @@ def ablations(model_names):
         b = base_vals.get(v["step"])
         base_start = next((json.loads(x) for x in (runs / base / "log.jsonl").read_text().splitlines()
                            if '"start"' in x), None)
+        # Flags the base run predates count with their defaults.
+        base_args = {**train_defaults(), **(base_start["args"] if base_start else {})}
         diff = {k: val for k, val in start["args"].items()
-                if base_start and base_start["args"].get(k) != val and k not in ("name", "minutes", "max_steps",
+                if base_start and base_args.get(k) != val and k not in ("name", "minutes", "max_steps",
                                                                                   "val_minutes", "ckpt_minutes",
                                                                                   "resume", "no_progress")}
         flags = ", ".join(f"{k}={val}" for k, val in diff.items()) or "-"
@@ -728,7 +736,10 @@ def main(argv=None):
              "1.521 (bad-2 12.1 -> 12.2%), Aloe 1.86 -> 1.62, Cones 1.09 -> 1.08, warm 2 vs cold 8 -2.3%: "
              "shipped (the table above; the `accurate` run's log holds it after step 17,670); `fast` "
              "(step 29,291) synthetic 2.51 -> 2.59 (+3.2%), motorcycle 1.568 -> 1.579: not shipped, kept "
-             "as the ablation run `fast-real`.\n")
+             "as the ablation run `fast-real`. A shorter `fast` fine-tune with the vertical misalignment "
+             "alone (`--max-yjitter-px 0.5`, no supersampling, 2 torch threads, decay over 2,000 steps "
+             "from 26,225 to step 28,550, 30 min; same rule, fixed before it ran) gave synthetic 2.51 -> "
+             "2.62, motorcycle 1.568 -> 1.571: not shipped, kept as `fast-jitter`.\n")
     abl = ablations(list(models))
     if abl:
         L.append("## Ablations (same data stream, seeds and schedule; compared at equal steps)\n")

@@ -167,7 +167,8 @@ def trim_log(log_path: Path, step: int) -> int:
     return len(lines) - len(keep)
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``train.py`` (also read by eval.py for the flags' defaults)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="fast", help="preset: fast, accurate, paper")
     ap.add_argument("--name", default=None, help="run name (default: the preset name)")
@@ -211,7 +212,11 @@ def main(argv=None):
     ap.add_argument("--ckpt-minutes", type=float, default=3.0)
     ap.add_argument("--log-every", type=int, default=25)
     ap.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
 
     torch.set_num_threads(args.threads)
     cfg = preset(args.config)
