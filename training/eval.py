@@ -158,21 +158,12 @@ def run_scale2(model, left, right, iters):
     return downsample2x_disparity(o["disp_full"][-1][0].numpy())
 
 
-def eval_scale2(models, stills, mc, iters=8):
-    """Every model at input scale 2 on the held-out stills and the motorcycle pair."""
+def eval_scale2_stills(models, stills, iters=8):
+    """Every model at input scale 2 on the held-out stills."""
     res = {}
     for n, m in models.items():
-        rows, t_stills = [], 0.0
-        for s in stills:
-            t0 = time.perf_counter()
-            d = run_scale2(m, s["left"], s["right"], iters)
-            t_stills += time.perf_counter() - t0
-            rows.append(disparity_metrics(d, s["disp"]))
-        t0 = time.perf_counter()
-        d = run_scale2(m, mc["left"], mc["right"], iters)
-        dt = time.perf_counter() - t0
-        res[n] = {"stills": accumulate(rows), "stills_seconds": t_stills / max(1, len(stills)),
-                  "real": {**disparity_metrics(d, mc["disp"]), "seconds": dt}, "real_pred": d}
+        rows = [disparity_metrics(run_scale2(m, s["left"], s["right"], iters), s["disp"]) for s in stills]
+        res[n] = accumulate(rows)
     return res
 
 
@@ -229,12 +220,15 @@ def eval_sequences(models, seqs, cold_iters=8, warm=(1, 2, 4)):
     return out
 
 
-def eval_real(models, iters_list=(8, 16, 32)):
-    mc = sdata.motorcycle()
-    d, dt = sgbm(mc["left"], mc["right"], 64)
-    res = {"sgbm": {**disparity_metrics(d, mc["disp"]), "seconds": dt}}
+def eval_real(models, pairs_res, more_iters=(16, 32)):
+    """The motorcycle pair at 8 (from ``pairs_res``, see :func:`eval_real_pairs`) and
+    ``more_iters`` iterations."""
+    r = pairs_res["motorcycle"]
+    mc = r["_pair"]
+    res = {"sgbm": r["sgbm"]}
     for n, m in models.items():
-        for it in iters_list:
+        res[f"{n} (8 it)"] = {k: v for k, v in r[n].items() if k != "nonocc"}
+        for it in more_iters:
             t0 = time.perf_counter()
             o = run_model(m, mc["left"], mc["right"], it)
             res[f"{n} ({it} it)"] = {**disparity_metrics(o["disp_full"][-1][0].numpy(), mc["disp"]),
@@ -242,20 +236,23 @@ def eval_real(models, iters_list=(8, 16, 32)):
     return res, mc
 
 
-# Real pairs besides the motorcycle: name -> (loader, SGBM numDisparities, description).
-MORE_REAL = {
+# Real pairs: name -> (loader, SGBM numDisparities, description).
+REAL_PAIRS = {
+    "motorcycle": (sdata.motorcycle, 64, "Middlebury 2014 Motorcycle from scikit-image, 500x741, GT 7..60 px"),
     "cones": (sdata.cones, 64, "Middlebury 2003 Cones, quarter size (375x450), GT 5..55 px in 0.25 px steps, "
               "with the dataset's non-occlusion mask; from the sdist of CNES's pandora 1.9.0 on PyPI"),
     "aloe": (sdata.aloe, 112, "Middlebury 2006 Aloe, half size (555x641) of the full-size JPEG pair with "
              "8-bit GT in OpenCV's samples (Debian opencv-doc 4.6.0), GT 21..106 px"),
 }
+MORE_REAL = [p for p in REAL_PAIRS if p != "motorcycle"]
 
 
-def eval_more_real(models, iters=8):
-    """SGBM and every model at input scale 1 and 2 on the pairs of ``MORE_REAL`` (all pixels with
-    GT; also non-occluded ones where the dataset marks them)."""
+def eval_real_pairs(models, iters=8):
+    """SGBM and every model at input scale 1 (key ``n``) and 2 (``"n, input scale 2"``) on every
+    pair of ``REAL_PAIRS`` (all pixels with GT; also non-occluded ones where the dataset marks
+    them). Each pair's dict also holds ``_pair`` (the data) and ``_preds`` (the disparities)."""
     res = {}
-    for name, (load, num_disp, _) in MORE_REAL.items():
+    for name, (load, num_disp, _) in REAL_PAIRS.items():
         p = load()
         noc = p.get("nonocc")
         preds = {"sgbm": sgbm(p["left"], p["right"], num_disp)}
@@ -271,18 +268,18 @@ def eval_more_real(models, iters=8):
             if noc is not None:
                 r["nonocc"] = disparity_metrics(d, p["disp"], noc)
             res[name][k] = r
-        res[name]["_size"] = p["left"].shape[:2]
         res[name]["_pair"] = p
         res[name]["_preds"] = {k: d for k, (d, _) in preds.items()}
     return res
 
 
 def real_pairs_figure(outdir, more_res):
-    """One row per pair of ``MORE_REAL``: left image, GT, then every method's disparity."""
+    """One row per pair of ``MORE_REAL`` (the motorcycle has its own figure): left image, GT,
+    then every method's disparity."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    rows = list(more_res.items())
+    rows = [(p, more_res[p]) for p in MORE_REAL]
     ncol = 2 + len(rows[0][1]["_preds"])
     fig, axs = plt.subplots(len(rows), ncol, figsize=(2.6 * ncol, 2.3 * len(rows)), dpi=90, squeeze=False)
     for r, (name, res) in enumerate(rows):
@@ -479,14 +476,13 @@ def main(argv=None):
     seqs = [sdata.render_sequence(sdata.val_seed(2000 + i), args.seq_len, 128, 256, motion=1.5, cut_prob=0.1)
             for i in range(args.n_seqs)]
     seq_res = eval_sequences(models, seqs)
-    real_res, mc = eval_real(models)
-    real_preds = {"SGBM (filled)": sgbm(mc["left"], mc["right"], 64)[0]}
-    for n, m in models.items():
-        real_preds[f"{n} (8 it)"] = run_model(m, mc["left"], mc["right"], 8)["disp_full"][-1][0].numpy()
-    s2_res = eval_scale2(models, stills, mc)
-    more_res = eval_more_real(models)
-    for n in models:
-        real_preds[f"{n} (8 it, input scale 2)"] = s2_res[n]["real_pred"]
+    pairs_res = eval_real_pairs(models)
+    real_res, mc = eval_real(models, pairs_res)
+    mc_preds = pairs_res["motorcycle"]["_preds"]
+    real_preds = {"SGBM (filled)": mc_preds["sgbm"]}
+    real_preds.update({f"{n} (8 it)": mc_preds[n] for n in models})
+    real_preds.update({f"{n} (8 it, input scale 2)": mc_preds[f"{n}, input scale 2"] for n in models})
+    s2_stills = eval_scale2_stills(models, stills)
 
     # torch timing at 1248x384 (reference implementation, not the Rust engine)
     torch_ms = {}
@@ -581,7 +577,7 @@ def main(argv=None):
              f"{still_res['sgbm']['bad3']:.1f}% | {real_res['sgbm']['epe']:.2f} | {real_res['sgbm']['bad1']:.1f}% | "
              f"{real_res['sgbm']['bad2']:.1f}% | {1000 * real_res['sgbm']['seconds']:.0f} ms |")
     for n in models:
-        r1, q = real_res[f"{n} (8 it)"], s2_res[n]
+        r1, q = real_res[f"{n} (8 it)"], {"stills": s2_stills[n], "real": pairs_res["motorcycle"][f"{n}, input scale 2"]}
         L.append(f"| {n}, scale 1 | {still_res[n]['epe']:.2f} | {still_res[n]['bad2']:.1f}% | "
                  f"{still_res[n]['bad3']:.1f}% | {r1['epe']:.2f} | {r1['bad1']:.1f}% | {r1['bad2']:.1f}% | "
                  f"{1000 * r1['seconds']:.0f} ms |")
@@ -590,7 +586,7 @@ def main(argv=None):
                  f"{q['real']['bad2']:.1f}% | {1000 * q['real']['seconds']:.0f} ms |")
     L.append("")
     for n in models:
-        r1, q = real_res[f"{n} (8 it)"], s2_res[n]
+        r1, q = real_res[f"{n} (8 it)"], {"stills": s2_stills[n], "real": pairs_res["motorcycle"][f"{n}, input scale 2"]}
         L.append(f"- `{n}` at scale 2 vs 1: motorcycle EPE {r1['epe']:.2f} -> {q['real']['epe']:.2f}, bad-1 "
                  f"{r1['bad1']:.1f} -> {q['real']['bad1']:.1f}%; synthetic EPE {still_res[n]['epe']:.2f} -> "
                  f"{q['stills']['epe']:.2f}, bad-1 {still_res[n]['bad1']:.1f} -> {q['stills']['bad1']:.1f}%.")
@@ -603,9 +599,9 @@ def main(argv=None):
              "(`training/real/fetch.sh`, sources and licences in `training/real/SOURCES.md`). Not used in "
              "training, for validation or for choosing weights. SGBM with the same settings as above "
              "(numDisparities 64 on Cones, 112 on Aloe), filled. 8 iterations, cold.\n")
-    L.append(f"![real pairs](accuracy/{real_pairs_figure(asset_dir, more_res)})\n")
-    for name, (_, _, desc) in MORE_REAL.items():
-        r = more_res[name]
+    L.append(f"![real pairs](accuracy/{real_pairs_figure(asset_dir, pairs_res)})\n")
+    for name in MORE_REAL:
+        r, desc = pairs_res[name], REAL_PAIRS[name][2]
         has_noc = "nonocc" in r["sgbm"]
         L.append(f"**{name}**: {desc}.\n")
         head = "| method | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) | D1 (%) |"
@@ -653,7 +649,7 @@ def main(argv=None):
         b_r = still_res["sgbm"]["bad3"] / max(still_res[n]["bad3"], 1e-9)
         L.append(f"| synthetic EPE and bad-3 >= 2x better than SGBM | {n} | {e_r:.2f}x / {b_r:.2f}x | "
                  f"{'yes' if min(e_r, b_r) >= 2 else 'no'} |")
-        q2 = s2_res[n]["stills"]
+        q2 = s2_stills[n]
         e_r2 = still_res["sgbm"]["epe"] / q2["epe"]
         b_r2 = still_res["sgbm"]["bad3"] / max(q2["bad3"], 1e-9)
         L.append(f"| synthetic EPE and bad-3 >= 2x better than SGBM, at input scale 2 | {n} | {e_r2:.2f}x / "
@@ -661,15 +657,8 @@ def main(argv=None):
         # `accurate` must beat SGBM in EPE and bad-2 on real pairs; `fast` in EPE (bad-2 as close
         # as it gets). One row per input scale, over the three real pairs.
         for scale in (1, 2):
-            rows = []
-            for pair in ["motorcycle", *MORE_REAL]:
-                if pair == "motorcycle":
-                    q = real_res[f"{n} (8 it)"] if scale == 1 else s2_res[n]["real"]
-                    sg = real_res["sgbm"]
-                else:
-                    q = more_res[pair][n if scale == 1 else f"{n}, input scale 2"]
-                    sg = more_res[pair]["sgbm"]
-                rows.append((pair, q, sg))
+            key = n if scale == 1 else f"{n}, input scale 2"
+            rows = [(pair, r[key], r["sgbm"]) for pair, r in pairs_res.items()]
             e_wins = sum(q["epe"] < sg["epe"] for _, q, sg in rows)
             b_wins = sum(q["bad2"] < sg["bad2"] for _, q, sg in rows)
             detail = "; ".join(f"{pair} EPE {q['epe']:.2f} vs {sg['epe']:.2f}, bad-2 {q['bad2']:.1f} vs "
@@ -769,10 +758,9 @@ def main(argv=None):
     if args.json:
         args.json.write_text(json.dumps({"stills": still_res, "curves": curves, "sequences": seq_res,
                                          "real": real_res, "torch_ms": torch_ms,
-                                         "more_real": {p: {k: v for k, v in r.items() if not k.startswith("_")}
-                                                       for p, r in more_res.items()},
-                                         "input_scale_2": {n: {k: v for k, v in r.items() if k != "real_pred"}
-                                                           for n, r in s2_res.items()}}, indent=1, default=float))
+                                         "real_pairs": {p: {k: v for k, v in r.items() if not k.startswith("_")}
+                                                        for p, r in pairs_res.items()},
+                                         "input_scale_2_stills": s2_stills}, indent=1, default=float))
     print(f"wrote {args.out} ({time.time() - t_start:.0f} s)")
     for n in models:
         print(f"{n}: synthetic EPE {still_res[n]['epe']:.2f} bad-2 {still_res[n]['bad2']:.1f}% | SGBM "

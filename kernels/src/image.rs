@@ -226,66 +226,33 @@ pub(crate) fn downsample2x_disparity_rows(src: &[f32], width: usize, dst: &mut [
 mod tests {
     use super::*;
 
-    /// The 2x upsampling from its definition: bilinear samples at `(X / 2 - 1/4, Y / 2 - 1/4)`
-    /// with replicate padding, in floating point, rounded half up.
+    /// The 2x upsampling against its definition (`reference::upsample2x`), every format, strided
+    /// input, one-pixel and thin images.
     #[test]
     fn upsampling_matches_bilinear_samples_on_the_opencv_grid() {
         for format in [PixelFormat::Rgb8, PixelFormat::Bgr8, PixelFormat::Gray8] {
             for (width, height) in [(1usize, 1usize), (5, 3), (2, 7)] {
-                let bpp = format.bytes_per_pixel();
-                let stride = width * bpp + 2;
+                let stride = width * format.bytes_per_pixel() + 2;
                 let bytes: Vec<u8> = (0..stride * height).map(|i| (i * 97 % 256) as u8).collect();
                 let img = ImageRef::new(&bytes, width, height, stride, format).unwrap();
-                let out_stride = upsampled_stride(width, format);
-                let mut out = vec![0u8; out_stride * 2 * height];
+                let mut out = vec![0u8; upsampled_stride(width, format) * 2 * height];
                 upsample2x_rows(img, 0..2 * height, &mut out);
-                let at = |x: isize, y: isize, c: usize| -> f64 {
-                    let x = x.clamp(0, width as isize - 1) as usize;
-                    let y = y.clamp(0, height as isize - 1) as usize;
-                    f64::from(bytes[y * stride + x * bpp + c])
-                };
-                for yo in 0..2 * height {
-                    for xo in 0..2 * width {
-                        let (sx, sy) = (xo as f64 / 2.0 - 0.25, yo as f64 / 2.0 - 0.25);
-                        let (x0, y0) = (sx.floor() as isize, sy.floor() as isize);
-                        let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
-                        for c in 0..bpp {
-                            let v = (1.0 - fy)
-                                * ((1.0 - fx) * at(x0, y0, c) + fx * at(x0 + 1, y0, c))
-                                + fy * ((1.0 - fx) * at(x0, y0 + 1, c)
-                                    + fx * at(x0 + 1, y0 + 1, c));
-                            let expected = (v + 0.5).floor() as u8;
-                            assert_eq!(
-                                out[yo * out_stride + xo * bpp + c],
-                                expected,
-                                "{format:?} {width}x{height} ({xo}, {yo}) channel {c}"
-                            );
-                        }
-                    }
-                }
+                assert_eq!(
+                    out,
+                    crate::reference::upsample2x(&img),
+                    "{format:?} {width}x{height}"
+                );
             }
         }
     }
 
     #[test]
     fn downsampling_averages_blocks_and_halves() {
-        let src: Vec<f32> = (0..4 * 6).map(|i| i as f32).collect(); // 6 wide, 4 high
+        let src: Vec<f32> = (0..4 * 6).map(|i| i as f32 * 0.37).collect(); // 6 wide, 4 high
         let mut dst = vec![0f32; 3 * 2];
         downsample2x_disparity_rows(&src, 3, &mut dst);
-        let expected: Vec<f32> = (0..2)
-            .flat_map(|y| {
-                let src = &src;
-                (0..3).map(move |x| {
-                    let i = |yy: usize, xx: usize| src[yy * 6 + xx];
-                    (i(2 * y, 2 * x)
-                        + i(2 * y, 2 * x + 1)
-                        + i(2 * y + 1, 2 * x)
-                        + i(2 * y + 1, 2 * x + 1))
-                        / 8.0
-                })
-            })
-            .collect();
-        assert_eq!(dst, expected);
+        assert_eq!(dst, crate::reference::downsample2x_disparity(&src, 3));
+        assert_eq!(dst[4], (src[14] + src[15] + src[20] + src[21]) / 8.0);
     }
 
     #[test]

@@ -242,6 +242,51 @@ fn layer(model: &Model, name: &str, x: &Map, co: usize, k: usize, stride: usize)
     )
 }
 
+/// `img` upsampled 2x from the definition of `InputScale::Two`: bilinear samples at
+/// `(X / 2 - 1/4, Y / 2 - 1/4)` with replicate padding, in floating point, rounded half up;
+/// returned in `img`'s pixel format with a row stride of `2 * width * bytes_per_pixel`.
+pub fn upsample2x(img: &ImageRef<'_>) -> Vec<u8> {
+    let (w, h) = (img.width(), img.height());
+    let bpp = img.format().bytes_per_pixel();
+    let (bytes, stride) = (img.bytes(), img.row_stride_bytes());
+    let at = |x: isize, y: isize, c: usize| -> f64 {
+        let x = x.clamp(0, w as isize - 1) as usize;
+        let y = y.clamp(0, h as isize - 1) as usize;
+        f64::from(bytes[y * stride + x * bpp + c])
+    };
+    let mut out = vec![0u8; 4 * w * h * bpp];
+    for yo in 0..2 * h {
+        for xo in 0..2 * w {
+            let (sx, sy) = (xo as f64 / 2.0 - 0.25, yo as f64 / 2.0 - 0.25);
+            let (x0, y0) = (sx.floor() as isize, sy.floor() as isize);
+            let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
+            for c in 0..bpp {
+                let v = (1.0 - fy) * ((1.0 - fx) * at(x0, y0, c) + fx * at(x0 + 1, y0, c))
+                    + fy * ((1.0 - fx) * at(x0, y0 + 1, c) + fx * at(x0 + 1, y0 + 1, c));
+                out[(yo * 2 * w + xo) * bpp + c] = (v + 0.5).floor() as u8;
+            }
+        }
+    }
+    out
+}
+
+/// The mean of each 2x2 block of `full` (`2 * width` wide), halved: `InputScale::Two`'s output.
+pub fn downsample2x_disparity(full: &[f32], width: usize) -> Vec<f32> {
+    let height = full.len() / (4 * width);
+    let at = |y: usize, x: usize| full[y * 2 * width + x];
+    (0..height)
+        .flat_map(|y| {
+            (0..width).map(move |x| {
+                (at(2 * y, 2 * x)
+                    + at(2 * y, 2 * x + 1)
+                    + at(2 * y + 1, 2 * x)
+                    + at(2 * y + 1, 2 * x + 1))
+                    / 8.0
+            })
+        })
+        .collect()
+}
+
 /// The padded, normalised input `[3, H_pad, W_pad]`.
 pub fn input(img: &ImageRef<'_>) -> Map {
     let hp = img.height().div_ceil(8) * 8;

@@ -41,7 +41,8 @@ fn req(iters: usize, warm: WarmStart<'_>) -> InferRequest<'_> {
 }
 
 /// Compares every intermediate of the engine with the reference trace.
-fn compare(what: &str, int: &Internals, out: &[f32], t: &reference::Trace) {
+/// `out`: the engine's full-resolution output, when it is the network's (not averaged back).
+fn compare(what: &str, int: &Internals, out: Option<&[f32]>, t: &reference::Trace) {
     let loose = Tolerance::Custom {
         abs: 2e-3,
         rel: 2e-3,
@@ -106,15 +107,17 @@ fn compare(what: &str, int: &Internals, out: &[f32], t: &reference::Trace) {
             &t.hidden_final.data,
             loose,
         );
-        assert_close(
-            &format!("{what} disp.full"),
-            out,
-            &t.disp_full,
-            Tolerance::Custom {
-                abs: 0.01,
-                rel: 0.0,
-            },
-        );
+        if let Some(out) = out {
+            assert_close(
+                &format!("{what} disp.full"),
+                out,
+                &t.disp_full,
+                Tolerance::Custom {
+                    abs: 0.01,
+                    rel: 0.0,
+                },
+            );
+        }
     }
 }
 
@@ -148,7 +151,7 @@ fn engine_matches_reference_cold_and_warm_on_every_isa() {
             compare(
                 &format!("{}/{isa}/cold", cfg.hidden_channels),
                 e.internals().unwrap(),
-                &out,
+                Some(&out),
                 &cold,
             );
             // Residual = mean |ΔD| of the reference trajectory.
@@ -162,7 +165,7 @@ fn engine_matches_reference_cold_and_warm_on_every_isa() {
             compare(
                 &format!("{}/{isa}/warm", cfg.hidden_channels),
                 e.internals().unwrap(),
-                &out,
+                Some(&out),
                 &warm,
             );
         }
@@ -189,7 +192,7 @@ fn paper_preset_matches_reference_on_every_isa() {
         compare(
             &format!("paper/{isa}/cold"),
             e.internals().unwrap(),
-            &out,
+            Some(&out),
             &cold,
         );
     }
@@ -476,30 +479,6 @@ fn pool_threads_are_named() {
     let _ = Map::zeros(1, 1, 1);
 }
 
-/// 2x upsampling of an RGB image from its definition: bilinear samples at
-/// `(X / 2 - 1/4, Y / 2 - 1/4)`, replicate padding, rounded half up.
-fn upsample2x_naive(src: &[u8], w: usize, h: usize) -> Vec<u8> {
-    let at = |x: isize, y: isize, c: usize| -> f64 {
-        let x = x.clamp(0, w as isize - 1) as usize;
-        let y = y.clamp(0, h as isize - 1) as usize;
-        f64::from(src[(y * w + x) * 3 + c])
-    };
-    let mut out = vec![0u8; 4 * w * h * 3];
-    for yo in 0..2 * h {
-        for xo in 0..2 * w {
-            let (sx, sy) = (xo as f64 / 2.0 - 0.25, yo as f64 / 2.0 - 0.25);
-            let (x0, y0) = (sx.floor() as isize, sy.floor() as isize);
-            let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
-            for c in 0..3 {
-                let v = (1.0 - fy) * ((1.0 - fx) * at(x0, y0, c) + fx * at(x0 + 1, y0, c))
-                    + fy * ((1.0 - fx) * at(x0, y0 + 1, c) + fx * at(x0 + 1, y0 + 1, c));
-                out[(yo * 2 * w + xo) * 3 + c] = (v + 0.5).floor() as u8;
-            }
-        }
-    }
-    out
-}
-
 /// `InputScale::Two` equals the reference network run on the 2x-upsampled pair, averaged over
 /// 2x2 blocks and halved; warm start and internals live on the upsampled grid.
 #[test]
@@ -509,7 +488,7 @@ fn input_scale_two_is_the_network_on_the_upsampled_pair() {
     let (l, r) = synthetic_pair(w, h, 5, 3);
     let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
     let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
-    let (l2, r2) = (upsample2x_naive(&l, w, h), upsample2x_naive(&r, w, h));
+    let (l2, r2) = (reference::upsample2x(&left), reference::upsample2x(&right));
     let left2 = ImageRef::new(&l2, 2 * w, 2 * h, 6 * w, PixelFormat::Rgb8).unwrap();
     let right2 = ImageRef::new(&r2, 2 * w, 2 * h, 6 * w, PixelFormat::Rgb8).unwrap();
     let cold = reference::forward(&model, &left2, &right2, 3, None);
@@ -520,20 +499,7 @@ fn input_scale_two_is_the_network_on_the_upsampled_pair() {
         2,
         Some((&cold.disp_iters[2], &cold.hidden_final)),
     );
-    let down = |full: &[f32]| -> Vec<f32> {
-        let mut o = vec![0f32; w * h];
-        for y in 0..h {
-            for x in 0..w {
-                let i = |yy: usize, xx: usize| full[yy * 2 * w + xx];
-                o[y * w + x] = (i(2 * y, 2 * x)
-                    + i(2 * y, 2 * x + 1)
-                    + i(2 * y + 1, 2 * x)
-                    + i(2 * y + 1, 2 * x + 1))
-                    / 8.0;
-            }
-        }
-        o
-    };
+    let down = |full: &[f32]| reference::downsample2x_disparity(full, w);
     let tol = Tolerance::Custom {
         abs: 2e-3,
         rel: 2e-3,
@@ -559,10 +525,8 @@ fn input_scale_two_is_the_network_on_the_upsampled_pair() {
         let int = e.internals().unwrap();
         let (qh, qw) = quarter_size(2 * h, 2 * w);
         assert_eq!((int.quarter_height, int.quarter_width), (qh, qw));
-        // Internals against the reference on the upsampled grid (the engine's upsampled output is
-        // not exposed, so its place in `compare` takes the reference's own; the real output is
-        // checked after averaging below).
-        compare(&format!("scale2/{isa}/cold"), int, &cold.disp_full, &cold);
+        // Internals against the reference on the upsampled grid; the output after averaging.
+        compare(&format!("scale2/{isa}/cold"), int, None, &cold);
         assert_close(
             &format!("scale2/{isa}/cold output"),
             &out,

@@ -326,8 +326,9 @@ def _layer_at(layer: Layer, sc: Scene, t: float):
     return cx, cy, d0
 
 
-def _render_at(sc: Scene, t: float, view: str, Y: np.ndarray, X: np.ndarray):
-    """Render ``view`` at sample positions ``(Y, X)`` (left-image pixel units, any shape)."""
+def _render_at(sc: Scene, t: float, view: str, Y: np.ndarray, X: np.ndarray, colour: bool = True):
+    """Render ``view`` at sample positions ``(Y, X)`` (left-image pixel units, any shape);
+    without ``colour`` the image stays black (only the z-buffer and layer ids are computed)."""
     img = np.zeros(Y.shape + (3,), np.float32)
     zbuf = np.full(Y.shape, -np.inf, np.float32)
     lid = np.full(Y.shape, -1, np.int16)
@@ -347,12 +348,14 @@ def _render_at(sc: Scene, t: float, view: str, Y: np.ndarray, X: np.ndarray):
         m = _shape_mask(L, u, v) & (d > zbuf)
         if not m.any():
             continue
+        zbuf[m] = d[m]
+        lid[m] = i
+        if not colour:
+            continue
         mapx = (u + L.tex_off[0]).astype(np.float32)
         mapy = (v + L.tex_off[1]).astype(np.float32)
         col = cv2.remap(L.texture, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
         img[m] = col[m]
-        zbuf[m] = d[m]
-        lid[m] = i
     return img, zbuf, lid
 
 
@@ -368,7 +371,7 @@ def render_view(sc: Scene, t: float, view: str, supersample: int = 1):
     """
     H, W = sc.height, sc.width
     Y, X = np.mgrid[0:H, 0:W].astype(np.float32)
-    img, zbuf, lid = _render_at(sc, t, view, Y, X)
+    img, zbuf, lid = _render_at(sc, t, view, Y, X, colour=supersample <= 1)
     if supersample > 1:
         s = int(supersample)
         Ys, Xs = ((np.mgrid[0:H * s, 0:W * s].astype(np.float32) + 0.5) / s - 0.5)
