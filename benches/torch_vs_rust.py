@@ -69,9 +69,13 @@ def torch_times(model, left, right, threads, reps, cold_iters, warm_iters):
     return 1e3 * float(np.median(cold)), 1e3 * float(np.median(warm))
 
 
-def rust_time(scvd, model_path, lp, rp, threads, reps, iters, warm_iters):
+def rust_time(scvd, model_path, lp, rp, threads, reps, iters, warm_iters, extra=("--input-scale", "1")):
+    """Median ms per frame of `scvd infer --repeat`; `iters` None: the model's; `extra`: more
+    arguments (by default the network at the input's own size, as PyTorch runs it here)."""
     cmd = [str(scvd), "infer", "--left", str(lp), "--right", str(rp), "--model", str(model_path),
-           "--threads", str(threads), "--repeat", str(reps + 1), "--iters", str(iters)]
+           "--threads", str(threads), "--repeat", str(reps + 1), *extra]
+    if iters is not None:
+        cmd += ["--iters", str(iters)]
     if warm_iters:
         cmd += ["--warm-iters", str(warm_iters)]
     res = subprocess.run(cmd, capture_output=True, text=True, check=True)

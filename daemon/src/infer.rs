@@ -7,8 +7,7 @@ use std::time::Duration;
 
 use anyhow::{Context as _, bail, ensure};
 use scv_kernels::{
-    Engine, EngineOptions, ImageRef, InferReport, InferRequest, InputScale, Isa, Model,
-    PixelFormat, WarmStart,
+    Engine, EngineOptions, ImageRef, InferReport, InferRequest, Isa, Model, PixelFormat, WarmStart,
 };
 
 use crate::telemetry::{FrameView, Telemetry};
@@ -43,11 +42,12 @@ pub struct InferArgs {
     /// results differ by rounding only).
     #[arg(long)]
     pub direct_convolutions: bool,
-    /// Run the network on the pair upsampled this many times (1 or 2). 2 gives finer sub-pixel
-    /// disparity where disparities are small in pixels, for about 4x the compute and half the
-    /// search range in input pixels (docs/accuracy.md).
-    #[arg(long, value_name = "1|2", default_value = "1", value_parser = crate::serve::parse_input_scale)]
-    pub input_scale: InputScale,
+    /// Run the network on the pair resized by this factor (1 to 4 in steps of 0.25), or at the
+    /// scale the model ships with (`model`). Above 1: finer sub-pixel disparity on real images,
+    /// for about the factor squared in compute and a search range of `max_disparity_px / factor`
+    /// input pixels (docs/accuracy.md).
+    #[arg(long, value_name = "model|FACTOR", default_value = "model", value_parser = crate::serve::parse_input_scale)]
+    pub input_scale: crate::serve::InputScaleArg,
     /// Run the pair N times and print the median per-frame compute time.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub repeat: u32,
@@ -220,7 +220,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             isa: args.isa,
             thread_name: "scv-kernel-infer".to_owned(),
             direct_convolutions: args.direct_convolutions,
-            input_scale: args.input_scale,
+            input_scale: args.input_scale.resolve(&model),
         },
     )
     .context("cannot start the inference engine")?;
@@ -275,16 +275,18 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let mut err = std::io::stderr().lock();
     writeln!(
         err,
-        "scvd infer: {width}x{height}, model {:?} ({}), isa {}, {} threads, {} iterations",
+        "scvd infer: {width}x{height}, model {:?} ({}), isa {}, {} threads, {} iterations, input scale {}",
         model.name(),
         model_path.display(),
         engine.isa(),
         engine.threads(),
-        report.iters_run
+        report.iters_run,
+        engine.input_scale()
     )?;
     writeln!(
         err,
-        "  last frame: encode {:.1} ms, context {:.1} ms, cost volume {:.1} ms, iterations {:.1} ms, upsample {:.1} ms, total {:.1} ms; final residual {:.4}",
+        "  last frame: resample {:.1} ms, encode {:.1} ms, context {:.1} ms, cost volume {:.1} ms, iterations {:.1} ms, upsample {:.1} ms, total {:.1} ms; final residual {:.4}",
+        ms(t.resample),
         ms(t.encode),
         ms(t.context),
         ms(t.cost_volume),
@@ -330,10 +332,11 @@ mod tests {
         args: InferArgs,
     }
 
-    /// `--input-scale 2` end to end on the shipped `fast` model: the output has the input's size
-    /// and is finite; `--input-scale 3` is refused by name.
+    /// `--input-scale 2`, `1.5` and `model` end to end on the shipped `fast` model: the output
+    /// has the input's size and is finite; scales off the quarter grid or above 4 are refused by
+    /// name.
     #[test]
-    fn input_scale_two_runs_end_to_end_and_three_is_refused() {
+    fn input_scales_run_end_to_end_and_bad_ones_are_refused() {
         use clap::Parser;
         let dir = std::env::temp_dir().join(format!("scvd-infer-scale-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -380,19 +383,26 @@ mod tests {
                 scale.into(),
             ]
         };
-        let err = Cli::try_parse_from(argv("3")).unwrap_err().to_string();
-        assert!(err.contains("must be 1 or 2"), "{err}");
-        run(Cli::try_parse_from(argv("2")).unwrap().args).unwrap();
-        let bytes = std::fs::read(&out).unwrap();
-        let hlen = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
-        let header = std::str::from_utf8(&bytes[10..10 + hlen]).unwrap();
-        assert!(header.contains(&format!("({h}, {w})")), "{header}");
-        let values: Vec<f32> = bytes[10 + hlen..]
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
-        assert_eq!(values.len(), (w * h) as usize);
-        assert!(values.iter().all(|v| v.is_finite()));
+        for bad in ["1.3", "5", "two"] {
+            let err = Cli::try_parse_from(argv(bad)).unwrap_err().to_string();
+            assert!(
+                err.contains(&format!("{bad:?}")) && err.contains("0.25"),
+                "{err}"
+            );
+        }
+        for scale in ["2", "1.5", "model"] {
+            run(Cli::try_parse_from(argv(scale)).unwrap().args).unwrap();
+            let bytes = std::fs::read(&out).unwrap();
+            let hlen = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+            let header = std::str::from_utf8(&bytes[10..10 + hlen]).unwrap();
+            assert!(header.contains(&format!("({h}, {w})")), "{scale}: {header}");
+            let values: Vec<f32> = bytes[10 + hlen..]
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            assert_eq!(values.len(), (w * h) as usize);
+            assert!(values.iter().all(|v| v.is_finite()), "{scale}");
+        }
         std::fs::remove_dir_all(&dir).ok();
     }
 

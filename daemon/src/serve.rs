@@ -57,11 +57,12 @@ pub struct DaemonArgs {
     /// Update iterations of a cold start (0: the model's default).
     #[arg(long, default_value_t = 0)]
     pub cold_iters: usize,
-    /// Run the network on the frames upsampled this many times (1 or 2). 2 gives finer
-    /// sub-pixel disparity where disparities are small in pixels, for about 4x the compute and
-    /// half the search range in input pixels (docs/accuracy.md).
-    #[arg(long, value_name = "1|2", default_value = "1", value_parser = parse_input_scale)]
-    pub input_scale: InputScale,
+    /// Run the network on the frames resized by this factor (1 to 4 in steps of 0.25), or at
+    /// the scale the model ships with (`model`: 1.5 for `fast`, see docs/accuracy.md). Above 1:
+    /// finer sub-pixel disparity on real images, for about the factor squared in compute and a
+    /// search range of `max_disparity_px / factor` input pixels.
+    #[arg(long, value_name = "model|FACTOR", default_value = "model", value_parser = parse_input_scale)]
+    pub input_scale: InputScaleArg,
     /// Update iterations of a warm start.
     #[arg(long, default_value_t = 3)]
     pub warm_iters: usize,
@@ -109,13 +110,34 @@ pub struct DaemonArgs {
     pub spin_us: u64,
 }
 
-/// Parses an input scale factor, `1` or `2`.
-pub fn parse_input_scale(value: &str) -> Result<InputScale, String> {
+/// `--input-scale`: the model's own serving scale or a given factor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InputScaleArg {
+    /// `__metadata__["input_scale"]` of the model file (1 when absent).
+    Model,
+    /// This factor whatever the model says.
+    Fixed(InputScale),
+}
+
+impl InputScaleArg {
+    /// The scale to run `model` at.
+    pub fn resolve(self, model: &Model) -> InputScale {
+        match self {
+            Self::Model => model.input_scale(),
+            Self::Fixed(scale) => scale,
+        }
+    }
+}
+
+/// Parses `model` or an input scale factor (`1`, `1.25`, `1.5`, ... `4`).
+pub fn parse_input_scale(value: &str) -> Result<InputScaleArg, String> {
+    if value == "model" {
+        return Ok(InputScaleArg::Model);
+    }
     value
-        .parse::<usize>()
-        .ok()
-        .and_then(InputScale::from_factor)
-        .ok_or_else(|| format!("the input scale must be 1 or 2, not {value:?}"))
+        .parse::<InputScale>()
+        .map(InputScaleArg::Fixed)
+        .map_err(|e| format!("{e}, or `model`"))
 }
 
 /// Parses `WIDTHxHEIGHT`.
@@ -238,6 +260,8 @@ impl Daemon {
             "iterations must be 1..={}",
             scv_kernels::MAX_ITERS
         );
+        let input_scale = args.input_scale.resolve(&model);
+        eprintln!("scvd: network input scale {input_scale}");
         let mut names = args.streams.clone();
         names.sort_by(|a, b| a.as_str().cmp(b.as_str()));
         names.dedup();
@@ -274,7 +298,7 @@ impl Daemon {
                 },
                 qos,
                 threads,
-                input_scale: args.input_scale,
+                input_scale,
                 initial_pixels: initial_width as usize * initial_height as usize,
                 telemetry: telemetry.clone(),
                 spin: scv_client::wait::SpinPolicy::from_micros(args.spin_us),

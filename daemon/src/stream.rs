@@ -1147,7 +1147,7 @@ mod tests {
             limits: FrameLimits::default(),
             qos: StreamQos::default(),
             threads: 1,
-            input_scale: InputScale::One,
+            input_scale: InputScale::ONE,
             initial_pixels: 16,
             telemetry: None,
             spin: SpinPolicy::OFF,

@@ -25,40 +25,79 @@ pub struct EngineOptions {
     pub input_scale: InputScale,
 }
 
-/// Resolution the network runs at, relative to the input images.
+/// Resolution the network runs at, relative to the input images: a factor from 1 to 4 in
+/// steps of 1/4 (`"1"`, `"1.5"`, `"2"`, ... as text).
 ///
-/// With [`InputScale::Two`] the engine upsamples both images 2x (bilinear, see
-/// `image::upsample2x_rows`), runs the network at that size, and averages the result back over
-/// each 2x2 block in input pixels: four times the compute for finer sub-pixel matching on images
-/// whose disparities are small in pixels. The network keeps its trained search range on the
-/// upsampled grid, so it covers `max_disparity_px / 2` input pixels (a wider range there finds
-/// spurious far candidates the network never learned to reject). Warm state and [`Internals`]
-/// live on the upsampled grid (quarter resolution of the upsampled images = 1/8 of the input).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
-pub enum InputScale {
-    /// The network sees the images as they are.
-    #[default]
-    One,
-    /// The network sees the images upsampled 2x in each direction.
-    Two,
+/// Above 1 the engine resizes both images to `scaled_len(width) x scaled_len(height)`
+/// (bilinear on OpenCV's `INTER_LINEAR` grid, `image::resize_rows`), runs the network at that
+/// size, and averages the result back over each input pixel's footprint (`image::AreaAxis`),
+/// converted to input pixels: more compute (about the factor squared) for finer sub-pixel
+/// matching on images whose texture is finer than the network was trained on. The network keeps
+/// its trained search range on the resized grid, so it covers `max_disparity_px / factor` input
+/// pixels (a wider range there finds spurious far candidates the network never learned to
+/// reject). Warm state and [`Internals`] live on the resized grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct InputScale {
+    quarters: u32,
+}
+
+impl Default for InputScale {
+    fn default() -> Self {
+        Self::ONE
+    }
 }
 
 impl InputScale {
-    /// The factor (1 or 2).
-    pub fn factor(self) -> usize {
-        match self {
-            Self::One => 1,
-            Self::Two => 2,
-        }
+    /// The network sees the images as they are.
+    pub const ONE: Self = Self { quarters: 4 };
+    /// The network sees the images upsampled 2x in each direction.
+    pub const TWO: Self = Self { quarters: 8 };
+    /// The largest factor, 4.
+    pub const MAX: Self = Self { quarters: 16 };
+
+    /// The factor `quarters / 4`, for `quarters` in `4..=16`.
+    pub fn from_quarters(quarters: u32) -> Option<Self> {
+        (Self::ONE.quarters..=Self::MAX.quarters)
+            .contains(&quarters)
+            .then_some(Self { quarters })
     }
 
-    /// `1` or `2`.
-    pub fn from_factor(factor: usize) -> Option<Self> {
-        match factor {
-            1 => Some(Self::One),
-            2 => Some(Self::Two),
-            _ => None,
+    /// The factor in quarters (4 is 1x).
+    pub fn quarters(self) -> u32 {
+        self.quarters
+    }
+
+    /// The factor.
+    pub fn factor(self) -> f64 {
+        f64::from(self.quarters) / 4.0
+    }
+
+    /// A length in input pixels on the network's grid: `len * factor`, rounded half up.
+    pub fn scaled_len(self, len: usize) -> usize {
+        (len * self.quarters as usize + 2) / 4
+    }
+}
+
+impl std::fmt::Display for InputScale {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.factor())
+    }
+}
+
+impl std::str::FromStr for InputScale {
+    type Err = crate::InputScaleError;
+
+    /// `"1"`, `"1.25"`, `"1.5"`, ... `"4"`.
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        let err = || crate::InputScaleError {
+            text: text.to_owned(),
+        };
+        let value: f64 = text.trim().parse().map_err(|_| err())?;
+        let quarters = value * 4.0;
+        if !quarters.is_finite() || quarters.fract() != 0.0 {
+            return Err(err());
         }
+        Self::from_quarters(quarters as u32).ok_or_else(err)
     }
 }
 
@@ -184,8 +223,8 @@ pub struct StageTimings {
     pub iterations: Duration,
     /// Mask head and convex upsampling.
     pub upsample: Duration,
-    /// Upsampling of the input pair and averaging of the output with [`InputScale::Two`]
-    /// (zero at [`InputScale::One`]).
+    /// Resizing of the input pair and averaging of the output at an input scale above 1 (zero
+    /// at [`InputScale::ONE`]).
     pub resample: Duration,
     /// The whole call.
     pub total: Duration,
@@ -547,10 +586,23 @@ pub struct Engine {
     internals: Option<Internals>,
     internals_valid: bool,
     input_scale: InputScale,
-    /// The upsampled pair and the network's output at the upsampled size ([`InputScale::Two`]).
+    /// The resized pair, the network's output at that size, and the resampling tables (input
+    /// scale above 1).
     up_left: Vec<u8>,
     up_right: Vec<u8>,
     up_out: Vec<f32>,
+    /// The horizontal pass of the resize, one image at a time.
+    up_rows: Vec<u32>,
+    up_tables: ResizeTables,
+}
+
+/// Sampling tables between the input and the network's grid for one frame size.
+#[derive(Debug, Default)]
+struct ResizeTables {
+    up_x: crate::image::BilinearAxis,
+    up_y: crate::image::BilinearAxis,
+    down_x: crate::image::AreaAxis,
+    down_y: crate::image::AreaAxis,
 }
 
 impl std::fmt::Debug for Engine {
@@ -610,6 +662,8 @@ impl Engine {
             up_left: Vec::new(),
             up_right: Vec::new(),
             up_out: Vec::new(),
+            up_rows: Vec::new(),
+            up_tables: ResizeTables::default(),
         })
     }
 
@@ -667,15 +721,19 @@ impl Engine {
             &self.state.hidden,
             &self.up_out,
         ];
+        let up_rows = self.up_rows.capacity() * 4;
         bufs.iter().map(|b| b.capacity() * 4).sum::<usize>()
             + self.up_left.capacity()
             + self.up_right.capacity()
+            + up_rows
     }
 
     /// Whether [`WarmStart::Previous`] is usable for a frame of this (input) size.
     pub fn has_state_for(&self, width: usize, height: usize) -> bool {
-        let f = self.input_scale.factor();
-        self.state_valid && self.state.width == width * f && self.state.height == height * f
+        let s = self.input_scale;
+        self.state_valid
+            && self.state.width == s.scaled_len(width)
+            && self.state.height == s.scaled_len(height)
     }
 
     /// Internals of the last frame run with `capture_internals`.
@@ -718,14 +776,18 @@ impl Engine {
                 max: MAX_ITERS,
             });
         }
-        if self.input_scale == InputScale::Two {
-            return self.infer_upsampled(left, right, request, out, t_start);
+        if matches!(request.warm, WarmStart::Previous) && !self.has_state_for(width, height) {
+            // Named in input pixels whatever grid the state lives on.
+            return Err(InferError::NoPreviousState { width, height });
+        }
+        if self.input_scale != InputScale::ONE {
+            return self.infer_resized(left, right, request, out, t_start);
         }
         self.infer_native(left, right, request, out, t_start)
     }
 
-    /// [`InputScale::Two`]: upsample the pair, run at that size, average the output back.
-    fn infer_upsampled(
+    /// Input scale above 1: resize the pair, run at that size, average the output back.
+    fn infer_resized(
         &mut self,
         left: ImageRef<'_>,
         right: ImageRef<'_>,
@@ -734,45 +796,84 @@ impl Engine {
         t_start: Instant,
     ) -> Result<InferReport, InferError> {
         let (width, height) = (left.width(), left.height());
-        let l_stride = crate::image::upsampled_stride(width, left.format());
-        let r_stride = crate::image::upsampled_stride(width, right.format());
+        let (up_w, up_h) = (
+            self.input_scale.scaled_len(width),
+            self.input_scale.scaled_len(height),
+        );
+        let l_stride = up_w * left.format().bytes_per_pixel();
+        let r_stride = up_w * right.format().bytes_per_pixel();
         let t = Instant::now();
+        let tables = &mut self.up_tables;
+        tables.up_x.prepare(width, up_w);
+        tables.up_y.prepare(height, up_h);
+        tables.down_x.prepare(up_w, width);
+        tables.down_y.prepare(up_h, height);
         // Taken out of `self` for the call below and put back whatever it returns.
         let mut up_left = std::mem::take(&mut self.up_left);
         let mut up_right = std::mem::take(&mut self.up_right);
         let mut up_out = std::mem::take(&mut self.up_out);
-        up_left.resize(l_stride * 2 * height, 0);
-        up_right.resize(r_stride * 2 * height, 0);
-        up_out.resize(4 * width * height, 0.0);
-        let band = band_rows(2 * height, self.threads).max(2);
+        up_left.resize(l_stride * up_h, 0);
+        up_right.resize(r_stride * up_h, 0);
+        up_out.resize(up_w * up_h, 0.0);
+        let up_rows = &mut self.up_rows;
+        up_rows.resize(l_stride.max(r_stride) * height, 0);
+        let (src_band, band) = (
+            band_rows(height, self.threads),
+            band_rows(up_h, self.threads),
+        );
+        let tables = &self.up_tables;
         self.pool.install(|| {
-            for (img, dst, row_bytes) in [
+            for (img, dst, row_len) in [
                 (left, &mut up_left, l_stride),
                 (right, &mut up_right, r_stride),
             ] {
-                dst.par_chunks_mut(band * row_bytes)
+                // Horizontal pass over the source rows, then vertical over the output rows.
+                let horizontal = &mut up_rows[..row_len * height];
+                horizontal
+                    .par_chunks_mut(src_band * row_len)
+                    .enumerate()
+                    .for_each(|(i, chunk)| {
+                        let y0 = i * src_band;
+                        let rows = y0..y0 + chunk.len() / row_len;
+                        crate::image::resize_horizontal_rows(img, &tables.up_x, rows, chunk);
+                    });
+                let horizontal = &*horizontal;
+                dst.par_chunks_mut(band * row_len)
                     .enumerate()
                     .for_each(|(i, chunk)| {
                         let y0 = i * band;
-                        let rows = y0..y0 + chunk.len() / row_bytes;
-                        crate::image::upsample2x_rows(img, rows, chunk);
+                        let rows = y0..y0 + chunk.len() / row_len;
+                        crate::image::resize_vertical_rows(
+                            horizontal,
+                            row_len,
+                            &tables.up_y,
+                            rows,
+                            chunk,
+                        );
                     });
             }
         });
         let mut resample = t.elapsed();
         let result = (|| {
-            let l = ImageRef::new(&up_left, 2 * width, 2 * height, l_stride, left.format())?;
-            let r = ImageRef::new(&up_right, 2 * width, 2 * height, r_stride, right.format())?;
+            let l = ImageRef::new(&up_left, up_w, up_h, l_stride, left.format())?;
+            let r = ImageRef::new(&up_right, up_w, up_h, r_stride, right.format())?;
             let mut report = self.infer_native(l, r, request, &mut up_out, t_start)?;
             let t = Instant::now();
             let rows = band_rows(height, self.threads);
-            let src = &up_out;
+            let (src, tables) = (&up_out, &self.up_tables);
             self.pool.install(|| {
                 out.par_chunks_mut(rows * width)
                     .enumerate()
                     .for_each(|(i, chunk)| {
-                        let src = &src[i * rows * 4 * width..];
-                        crate::image::downsample2x_disparity_rows(src, width, chunk);
+                        let y0 = i * rows;
+                        crate::image::area_downsample_disparity_rows(
+                            src,
+                            up_w,
+                            &tables.down_x,
+                            &tables.down_y,
+                            y0..y0 + chunk.len() / width,
+                            chunk,
+                        );
                     });
             });
             resample += t.elapsed();
@@ -803,11 +904,7 @@ impl Engine {
                 let ok =
                     self.state_valid && self.state.width == width && self.state.height == height;
                 if !ok {
-                    let f = self.input_scale.factor();
-                    return Err(InferError::NoPreviousState {
-                        width: width / f,
-                        height: height / f,
-                    });
+                    return Err(InferError::NoPreviousState { width, height });
                 }
             }
             WarmStart::Explicit(s) => {

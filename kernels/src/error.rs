@@ -178,6 +178,14 @@ pub enum ImageError {
     },
 }
 
+/// Text that is not an input scale ([`crate::InputScale`]).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("input scale {text:?} is not a multiple of 0.25 from 1 to 4 (e.g. 1, 1.5, 2)")]
+pub struct InputScaleError {
+    /// The text given.
+    pub text: String,
+}
+
 /// Why an engine could not be created.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -219,8 +227,8 @@ pub enum InferError {
         /// Right height.
         right_height: usize,
     },
-    /// The 2x upsampled input is too large to describe (`InputScale::Two`).
-    #[error("the input upsampled 2x for the network is not a valid image: {0}")]
+    /// The input resized for the network is too large to describe ([`crate::InputScale`]).
+    #[error("the input resized for the network's input scale is not a valid image: {0}")]
     Upsampled(#[from] ImageError),
     /// The output slice has the wrong length.
     #[error("output buffer holds {found} values, expected width*height = {expected}")]

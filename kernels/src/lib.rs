@@ -41,7 +41,7 @@ pub use engine::{
     Engine, EngineOptions, InferReport, InferRequest, InputScale, Internals, StageTimings,
     WarmStart, WarmState, quarter_size,
 };
-pub use error::{EngineError, ImageError, InferError, WeightsError};
+pub use error::{EngineError, ImageError, InferError, InputScaleError, WeightsError};
 pub use image::{ImageRef, PixelFormat};
 pub use isa::{Isa, ParseIsaError};
 pub use weights::{Header, MAX_HEADER_BYTES, Model, TensorEntry, parse_header};

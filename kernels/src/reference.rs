@@ -242,49 +242,80 @@ fn layer(model: &Model, name: &str, x: &Map, co: usize, k: usize, stride: usize)
     )
 }
 
-/// `img` upsampled 2x from the definition of `InputScale::Two`: bilinear samples at
-/// `(X / 2 - 1/4, Y / 2 - 1/4)` with replicate padding, in floating point, rounded half up;
-/// returned in `img`'s pixel format with a row stride of `2 * width * bytes_per_pixel`.
-pub fn upsample2x(img: &ImageRef<'_>) -> Vec<u8> {
+/// `img` resized to `dst_width x dst_height` from the definition of the engine's input scale:
+/// output pixel `(X, Y)` samples the input bilinearly at `((X + 1/2) * width / dst_width - 1/2,
+/// (Y + 1/2) * height / dst_height - 1/2)` (OpenCV's `INTER_LINEAR` grid), positions clamped to
+/// the image, each axis' weight rounded half up to a multiple of 1/2048 (OpenCV's 8-bit
+/// fixed point), the value rounded half up; returned in `img`'s pixel format with a row stride
+/// of `dst_width * bytes_per_pixel`.
+pub fn resize_bilinear(img: &ImageRef<'_>, dst_width: usize, dst_height: usize) -> Vec<u8> {
     let (w, h) = (img.width(), img.height());
     let bpp = img.format().bytes_per_pixel();
     let (bytes, stride) = (img.bytes(), img.row_stride_bytes());
-    let at = |x: isize, y: isize, c: usize| -> f64 {
-        let x = x.clamp(0, w as isize - 1) as usize;
-        let y = y.clamp(0, h as isize - 1) as usize;
-        f64::from(bytes[y * stride + x * bpp + c])
+    // (first pixel, second pixel, weight of the second) along one axis.
+    let taps = |o: usize, src: usize, dst: usize| -> (usize, usize, f64) {
+        let pos = (o as f64 + 0.5) * src as f64 / dst as f64 - 0.5;
+        if pos <= 0.0 {
+            return (0, 0, 0.0);
+        }
+        if pos >= (src - 1) as f64 {
+            return (src - 1, src - 1, 0.0);
+        }
+        let lo = pos.floor();
+        // The fraction from exact integers: ((2o + 1) src - dst) mod 2 dst over 2 dst.
+        let num = ((2 * o + 1) * src - dst) as f64;
+        let frac = num - 2.0 * dst as f64 * lo;
+        let weight = ((frac * 1024.0 / dst as f64) + 0.5).floor() / 2048.0;
+        (lo as usize, lo as usize + 1, weight)
     };
-    let mut out = vec![0u8; 4 * w * h * bpp];
-    for yo in 0..2 * h {
-        for xo in 0..2 * w {
-            let (sx, sy) = (xo as f64 / 2.0 - 0.25, yo as f64 / 2.0 - 0.25);
-            let (x0, y0) = (sx.floor() as isize, sy.floor() as isize);
-            let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
+    let at = |x: usize, y: usize, c: usize| f64::from(bytes[y * stride + x * bpp + c]);
+    let mut out = vec![0u8; dst_width * dst_height * bpp];
+    for yo in 0..dst_height {
+        let (y0, y1, fy) = taps(yo, h, dst_height);
+        for xo in 0..dst_width {
+            let (x0, x1, fx) = taps(xo, w, dst_width);
             for c in 0..bpp {
-                let v = (1.0 - fy) * ((1.0 - fx) * at(x0, y0, c) + fx * at(x0 + 1, y0, c))
-                    + fy * ((1.0 - fx) * at(x0, y0 + 1, c) + fx * at(x0 + 1, y0 + 1, c));
-                out[(yo * 2 * w + xo) * bpp + c] = (v + 0.5).floor() as u8;
+                let v = (1.0 - fy) * ((1.0 - fx) * at(x0, y0, c) + fx * at(x1, y0, c))
+                    + fy * ((1.0 - fx) * at(x0, y1, c) + fx * at(x1, y1, c));
+                out[(yo * dst_width + xo) * bpp + c] = (v + 0.5).floor() as u8;
             }
         }
     }
     out
 }
 
-/// The mean of each 2x2 block of `full` (`2 * width` wide), halved: `InputScale::Two`'s output.
-pub fn downsample2x_disparity(full: &[f32], width: usize) -> Vec<f32> {
-    let height = full.len() / (4 * width);
-    let at = |y: usize, x: usize| full[y * 2 * width + x];
-    (0..height)
-        .flat_map(|y| {
-            (0..width).map(move |x| {
-                (at(2 * y, 2 * x)
-                    + at(2 * y, 2 * x + 1)
-                    + at(2 * y + 1, 2 * x)
-                    + at(2 * y + 1, 2 * x + 1))
-                    / 8.0
-            })
-        })
-        .collect()
+/// The input-scale output: `full` (`src_width x src_height` disparities on the network's grid)
+/// reduced to `width x height` by averaging it over each output pixel's footprint (the
+/// rectangle `[x, x + 1) * src_width / width` by `[y, y + 1) * src_height / height`, partly
+/// covered pixels weighted by their overlap) and converted to input pixels (times
+/// `width / src_width`).
+pub fn area_downsample_disparity(
+    full: &[f32],
+    (src_width, src_height): (usize, usize),
+    (width, height): (usize, usize),
+) -> Vec<f32> {
+    let (sx, sy) = (
+        src_width as f64 / width as f64,
+        src_height as f64 / height as f64,
+    );
+    let overlap = |a0: f64, a1: f64, j: usize| (a1.min(j as f64 + 1.0) - a0.max(j as f64)).max(0.0);
+    let mut out = Vec::with_capacity(width * height);
+    for y in 0..height {
+        let (b0, b1) = (y as f64 * sy, (y + 1) as f64 * sy);
+        for x in 0..width {
+            let (a0, a1) = (x as f64 * sx, (x + 1) as f64 * sx);
+            let mut acc = 0.0;
+            for j in b0.floor() as usize..(b1.ceil() as usize).min(src_height) {
+                for i in a0.floor() as usize..(a1.ceil() as usize).min(src_width) {
+                    acc += overlap(a0, a1, i)
+                        * overlap(b0, b1, j)
+                        * f64::from(full[j * src_width + i]);
+                }
+            }
+            out.push((acc / (sx * sy) / sx) as f32);
+        }
+    }
+    out
 }
 
 /// The padded, normalised input `[3, H_pad, W_pad]`.

@@ -220,6 +220,7 @@ pub struct Model {
     storage: Storage,
     config: ModelConfig,
     name: String,
+    input_scale: crate::InputScale,
     metadata: BTreeMap<String, String>,
     tensors: BTreeMap<String, TensorSlot>,
     path: PathBuf,
@@ -310,6 +311,15 @@ impl Model {
         meta("format_version", "1")?;
         let name = meta("name", "")?;
         let config = ModelConfig::from_json(&meta("config", "")?, path)?;
+        let input_scale = match header.metadata.get("input_scale") {
+            None => crate::InputScale::ONE,
+            Some(text) => text.parse().map_err(|_| WeightsError::Metadata {
+                key: "input_scale".to_owned(),
+                expected: "a multiple of 0.25 from 1 to 4".to_owned(),
+                found: format!("{text:?}"),
+                path: path.to_owned(),
+            })?,
+        };
 
         let mut expected: BTreeMap<String, Vec<usize>> =
             config.tensor_shapes().into_iter().collect();
@@ -364,6 +374,7 @@ impl Model {
             storage,
             config,
             name,
+            input_scale,
             metadata: header.metadata,
             tensors,
             path: path.to_owned(),
@@ -409,6 +420,12 @@ impl Model {
     /// The model name from `__metadata__["name"]`.
     pub fn name(&self) -> &str {
         &self.name
+    }
+
+    /// The input scale this model is served at by default, from `__metadata__["input_scale"]`
+    /// (1 when absent): the scale its evaluation chose (docs/accuracy.md).
+    pub fn input_scale(&self) -> crate::InputScale {
+        self.input_scale
     }
 
     /// All of `__metadata__`.

@@ -479,87 +479,119 @@ fn pool_threads_are_named() {
     let _ = Map::zeros(1, 1, 1);
 }
 
-/// `InputScale::Two` equals the reference network run on the 2x-upsampled pair, averaged over
-/// 2x2 blocks and halved; warm start and internals live on the upsampled grid.
+/// An input scale above 1 equals the reference network run on the pair resized by its
+/// definition, averaged back over each input pixel's footprint; warm start and internals live on
+/// the resized grid. 2x, 1.5x and 1.25x (grids that do not divide the input evenly).
 #[test]
-fn input_scale_two_is_the_network_on_the_upsampled_pair() {
+fn input_scales_are_the_network_on_the_resized_pair() {
     let model = model(&ModelConfig::FAST);
     let (w, h) = (37, 21);
     let (l, r) = synthetic_pair(w, h, 5, 3);
     let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
     let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
-    let (l2, r2) = (reference::upsample2x(&left), reference::upsample2x(&right));
-    let left2 = ImageRef::new(&l2, 2 * w, 2 * h, 6 * w, PixelFormat::Rgb8).unwrap();
-    let right2 = ImageRef::new(&r2, 2 * w, 2 * h, 6 * w, PixelFormat::Rgb8).unwrap();
-    let cold = reference::forward(&model, &left2, &right2, 3, None);
-    let warm = reference::forward(
-        &model,
-        &left2,
-        &right2,
-        2,
-        Some((&cold.disp_iters[2], &cold.hidden_final)),
-    );
-    let down = |full: &[f32]| reference::downsample2x_disparity(full, w);
     let tol = Tolerance::Custom {
         abs: 2e-3,
         rel: 2e-3,
     };
-    for isa in isas() {
-        let mut e = Engine::new(
-            model.clone(),
-            EngineOptions {
-                threads: 2,
-                isa: Some(isa),
-                input_scale: InputScale::Two,
-                ..Default::default()
-            },
-        )
-        .unwrap();
-        assert_eq!(e.input_scale(), InputScale::Two);
-        let mut out = vec![0.0; w * h];
-        assert!(!e.has_state_for(w, h));
-        let rep = e
-            .infer(left, right, &req(3, WarmStart::Cold), &mut out)
+    for scale in ["2", "1.5", "1.25"] {
+        let scale: InputScale = scale.parse().unwrap();
+        let (sw, sh) = (scale.scaled_len(w), scale.scaled_len(h));
+        let (l2, r2) = (
+            reference::resize_bilinear(&left, sw, sh),
+            reference::resize_bilinear(&right, sw, sh),
+        );
+        let left2 = ImageRef::new(&l2, sw, sh, 3 * sw, PixelFormat::Rgb8).unwrap();
+        let right2 = ImageRef::new(&r2, sw, sh, 3 * sw, PixelFormat::Rgb8).unwrap();
+        let cold = reference::forward(&model, &left2, &right2, 3, None);
+        let warm = reference::forward(
+            &model,
+            &left2,
+            &right2,
+            2,
+            Some((&cold.disp_iters[2], &cold.hidden_final)),
+        );
+        let down = |full: &[f32]| reference::area_downsample_disparity(full, (sw, sh), (w, h));
+        for isa in isas() {
+            let mut e = Engine::new(
+                model.clone(),
+                EngineOptions {
+                    threads: 2,
+                    isa: Some(isa),
+                    input_scale: scale,
+                    ..Default::default()
+                },
+            )
             .unwrap();
-        assert!(rep.timings.resample > std::time::Duration::ZERO);
-        let int = e.internals().unwrap();
-        let (qh, qw) = quarter_size(2 * h, 2 * w);
-        assert_eq!((int.quarter_height, int.quarter_width), (qh, qw));
-        // Internals against the reference on the upsampled grid; the output after averaging.
-        compare(&format!("scale2/{isa}/cold"), int, None, &cold);
-        assert_close(
-            &format!("scale2/{isa}/cold output"),
-            &out,
-            &down(&cold.disp_full),
-            tol,
-        );
-        assert!(e.has_state_for(w, h));
-        assert!(!e.has_state_for(2 * w, 2 * h));
-        let scratch = e.scratch_bytes();
-        e.infer(left, right, &req(2, WarmStart::Previous), &mut out)
-            .unwrap();
-        // The upsampled pair and output are sized once per frame size, like the rest.
-        assert_eq!(e.scratch_bytes(), scratch);
-        assert_close(
-            &format!("scale2/{isa}/warm output"),
-            &out,
-            &down(&warm.disp_full),
-            tol,
-        );
-        // A frame of another size has no previous state, named in input pixels.
-        let (l3, r3) = synthetic_pair(w + 4, h, 5, 4);
-        let left3 = ImageRef::new(&l3, w + 4, h, 3 * (w + 4), PixelFormat::Rgb8).unwrap();
-        let right3 = ImageRef::new(&r3, w + 4, h, 3 * (w + 4), PixelFormat::Rgb8).unwrap();
-        let mut out3 = vec![0.0; (w + 4) * h];
-        let err = e
-            .infer(left3, right3, &req(2, WarmStart::Previous), &mut out3)
-            .unwrap_err();
-        assert_eq!(
-            err,
-            InferError::NoPreviousState {
-                width: w + 4,
-                height: h
-            }
-        );
+            assert_eq!(e.input_scale(), scale);
+            let mut out = vec![0.0; w * h];
+            assert!(!e.has_state_for(w, h));
+            let rep = e
+                .infer(left, right, &req(3, WarmStart::Cold), &mut out)
+                .unwrap();
+            assert!(rep.timings.resample > std::time::Duration::ZERO);
+            let int = e.internals().unwrap();
+            let (qh, qw) = quarter_size(sh, sw);
+            assert_eq!((int.quarter_height, int.quarter_width), (qh, qw));
+            // Internals against the reference on the resized grid; the output after averaging.
+            compare(&format!("x{scale}/{isa}/cold"), int, None, &cold);
+            assert_close(
+                &format!("x{scale}/{isa}/cold output"),
+                &out,
+                &down(&cold.disp_full),
+                tol,
+            );
+            assert!(e.has_state_for(w, h));
+            assert!(!e.has_state_for(sw, sh));
+            let scratch = e.scratch_bytes();
+            e.infer(left, right, &req(2, WarmStart::Previous), &mut out)
+                .unwrap();
+            // The resized pair and output are sized once per frame size, like the rest.
+            assert_eq!(e.scratch_bytes(), scratch);
+            assert_close(
+                &format!("x{scale}/{isa}/warm output"),
+                &out,
+                &down(&warm.disp_full),
+                tol,
+            );
+            // A frame of another size has no previous state, named in input pixels.
+            let (l3, r3) = synthetic_pair(w + 4, h, 5, 4);
+            let left3 = ImageRef::new(&l3, w + 4, h, 3 * (w + 4), PixelFormat::Rgb8).unwrap();
+            let right3 = ImageRef::new(&r3, w + 4, h, 3 * (w + 4), PixelFormat::Rgb8).unwrap();
+            let mut out3 = vec![0.0; (w + 4) * h];
+            let err = e
+                .infer(left3, right3, &req(2, WarmStart::Previous), &mut out3)
+                .unwrap_err();
+            assert_eq!(
+                err,
+                InferError::NoPreviousState {
+                    width: w + 4,
+                    height: h
+                }
+            );
+        }
+    }
+}
+
+/// Input scales parse from text in quarter steps from 1 to 4 and print back the same; anything
+/// else is refused with the text named.
+#[test]
+fn input_scales_parse_in_quarter_steps() {
+    for (text, quarters) in [
+        ("1", 4),
+        ("1.25", 5),
+        ("1.5", 6),
+        ("2", 8),
+        ("2.0", 8),
+        ("4", 16),
+    ] {
+        let s: InputScale = text.parse().unwrap();
+        assert_eq!(s.quarters(), quarters, "{text}");
+        assert_eq!(s.to_string().parse::<InputScale>().unwrap(), s);
+    }
+    assert_eq!(InputScale::default(), InputScale::ONE);
+    assert_eq!("1.5".parse::<InputScale>().unwrap().scaled_len(375), 563);
+    for bad in ["0.5", "1.3", "4.25", "nan", "inf", "", "two", "-2"] {
+        let err = bad.parse::<InputScale>().unwrap_err();
+        assert!(err.to_string().contains(&format!("{bad:?}")), "{err}");
     }
 }

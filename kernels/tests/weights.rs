@@ -73,6 +73,27 @@ fn wrong_format_version_is_rejected() {
     );
 }
 
+/// `input_scale` in the metadata is the model's serving scale (1 when absent); a malformed one
+/// is refused by name.
+#[test]
+fn input_scale_metadata_is_read_and_checked() {
+    let m = load_bytes(&synthetic_model_bytes(&cfg(), 1)).unwrap();
+    assert_eq!(m.input_scale(), scv_kernels::InputScale::ONE);
+    let mut meta = metadata(&cfg(), "fast");
+    meta.insert("input_scale".into(), "1.5".into());
+    let m = load_bytes(&serialize(&synthetic_tensors(&cfg(), 1), &meta)).unwrap();
+    assert_eq!(m.input_scale().quarters(), 6);
+    for bad in ["1.3", "8", "x"] {
+        meta.insert("input_scale".into(), bad.into());
+        let err = load_bytes(&serialize(&synthetic_tensors(&cfg(), 1), &meta)).unwrap_err();
+        assert!(
+            matches!(&err, WeightsError::Metadata { key, .. } if key == "input_scale"),
+            "{err}"
+        );
+        assert!(err.to_string().contains(bad), "{err}");
+    }
+}
+
 #[test]
 fn missing_metadata_is_rejected() {
     let mut meta = metadata(&cfg(), "fast");

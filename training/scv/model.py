@@ -365,32 +365,67 @@ def count_params(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def upsample2x_u8(img: np.ndarray) -> np.ndarray:
-    """``[H, W, C]`` uint8 upsampled 2x in both directions, as the Rust engine's
-    ``InputScale::Two`` does (kernels/src/image.rs): output pixel ``(X, Y)`` samples the input
-    bilinearly at ``(X / 2 - 1/4, Y / 2 - 1/4)`` with replicate padding (OpenCV's
-    ``INTER_LINEAR`` grid) in exact integer arithmetic, weights 9/16, 3/16, 3/16, 1/16, rounded
-    half up."""
+def input_scale_quarters(scale: float) -> int:
+    """The engine's input scale (``--input-scale``) in quarters: a multiple of 0.25 in [1, 4]."""
+    q = scale * 4
+    if not (math.isfinite(q) and q == int(q) and 4 <= q <= 16):
+        raise ValueError(f"input scale {scale!r} is not a multiple of 0.25 from 1 to 4")
+    return int(q)
+
+
+def scaled_len(n: int, scale: float) -> int:
+    """A length in input pixels on the network's grid at ``scale``: ``n * scale`` rounded half
+    up (``InputScale::scaled_len`` in kernels/src/engine.rs)."""
+    return (n * input_scale_quarters(scale) + 2) // 4
+
+
+def _bilinear_axis(n: int, m: int):
+    """``(lo, hi, frac)`` of one axis resized from ``n`` to ``m`` pixels on OpenCV's
+    INTER_LINEAR grid, ``frac`` in 1/2048 (kernels/src/image.rs, ``BilinearAxis``)."""
+    x = np.arange(m, dtype=np.int64)
+    num = (2 * x + 1) * n - m
+    pos = np.maximum(num, 0)
+    lo = pos // (2 * m)
+    frac = np.where(num > 0, ((pos % (2 * m)) * 2048 + m) // (2 * m), 0)
+    carry = frac == 2048
+    lo, frac = lo + carry, np.where(carry, 0, frac)
+    clamp = lo + 1 >= n
+    lo = np.where(clamp, n - 1, lo)
+    hi = np.where(clamp, n - 1, np.minimum(lo + 1, n - 1))
+    return lo, hi, np.where(clamp, 0, frac)
+
+
+def resize_u8(img: np.ndarray, height: int, width: int) -> np.ndarray:
+    """``[H, W, C]`` uint8 resized bilinearly to ``[height, width, C]`` as the Rust engine does
+    at an input scale above 1 (kernels/src/image.rs, ``resize_rows``): output pixel ``(X, Y)``
+    samples the input at ``((X + 1/2) W / width - 1/2, (Y + 1/2) H / height - 1/2)`` clamped to
+    the image, each axis' weight rounded to 11 bits, the value rounded half up (OpenCV's
+    ``INTER_LINEAR`` for 8-bit images). At 2x the weights are 9/16, 3/16, 3/16, 1/16."""
     if img.dtype != np.uint8 or img.ndim != 3:
         raise ValueError(f"expected an [H, W, C] uint8 image, got {img.dtype} {img.shape}")
-    a = img.astype(np.uint32)
-    H, W, C = a.shape
-    up = np.concatenate([a[:1], a[:-1]], 0)
-    down = np.concatenate([a[1:], a[-1:]], 0)
-    v = np.empty((2 * H, W, C), np.uint32)
-    v[0::2] = 3 * a + up
-    v[1::2] = 3 * a + down
-    left = np.concatenate([v[:, :1], v[:, :-1]], 1)
-    right = np.concatenate([v[:, 1:], v[:, -1:]], 1)
-    out = np.empty((2 * H, 2 * W, C), np.uint32)
-    out[:, 0::2] = (3 * v + left + 8) >> 4
-    out[:, 1::2] = (3 * v + right + 8) >> 4
-    return out.astype(np.uint8)
+    a = img.astype(np.int64)
+    H, W, _ = a.shape
+    xlo, xhi, fx = _bilinear_axis(W, width)
+    ylo, yhi, fy = _bilinear_axis(H, height)
+    fx, fy = fx[None, :, None], fy[:, None, None]
+    top = (2048 - fx) * a[ylo][:, xlo] + fx * a[ylo][:, xhi]
+    bottom = (2048 - fx) * a[yhi][:, xlo] + fx * a[yhi][:, xhi]
+    return (((2048 - fy) * top + fy * bottom + (1 << 21)) >> 22).astype(np.uint8)
 
 
-def downsample2x_disparity(disp: np.ndarray) -> np.ndarray:
-    """``[2H, 2W]`` disparity in upsampled pixels -> ``[H, W]`` in input pixels: the mean of
-    each 2x2 block, halved (the engine's ``InputScale::Two`` output)."""
-    H, W = disp.shape[0] // 2, disp.shape[1] // 2
-    return disp[:2 * H, :2 * W].reshape(H, 2, W, 2).mean(axis=(1, 3)) * 0.5
+def _area_matrix(n: int, m: int) -> np.ndarray:
+    """``[m, n]`` weights: output ``x`` is the mean over ``[x, x + 1) * n / m`` of the source."""
+    a = np.arange(m)[:, None] * n
+    j = np.arange(n)[None, :] * m
+    overlap = np.clip(np.minimum(a + n, j + m) - np.maximum(a, j), 0, None)
+    return overlap / n
+
+
+def area_downsample_disparity(disp: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Disparity on the network's grid ``[h, w]`` -> ``[height, width]`` in input pixels: the
+    mean over each output pixel's footprint (overlap-weighted), times ``width / w`` (the
+    engine's output at an input scale above 1)."""
+    h, w = disp.shape
+    out = _area_matrix(h, height) @ disp.astype(np.float64) @ _area_matrix(w, width).T
+    return (out * (width / w)).astype(np.float32)
 

@@ -1,11 +1,12 @@
 """Model-level contract: padding/cropping, convex upsampling, warm start."""
+import cv2
 import numpy as np
 import pytest
 import torch
 
 from scv.config import ScvConfig, preset
-from scv.model import (ScvStereo, convex_upsample, downsample2x_disparity,
-                       pad_to_multiple, splat, upsample2x_u8)
+from scv.model import (ScvStereo, area_downsample_disparity, convex_upsample,
+                       pad_to_multiple, resize_u8, scaled_len, splat)
 
 
 def small_model(seed=0, **kw):
@@ -126,30 +127,67 @@ def test_training_mode_upsamples_every_iteration_and_presets_build():
         assert ScvConfig.from_json(cfg.to_json()) == cfg
 
 
-def test_upsample2x_u8_is_bilinear_on_the_opencv_grid():
-    """Bilinear samples at (X/2 - 1/4, Y/2 - 1/4) with replicate padding, rounded half up (the
-    Rust engine's InputScale::Two computes the same bytes: kernels/src/image.rs)."""
+def test_resize_u8_is_bilinear_on_the_opencv_grid():
+    """Bilinear samples at ((X + 1/2) W / W' - 1/2, ...) clamped to the image, 11-bit weights
+    rounded half up, the value rounded half up (the Rust engine computes the same bytes:
+    kernels/src/image.rs), at every input scale; at 2x the weights are 9/16, 3/16, 3/16, 1/16;
+    and it is within 1 of OpenCV's INTER_LINEAR."""
     rng = np.random.default_rng(3)
-    for h, w, c in [(1, 1, 3), (5, 3, 3), (4, 7, 1)]:
+    for h, w, c in [(1, 1, 3), (5, 3, 3), (4, 7, 1), (21, 37, 3)]:
         img = rng.integers(0, 256, (h, w, c), dtype=np.uint8)
-        out = upsample2x_u8(img)
-        assert out.shape == (2 * h, 2 * w, c) and out.dtype == np.uint8
         f = img.astype(np.float64)
-        for yo in range(2 * h):
-            for xo in range(2 * w):
-                sx, sy = xo / 2 - 0.25, yo / 2 - 0.25
-                x0, y0 = int(np.floor(sx)), int(np.floor(sy))
-                fx, fy = sx - x0, sy - y0
-                at = lambda x, y: f[min(max(y, 0), h - 1), min(max(x, 0), w - 1)]
-                v = (1 - fy) * ((1 - fx) * at(x0, y0) + fx * at(x0 + 1, y0)) \
-                    + fy * ((1 - fx) * at(x0, y0 + 1) + fx * at(x0 + 1, y0 + 1))
-                np.testing.assert_array_equal(out[yo, xo], np.floor(v + 0.5).astype(np.uint8))
+        for q in range(4, 17):
+            H2, W2 = scaled_len(h, q / 4), scaled_len(w, q / 4)
+            out = resize_u8(img, H2, W2)
+            assert out.shape == (H2, W2, c) and out.dtype == np.uint8
+
+            def taps(o, n, m):
+                pos = (o + 0.5) * n / m - 0.5
+                if pos <= 0:
+                    return 0, 0, 0.0
+                if pos >= n - 1:
+                    return n - 1, n - 1, 0.0
+                lo = int(np.floor(pos))
+                return lo, lo + 1, np.floor((pos - lo) * 2048 + 0.5) / 2048
+
+            for yo in range(H2):
+                y0, y1, fy = taps(yo, h, H2)
+                for xo in range(W2):
+                    x0, x1, fx = taps(xo, w, W2)
+                    v = (1 - fy) * ((1 - fx) * f[y0, x0] + fx * f[y0, x1]) \
+                        + fy * ((1 - fx) * f[y1, x0] + fx * f[y1, x1])
+                    np.testing.assert_array_equal(out[yo, xo], np.floor(v + 0.5).astype(np.uint8))
+            # OpenCV's fixed-point vertical pass truncates in between: within 1 of it.
+            ref = cv2.resize(img, (W2, H2), interpolation=cv2.INTER_LINEAR).reshape(H2, W2, c)
+            assert np.abs(out.astype(int) - ref).max() <= 1, f"{h}x{w} x{q / 4}"
+        up = resize_u8(img, 2 * h, 2 * w).astype(np.int64)
+        a = img.astype(np.int64)
+        if h > 2 and w > 3:
+            # (5, 3) samples (2.25, 1.25): nearest (2, 1).
+            assert up[3, 5, 0] == (9 * a[1, 2, 0] + 3 * a[1, 3, 0] + 3 * a[2, 2, 0] + a[2, 3, 0] + 8) >> 4
     with pytest.raises(ValueError, match="uint8"):
-        upsample2x_u8(np.zeros((2, 2, 3), np.float32))
+        resize_u8(np.zeros((2, 2, 3), np.float32), 4, 4)
+    with pytest.raises(ValueError, match="1.3"):
+        scaled_len(10, 1.3)
 
 
-def test_downsample2x_disparity_averages_blocks_and_halves():
+def test_area_downsample_disparity_averages_footprints_in_input_pixels():
+    rng = np.random.default_rng(4)
+    h, w = 5, 7
+    for q in range(4, 17):
+        H2, W2 = scaled_len(h, q / 4), scaled_len(w, q / 4)
+        d = rng.uniform(0, 50, (H2, W2)).astype(np.float32)
+        out = area_downsample_disparity(d, h, w)
+        sx, sy = W2 / w, H2 / h
+        for y in range(h):
+            for x in range(w):
+                acc = 0.0
+                for j in range(H2):
+                    oy = max(0.0, min((y + 1) * sy, j + 1) - max(y * sy, j))
+                    for i in range(W2):
+                        ox = max(0.0, min((x + 1) * sx, i + 1) - max(x * sx, i))
+                        acc += ox * oy * d[j, i]
+                assert out[y, x] == pytest.approx(acc / (sx * sy) / sx, rel=1e-5)
     d = np.arange(24, dtype=np.float32).reshape(4, 6)
-    out = downsample2x_disparity(d)
-    assert out.shape == (2, 3)
+    out = area_downsample_disparity(d, 2, 3)
     assert out[1, 2] == pytest.approx((d[2, 4] + d[2, 5] + d[3, 4] + d[3, 5]) / 8)
