@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """Rust engine time per frame at every input scale (`scvd infer --input-scale S --repeat N`),
-cold with the model's iterations and warm with `scvd serve`'s default 3 warm iterations.
+cold with the model's iterations and warm with `scvd serve`'s default 3 warm iterations; the
+median over interleaved rounds, so that a noisy minute on a shared machine hits every cell.
 
     VENV=$(.ci/venv.sh)
     cargo build --release -p scv-daemon
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -31,6 +33,8 @@ def main() -> None:
     ap.add_argument("--size", default="1242x375")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=7)
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds over all cells (this VM's "
+                    "neighbours make single runs noisy)")
     ap.add_argument("--warm-iters", type=int, default=3, help="scvd serve's default")
     ap.add_argument("--scvd", default=str(ROOT / "target/release/scvd"))
     ap.add_argument("--json", type=Path)
@@ -42,20 +46,29 @@ def main() -> None:
         lp, rp = Path(tmp) / "l.png", Path(tmp) / "r.png"
         write_png(lp, left)
         write_png(rp, right)
-        print(f"{'model':<10} {'scale':>6} {'cold ms':>9} {'warm ms':>9}  ({args.size}, {args.threads} threads)")
-        for name in args.models:
-            model = ROOT / "models" / f"{name}.safetensors"
-            for scale in args.scales.split(","):
+        print(f"{'model':<10} {'scale':>6} {'cold ms':>9} {'warm ms':>9}  ({args.size}, {args.threads} threads, "
+              f"median of {args.rounds} interleaved rounds of {args.reps}-run medians; spread min..max)")
+        cells = [(name, scale) for name in args.models for scale in args.scales.split(",")]
+        samples = {c: ([], []) for c in cells}
+        for _ in range(args.rounds):
+            for name, scale in cells:
+                model = ROOT / "models" / f"{name}.safetensors"
                 extra = ["--input-scale", scale]
-                cold = rust_time(args.scvd, model, lp, rp, args.threads, args.reps, None, 0, extra)
-                warm = rust_time(args.scvd, model, lp, rp, args.threads, args.reps, None, args.warm_iters, extra)
-                rows.append({"model": name, "scale": float(scale), "cold_ms": cold, "warm_ms": warm})
-                print(f"{name:<10} {scale:>6} {cold:9.1f} {warm:9.1f}", flush=True)
+                cold, warm = samples[(name, scale)]
+                cold.append(rust_time(args.scvd, model, lp, rp, args.threads, args.reps, None, 0, extra))
+                warm.append(rust_time(args.scvd, model, lp, rp, args.threads, args.reps, None, args.warm_iters, extra))
+        for (name, scale), (cold, warm) in samples.items():
+            c, w_ = statistics.median(cold), statistics.median(warm)
+            rows.append({"model": name, "scale": float(scale), "cold_ms": c, "warm_ms": w_,
+                         "cold_rounds_ms": cold, "warm_rounds_ms": warm})
+            print(f"{name:<10} {scale:>6} {c:9.1f} {w_:9.1f}  (cold {min(cold):.0f}..{max(cold):.0f}, "
+                  f"warm {min(warm):.0f}..{max(warm):.0f})", flush=True)
     if args.json:
         args.json.write_text(json.dumps({
             "command": "benches/input_scales.py " + " ".join(
                 f"--{k.replace('_', '-')} {v}" for k, v in (("size", args.size), ("threads", args.threads),
-                                                          ("reps", args.reps), ("warm_iters", args.warm_iters))),
+                                                          ("reps", args.reps), ("rounds", args.rounds),
+                                                          ("warm_iters", args.warm_iters))),
             "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
             "rows": rows}, indent=1) + "\n")

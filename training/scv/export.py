@@ -22,7 +22,7 @@ import torch
 from safetensors import safe_open
 
 from .config import ScvConfig
-from .model import MASK_SCALE, ScvStereo
+from .model import MASK_SCALE, ScvStereo, input_scale_quarters
 from .st_io import save_safetensors
 
 FORMAT = "scv-stereo"
@@ -100,8 +100,10 @@ def check_alignment(path: str | Path, align: int = 4) -> None:
 
 
 def export_model(model: ScvStereo, path: str | Path, name: str, trained_steps: int | None = None,
-                 trained_hours: float | None = None, git_commit: str | None = None) -> Path:
-    """Write ``path`` and verify it (alignment, names, shapes, round trip)."""
+                 trained_hours: float | None = None, git_commit: str | None = None,
+                 input_scale: float | None = None) -> Path:
+    """Write ``path`` and verify it (alignment, names, shapes, round trip). ``input_scale``: the
+    scale the engine serves this model at by default (``__metadata__["input_scale"]``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tensors = export_tensors(model)
@@ -113,6 +115,9 @@ def export_model(model: ScvStereo, path: str | Path, name: str, trained_steps: i
         meta["trained_hours"] = f"{float(trained_hours):.4f}"
     if git_commit:
         meta["git_commit"] = git_commit
+    if input_scale is not None:
+        input_scale_quarters(input_scale)  # validates
+        meta["input_scale"] = f"{float(input_scale):g}"
     tmp = path.with_suffix(path.suffix + ".tmp")
     save_safetensors(tmp, tensors, meta)
     check_alignment(tmp)
@@ -158,6 +163,9 @@ def main(argv=None):
     ap.add_argument("--name", default=None, help="model name (default: the checkpoint's)")
     ap.add_argument("--which", default="best", choices=["best", "last"],
                     help="weights in the checkpoint to export (best validation EPE or latest)")
+    ap.add_argument("--input-scale", type=float, default=None,
+                    help="the engine's default input scale for this model (a multiple of 0.25 from 1 to 4; "
+                         "stored as __metadata__['input_scale'], chosen by training/eval.py's rule)")
     args = ap.parse_args(argv)
     from .checkpoint import load_checkpoint
     ck = load_checkpoint(args.ckpt)
@@ -167,7 +175,7 @@ def main(argv=None):
     steps = ck["best_step"] if key == "best_model" else ck["step"]
     hours = ck["best_hours"] if key == "best_model" else ck["hours"]
     p = export_model(model, args.out, args.name or ck["name"], trained_steps=steps, trained_hours=hours,
-                     git_commit=_git_commit())
+                     git_commit=_git_commit(), input_scale=args.input_scale)
     print(f"wrote {p} ({p.stat().st_size} bytes, {key}, step {steps}, {hours:.3f} h)")
 
 

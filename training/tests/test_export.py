@@ -17,13 +17,17 @@ def test_round_trip_metadata_alignment(tmp_path, name):
     torch.manual_seed(0)
     cfg = preset(name)
     m = ScvStereo(cfg).eval()
-    p = export_model(m, tmp_path / f"{name}.safetensors", name, trained_steps=123, trained_hours=0.5)
+    p = export_model(m, tmp_path / f"{name}.safetensors", name, trained_steps=123, trained_hours=0.5,
+                     input_scale=1.25)
     n, hdr = read_header(p)
     assert n % 8 == 0
     meta = hdr["__metadata__"]
     assert meta["format"] == "scv-stereo" and meta["format_version"] == "1"
     assert meta["name"] == name and meta["trained_steps"] == "123"
     assert float(meta["trained_hours"]) == 0.5
+    assert meta["input_scale"] == "1.25"
+    with pytest.raises(ValueError, match="1.3"):
+        export_model(m, tmp_path / "bad.safetensors", name, input_scale=1.3)
     assert json.loads(meta["config"]) == cfg.to_dict()
     shapes = expected_shapes(cfg)
     tensors = {k: v for k, v in hdr.items() if k != "__metadata__"}
