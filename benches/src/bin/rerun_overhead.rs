@@ -55,6 +55,9 @@ struct Args {
     /// random weights of the `fast` configuration.
     #[arg(long)]
     model: Option<PathBuf>,
+    /// Input scale of the network (`model`: the model file's serving scale, as `scvd`).
+    #[arg(long, default_value = "model")]
+    input_scale: String,
     /// Engine threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     threads: usize,
@@ -190,12 +193,18 @@ fn main() -> anyhow::Result<()> {
     let (width, height) = args.size;
     let (model, model_name) = load_model(&args)?;
     let config = *model.config();
+    let input_scale = if args.input_scale == "model" {
+        model.input_scale()
+    } else {
+        args.input_scale.parse()?
+    };
     let mut engine = Engine::new(
         model,
         EngineOptions {
             threads: args.threads,
             isa: None,
             thread_name: "scv-kernel-bench".to_owned(),
+            input_scale,
             ..Default::default()
         },
     )?;
@@ -224,7 +233,7 @@ fn main() -> anyhow::Result<()> {
     let mut output = vec![0f32; width * height];
 
     println!(
-        "rerun_overhead: {width}x{height}, model {model_name}, isa {}, {} engine threads, {} cores, \
+        "rerun_overhead: {width}x{height}, model {model_name} at input scale {input_scale}, isa {}, {} engine threads, {} cores, \
          {} timed frames x {} rounds per mode, cold {} / warm {} iterations, internals every {}, \
          images every {}",
         engine.isa().name(),
