@@ -129,6 +129,29 @@ impl InputScaleArg {
     }
 }
 
+/// Refuses frame limits that the network's grid at `scale` could not hold
+/// (`scv_kernels::MAX_RESIZED_SIDE_PX`): every frame the daemon accepts can then run.
+pub fn check_scaled_limits(
+    scale: InputScale,
+    max_width: u32,
+    max_height: u32,
+) -> anyhow::Result<()> {
+    if scale == InputScale::ONE {
+        return Ok(());
+    }
+    let max = scv_kernels::MAX_RESIZED_SIDE_PX;
+    let (w, h) = (
+        scale.scaled_len(max_width as usize),
+        scale.scaled_len(max_height as usize),
+    );
+    anyhow::ensure!(
+        w <= max && h <= max,
+        "--max-width {max_width} / --max-height {max_height} at input scale {scale} need a {w}x{h} \
+         network grid, more than its {max} px per side: lower the limits or the input scale"
+    );
+    Ok(())
+}
+
 /// Parses `model` or an input scale factor (`1`, `1.25`, `1.5`, ... `4`).
 pub fn parse_input_scale(value: &str) -> Result<InputScaleArg, String> {
     if value == "model" {
@@ -261,6 +284,7 @@ impl Daemon {
             scv_kernels::MAX_ITERS
         );
         let input_scale = args.input_scale.resolve(&model);
+        check_scaled_limits(input_scale, args.max_width, args.max_height)?;
         eprintln!("scvd: network input scale {input_scale}");
         let mut names = args.streams.clone();
         names.sort_by(|a, b| a.as_str().cmp(b.as_str()));
@@ -422,6 +446,28 @@ mod tests {
         assert_eq!(
             model_path(Some(Path::new("my.safetensors"))),
             PathBuf::from("my.safetensors")
+        );
+    }
+
+    /// Frame limits the network grid cannot hold at the input scale are refused at start,
+    /// naming the flags; `model` and factors parse, other text is refused by name.
+    #[test]
+    fn input_scale_arguments_and_limits() {
+        assert_eq!(parse_input_scale("model"), Ok(InputScaleArg::Model));
+        assert_eq!(
+            parse_input_scale("1.5"),
+            Ok(InputScaleArg::Fixed("1.5".parse().unwrap()))
+        );
+        let err = parse_input_scale("1.1").unwrap_err();
+        assert!(err.contains("\"1.1\"") && err.contains("`model`"), "{err}");
+        check_scaled_limits(InputScale::ONE, 100_000, 100_000).unwrap();
+        check_scaled_limits(InputScale::TWO, 4096, 4096).unwrap();
+        let err = check_scaled_limits(InputScale::MAX, 4096, 480)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("--max-width 4096") && err.contains("16384x1920"),
+            "{err}"
         );
     }
 }

@@ -776,6 +776,19 @@ impl Engine {
                 max: MAX_ITERS,
             });
         }
+        let scale = self.input_scale;
+        let (scaled_width, scaled_height) = (scale.scaled_len(width), scale.scaled_len(height));
+        if scale != InputScale::ONE && scaled_width.max(scaled_height) > crate::MAX_RESIZED_SIDE_PX
+        {
+            return Err(InferError::ResizedTooLarge {
+                width,
+                height,
+                scale,
+                scaled_width,
+                scaled_height,
+                max: crate::MAX_RESIZED_SIDE_PX,
+            });
+        }
         if matches!(request.warm, WarmStart::Previous) && !self.has_state_for(width, height) {
             // Named in input pixels whatever grid the state lives on.
             return Err(InferError::NoPreviousState { width, height });

@@ -230,6 +230,24 @@ pub enum InferError {
     /// The input resized for the network is too large to describe ([`crate::InputScale`]).
     #[error("the input resized for the network's input scale is not a valid image: {0}")]
     Upsampled(#[from] ImageError),
+    /// At this input scale the frame would exceed the network grid's largest side.
+    #[error(
+        "a {width}x{height} frame at input scale {scale} needs a {scaled_width}x{scaled_height} network grid; its sides may be at most {max} px (use a smaller scale or frame)"
+    )]
+    ResizedTooLarge {
+        /// Frame width.
+        width: usize,
+        /// Frame height.
+        height: usize,
+        /// The engine's input scale.
+        scale: crate::InputScale,
+        /// Width on the network's grid.
+        scaled_width: usize,
+        /// Height on the network's grid.
+        scaled_height: usize,
+        /// [`crate::MAX_RESIZED_SIDE_PX`].
+        max: usize,
+    },
     /// The output slice has the wrong length.
     #[error("output buffer holds {found} values, expected width*height = {expected}")]
     OutputLength {

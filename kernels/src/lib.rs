@@ -49,6 +49,11 @@ pub use weights::{Header, MAX_HEADER_BYTES, Model, TensorEntry, parse_header};
 /// The most GRU iterations one call may run.
 pub const MAX_ITERS: usize = 32;
 
+/// Largest side, in pixels, of the network's grid at an input scale above 1 (`scaled_len` of the
+/// frame's width and height): a larger frame is refused with `InferError::ResizedTooLarge`
+/// before anything is allocated for it.
+pub const MAX_RESIZED_SIDE_PX: usize = 8192;
+
 /// Single kernels with an explicit ISA, for conformance tests and benchmarks.
 ///
 /// Each function runs one kernel of the engine on caller-provided HWC buffers, with the SIMD tier

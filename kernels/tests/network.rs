@@ -572,6 +572,54 @@ fn input_scales_are_the_network_on_the_resized_pair() {
     }
 }
 
+/// A frame whose network grid would exceed `MAX_RESIZED_SIDE_PX` at the engine's input scale is
+/// refused by name before anything is allocated; the same frame runs at a smaller scale.
+#[test]
+fn oversized_resized_frames_are_refused() {
+    let model = model(&ModelConfig::FAST);
+    let (w, h) = (2049, 9);
+    let (l, r) = synthetic_pair(w, h, 3, 1);
+    let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let mut out = vec![0.0; w * h];
+    let mut e = Engine::new(
+        model.clone(),
+        EngineOptions {
+            threads: 2,
+            input_scale: InputScale::MAX,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let err = e
+        .infer(left, right, &req(1, WarmStart::Cold), &mut out)
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            InferError::ResizedTooLarge {
+                scaled_width: 8196,
+                max: 8192,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    assert!(err.to_string().contains("2049x9"), "{err}");
+    assert_eq!(e.scratch_bytes(), 0);
+    let mut e = Engine::new(
+        model,
+        EngineOptions {
+            threads: 2,
+            input_scale: InputScale::TWO,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    e.infer(left, right, &req(1, WarmStart::Cold), &mut out)
+        .unwrap();
+}
+
 /// Input scales parse from text in quarter steps from 1 to 4 and print back the same; anything
 /// else is refused with the text named.
 #[test]
