@@ -4,7 +4,8 @@
 
     VENV=$(.ci/venv.sh)
     cargo build --release -p scv-daemon
-    $VENV/bin/python benches/torch_vs_rust.py [--sizes 1242x375,640x480] [--threads 1,2] [--reps 5]
+    $VENV/bin/python benches/torch_vs_rust.py [--sizes 1242x375,640x480] [--threads 1,2] [--reps 5] \
+        [--model models/accurate.safetensors] [--input-scale 1|model|FACTOR]
 
 Prints one row per (size, threads, cold 8 / warm 2) with both medians and the ratio rust/torch.
 """
@@ -25,6 +26,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from scv.export import load_model  # noqa: E402
+from scv.model import area_downsample_disparity, resize_u8, scaled_len  # noqa: E402
 
 
 def synthetic_pair(width: int, height: int, shift: int, seed: int = 0):
@@ -51,20 +53,31 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
     path.write_bytes(png)
 
 
-def torch_times(model, left, right, threads, reps, cold_iters, warm_iters):
+def torch_times(model, left, right, threads, reps, cold_iters, warm_iters, scale=1.0):
+    """Median ms of a cold and of a warm frame in PyTorch; at ``scale`` above 1 the frame time
+    includes resizing the pair and averaging the output back, as the engine's does."""
     torch.set_num_threads(threads)
-    lt = torch.from_numpy(left)[None]
-    rt = torch.from_numpy(right)[None]
+    H, W = left.shape[:2]
+    h2, w2 = scaled_len(H, scale), scaled_len(W, scale)
+
+    def frame(iters, state=None):
+        l, r = (left, right) if scale == 1 else (resize_u8(left, h2, w2), resize_u8(right, h2, w2))
+        kw = {} if state is None else {"init_disp": state["disp"], "init_hidden": state["hidden"]}
+        out = model(torch.from_numpy(l)[None], torch.from_numpy(r)[None], iters=iters, **kw)
+        if scale != 1:
+            area_downsample_disparity(out["disp_full"][-1][0].numpy(), H, W)
+        return out
+
     cold, warm = [], []
     with torch.inference_mode():
-        out = model(lt, rt, iters=cold_iters)
+        out = frame(cold_iters)
         for _ in range(reps):
             t = time.perf_counter()
-            out = model(lt, rt, iters=cold_iters)
+            out = frame(cold_iters)
             cold.append(time.perf_counter() - t)
         for _ in range(reps):
             t = time.perf_counter()
-            out = model(lt, rt, iters=warm_iters, init_disp=out["disp"], init_hidden=out["hidden"])
+            out = frame(warm_iters, out)
             warm.append(time.perf_counter() - t)
     return 1e3 * float(np.median(cold)), 1e3 * float(np.median(warm))
 
@@ -94,10 +107,15 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--cold-iters", type=int, default=8)
     ap.add_argument("--warm-iters", type=int, default=2)
+    ap.add_argument("--input-scale", default="1",
+                    help="the network on the pair resized by this factor in both (`model`: the file's "
+                         "serving scale)")
     args = ap.parse_args()
     model, meta = load_model(args.model)
     model.eval()
-    print(f"torch {torch.__version__}, model {meta.get('name', '?')} ({args.model})")
+    scale = float(meta.get("input_scale", "1")) if args.input_scale == "model" else float(args.input_scale)
+    extra = ("--input-scale", f"{scale:g}")
+    print(f"torch {torch.__version__}, model {meta.get('name', '?')} ({args.model}), input scale {scale:g}")
     print("| size | threads | mode | PyTorch ms | Rust ms | Rust / PyTorch |")
     print("|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
@@ -108,10 +126,12 @@ def main() -> None:
             write_png(lp, left)
             write_png(rp, right)
             for threads in map(int, args.threads.split(",")):
-                tc, tw = torch_times(model, left, right, threads, args.reps, args.cold_iters, args.warm_iters)
-                rc = rust_time(args.scvd, args.model, lp, rp, threads, args.reps, args.cold_iters, 0)
+                tc, tw = torch_times(model, left, right, threads, args.reps, args.cold_iters, args.warm_iters,
+                                     scale)
+                rc = rust_time(args.scvd, args.model, lp, rp, threads, args.reps, args.cold_iters, 0, extra)
                 # With --warm-iters, the median over runs 2..N is the warm time (run 1 is cold).
-                rw = rust_time(args.scvd, args.model, lp, rp, threads, 2 * args.reps, args.cold_iters, args.warm_iters)
+                rw = rust_time(args.scvd, args.model, lp, rp, threads, 2 * args.reps, args.cold_iters,
+                               args.warm_iters, extra)
                 print(f"| {w}x{h} | {threads} | cold {args.cold_iters} | {tc:.1f} | {rc:.1f} | {rc / tc:.2} |", flush=True)
                 print(f"| {w}x{h} | {threads} | warm {args.warm_iters} | {tw:.1f} | {rw:.1f} | {rw / tw:.2} |", flush=True)
 
