@@ -58,7 +58,8 @@ pub struct DaemonArgs {
     #[arg(long, default_value_t = 0)]
     pub cold_iters: usize,
     /// Run the network on the frames resized by this factor (1 to 4 in steps of 0.25), or at
-    /// the scale the model ships with (`model`: 1.5 for `fast`, see docs/accuracy.md). Above 1:
+    /// the scale the model file names (`model`: 1.25 for the shipped `fast`, 1.75 for
+    /// `accurate`, chosen in docs/accuracy.md; 1 for a file that names none). Above 1:
     /// finer sub-pixel disparity on real images, for about the factor squared in compute and a
     /// search range of `max_disparity_px / factor` input pixels.
     #[arg(long, value_name = "model|FACTOR", default_value = "model", value_parser = parse_input_scale)]
