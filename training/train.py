@@ -101,6 +101,17 @@ class StepData(torch.utils.data.Dataset):
         rng = np.random.default_rng(sdata.train_seed(i) ^ 0x5EED)
         return rng.random() < self.args.seq_frac
 
+    def render_scale(self, index):
+        """``--render-scale-frac`` of the stills are rendered at a scale uniform in
+        ``[1, --max-render-scale]`` and area-averaged down (finer texture per pixel); 1 otherwise.
+        Drawn from its own stream: every other sample keeps its seed's scene."""
+        a = self.args
+        if a.render_scale_frac <= 0 or a.max_render_scale <= 1:
+            return 1.0
+        rng = np.random.default_rng(sdata.train_seed(index) ^ 0x5CA1E)
+        use, k = rng.random(), rng.uniform(1.0, a.max_render_scale)
+        return float(k) if use < a.render_scale_frac else 1.0
+
     def __getitem__(self, i):
         a = self.args
         B, H, W = stage(self.schedule, i)
@@ -116,7 +127,8 @@ class StepData(torch.utils.data.Dataset):
             return {"kind": "seq", "frames": frames}
         samples = [sdata.make_sample(sdata.train_seed(i * 64 + b), H, W, max_disp=a.max_disp,
                                      difficulty=difficulty, large_disp_frac=a.large_disp_frac,
-                                     max_yjitter_px=a.max_yjitter_px, supersample=a.supersample)
+                                     max_yjitter_px=a.max_yjitter_px, supersample=a.supersample,
+                                     render_scale=self.render_scale(i * 64 + b))
                    for b in range(B)]
         return {"kind": "still", "frames": [sdata.stack(samples)]}
 
@@ -202,6 +214,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--supersample", type=int, default=1,
                     help="render each pixel as the mean of s x s samples over its area (camera-like "
                          "anti-aliasing; about s^2 times the rendering cost); 1 = point samples")
+    ap.add_argument("--render-scale-frac", type=float, default=0.0,
+                    help="fraction of the stills drawn and rendered larger and area-averaged down to the "
+                         "crop (textures finer per pixel, as in real photographs); 0 keeps every seed's scene")
+    ap.add_argument("--max-render-scale", type=float, default=2.0,
+                    help="largest such render scale (uniform in [1, this])")
     ap.add_argument("--max-disp", type=float, default=None, help="default: the config's")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (1 is fastest on the shared 2-core box: measured 0.6 s/step "

@@ -457,11 +457,44 @@ def render_frame(sc: Scene, t: float, rng, photometric: bool = True,
     return out
 
 
+def area_downsample_sample(s: dict, height: int, width: int, max_mixed_px: float = 0.5) -> dict:
+    """A rendered sample reduced to ``height x width`` by area averaging: images with
+    ``INTER_AREA``, the GT as the mean disparity over each pixel's footprint times
+    ``width / W`` (invalid where any of the footprint is invalid or the footprint mixes
+    disparities whose standard deviation exceeds ``max_mixed_px`` output px, i.e. a depth edge),
+    ``nonocc`` where all of the footprint is non-occluded."""
+    H, W = s["disp"].shape
+    area = lambda a: cv2.resize(a, (width, height), interpolation=cv2.INTER_AREA)
+    valid = np.isfinite(s["disp"])
+    d0 = np.where(valid, s["disp"], 0.0).astype(np.float64)
+    cover = area(valid.astype(np.float64))
+    mean = area(d0) / np.maximum(cover, 1e-9)
+    var = area(d0 * d0) / np.maximum(cover, 1e-9) - mean * mean
+    ratio = width / W
+    ok = (cover > 0.999) & (np.sqrt(np.maximum(var, 0)) * ratio <= max_mixed_px)
+    disp = np.where(ok, mean * ratio, np.nan).astype(np.float32)
+    nonocc = (area(s["nonocc"].astype(np.float64)) > 0.999) & ok
+    return {"left": area(s["left"]), "right": area(s["right"]), "disp": disp, "nonocc": nonocc}
+
+
 def make_sample(seed: int, height: int = 128, width: int = 256, max_disp: float = 192.0,
                 photometric: bool = True, difficulty: float = 1.0, clean: bool = False,
                 large_disp_frac: float = 0.0, max_yjitter_px: float = 0.0,
-                supersample: int = 1) -> dict:
-    """One still stereo pair, fully determined by ``seed`` (and the arguments)."""
+                supersample: int = 1, render_scale: float = 1.0) -> dict:
+    """One still stereo pair, fully determined by ``seed`` (and the arguments).
+    ``render_scale`` > 1: the scene is drawn and rendered at that many times the size (its
+    disparity range scaled alike) and area-averaged down to ``height x width``
+    (:func:`area_downsample_sample`): the same kinds of scenes with textures that much finer per
+    pixel, as real photographs have."""
+    if render_scale > 1:
+        Hr, Wr = round(height * render_scale), round(width * render_scale)
+        big = make_sample(seed, Hr, Wr, max_disp=max_disp * Wr / width, photometric=photometric,
+                          difficulty=difficulty, large_disp_frac=large_disp_frac,
+                          max_yjitter_px=max_yjitter_px * Hr / height, supersample=supersample)
+        out = area_downsample_sample(big, height, width)
+        out["disp"][~(out["disp"] < max_disp)] = np.nan
+        out["nonocc"] &= np.isfinite(out["disp"])
+        return out
     rng = np.random.default_rng(seed)
     sc = random_scene(rng, height, width, max_disp=max_disp - 1, difficulty=difficulty,
                       large_disp_frac=large_disp_frac, max_yjitter_px=max_yjitter_px)

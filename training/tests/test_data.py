@@ -140,3 +140,29 @@ def test_realism_options_keep_seeds_and_do_what_they_say():
     l1 = sd.render_view(sc, 0.0, "left")[0]
     np.testing.assert_array_equal(l1, img1)
     np.testing.assert_allclose(r1[:-2], r0[1:-1], atol=1e-5)   # row y shows the scene at y + 1
+
+
+def test_render_scale_renders_larger_and_averages_down():
+    s = sd.make_sample(sd.train_seed(11), 48, 96, max_disp=64.0, photometric=False, render_scale=1.6)
+    assert s["left"].shape == (48, 96, 3) and s["left"].dtype == np.uint8
+    d = s["disp"]
+    ok = np.isfinite(d)
+    assert 0.5 < ok.mean() and np.all(d[ok] >= 0) and np.all(d[ok] < 64.0)
+    assert not np.any(s["nonocc"] & ~ok)
+    # The GT matches the images: sampling the right view at x - d explains the left view far
+    # better than no shift does, on non-occluded pixels.
+    L, R = s["left"].astype(np.float64), s["right"].astype(np.float64)
+    ys, xs = np.nonzero(s["nonocc"])
+    xr = xs - d[ys, xs]
+    inside = xr >= 0
+    ys, xs, xr = ys[inside], xs[inside], xr[inside]
+    x0 = np.floor(xr).astype(int)
+    f = (xr - x0)[:, None]
+    warped = (1 - f) * R[ys, x0] + f * R[ys, np.minimum(x0 + 1, 95)]
+    err_gt = np.abs(warped - L[ys, xs]).mean()
+    err_zero = np.abs(R[ys, xs] - L[ys, xs]).mean()
+    assert err_gt < 0.5 * err_zero, (err_gt, err_zero)
+    # render_scale 1 is the plain sample.
+    a = sd.make_sample(sd.train_seed(11), 48, 96, render_scale=1.0)
+    b = sd.make_sample(sd.train_seed(11), 48, 96)
+    np.testing.assert_array_equal(a["left"], b["left"])
