@@ -29,7 +29,8 @@ pub struct EngineOptions {
 /// steps of 1/4 (`"1"`, `"1.5"`, `"2"`, ... as text).
 ///
 /// Above 1 the engine resizes both images to `scaled_len(width) x scaled_len(height)`
-/// (bilinear on OpenCV's `INTER_LINEAR` grid, `image::resize_rows`), runs the network at that
+/// (bilinear on OpenCV's `INTER_LINEAR` grid, `image::resize_horizontal_rows` then
+/// `image::resize_vertical_rows`), runs the network at that
 /// size, and averages the result back over each input pixel's footprint (`image::AreaAxis`),
 /// converted to input pixels: more compute (about the factor squared) for finer sub-pixel
 /// matching on images whose texture is finer than the network was trained on. The network keeps

@@ -397,8 +397,8 @@ def _bilinear_axis(n: int, m: int):
 
 def resize_u8(img: np.ndarray, height: int, width: int) -> np.ndarray:
     """``[H, W, C]`` uint8 resized bilinearly to ``[height, width, C]`` as the Rust engine does
-    at an input scale above 1 (kernels/src/image.rs, ``resize_rows``): output pixel ``(X, Y)``
-    samples the input at ``((X + 1/2) W / width - 1/2, (Y + 1/2) H / height - 1/2)`` clamped to
+    at an input scale above 1 (kernels/src/image.rs, ``resize_horizontal_rows`` and
+    ``resize_vertical_rows``): output pixel ``(X, Y)`` samples the input at ``((X + 1/2) W / width - 1/2, (Y + 1/2) H / height - 1/2)`` clamped to
     the image, each axis' weight rounded to 11 bits, the value rounded half up (OpenCV's
     ``INTER_LINEAR`` for 8-bit images). At 2x the weights are 9/16, 3/16, 3/16, 1/16."""
     if img.dtype != np.uint8 or img.ndim != 3:
