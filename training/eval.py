@@ -197,15 +197,21 @@ def load_rust_times(path):
 BUDGETS = {"fast": ("warm", 100.0), "accurate": ("cold", 1000.0)}
 
 
-def choose_scale(n, scaled_stills, pairs_res, rust_times):
-    """The rule: among the scales whose Rust time fits the budget and whose held-out synthetic
+def preset_of(cfg: ScvConfig) -> str | None:
+    """The preset whose configuration ``cfg`` is (a fine-tune of ``fast`` is a ``fast``)."""
+    return next((p for p, c in PRESETS.items() if c == cfg), None)
+
+
+def choose_scale(n, preset, scaled_stills, pairs_res, rust_times):
+    """The rule: among the scales whose Rust time (of the model's preset: the same network
+    runs equally fast with any weights) fits the preset's budget and whose held-out synthetic
     EPE and bad-3 stay >= 2x better than SGBM's, the one with the lowest motorcycle EPE. Returns
     ``(scale or None, {scale: reason it was excluded})``."""
     sg = scaled_stills["sgbm"]
-    kind, budget = BUDGETS.get(n, ("cold", float("inf")))
+    kind, budget = BUDGETS.get(preset, ("cold", float("inf")))
     excluded, best = {}, None
     for sc in SCALES:
-        t = rust_times.get((n, sc))
+        t = rust_times.get((preset, sc))
         st = scaled_stills[skey(n, sc)]
         if t is None:
             excluded[sc] = "no Rust time"
@@ -553,7 +559,8 @@ def main(argv=None):
     real_preds.update({f"{n} (8 it)": mc_preds[n] for n in models})
     scaled = {**still_res, **eval_scaled_stills(models, stills, [sc for sc in SCALES if sc != 1])}
     rust_times, rust_meta = load_rust_times(args.rust_times)
-    chosen = {n: choose_scale(n, scaled, pairs_res, rust_times) for n in models}
+    presets = {n: preset_of(m.cfg) for n, m in models.items()}
+    chosen = {n: choose_scale(n, presets[n], scaled, pairs_res, rust_times) for n in models}
     real_preds.update({f"{n} (8 it, input scale {serving[n]:g})": mc_preds[skey(n, serving[n])]
                        for n in models if serving[n] != 1})
 
@@ -659,7 +666,7 @@ def main(argv=None):
     for n in models:
         for sc in SCALES:
             k = skey(n, sc)
-            st, t = scaled[k], rust_times.get((n, sc))
+            st, t = scaled[k], rust_times.get((presets[n], sc))
             mark = " (serving)" if sc == serving[n] else ""
             L.append(f"| {n} x{sc:g}{mark} | {st['epe']:.2f} | {st['bad3']:.1f}% | {sg['epe'] / st['epe']:.2f}x / "
                      f"{sg['bad3'] / max(st['bad3'], 1e-9):.2f}x | " + " | ".join(
