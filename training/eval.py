@@ -184,6 +184,36 @@ def eval_scaled_stills(models, stills, scales, iters=8):
     return res
 
 
+def scale_figure(outdir, models, scaled, pairs_res):
+    """Error against counted GFLOP per 1248x384 frame (cold, 8 iterations) at every input scale:
+    the mean EPE over the real pairs and the held-out synthetic EPE, StereoSGBM as lines."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axs = plt.subplots(1, 2, figsize=(9, 3.2), dpi=100)
+    real_mean = lambda k: float(np.mean([pairs_res[p][k]["epe"] for p in REAL_PAIRS]))
+    for n, m in models.items():
+        xs = [gflops(m.cfg, H=scaled_len(384, sc), W=scaled_len(1248, sc))["total"] for sc in SCALES]
+        for ax, ys in ((axs[0], [real_mean(skey(n, sc)) for sc in SCALES]),
+                       (axs[1], [scaled[skey(n, sc)]["epe"] for sc in SCALES])):
+            ax.plot(xs, ys, marker="o", label=n)
+            for x, y, sc in zip(xs, ys, SCALES):
+                ax.annotate(f"x{sc:g}", (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    axs[0].axhline(real_mean("sgbm"), color="k", ls="--", lw=1, label="StereoSGBM")
+    axs[1].axhline(scaled["sgbm"]["epe"], color="k", ls="--", lw=1, label="StereoSGBM")
+    axs[0].set_ylabel("EPE (px), mean of the 3 real pairs")
+    axs[1].set_ylabel("EPE (px), held-out synthetic")
+    for ax in axs:
+        ax.set_xlabel("GFLOP per 1248x384 frame at the input scale")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    outdir.mkdir(parents=True, exist_ok=True)
+    fig.savefig(outdir / "input_scales.png")
+    plt.close(fig)
+    return "input_scales.png"
+
+
 def load_rust_times(path):
     """``{(model, scale): (cold_ms, warm_ms)}`` and the measurement's description, or ``({}, None)``."""
     if not path.exists():
@@ -673,6 +703,7 @@ def main(argv=None):
                          f"{pairs_res[p][k]['epe']:.2f} / {pairs_res[p][k]['bad2']:.1f}%" for p in REAL_PAIRS) +
                      (f" | {t[0]:.0f} / {t[1]:.0f} ms |" if t else " | - |"))
     L.append("")
+    L.append(f"![error vs GFLOP per input scale](accuracy/{scale_figure(asset_dir, models, scaled, pairs_res)})\n")
     L.append("Why it helps: on the real pairs the error falls as the scale grows, on the synthetic set it "
              "rises (the network was trained on renders at their own resolution; real photographs carry "
              "finer texture per pixel than those renders, and upsampling brings it to the scale the "
