@@ -53,3 +53,27 @@ def test_errors_by_range_bins_by_ground_truth():
     assert bins[0]["epe"] == 2.0 and bins[0]["bias"] == -1.0 and bins[0]["bad2"] == 50.0
     assert bins[1]["epe"] == 1.0 and bins[1]["bias"] == -1.0 and bins[1]["bad2"] == 0.0
     assert np.isnan(bins[2]["epe"])
+
+
+def test_serving_scale_rule_takes_the_best_motorcycle_epe_within_budget_and_synthetic_bound():
+    """The rule of training/runs/RULE-2026-12-14.txt as eval.choose_scale applies it."""
+    m = lambda e, b3: {"epe": e, "bad3": b3}
+    scaled = {"sgbm": m(8.0, 20.0)}
+    motor = {}
+    # x1 fine, x1.25 best motorcycle in budget, x1.5 better but over the warm budget, x1.75
+    # within budget but synthetic only 1.9x better, x2 has no Rust time.
+    for sc, syn, mc in ((1.0, m(2.0, 8.0), 1.6), (1.25, m(3.0, 9.0), 1.5), (1.5, m(3.0, 9.0), 1.3),
+                        (1.75, m(4.2, 9.0), 1.2), (2.0, m(3.0, 9.0), 1.1)):
+        scaled[ev.skey("f", sc)] = syn
+        motor[ev.skey("f", sc)] = {"epe": mc}
+    times = {("fast", 1.0): (70, 40), ("fast", 1.25): (140, 90), ("fast", 1.5): (200, 120),
+             ("fast", 1.75): (90, 60)}
+    pick, excluded = ev.choose_scale("f", "fast", scaled, {"motorcycle": motor}, times)
+    assert pick == 1.25
+    assert set(excluded) == {1.5, 1.75, 2.0}
+    assert "warm 120 ms > 100 ms" in excluded[1.5] and "synthetic" in excluded[1.75]
+    # The accurate budget is on cold frames: 200 ms fits 1 s.
+    pick, _ = ev.choose_scale("f", "accurate", scaled, {"motorcycle": motor},
+                              {("accurate", sc): t for (_, sc), t in times.items()})
+    assert pick == 1.5
+    assert ev.preset_of(ev.PRESETS["fast"]) == "fast"
