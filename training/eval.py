@@ -858,6 +858,19 @@ def main(argv=None):
              "alone (`--max-yjitter-px 0.5`, no supersampling, 2 torch threads, decay over 2,000 steps "
              "from 26,225 to step 28,550, 30 min; same rule, fixed before it ran) gave synthetic 2.51 -> "
              "2.62, motorcycle 1.568 -> 1.571: not shipped, kept as `fast-jitter`.\n")
+    L.append("Then (2026-12-14, sessions 7-8) `fast` was fine-tuned on finer texture: a diagnostic on "
+             "held-out renders drawn larger and area-averaged down (so each pixel holds more texture, "
+             "as in real photographs) gave the shipped weights an in-range EPE of 4.27 at scale 1 "
+             "against 1.66 on plain renders. `--render-scale-frac 0.5 --max-render-scale 2` (half of "
+             "the stills drawn up to 2x larger and area-averaged to the crop), with `--large-disp-frac "
+             "0.15`, the lr restarted at 1.2e-4 x the schedule and decayed by cosine from step 26,225 "
+             "over 4,000 steps (1 torch thread, 10:51-11:20 and 11:23-12:11, to step 30,222, 11.09 h "
+             "in all). The rule, fixed before it ran (`training/runs/RULE-2026-12-14.txt`): ship its "
+             "last weights only if its motorcycle EPE at the serving scale the rule picks for it beats "
+             "the shipped `fast`'s (1.489 at x1.25) and its held-out synthetic EPE at scale 1 is at most "
+             "3% worse (2.51). `eval.py` comparison (12:12-12:15): serving scale x1.25 (same budget: "
+             "same network), motorcycle 1.489 -> 1.471 (bad-2 10.9 -> 10.7%), synthetic 2.51 -> 2.48: "
+             "shipped (the table above; the `fast` run's log holds it after step 26,225).\n")
     abl = ablations(list(models))
     if abl:
         L.append("## Ablations (same data stream, seeds and schedule; compared at equal steps)\n")
