@@ -1096,7 +1096,7 @@ fn stem_row_len(g: Geom) -> usize {
 /// taller band (fewer tasks, fewer band edges).
 fn band_rows(rows: usize, threads: usize) -> usize {
     let tallest = rows.div_ceil(threads * 4).next_multiple_of(4).max(4);
-    if threads <= 1 {
+    if threads <= 1 || rows == 0 {
         return tallest;
     }
     let mut best = (busiest_thread_rows(rows, tallest, threads), tallest);
@@ -1114,6 +1114,9 @@ fn band_rows(rows: usize, threads: usize) -> usize {
 /// Rows of the busiest of `threads` threads when `rows` rows are cut into bands of `band` rows
 /// (the last one possibly shorter) and the bands are shared as evenly as whole bands allow.
 fn busiest_thread_rows(rows: usize, band: usize, threads: usize) -> usize {
+    if rows == 0 {
+        return 0;
+    }
     let bands = rows.div_ceil(band);
     let last = rows - (bands - 1) * band;
     if bands % threads == 1 {
@@ -1734,6 +1737,7 @@ mod band_tests {
 
     #[test]
     fn bands_are_multiples_of_four_and_share_rows_evenly() {
+        assert_eq!(band_rows(0, 2), 4);
         for threads in 1..=4_usize {
             for rows in 1..=600_usize {
                 let tallest = rows.div_ceil(threads * 4).next_multiple_of(4).max(4);
