@@ -870,7 +870,13 @@ def main(argv=None):
              "the shipped `fast`'s (1.489 at x1.25) and its held-out synthetic EPE at scale 1 is at most "
              "3% worse (2.51). `eval.py` comparison (12:12-12:15): serving scale x1.25 (same budget: "
              "same network), motorcycle 1.489 -> 1.471 (bad-2 10.9 -> 10.7%), synthetic 2.51 -> 2.48: "
-             "shipped (the table above; the `fast` run's log holds it after step 26,225).\n")
+             "shipped (the `fast` run's log holds it after step 26,225). A second dose the same way "
+             "(`--render-scale-frac 0.9`, lr restarted at 1.2e-4 x the schedule, cosine decay from "
+             "step 30,222 over 2,600 steps, 1 torch thread, 12:53-13:43, to step 32,975, 11.92 h in "
+             "all; the same rule against the new baseline, fixed before it ran): serving scale x1.25, "
+             "motorcycle 1.471 -> 1.456 (bad-2 10.7 -> 10.5%), synthetic 2.48 -> 2.42: shipped (the "
+             "table above; the `fast` run's log holds it after step 30,222). Cones and Aloe, not used "
+             "for the decision, moved the other way by a little: 1.00 -> 1.02 and 1.47 -> 1.48.\n")
     abl = ablations(list(models))
     if abl:
         L.append("## Ablations (same data stream, seeds and schedule; compared at equal steps)\n")
