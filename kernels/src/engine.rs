@@ -1095,8 +1095,8 @@ fn stem_row_len(g: Geom) -> usize {
 /// whose busiest thread gets the fewest rows when the bands are dealt out evenly; ties keep the
 /// taller band (fewer tasks, fewer band edges).
 fn band_rows(rows: usize, threads: usize) -> usize {
-    let tallest = rows.div_ceil(threads * 4).next_multiple_of(4).max(4);
-    if threads <= 1 || rows == 0 {
+    let tallest = tallest_band_rows(rows, threads);
+    if threads <= 1 {
         return tallest;
     }
     let mut best = (busiest_thread_rows(rows, tallest, threads), tallest);
@@ -1109,6 +1109,11 @@ fn band_rows(rows: usize, threads: usize) -> usize {
         }
     }
     best.1
+}
+
+/// The tallest band [`band_rows`] considers: about four bands per thread, rounded up to four rows.
+fn tallest_band_rows(rows: usize, threads: usize) -> usize {
+    rows.div_ceil(threads * 4).next_multiple_of(4).max(4)
 }
 
 /// Rows of the busiest of `threads` threads when `rows` rows are cut into bands of `band` rows
@@ -1689,7 +1694,7 @@ fn seg(data: &[f32], channels: usize) -> Seg<'_> {
 
 #[cfg(test)]
 mod band_tests {
-    use super::{band_rows, busiest_thread_rows};
+    use super::{band_rows, busiest_thread_rows, tallest_band_rows};
 
     /// The busiest thread's rows under the best assignment of whole bands, by enumeration.
     fn busiest_by_enumeration(rows: usize, band: usize, threads: usize) -> usize {
@@ -1740,7 +1745,7 @@ mod band_tests {
         assert_eq!(band_rows(0, 2), 4);
         for threads in 1..=4_usize {
             for rows in 1..=600_usize {
-                let tallest = rows.div_ceil(threads * 4).next_multiple_of(4).max(4);
+                let tallest = tallest_band_rows(rows, threads);
                 let band = band_rows(rows, threads);
                 assert_eq!(band % 4, 0, "{rows} rows, {threads} threads");
                 assert!(band <= tallest && band * 2 >= tallest, "{rows}: {band}");
