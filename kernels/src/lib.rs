@@ -28,6 +28,7 @@ mod engine;
 mod error;
 mod image;
 mod isa;
+pub mod jpeg;
 mod simd;
 mod weights;
 

@@ -35,7 +35,7 @@ use scv_kernels::{
     Engine, EngineOptions, ImageRef, InferRequest, Model, ModelConfig, PixelFormat, WarmStart,
 };
 
-use telemetry::{Calibration, FrameView, RerunArgs, RerunMode, Telemetry};
+use telemetry::{Calibration, FileCompression, FrameView, RerunArgs, RerunMode, Telemetry};
 
 #[derive(Debug, Parser)]
 struct Args {
@@ -171,9 +171,14 @@ fn mode_args(
     round: usize,
     args: &Args,
 ) -> anyhow::Result<RerunArgs> {
+    let file_compression = if mode == "save-lz4" {
+        FileCompression::Lz4
+    } else {
+        FileCompression::Off
+    };
     let rerun = match mode {
         "off" => RerunMode::Off,
-        "save" => RerunMode::Save(dir.join(format!("round{round}.rrd"))),
+        "save" | "save-lz4" => RerunMode::Save(dir.join(format!("round{round}-{mode}.rrd"))),
         "serve" => RerunMode::Serve {
             bind_ip: "127.0.0.1".to_owned(),
             port: 0,
@@ -184,6 +189,7 @@ fn mode_args(
         rerun,
         rerun_internals_every: args.internals_every,
         rerun_images_every: args.images_every,
+        rerun_file_compression: file_compression,
         ..RerunArgs::default()
     })
 }
@@ -425,11 +431,18 @@ fn main() -> anyhow::Result<()> {
             (cpu / base_cpu - 1.0) * 100.0,
         );
     }
-    let sizes: Vec<String> = std::fs::read_dir(&dir)?
+    let mut sizes: Vec<String> = std::fs::read_dir(&dir)?
         .filter_map(Result::ok)
-        .filter_map(|e| e.metadata().ok().map(|m| m.len()))
-        .map(|len| format!("{:.1} MB", len as f64 / 1e6))
+        .filter_map(|e| {
+            let len = e.metadata().ok()?.len();
+            Some(format!(
+                "{} {:.1} MB",
+                e.file_name().to_string_lossy(),
+                len as f64 / 1e6
+            ))
+        })
         .collect();
+    sizes.sort();
     if !sizes.is_empty() {
         println!("\nsaved files: {}", sizes.join(", "));
     }

@@ -740,7 +740,7 @@ fn depth_pinhole(
 pub(super) fn error_map(disparity: &[f32], gt: &[f32]) -> (Vec<u8>, Option<(f64, f64)>) {
     /// Lanes of the partial sums and counts: independent accumulators let
     /// the compiler vectorise the loop (one f32 sum would be a serial chain).
-    const LANES: usize = 8;
+    const LANES: usize = 16;
     let n = disparity.len().min(gt.len());
     let (disparity, gt) = (&disparity[..n], &gt[..n]);
     let mut out = vec![0u8; n];

@@ -19,6 +19,7 @@ mod blueprint;
 mod frame;
 mod logger;
 mod record;
+mod rrd_file;
 
 use std::fmt;
 use std::path::PathBuf;
@@ -48,6 +49,15 @@ pub enum ImageCodec {
     Jpeg,
     /// The pixels as they came, uncompressed.
     Raw,
+}
+
+/// How `--rerun save=FILE` stores Rerun's messages (`--rerun-file-compression`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum FileCompression {
+    /// As they are: the least CPU per frame, files about half as large again.
+    Off,
+    /// LZ4, Rerun's own file sink (about 2 ms more CPU per 640x480 frame).
+    Lz4,
 }
 
 /// Where Rerun data goes.
@@ -211,6 +221,10 @@ pub struct RerunArgs {
     /// resolution.
     #[arg(long, value_name = "N", default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=16))]
     pub rerun_depth_stride: u32,
+    /// How `--rerun save=FILE` stores the messages: `off` (uncompressed, the least CPU) or
+    /// `lz4` (Rerun's own file sink: smaller files, more CPU per frame).
+    #[arg(long, value_enum, value_name = "CODEC", default_value_t = FileCompression::Off)]
+    pub rerun_file_compression: FileCompression,
 }
 
 impl Default for RerunArgs {
@@ -225,6 +239,7 @@ impl Default for RerunArgs {
             rerun_jpeg_quality: 80,
             rerun_image_codec: ImageCodec::Jpeg,
             rerun_depth_stride: 2,
+            rerun_file_compression: FileCompression::Off,
         }
     }
 }
@@ -240,6 +255,8 @@ pub enum TelemetryError {
     },
     #[error("invalid --rerun-memory-limit {value:?}: {message}")]
     MemoryLimit { value: String, message: String },
+    #[error("could not open the Rerun file")]
+    File(#[from] rrd_file::RrdFileError),
     #[error("could not start the scv-rerun thread")]
     Thread(#[source] std::io::Error),
     #[error("the scv-rerun thread ended while opening the recording")]
@@ -546,6 +563,7 @@ impl Telemetry {
             calibration: args.rerun_calibration,
         };
         let mode = args.rerun.clone();
+        let file_compression = args.rerun_file_compression;
         let thread_shared = shared.clone();
         // The recording is opened on the logging thread after its priority is
         // lowered, so Rerun's own threads (batcher, sinks, server) inherit it.
@@ -553,16 +571,17 @@ impl Telemetry {
             .name("scv-rerun".to_owned())
             .spawn(move || {
                 logger::lower_thread_priority();
-                let rec = match open_recording(&mode, memory_limit, application_id) {
-                    Ok(rec) => {
-                        opened_tx.send(Ok(())).ok();
-                        rec
-                    }
-                    Err(err) => {
-                        opened_tx.send(Err(err)).ok();
-                        return;
-                    }
-                };
+                let rec =
+                    match open_recording(&mode, memory_limit, file_compression, application_id) {
+                        Ok(rec) => {
+                            opened_tx.send(Ok(())).ok();
+                            rec
+                        }
+                        Err(err) => {
+                            opened_tx.send(Err(err)).ok();
+                            return;
+                        }
+                    };
                 let mut logger = logger::Logger::new(rec, options, thread_shared);
                 let deadline = logger.run(receiver);
                 logger.finish(deadline);
@@ -650,6 +669,7 @@ impl Drop for Telemetry {
 fn open_recording(
     mode: &RerunMode,
     memory_limit: Option<rerun::MemoryLimit>,
+    file_compression: FileCompression,
     application_id: &'static str,
 ) -> Result<rerun::RecordingStream, TelemetryError> {
     let builder = rerun::RecordingStreamBuilder::new(application_id);
@@ -672,7 +692,15 @@ fn open_recording(
                 .serve_grpc_opts(bind_ip, *port, options)
                 .map_err(wrap)
         }
-        RerunMode::Save(path) => builder.save(path).map_err(wrap),
+        RerunMode::Save(path) => match file_compression {
+            FileCompression::Lz4 => builder.save(path).map_err(wrap),
+            FileCompression::Off => {
+                let sink = rrd_file::UncompressedFileSink::create(path)?;
+                let rec = builder.buffered().map_err(wrap)?;
+                rec.set_sink(Box::new(sink));
+                Ok(rec)
+            }
+        },
     }
 }
 

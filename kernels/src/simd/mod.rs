@@ -2083,6 +2083,15 @@ pub(crate) fn exp_slice(isa: Isa, values: &mut [f32]) {
     }
 }
 
+/// One strip of a JPEG encoding with the given ISA's compilation of the encoder's array loops.
+pub(crate) fn jpeg_strip(isa: Isa, job: &mut crate::jpeg::StripJob<'_>) {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma | Isa::Avx512 if isa.is_available() => x86::jpeg_strip(isa, job),
+        _ => crate::jpeg::encode_strip_portable(job),
+    }
+}
+
 #[inline(always)]
 fn exp_slice_generic<S: Simd>(s: S, values: &mut [f32]) {
     for chunk in values.chunks_mut(S::LANES) {

@@ -384,6 +384,27 @@ pub(super) fn exp_slice(isa: Isa, values: &mut [f32]) {
 }
 
 #[target_feature(enable = "avx2,fma")]
+fn jpeg_strip_avx2_tf(job: &mut crate::jpeg::StripJob<'_>) {
+    crate::jpeg::encode_strip(job);
+}
+
+#[target_feature(enable = "avx512f")]
+fn jpeg_strip_avx512_tf(job: &mut crate::jpeg::StripJob<'_>) {
+    crate::jpeg::encode_strip(job);
+}
+
+/// One JPEG strip compiled for `isa` (which the caller checked is available).
+pub(super) fn jpeg_strip(isa: Isa, job: &mut crate::jpeg::StripJob<'_>) {
+    match isa {
+        // SAFETY: the caller checked `isa.is_available()`.
+        Isa::Avx512 => unsafe { jpeg_strip_avx512_tf(job) },
+        // SAFETY: the caller checked `isa.is_available()`.
+        Isa::Avx2Fma => unsafe { jpeg_strip_avx2_tf(job) },
+        Isa::Scalar => crate::jpeg::encode_strip_portable(job),
+    }
+}
+
+#[target_feature(enable = "avx2,fma")]
 fn fma_avx2_tf(rounds: usize) -> f32 {
     super::fma_chains(Avx2(()), rounds)
 }
