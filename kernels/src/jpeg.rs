@@ -8,9 +8,9 @@
 //! is one sequential baseline frame (no restart markers) that any baseline decoder reads.
 //!
 //! The forward DCT is the Arai-Agui-Nakajima factorisation in f32, with its output scale folded
-//! into the quantiser; it matches the textbook DCT-II within rounding (tests in
-//! `tests/conformance.rs` compare every tier with a naive transform written from the
-//! definition). The per-row work (colour conversion, subsampling, DCT, quantisation, Huffman
+//! into the quantiser; it matches the textbook DCT-II within rounding (`tests/jpeg.rs` compares it
+//! with a naive transform written from the definition and checks that every tier writes the same
+//! bytes). The per-row work (colour conversion, subsampling, DCT, quantisation, Huffman
 //! coding) runs in the vector tier chosen at run time ([`Isa`]); the code is written as plain
 //! fixed-width array loops that each tier's compiler target vectorises.
 //!
@@ -813,8 +813,8 @@ pub fn reference_block(block: &[f32; 64], quality: u8, luma: bool) -> [i32; 64] 
     zz
 }
 
-/// The encoder's own transform of one block (tier `isa`), for comparison with
-/// [`reference_block`].
+/// The encoder's own transform of one block (portable build), for comparison with
+/// [`reference_block`]; the vector tiers are checked to write the same bytes.
 #[cfg(any(test, feature = "reference"))]
 pub fn transform_block(block: &[f32; 64], quality: u8, luma: bool) -> [i32; 64] {
     let base = if luma { &LUMA_QUANT } else { &CHROMA_QUANT };

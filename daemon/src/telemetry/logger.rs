@@ -12,8 +12,9 @@ use std::sync::atomic::Ordering;
 use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
 
-use jpeg_encoder::{ColorType, Encoder as JpegEncoder, EncodingError, SamplingFactor};
 use rerun::datatypes::{ChannelDatatype, TensorBuffer, TensorData};
+use scv_kernels::jpeg::JpegEncoder;
+use scv_kernels::{ImageRef, PixelFormat};
 
 use super::record::{Calibration, FrameRecord, ImageFormat};
 use super::{Message, Shared, blueprint};
@@ -54,10 +55,10 @@ pub(super) struct LoggerOptions {
 /// Why an input image could not be JPEG-encoded.
 #[derive(Debug, thiserror::Error)]
 pub(super) enum JpegError {
-    #[error("{width}x{height} exceeds JPEG's 65535 x 65535 limit")]
-    TooLarge { width: usize, height: usize },
     #[error(transparent)]
-    Encode(#[from] EncodingError),
+    Image(#[from] scv_kernels::ImageError),
+    #[error(transparent)]
+    Encode(#[from] scv_kernels::jpeg::JpegError),
 }
 
 /// What was already logged statically for one stream.
@@ -111,6 +112,8 @@ pub(super) struct Logger {
     reported_dropped: u64,
     /// Size of the last JPEG, to size the next one's buffer in one allocation.
     jpeg_capacity: usize,
+    /// The input images' encoder (its working rows are kept between frames).
+    jpeg: JpegEncoder,
 }
 
 impl Logger {
@@ -127,6 +130,7 @@ impl Logger {
             stream_roots: Vec::new(),
             reported_dropped: 0,
             jpeg_capacity: 0,
+            jpeg: jpeg_encoder(options.jpeg_quality),
         };
         logger.log_static(
             "/telemetry/dropped_frames",
@@ -305,11 +309,11 @@ impl Logger {
                 continue;
             }
             match encode_jpeg(
+                &mut self.jpeg,
                 data,
                 width,
                 height,
                 format,
-                self.options.jpeg_quality,
                 self.jpeg_capacity,
             ) {
                 Ok(jpeg) => {
@@ -846,32 +850,35 @@ fn point_cloud(
     (positions, colors)
 }
 
-/// JPEG bytes of a packed 8-bit image: grey as one channel, colour as
-/// YCbCr 4:2:0 (the usual camera and video subsampling; it halves the
-/// encoding time against 4:4:4). `jpeg-encoder` picks its AVX2 code at run
-/// time when the CPU has it.
+/// The JPEG encoder for `quality` (clamped to 1..=100, which the CLI already enforces).
+pub(super) fn jpeg_encoder(quality: u8) -> JpegEncoder {
+    let quality = quality.clamp(1, 100);
+    match JpegEncoder::new(quality) {
+        Ok(encoder) => encoder,
+        // Unreachable with a quality in range; 80 is the CLI default.
+        Err(_) => JpegEncoder::new(80).unwrap_or_else(|_| unreachable!("quality 80 is valid")),
+    }
+}
+
+/// JPEG bytes of a packed 8-bit image (`scv_kernels::jpeg`): grey as one channel, colour as
+/// YCbCr 4:2:0 (the usual camera and video subsampling).
 pub(super) fn encode_jpeg(
+    encoder: &mut JpegEncoder,
     data: &[u8],
     width: usize,
     height: usize,
     format: ImageFormat,
-    quality: u8,
     capacity: usize,
 ) -> Result<Vec<u8>, JpegError> {
-    let too_large = || JpegError::TooLarge { width, height };
-    let w = u16::try_from(width).map_err(|_| too_large())?;
-    let h = u16::try_from(height).map_err(|_| too_large())?;
-    let mut out = Vec::with_capacity(capacity.max(data.len() / 16));
-    let mut encoder = JpegEncoder::new(&mut out, quality);
-    let color = match format {
-        ImageFormat::Gray8 => ColorType::Luma,
-        ImageFormat::Rgb8 => ColorType::Rgb,
-        ImageFormat::Bgr8 => ColorType::Bgr,
+    let format = match format {
+        ImageFormat::Gray8 => PixelFormat::Gray8,
+        ImageFormat::Rgb8 => PixelFormat::Rgb8,
+        ImageFormat::Bgr8 => PixelFormat::Bgr8,
     };
-    if format != ImageFormat::Gray8 {
-        encoder.set_sampling_factor(SamplingFactor::R_4_2_0);
-    }
-    encoder.encode(data, w, h, color)?;
+    let row_bytes = width.saturating_mul(format.bytes_per_pixel());
+    let image = ImageRef::new(data, width, height, row_bytes, format)?;
+    let mut out = Vec::with_capacity(capacity.max(data.len() / 16));
+    encoder.encode(image, &mut out)?;
     Ok(out)
 }
 

@@ -249,10 +249,25 @@ fn cadence() {
 
 #[test]
 fn save_writes_entities_and_timelines() {
-    let path = temp_path("save.rrd");
-    let telemetry = Telemetry::start(&args(RerunMode::Save(path.clone())), "scvd test")
-        .unwrap()
-        .unwrap();
+    save_writes_entities_and_timelines_with(FileCompression::Off);
+}
+
+#[test]
+fn save_with_lz4_writes_the_same_entities() {
+    save_writes_entities_and_timelines_with(FileCompression::Lz4);
+}
+
+fn save_writes_entities_and_timelines_with(compression: FileCompression) {
+    let path = temp_path(&format!("save-{compression:?}.rrd"));
+    let telemetry = Telemetry::start(
+        &RerunArgs {
+            rerun_file_compression: compression,
+            ..args(RerunMode::Save(path.clone()))
+        },
+        "scvd test",
+    )
+    .unwrap()
+    .unwrap();
     let frames = 12u64;
     for sequence in 0..frames {
         // Retry until queued: this test wants every frame in the file.
@@ -321,6 +336,45 @@ fn save_writes_entities_and_timelines() {
         rows.get("/telemetry/dropped_frames").copied(),
         Some(frames as usize + 1)
     );
+}
+
+#[test]
+fn save_to_a_path_that_cannot_be_created_names_it() {
+    let path = temp_path("no-such-dir").join("x.rrd");
+    let Err(err) = Telemetry::start(&args(RerunMode::Save(path.clone())), "scvd test") else {
+        panic!("a file in a missing directory cannot be created");
+    };
+    let text = format!(
+        "{err}: {}",
+        std::error::Error::source(&err).map_or(String::new(), ToString::to_string)
+    );
+    assert!(text.contains("x.rrd"), "{text}");
+}
+
+#[cfg(target_os = "linux")]
+#[test]
+fn a_full_disk_is_reported_and_logging_goes_on() {
+    // Every write to /dev/full fails with ENOSPC: the sink says so (naming the file), drops
+    // what follows, and the daemon side neither blocks nor fails.
+    let sink = rrd_file::UncompressedFileSink::create(Path::new("/dev/full")).unwrap();
+    let err = rerun::sink::LogSink::flush_blocking(&sink, Duration::from_secs(10)).unwrap_err();
+    assert!(err.to_string().contains("/dev/full"), "{err}");
+    drop(sink);
+
+    let telemetry = Telemetry::start(&args(RerunMode::Save("/dev/full".into())), "scvd test")
+        .unwrap()
+        .unwrap();
+    let mut submitted = 0;
+    for sequence in 0..5 {
+        if let Some(mut record) = telemetry.record() {
+            fill(&mut record, sequence, true);
+            submitted += u64::from(telemetry.submit(record));
+        }
+    }
+    let stats = telemetry.shutdown(Duration::from_secs(30));
+    assert_eq!(stats.submitted, submitted);
+    // Every accepted frame went through the logger; the sink discarded its bytes.
+    assert_eq!(stats.logged, submitted);
 }
 
 #[test]
@@ -412,7 +466,8 @@ fn jpeg_of_each_format_decodes() {
         (&rgb, ImageFormat::Bgr8, image::ColorType::Rgb8),
         (&grey, ImageFormat::Gray8, image::ColorType::L8),
     ] {
-        let jpeg = logger::encode_jpeg(data, w, h, format, 80, 0).unwrap();
+        let mut encoder = logger::jpeg_encoder(80);
+        let jpeg = logger::encode_jpeg(&mut encoder, data, w, h, format, 0).unwrap();
         let decoded = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg)
             .unwrap_or_else(|e| panic!("{format:?}: {e}"));
         assert_eq!(
@@ -421,9 +476,17 @@ fn jpeg_of_each_format_decodes() {
             "{format:?}"
         );
     }
+    let mut encoder = logger::jpeg_encoder(80);
     assert!(matches!(
-        logger::encode_jpeg(&[0; 70_000], 70_000, 1, ImageFormat::Gray8, 80, 0),
-        Err(logger::JpegError::TooLarge { .. })
+        logger::encode_jpeg(&mut encoder, &[0; 70_000], 70_000, 1, ImageFormat::Gray8, 0),
+        Err(logger::JpegError::Encode(
+            scv_kernels::jpeg::JpegError::TooLarge { .. }
+        ))
+    ));
+    // A buffer shorter than the size says is refused, not read past.
+    assert!(matches!(
+        logger::encode_jpeg(&mut encoder, &[0; 10], 4, 4, ImageFormat::Rgb8, 0),
+        Err(logger::JpegError::Image(_))
     ));
 }
 
