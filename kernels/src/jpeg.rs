@@ -311,6 +311,18 @@ impl JpegEncoder {
 
     /// Encodes `image` as a complete JFIF file appended to `out`.
     pub fn encode(&mut self, image: ImageRef<'_>, out: &mut Vec<u8>) -> Result<(), JpegError> {
+        self.encode_pausing(image, out, || {})
+    }
+
+    /// As [`JpegEncoder::encode`], calling `pause` after each strip of 16 rows (8 for grey):
+    /// a low-priority caller can hand the CPU back there (`std::thread::yield_now`), so that
+    /// one encoding never holds a core for long.
+    pub fn encode_pausing(
+        &mut self,
+        image: ImageRef<'_>,
+        out: &mut Vec<u8>,
+        mut pause: impl FnMut(),
+    ) -> Result<(), JpegError> {
         let (width, height) = (image.width(), image.height());
         let too_large = JpegError::TooLarge { width, height };
         let w16 = u16::try_from(width).map_err(|_| too_large.clone())?;
@@ -332,6 +344,7 @@ impl JpegEncoder {
         for y0 in (0..height).step_by(mcu) {
             job.y0 = y0;
             crate::simd::jpeg_strip(self.isa, &mut job);
+            pause();
         }
         job.bits.finish();
         out.extend_from_slice(&[0xFF, 0xD9]);

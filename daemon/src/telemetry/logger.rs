@@ -191,6 +191,7 @@ impl Logger {
         if let Err(err) = self.rec.log(path, value) {
             self.count_error(&err);
         }
+        pause();
     }
 
     fn log_static<AS: ?Sized + rerun::AsComponents>(&self, path: &str, value: &AS) {
@@ -660,12 +661,33 @@ fn q16(v: f32, scale: f32) -> u16 {
     }
 }
 
+/// Values a map loop handles between two [`pause`]s (a few tens of microseconds).
+const PAUSE_EVERY_VALUES: usize = 1 << 15;
+
+/// Offers the core to any other runnable thread (an inference thread woken for its next
+/// parallel pass) between pieces of logging work of at most about 0.1 ms.
+///
+/// The logging threads run at nice 19, but a running thread keeps its core for the rest of
+/// its time slice (milliseconds) even when a thread of higher priority wakes up; the engine's
+/// fork-join passes are shorter than that, so an inference thread waiting for the logger's
+/// core stalls the whole pass. Yielding this often cut the frames/s lost to `save` from
+/// -16/-18% to -12% in back-to-back runs (docs/rerun.md).
+pub(super) fn pause() {
+    std::thread::yield_now();
+}
+
 /// `round(v · scale)` as little-endian u16 bytes; non-finite and negative
 /// values become 0, large ones saturate.
 pub(super) fn quantize_u16(values: &[f32], scale: f32) -> Vec<u8> {
     let mut out = vec![0u8; values.len() * 2];
-    for (o, &v) in out.chunks_exact_mut(2).zip(values) {
-        o.copy_from_slice(&q16(v, scale).to_le_bytes());
+    for (out, values) in out
+        .chunks_mut(2 * PAUSE_EVERY_VALUES)
+        .zip(values.chunks(PAUSE_EVERY_VALUES))
+    {
+        for (o, &v) in out.chunks_exact_mut(2).zip(values) {
+            o.copy_from_slice(&q16(v, scale).to_le_bytes());
+        }
+        pause();
     }
     out
 }
@@ -704,12 +726,17 @@ pub(super) fn depth_image(
     let height = disparity.len() / width;
     let (out_w, out_h) = (width.div_ceil(stride), height.div_ceil(stride));
     let mut out = vec![0u8; out_w * out_h * 2];
-    for (out_row, row) in out
+    let rows_per_pause = (PAUSE_EVERY_VALUES / width).max(1);
+    for (r, (out_row, row)) in out
         .chunks_exact_mut(out_w * 2)
         .zip(disparity.chunks_exact(width).step_by(stride))
+        .enumerate()
     {
         for (o, &d) in out_row.chunks_exact_mut(2).zip(row.iter().step_by(stride)) {
             o.copy_from_slice(&depth_u16(focal_baseline, d).to_le_bytes());
+        }
+        if (r + 1).is_multiple_of(rows_per_pause) {
+            pause();
         }
     }
     out
@@ -752,6 +779,7 @@ pub(super) fn error_map(disparity: &[f32], gt: &[f32]) -> (Vec<u8>, Option<(f64,
     let mut bad = [0u32; LANES];
     let mut valid = [0u32; LANES];
     let mut total = (0.0f64, 0u64, 0u64);
+    let mut blocks = 0usize;
     // Blocks keep the f32 lane sums short (accurate) and the u32 counts small.
     for ((o, d), g) in out
         .chunks_mut(4096)
@@ -783,6 +811,10 @@ pub(super) fn error_map(disparity: &[f32], gt: &[f32]) -> (Vec<u8>, Option<(f64,
         total.1 += valid.iter().map(|&v| u64::from(v)).sum::<u64>();
         total.2 += bad.iter().map(|&v| u64::from(v)).sum::<u64>();
         (sums, valid, bad) = ([0.0; LANES], [0; LANES], [0; LANES]);
+        blocks += 1;
+        if blocks.is_multiple_of(PAUSE_EVERY_VALUES / 4096) {
+            pause();
+        }
     }
     let (sum, valid, bad) = total;
     #[expect(
@@ -878,23 +910,33 @@ pub(super) fn encode_jpeg(
     let row_bytes = width.saturating_mul(format.bytes_per_pixel());
     let image = ImageRef::new(data, width, height, row_bytes, format)?;
     let mut out = Vec::with_capacity(capacity.max(data.len() / 16));
-    encoder.encode(image, &mut out)?;
+    encoder.encode_pausing(image, &mut out, pause)?;
     Ok(out)
 }
 
 /// Lowers the calling thread's scheduling priority so that inference threads
-/// get the CPU first; failure only costs priority, so it is ignored.
+/// get the CPU first (threads it starts inherit it); failure only costs
+/// priority, so it is ignored.
+///
+/// Linux `SCHED_IDLE`: the thread gets a core when normal threads leave it
+/// idle (and a sliver of time otherwise), and a waking inference thread
+/// preempts it at once. Nice 19 is set first, for kernels that refuse
+/// `SCHED_IDLE`.
 pub(super) fn lower_thread_priority() {
     #[cfg(target_os = "linux")]
     #[expect(
         unsafe_code,
-        reason = "setpriority has no safe wrapper in std; it only changes this thread's nice value"
+        reason = "setpriority and sched_setscheduler have no safe wrapper in std"
     )]
-    // SAFETY: gettid and setpriority take plain integers and touch no memory of ours;
-    // on Linux PRIO_PROCESS with a thread id changes only that thread's nice value.
+    // SAFETY: gettid and setpriority take plain integers and touch no memory of ours; on
+    // Linux PRIO_PROCESS with a thread id changes only that thread's nice value.
+    // sched_setscheduler(0, ..) changes only the calling thread's policy and reads the
+    // local `param`, which lives across the call.
     unsafe {
         let tid = libc::gettid();
         #[expect(clippy::cast_sign_loss, reason = "thread ids are positive")]
         libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, LOGGER_NICE);
+        let param = libc::sched_param { sched_priority: 0 };
+        libc::sched_setscheduler(0, libc::SCHED_IDLE, &param);
     }
 }

@@ -26,6 +26,23 @@ use rerun::sink::{LogSink, SinkFlushError};
 const QUEUE_MESSAGES: usize = 1024;
 /// Write buffer: small messages are gathered, large ones go straight to the file.
 const WRITE_BUFFER_BYTES: usize = 1 << 20;
+/// Bytes per `write` call: the writer yields its core between them (see [`super::logger::pause`]).
+const WRITE_PIECE_BYTES: usize = 256 << 10;
+
+/// Writes in pieces of [`WRITE_PIECE_BYTES`], offering the core to other threads between them.
+struct PausingFile(File);
+
+impl std::io::Write for PausingFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.0.write(&buf[..buf.len().min(WRITE_PIECE_BYTES)])?;
+        super::logger::pause();
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.0.flush()
+    }
+}
 
 /// Why the file sink could not start.
 #[derive(Debug, thiserror::Error)]
@@ -75,7 +92,7 @@ impl UncompressedFileSink {
         let encoder = Encoder::new_eager(
             CrateVersion::LOCAL,
             EncodingOptions::PROTOBUF_UNCOMPRESSED,
-            BufWriter::with_capacity(WRITE_BUFFER_BYTES, file),
+            BufWriter::with_capacity(WRITE_BUFFER_BYTES, PausingFile(file)),
         )
         .map_err(|source| RrdFileError::Header {
             path: path.to_owned(),
@@ -109,7 +126,7 @@ impl UncompressedFileSink {
 /// so once and discards the rest (the daemon goes on); at the end, the footer.
 fn write_messages(
     path: &Path,
-    mut encoder: Encoder<BufWriter<File>>,
+    mut encoder: Encoder<BufWriter<PausingFile>>,
     receiver: &Receiver<Command>,
 ) {
     let mut failure: Option<String> = None;
