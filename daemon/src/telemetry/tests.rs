@@ -377,6 +377,56 @@ fn a_full_disk_is_reported_and_logging_goes_on() {
     assert_eq!(stats.logged, submitted);
 }
 
+/// Scheduling policy (field 41 of /proc/self/task/TID/stat) of this process's threads named
+/// `name`.
+#[cfg(target_os = "linux")]
+fn thread_policies(name: &str) -> Vec<u32> {
+    let mut policies = Vec::new();
+    for task in std::fs::read_dir("/proc/self/task").unwrap().flatten() {
+        let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
+        if comm.trim_end() != name {
+            continue;
+        }
+        let stat = std::fs::read_to_string(task.path().join("stat")).unwrap_or_default();
+        // Fields after the parenthesised command name start at field 3.
+        let Some((_, rest)) = stat.rsplit_once(')') else {
+            continue;
+        };
+        if let Some(policy) = rest.split_whitespace().nth(41 - 3) {
+            policies.push(policy.parse().unwrap());
+        }
+    }
+    policies
+}
+
+#[cfg(target_os = "linux")]
+#[test]
+fn logging_threads_run_under_sched_idle() {
+    let path = temp_path("policy.rrd");
+    let telemetry = Telemetry::start(&args(RerunMode::Save(path)), "scvd test")
+        .unwrap()
+        .unwrap();
+    // SCHED_IDLE is policy 5; the file writer is started from the logging thread and inherits it.
+    for name in ["scv-rerun", "scv-rrd-writer"] {
+        let policies = thread_policies(name);
+        assert!(!policies.is_empty(), "no thread named {name}");
+        assert!(
+            policies.iter().all(|&p| p == 5),
+            "{name}: policies {policies:?}"
+        );
+    }
+    // The calling (inference-side) thread keeps the normal policy.
+    let own = std::fs::read_to_string("/proc/thread-self/stat").unwrap();
+    let own_policy = own
+        .rsplit_once(')')
+        .unwrap()
+        .1
+        .split_whitespace()
+        .nth(41 - 3);
+    assert_eq!(own_policy, Some("0"));
+    telemetry.shutdown(Duration::from_secs(10));
+}
+
 #[test]
 fn never_blocks_without_a_viewer() {
     // Nothing listens on this port: the gRPC client never connects, Rerun's
