@@ -1,6 +1,21 @@
 //! benches
 
 use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+/// Median wall time of `reps` (at least 1) timed calls of `f`, after one untimed warm-up call.
+pub fn median_time(reps: usize, mut f: impl FnMut()) -> Duration {
+    f();
+    let mut times: Vec<Duration> = (0..reps.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed()
+        })
+        .collect();
+    times.sort();
+    times[times.len() / 2]
+}
 
 /// `models/fast.safetensors` of the source tree `cargo run` runs a bench from
 /// (`CARGO_MANIFEST_DIR` of this run), else of the tree it was compiled in: a

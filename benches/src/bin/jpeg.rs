@@ -6,9 +6,8 @@
 //!
 //! `cargo run --release -p scv-bench --bin jpeg [-- --size 640x480 --reps 41 --quality 80]`
 
-use std::time::{Duration, Instant};
-
 use clap::Parser;
+use scv_bench::median_time;
 use scv_client::protocol::PixelFormat as WirePixelFormat;
 use scv_client::synthetic::SyntheticScene;
 use scv_kernels::jpeg::JpegEncoder;
@@ -25,19 +24,6 @@ struct Args {
     /// JPEG quality.
     #[arg(long, default_value_t = 80)]
     quality: u8,
-}
-
-fn median_time(reps: usize, mut f: impl FnMut()) -> Duration {
-    f();
-    let mut times: Vec<Duration> = (0..reps.max(1))
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed()
-        })
-        .collect();
-    times.sort();
-    times[times.len() / 2]
 }
 
 /// PSNR (dB) of a decoded JPEG against the pixels it was made from (same channel count).

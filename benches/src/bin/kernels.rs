@@ -4,25 +4,13 @@
 //!
 //! `cargo run --release -p scv-bench --bin kernels [-- --quick]`
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
+use scv_bench::median_time;
 use scv_kernels::kernels::{self, Activation, Conv2d};
 use scv_kernels::reference::{self, Map};
 use scv_kernels::testing::Rng;
 use scv_kernels::{Isa, ModelConfig};
-
-fn median_time(reps: usize, mut f: impl FnMut()) -> Duration {
-    f();
-    let mut times: Vec<Duration> = (0..reps)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed()
-        })
-        .collect();
-    times.sort();
-    times[reps / 2]
-}
 
 struct Layer {
     name: &'static str,
