@@ -24,8 +24,9 @@ use rerun::sink::{LogSink, SinkFlushError};
 /// Messages (chunks) queued between Rerun's batcher and the writer thread; when
 /// the disk is slower, the batcher waits, then the daemon's own queue drops frames.
 const QUEUE_MESSAGES: usize = 1024;
-/// Write buffer: small messages are gathered, large ones go straight to the file.
-const WRITE_BUFFER_BYTES: usize = 1 << 20;
+/// Write buffer: small messages (and each message's header) are gathered; a message at least
+/// this large goes straight to the file without a copy into the buffer.
+const WRITE_BUFFER_BYTES: usize = 64 << 10;
 /// Bytes per `write` call: the writer yields its core between them (see [`super::logger::pause`]).
 const WRITE_PIECE_BYTES: usize = 256 << 10;
 
