@@ -290,13 +290,26 @@ impl JpegEncoder {
         if !(1..=100).contains(&quality) {
             return Err(JpegError::Quality { quality });
         }
-        Ok(Self {
+        let mut encoder = Self::with_clamped_quality(quality);
+        encoder.isa = if isa.is_available() { isa } else { Isa::Scalar };
+        Ok(encoder)
+    }
+
+    /// An encoder at `quality` clamped to 1..=100, AVX2 where the CPU has it (as
+    /// [`JpegEncoder::new`]).
+    pub fn with_clamped_quality(quality: u8) -> Self {
+        let quality = quality.clamp(1, 100);
+        Self {
             quality,
-            isa: if isa.is_available() { isa } else { Isa::Scalar },
+            isa: if Isa::Avx2Fma.is_available() {
+                Isa::Avx2Fma
+            } else {
+                Isa::Scalar
+            },
             luma: ComponentTables::new(&LUMA_QUANT, quality, &DC_LUMA, &AC_LUMA),
             chroma: ComponentTables::new(&CHROMA_QUANT, quality, &DC_CHROMA, &AC_CHROMA),
             rows: StripRows::default(),
-        })
+        }
     }
 
     /// The quality the encoder was made with.

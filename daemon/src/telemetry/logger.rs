@@ -884,12 +884,7 @@ fn point_cloud(
 
 /// The JPEG encoder for `quality` (clamped to 1..=100, which the CLI already enforces).
 pub(super) fn jpeg_encoder(quality: u8) -> JpegEncoder {
-    let quality = quality.clamp(1, 100);
-    match JpegEncoder::new(quality) {
-        Ok(encoder) => encoder,
-        // Unreachable with a quality in range; 80 is the CLI default.
-        Err(_) => JpegEncoder::new(80).unwrap_or_else(|_| unreachable!("quality 80 is valid")),
-    }
+    JpegEncoder::with_clamped_quality(quality)
 }
 
 /// JPEG bytes of a packed 8-bit image (`scv_kernels::jpeg`): grey as one channel, colour as
