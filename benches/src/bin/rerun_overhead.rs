@@ -25,6 +25,7 @@ mod telemetry;
 
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
@@ -75,9 +76,15 @@ struct Args {
     /// Camera rate, frames/s: frames start on a fixed schedule instead of back to back.
     #[arg(long)]
     rate: Option<f64>,
-    /// Modes to compare (the first is the baseline).
+    /// Modes to compare (the first is the baseline): off, save, save-lz4, serve, or any
+    /// `--rerun` value; `burn-nice19`, `burn-idle` and `burn-normal` run with Rerun off beside
+    /// a spinning thread of that scheduling class (see `--burn-percent`).
     #[arg(long, value_delimiter = ',', default_value = "off,save,serve")]
     modes: Vec<String>,
+    /// CPU the `burn-*` modes' thread takes: this percentage of one core in every 20 ms
+    /// (when it gets the core).
+    #[arg(long, default_value_t = 25.0)]
+    burn_percent: f64,
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize), String> {
@@ -130,6 +137,100 @@ fn logging_threads_cpu_seconds() -> f64 {
     seconds
 }
 
+/// A thread that spins for a share of every 20 ms in a given scheduling class, standing in
+/// for logging work of a known CPU cost (its CPU shows in the logging-threads column).
+struct Burner {
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Burner {
+    const PERIOD: Duration = Duration::from_millis(20);
+
+    fn start(class: &str, percent: f64) -> anyhow::Result<Self> {
+        let class = match class {
+            "nice19" | "idle" | "normal" => class.to_owned(),
+            other => {
+                anyhow::bail!("unknown burner class {other:?}; expected nice19, idle or normal")
+            }
+        };
+        let on = Self::PERIOD.mul_f64((percent / 100.0).clamp(0.0, 1.0));
+        let stop = Arc::new(AtomicBool::new(false));
+        let thread_stop = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name("burner".to_owned())
+            .spawn(move || {
+                set_scheduling_class(&class);
+                let mut next = Instant::now();
+                while !thread_stop.load(Ordering::Relaxed) {
+                    next += Self::PERIOD;
+                    // Spin until this thread has had `on` of CPU or the period is over.
+                    let cpu_start = thread_cpu_time();
+                    while thread_cpu_time().saturating_sub(cpu_start) < on && Instant::now() < next
+                    {
+                        std::hint::spin_loop();
+                    }
+                    std::thread::sleep(next.saturating_duration_since(Instant::now()));
+                }
+            })?;
+        Ok(Self {
+            stop,
+            thread: Some(thread),
+        })
+    }
+}
+
+impl Drop for Burner {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(thread) = self.thread.take() {
+            thread.join().ok();
+        }
+    }
+}
+
+/// CPU time of the calling thread.
+fn thread_cpu_time() -> Duration {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec for the duration of the call.
+    #[expect(unsafe_code, reason = "clock_gettime has no safe wrapper in std")]
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &raw mut ts) };
+    if rc != 0 {
+        return Duration::ZERO;
+    }
+    Duration::new(
+        u64::try_from(ts.tv_sec).unwrap_or(0),
+        u32::try_from(ts.tv_nsec).unwrap_or(0),
+    )
+}
+
+/// Puts the calling thread at nice 19, under `SCHED_IDLE`, or leaves it as it is (`normal`).
+fn set_scheduling_class(class: &str) {
+    #[expect(
+        unsafe_code,
+        reason = "setpriority and sched_setscheduler have no safe wrapper in std"
+    )]
+    // SAFETY: both calls take plain integers (and a pointer to the local `param`, alive across
+    // the call) and change only the calling thread's scheduling.
+    unsafe {
+        match class {
+            "nice19" => {
+                let tid = libc::gettid();
+                #[expect(clippy::cast_sign_loss, reason = "thread ids are positive")]
+                libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, 19);
+            }
+            "idle" => {
+                let param = libc::sched_param { sched_priority: 0 };
+                libc::sched_setscheduler(0, libc::SCHED_IDLE, &raw const param);
+            }
+            _ => {}
+        }
+    }
+}
+
 /// One timed run.
 struct RoundResult {
     fps: f64,
@@ -177,7 +278,7 @@ fn mode_args(
         FileCompression::Off
     };
     let rerun = match mode {
-        "off" => RerunMode::Off,
+        "off" | "burn-nice19" | "burn-idle" | "burn-normal" => RerunMode::Off,
         "save" | "save-lz4" => RerunMode::Save(dir.join(format!("round{round}-{mode}.rrd"))),
         "serve" => RerunMode::Serve {
             bind_ip: "127.0.0.1".to_owned(),
@@ -258,6 +359,10 @@ fn main() -> anyhow::Result<()> {
     for round in 0..args.rounds {
         for (m, mode) in args.modes.iter().enumerate() {
             let telemetry = Telemetry::start(&mode_args(mode, &dir, round, &args)?, "scv-bench")?;
+            let burner = mode
+                .strip_prefix("burn-")
+                .map(|class| Burner::start(class, args.burn_percent))
+                .transpose()?;
             let handle = telemetry.as_ref().map(Telemetry::handle);
             let mut first = true;
             let period = args
@@ -343,6 +448,7 @@ fn main() -> anyhow::Result<()> {
                 cpu * 1e3 / args.frames as f64,
                 logging * 1e3 / args.frames as f64,
             );
+            drop(burner);
             let stats = telemetry
                 .map(|t| t.shutdown(Duration::from_secs(30)))
                 .unwrap_or_default();
