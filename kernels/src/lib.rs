@@ -6,6 +6,9 @@
 //! the warm-start [`WarmState`], and a named rayon pool; the SIMD tier ([`Isa`]) is chosen at
 //! run time (`EngineOptions::isa`, else `SCV_ISA`, else the best the CPU has).
 //!
+//! [`jpeg`] encodes 8-bit images as baseline JPEG with the same per-ISA compilation (the daemon
+//! logs its input frames with it).
+//!
 //! ```no_run
 //! use std::sync::Arc;
 //! use scv_kernels::*;
