@@ -226,6 +226,9 @@ fn aan_scale() -> [f32; 8] {
     a
 }
 
+/// The tier [`JpegEncoder::new`] asks for (see there why not AVX-512).
+const DEFAULT_ISA: Isa = Isa::Avx2Fma;
+
 /// A baseline JPEG encoder with fixed quality; reuse it for a stream of frames.
 pub struct JpegEncoder {
     quality: u8,
@@ -281,7 +284,7 @@ impl JpegEncoder {
     /// The encoder's loops are eight lanes wide, which AVX2 registers hold exactly; the AVX-512
     /// build measured slower (`benches/src/bin/jpeg.rs`), so it is only used when asked for.
     pub fn new(quality: u8) -> Result<Self, JpegError> {
-        Self::with_isa(quality, Isa::Avx2Fma)
+        Self::with_isa(quality, DEFAULT_ISA)
     }
 
     /// An encoder at `quality` with the vector tier `isa`; a tier this CPU lacks falls back to
@@ -301,8 +304,8 @@ impl JpegEncoder {
         let quality = quality.clamp(1, 100);
         Self {
             quality,
-            isa: if Isa::Avx2Fma.is_available() {
-                Isa::Avx2Fma
+            isa: if DEFAULT_ISA.is_available() {
+                DEFAULT_ISA
             } else {
                 Isa::Scalar
             },
@@ -786,11 +789,6 @@ impl<'a> BitWriter<'a> {
             }
         }
     }
-}
-
-/// The portable entry point (also the fallback of the vector tiers).
-pub(crate) fn encode_strip_portable(job: &mut StripJob<'_>) {
-    encode_strip(job);
 }
 
 /// A naive reference: the DCT-II of one level-shifted 8x8 block from its definition, quantised

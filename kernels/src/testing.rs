@@ -167,6 +167,19 @@ impl Tolerance {
     }
 }
 
+/// Peak signal-to-noise ratio (dB) of 8-bit samples `a` against `b` (equal lengths; the mean
+/// square error is floored at 1e-9, so identical inputs give about 138 dB).
+pub fn psnr_db(a: &[u8], b: &[u8]) -> f64 {
+    let se: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2))
+        .sum();
+    #[expect(clippy::cast_precision_loss, reason = "sample counts far below 2^52")]
+    let mse = se / a.len().max(1) as f64;
+    10.0 * (255.0 * 255.0 / mse.max(1e-9)).log10()
+}
+
 /// Largest `|a - b|` and its index.
 pub fn max_abs_diff(actual: &[f32], expected: &[f32]) -> (f32, usize) {
     actual

@@ -3,7 +3,7 @@
 //! `image` crate) reads back close to the input. ISAs the machine lacks are reported as skipped.
 
 use scv_kernels::jpeg::{JpegEncoder, JpegError, reference_block, transform_block};
-use scv_kernels::testing::Rng;
+use scv_kernels::testing::{Rng, psnr_db as psnr};
 use scv_kernels::{ImageRef, Isa, PixelFormat};
 
 fn isas() -> Vec<Isa> {
@@ -38,17 +38,6 @@ fn test_image(width: usize, height: usize, channels: usize, seed: u64) -> Vec<u8
         }
     }
     out
-}
-
-fn psnr(a: &[u8], b: &[u8]) -> f64 {
-    let se: f64 = a
-        .iter()
-        .zip(b)
-        .map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2))
-        .sum();
-    #[expect(clippy::cast_precision_loss, reason = "small images")]
-    let mse = se / a.len() as f64;
-    10.0 * (255.0 * 255.0 / mse.max(1e-9)).log10()
 }
 
 #[test]

@@ -35,14 +35,7 @@ fn psnr(jpeg: &[u8], original: &[u8], channels: usize) -> anyhow::Result<f64> {
         decoded.to_rgb8().into_raw()
     };
     anyhow::ensure!(pixels.len() == original.len(), "decoded size differs");
-    let se: f64 = pixels
-        .iter()
-        .zip(original)
-        .map(|(&a, &b)| (f64::from(a) - f64::from(b)).powi(2))
-        .sum();
-    #[expect(clippy::cast_precision_loss, reason = "pixel counts are small")]
-    let mse = se / original.len() as f64;
-    Ok(10.0 * (255.0 * 255.0 / mse.max(1e-12)).log10())
+    Ok(scv_kernels::testing::psnr_db(&pixels, original))
 }
 
 fn main() -> anyhow::Result<()> {

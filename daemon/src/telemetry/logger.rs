@@ -38,8 +38,8 @@ const BAD_THRESHOLD_PX: f32 = 2.0;
 const POINT_STRIDE: usize = 4;
 /// How long `finish` waits when no shutdown deadline was given.
 const DEFAULT_FLUSH: Duration = Duration::from_secs(5);
-/// Nice value of the logging thread and the Rerun threads it starts: inference
-/// threads win the CPU.
+/// Nice value of the logging thread and the Rerun threads it starts, where
+/// `SCHED_IDLE` is refused (see [`lower_thread_priority`]).
 const LOGGER_NICE: i32 = 19;
 
 /// Settings fixed at start.
@@ -130,7 +130,7 @@ impl Logger {
             stream_roots: Vec::new(),
             reported_dropped: 0,
             jpeg_capacity: 0,
-            jpeg: jpeg_encoder(options.jpeg_quality),
+            jpeg: JpegEncoder::with_clamped_quality(options.jpeg_quality),
         };
         logger.log_static(
             "/telemetry/dropped_frames",
@@ -667,11 +667,11 @@ const PAUSE_EVERY_VALUES: usize = 1 << 15;
 /// Offers the core to any other runnable thread (an inference thread woken for its next
 /// parallel pass) between pieces of logging work of at most about 0.1 ms.
 ///
-/// The logging threads run at nice 19, but a running thread keeps its core for the rest of
-/// its time slice (milliseconds) even when a thread of higher priority wakes up; the engine's
-/// fork-join passes are shorter than that, so an inference thread waiting for the logger's
-/// core stalls the whole pass. Yielding this often cut the frames/s lost to `save` from
-/// -16/-18% to -12% in back-to-back runs (docs/rerun.md).
+/// At nice 19 (the fallback of [`lower_thread_priority`]) a running thread keeps its core for
+/// the rest of its time slice (milliseconds) even when a thread of higher priority wakes up; the
+/// engine's fork-join passes are shorter than that, so an inference thread waiting for the
+/// logger's core stalls the whole pass. Yielding this often cut the frames/s lost to `save`
+/// from -16/-18% to -12% in back-to-back runs, before `SCHED_IDLE` (docs/rerun.md).
 pub(super) fn pause() {
     std::thread::yield_now();
 }
@@ -880,11 +880,6 @@ fn point_cloud(
         }
     }
     (positions, colors)
-}
-
-/// The JPEG encoder for `quality` (clamped to 1..=100, which the CLI already enforces).
-pub(super) fn jpeg_encoder(quality: u8) -> JpegEncoder {
-    JpegEncoder::with_clamped_quality(quality)
 }
 
 /// JPEG bytes of a packed 8-bit image (`scv_kernels::jpeg`): grey as one channel, colour as

@@ -54,7 +54,7 @@ pub enum ImageCodec {
 /// How `--rerun save=FILE` stores Rerun's messages (`--rerun-file-compression`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum FileCompression {
-    /// As they are: the least CPU per frame, files about half as large again.
+    /// As they are: the least CPU per frame, files about 25% larger at 640x480.
     Off,
     /// LZ4, Rerun's own file sink (about 2 ms more CPU per 640x480 frame).
     Lz4,

@@ -6,12 +6,11 @@
 //! taken from inference when the engine keeps every core busy. This sink writes
 //! the same stream format (header, messages, footer with the chunk manifest)
 //! with compression off, which every Rerun 0.36 reader accepts; the file is
-//! larger (see `docs/rerun.md`). `rerun rrd compact` recompresses it.
+//! larger (see `docs/rerun.md`); `rerun rrd optimize in.rrd > out.rrd` compacts and compresses it.
 
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender};
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -76,8 +75,9 @@ enum Command {
 /// Writes Rerun messages, uncompressed, to one `.rrd` file on a thread of its
 /// own (`scv-rrd-writer`). Dropping the sink writes the footer and closes the file.
 pub struct UncompressedFileSink {
-    sender: Mutex<Option<SyncSender<Command>>>,
-    writer: Mutex<Option<JoinHandle<()>>>,
+    /// `None` once dropping has begun.
+    sender: Option<SyncSender<Command>>,
+    writer: Option<JoinHandle<()>>,
     path: PathBuf,
 }
 
@@ -109,17 +109,10 @@ impl UncompressedFileSink {
                 source,
             })?;
         Ok(Self {
-            sender: Mutex::new(Some(sender)),
-            writer: Mutex::new(Some(writer)),
+            sender: Some(sender),
+            writer: Some(writer),
             path: path.to_owned(),
         })
-    }
-
-    fn sender(&self) -> Option<SyncSender<Command>> {
-        self.sender
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-            .clone()
     }
 }
 
@@ -165,7 +158,7 @@ fn write_messages(
 
 impl LogSink for UncompressedFileSink {
     fn send(&self, msg: LogMsg) {
-        if let Some(sender) = self.sender() {
+        if let Some(sender) = &self.sender {
             // A closed channel means the writer is gone; it has said why.
             sender.send(Command::Write(msg)).ok();
         }
@@ -178,7 +171,7 @@ impl LogSink for UncompressedFileSink {
                 self.path.display()
             ))
         };
-        let sender = self.sender().ok_or_else(gone)?;
+        let sender = self.sender.as_ref().ok_or_else(gone)?;
         let (done_tx, done_rx) = mpsc::sync_channel(1);
         sender.send(Command::Flush(done_tx)).map_err(|_| gone())?;
         match done_rx.recv_timeout(timeout) {
@@ -196,16 +189,8 @@ impl LogSink for UncompressedFileSink {
 impl Drop for UncompressedFileSink {
     fn drop(&mut self) {
         // Closing the channel lets the writer drain it, write the footer and end.
-        self.sender
-            .get_mut()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-            .take();
-        let writer = self
-            .writer
-            .get_mut()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-            .take();
-        if let Some(writer) = writer {
+        self.sender.take();
+        if let Some(writer) = self.writer.take() {
             writer.join().ok();
         }
     }

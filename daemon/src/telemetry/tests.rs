@@ -516,7 +516,7 @@ fn jpeg_of_each_format_decodes() {
         (&rgb, ImageFormat::Bgr8, image::ColorType::Rgb8),
         (&grey, ImageFormat::Gray8, image::ColorType::L8),
     ] {
-        let mut encoder = logger::jpeg_encoder(80);
+        let mut encoder = scv_kernels::jpeg::JpegEncoder::with_clamped_quality(80);
         let jpeg = logger::encode_jpeg(&mut encoder, data, w, h, format, 0).unwrap();
         let decoded = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg)
             .unwrap_or_else(|e| panic!("{format:?}: {e}"));
@@ -526,7 +526,7 @@ fn jpeg_of_each_format_decodes() {
             "{format:?}"
         );
     }
-    let mut encoder = logger::jpeg_encoder(80);
+    let mut encoder = scv_kernels::jpeg::JpegEncoder::with_clamped_quality(80);
     assert!(matches!(
         logger::encode_jpeg(&mut encoder, &[0; 70_000], 70_000, 1, ImageFormat::Gray8, 0),
         Err(logger::JpegError::Encode(

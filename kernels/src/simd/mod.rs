@@ -2088,7 +2088,7 @@ pub(crate) fn jpeg_strip(isa: Isa, job: &mut crate::jpeg::StripJob<'_>) {
     match isa {
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2Fma | Isa::Avx512 if isa.is_available() => x86::jpeg_strip(isa, job),
-        _ => crate::jpeg::encode_strip_portable(job),
+        _ => crate::jpeg::encode_strip(job),
     }
 }
 

@@ -400,7 +400,7 @@ pub(super) fn jpeg_strip(isa: Isa, job: &mut crate::jpeg::StripJob<'_>) {
         Isa::Avx512 => unsafe { jpeg_strip_avx512_tf(job) },
         // SAFETY: the caller checked `isa.is_available()`.
         Isa::Avx2Fma => unsafe { jpeg_strip_avx2_tf(job) },
-        Isa::Scalar => crate::jpeg::encode_strip_portable(job),
+        Isa::Scalar => crate::jpeg::encode_strip(job),
     }
 }
 
