@@ -7,7 +7,8 @@
 //! run time (`EngineOptions::isa`, else `SCV_ISA`, else the best the CPU has).
 //!
 //! [`jpeg`] encodes 8-bit images as baseline JPEG with the same per-ISA compilation (the daemon
-//! logs its input frames with it).
+//! logs its input frames with it); [`maps`] turns a disparity into the quantised disparity, depth and
+//! error maps it logs.
 //!
 //! ```no_run
 //! use std::sync::Arc;
@@ -32,6 +33,7 @@ mod error;
 mod image;
 mod isa;
 pub mod jpeg;
+pub mod maps;
 mod simd;
 mod weights;
 

@@ -36,7 +36,7 @@ use scv_kernels::{
     Engine, EngineOptions, ImageRef, InferRequest, Model, ModelConfig, PixelFormat, WarmStart,
 };
 
-use telemetry::{Calibration, FileCompression, FrameView, RerunArgs, RerunMode, Telemetry};
+use telemetry::{Calibration, Compression, FrameView, RerunArgs, RerunMode, Telemetry};
 
 #[derive(Debug, Parser)]
 struct Args {
@@ -272,15 +272,15 @@ fn mode_args(
     round: usize,
     args: &Args,
 ) -> anyhow::Result<RerunArgs> {
-    let file_compression = if mode == "save-lz4" {
-        FileCompression::Lz4
+    let compression = if mode.ends_with("-lz4") {
+        Compression::Lz4
     } else {
-        FileCompression::Off
+        Compression::Off
     };
     let rerun = match mode {
         "off" | "burn-nice19" | "burn-idle" | "burn-normal" => RerunMode::Off,
         "save" | "save-lz4" => RerunMode::Save(dir.join(format!("round{round}-{mode}.rrd"))),
-        "serve" => RerunMode::Serve {
+        "serve" | "serve-lz4" => RerunMode::Serve {
             bind_ip: "127.0.0.1".to_owned(),
             port: 0,
         },
@@ -290,7 +290,7 @@ fn mode_args(
         rerun,
         rerun_internals_every: args.internals_every,
         rerun_images_every: args.images_every,
-        rerun_file_compression: file_compression,
+        rerun_compression: compression,
         ..RerunArgs::default()
     })
 }

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 
 use rerun::datatypes::{ChannelDatatype, TensorBuffer, TensorData};
 use scv_kernels::jpeg::JpegEncoder;
+use scv_kernels::maps::MapKernels;
 use scv_kernels::{ImageRef, PixelFormat};
 
 use super::record::{Calibration, FrameRecord, ImageFormat};
@@ -114,6 +115,7 @@ pub(super) struct Logger {
     jpeg_capacity: usize,
     /// The input images' encoder (its working rows are kept between frames).
     jpeg: JpegEncoder,
+    maps: MapKernels,
 }
 
 impl Logger {
@@ -131,6 +133,7 @@ impl Logger {
             reported_dropped: 0,
             jpeg_capacity: 0,
             jpeg: JpegEncoder::with_clamped_quality(options.jpeg_quality),
+            maps: MapKernels::new(),
         };
         logger.log_static(
             "/telemetry/dropped_frames",
@@ -350,7 +353,7 @@ impl Logger {
         self.log(
             &format!("{root}/output/disparity"),
             &rerun::DepthImage::from_gray16(
-                quantize_u16(disparity, DISPARITY_STEPS_PER_PX),
+                u16_blob(quantize_u16(&self.maps, disparity, DISPARITY_STEPS_PER_PX)),
                 resolution,
             )
             .with_meter(DISPARITY_STEPS_PER_PX)
@@ -398,7 +401,13 @@ impl Logger {
             );
         }
         let focal_baseline = calibration.focal_length_px * calibration.baseline_meters;
-        let depth_mm = depth_image(disparity, width, stride, focal_baseline);
+        let depth_mm = u16_blob(depth_image(
+            &self.maps,
+            disparity,
+            width,
+            stride,
+            focal_baseline,
+        ));
         let far_mm = (f64::from(focal_baseline) / 2.0).min(65.0) * f64::from(DEPTH_STEPS_PER_METER);
         self.log(
             &format!("{pinhole_path}/depth"),
@@ -426,7 +435,7 @@ impl Logger {
     }
 
     fn log_error_map(&self, root: &str, disparity: &[f32], gt: &[f32], resolution: [u32; 2]) {
-        let (error, stats) = error_map(disparity, gt);
+        let (error, stats) = error_map(&self.maps, disparity, gt);
         self.log(
             &format!("{root}/output/error"),
             &rerun::DepthImage::from_data_type_and_bytes(error, resolution, ChannelDatatype::U8)
@@ -641,26 +650,6 @@ fn f32_bytes(values: &[f32]) -> Vec<u8> {
     out
 }
 
-/// `round(v · scale)` clamped to u16; non-finite and negative values become 0.
-///
-/// Rounds half up with `+ 0.5` and a saturating cast rather than
-/// `f32::round`, which is a libm call without SSE4.1 in the baseline target
-/// and kept these loops from vectorising.
-#[inline]
-fn q16(v: f32, scale: f32) -> u16 {
-    if v.is_finite() && v > 0.0 {
-        #[expect(
-            clippy::cast_possible_truncation,
-            clippy::cast_sign_loss,
-            reason = "positive and finite; `as` saturates at u16::MAX"
-        )]
-        let q = (v * scale + 0.5) as u16;
-        q
-    } else {
-        0
-    }
-}
-
 /// Values a map loop handles between two [`pause`]s (a few tens of microseconds).
 const PAUSE_EVERY_VALUES: usize = 1 << 15;
 
@@ -676,20 +665,25 @@ pub(super) fn pause() {
     std::thread::yield_now();
 }
 
-/// `round(v · scale)` as little-endian u16 bytes; non-finite and negative
-/// values become 0, large ones saturate.
-pub(super) fn quantize_u16(values: &[f32], scale: f32) -> Vec<u8> {
-    let mut out = vec![0u8; values.len() * 2];
+/// `round(v · scale)` as u16 (`MapKernels::quantize_u16`: non-finite and negative values
+/// become 0, large ones saturate), in pieces with a [`pause`] between them.
+pub(super) fn quantize_u16(maps: &MapKernels, values: &[f32], scale: f32) -> Vec<u16> {
+    let mut out = vec![0u16; values.len()];
     for (out, values) in out
-        .chunks_mut(2 * PAUSE_EVERY_VALUES)
+        .chunks_mut(PAUSE_EVERY_VALUES)
         .zip(values.chunks(PAUSE_EVERY_VALUES))
     {
-        for (o, &v) in out.chunks_exact_mut(2).zip(values) {
-            o.copy_from_slice(&q16(v, scale).to_le_bytes());
-        }
+        // The pieces have equal lengths, which is all the kernel checks.
+        maps.quantize_u16(values, scale, out).ok();
         pause();
     }
     out
+}
+
+/// A u16 image buffer for Rerun without a copy (its bytes are the host's, little-endian on
+/// every target the daemon builds for).
+fn u16_blob(values: Vec<u16>) -> rerun::datatypes::Blob {
+    rerun::external::arrow::buffer::Buffer::from_vec(values).into()
 }
 
 /// Depth `f·B / d` in millimetres; 0 (unknown) for `d ≤ 0` or beyond 65.5 m.
@@ -697,7 +691,8 @@ fn depth_u16(focal_baseline: f32, disparity: f32) -> u16 {
     if !(disparity.is_finite() && disparity > 0.0) {
         return 0;
     }
-    let mm = focal_baseline / disparity * DEPTH_STEPS_PER_METER + 0.5;
+    // The order of `MapKernels::depth_u16`, so the points and the depth image agree.
+    let mm = focal_baseline * DEPTH_STEPS_PER_METER / disparity + 0.5;
     if mm.is_finite() && mm < f32::from(u16::MAX) {
         #[expect(
             clippy::cast_possible_truncation,
@@ -711,33 +706,39 @@ fn depth_u16(focal_baseline: f32, disparity: f32) -> u16 {
     }
 }
 
-/// Depth in millimetres (little-endian u16 bytes) of every `stride`-th pixel
-/// in x and y of a `width`-wide disparity map.
+/// Depth in millimetres of every `stride`-th pixel in x and y of a `width`-wide disparity map
+/// (`MapKernels::depth_u16`; 0 is unknown), in pieces of rows with a [`pause`] between them.
 pub(super) fn depth_image(
+    maps: &MapKernels,
     disparity: &[f32],
     width: usize,
     stride: usize,
     focal_baseline: f32,
-) -> Vec<u8> {
+) -> Vec<u16> {
     let stride = stride.max(1);
     if width == 0 {
         return Vec::new();
     }
     let height = disparity.len() / width;
-    let (out_w, out_h) = (width.div_ceil(stride), height.div_ceil(stride));
-    let mut out = vec![0u8; out_w * out_h * 2];
-    let rows_per_pause = (PAUSE_EVERY_VALUES / width).max(1);
-    for (r, (out_row, row)) in out
-        .chunks_exact_mut(out_w * 2)
-        .zip(disparity.chunks_exact(width).step_by(stride))
-        .enumerate()
+    let disparity = &disparity[..height * width];
+    let out_w = width.div_ceil(stride);
+    let mut out = vec![0u16; out_w * height.div_ceil(stride)];
+    let rows_per_piece = (PAUSE_EVERY_VALUES / width).max(1);
+    for (out, rows) in out
+        .chunks_mut(out_w * rows_per_piece)
+        .zip(disparity.chunks(width * stride * rows_per_piece))
     {
-        for (o, &d) in out_row.chunks_exact_mut(2).zip(row.iter().step_by(stride)) {
-            o.copy_from_slice(&depth_u16(focal_baseline, d).to_le_bytes());
-        }
-        if (r + 1).is_multiple_of(rows_per_pause) {
-            pause();
-        }
+        // Whole rows, and the output rows those keep: what the kernel checks.
+        maps.depth_u16(
+            rows,
+            width,
+            stride,
+            focal_baseline,
+            DEPTH_STEPS_PER_METER,
+            out,
+        )
+        .ok();
+        pause();
     }
     out
 }
@@ -767,62 +768,28 @@ fn depth_pinhole(
 
 /// `|d − gt|` in 1/16 px as u8 (saturating at 255 = 15.94 px), where the ground truth
 /// is valid (finite, ≥ 0; otherwise 0), and `(mean error, fraction above
-/// 2 px)` over the valid pixels.
-pub(super) fn error_map(disparity: &[f32], gt: &[f32]) -> (Vec<u8>, Option<(f64, f64)>) {
-    /// Lanes of the partial sums and counts: independent accumulators let
-    /// the compiler vectorise the loop (one f32 sum would be a serial chain).
-    const LANES: usize = 16;
+/// 2 px)` over the valid pixels (`MapKernels::error_u8`), in pieces with a [`pause`] between.
+pub(super) fn error_map(
+    maps: &MapKernels,
+    disparity: &[f32],
+    gt: &[f32],
+) -> (Vec<u8>, Option<(f64, f64)>) {
     let n = disparity.len().min(gt.len());
     let (disparity, gt) = (&disparity[..n], &gt[..n]);
     let mut out = vec![0u8; n];
-    let mut sums = [0.0f32; LANES];
-    let mut bad = [0u32; LANES];
-    let mut valid = [0u32; LANES];
-    let mut total = (0.0f64, 0u64, 0u64);
-    let mut blocks = 0usize;
-    // Blocks keep the f32 lane sums short (accurate) and the u32 counts small.
-    for ((o, d), g) in out
-        .chunks_mut(4096)
-        .zip(disparity.chunks(4096))
-        .zip(gt.chunks(4096))
+    let mut sums = scv_kernels::maps::ErrorSums::default();
+    for ((out, disparity), gt) in out
+        .chunks_mut(PAUSE_EVERY_VALUES)
+        .zip(disparity.chunks(PAUSE_EVERY_VALUES))
+        .zip(gt.chunks(PAUSE_EVERY_VALUES))
     {
-        for ((o, d), g) in o
-            .chunks_mut(LANES)
-            .zip(d.chunks(LANES))
-            .zip(g.chunks(LANES))
-        {
-            for lane in 0..o.len().min(d.len()).min(g.len()) {
-                let (dv, gv) = (d[lane], g[lane]);
-                let ok = gv.is_finite() & (gv >= 0.0) & dv.is_finite();
-                let e = if ok { (dv - gv).abs() } else { 0.0 };
-                sums[lane] += e;
-                valid[lane] += u32::from(ok);
-                bad[lane] += u32::from(e > BAD_THRESHOLD_PX);
-                #[expect(
-                    clippy::cast_possible_truncation,
-                    clippy::cast_sign_loss,
-                    reason = "e is finite and >= 0; `as` saturates at 255"
-                )]
-                let q = (e * ERROR_STEPS_PER_PX + 0.5) as u8;
-                o[lane] = q;
-            }
+        // Equal lengths, which is all the kernel checks.
+        if let Ok(piece) = maps.error_u8(disparity, gt, ERROR_STEPS_PER_PX, BAD_THRESHOLD_PX, out) {
+            sums += piece;
         }
-        total.0 += sums.iter().map(|&v| f64::from(v)).sum::<f64>();
-        total.1 += valid.iter().map(|&v| u64::from(v)).sum::<u64>();
-        total.2 += bad.iter().map(|&v| u64::from(v)).sum::<u64>();
-        (sums, valid, bad) = ([0.0; LANES], [0; LANES], [0; LANES]);
-        blocks += 1;
-        if blocks.is_multiple_of(PAUSE_EVERY_VALUES / 4096) {
-            pause();
-        }
+        pause();
     }
-    let (sum, valid, bad) = total;
-    #[expect(
-        clippy::cast_precision_loss,
-        reason = "pixel counts are far below 2^52"
-    )]
-    let stats = (valid > 0).then(|| (sum / valid as f64, bad as f64 / valid as f64));
-    (out, stats)
+    (out, sums.mean_and_bad_fraction())
 }
 
 /// Probability of the best candidate under a softmax over the K kept costs

@@ -17,6 +17,7 @@
 
 mod blueprint;
 mod frame;
+mod grpc_sink;
 mod logger;
 mod record;
 mod rrd_file;
@@ -51,12 +52,14 @@ pub enum ImageCodec {
     Raw,
 }
 
-/// How `--rerun save=FILE` stores Rerun's messages (`--rerun-file-compression`).
+/// Whether Rerun's messages are compressed on their way out (`--rerun-compression`): into the
+/// `.rrd` file of `save`, the history of `serve`, and the stream of `connect` and `spawn`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum FileCompression {
-    /// As they are: the least CPU per frame, files about 25% larger at 640x480.
+pub enum Compression {
+    /// As they are, through the daemon's own sinks: the least CPU per frame; files about 25%
+    /// larger at 640x480, and as much more on the wire to a viewer.
     Off,
-    /// LZ4, Rerun's own file sink (about 2 ms more CPU per 640x480 frame).
+    /// LZ4, through Rerun's own sinks (about 2 ms more CPU per 640x480 frame).
     Lz4,
 }
 
@@ -221,10 +224,11 @@ pub struct RerunArgs {
     /// resolution.
     #[arg(long, value_name = "N", default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=16))]
     pub rerun_depth_stride: u32,
-    /// How `--rerun save=FILE` stores the messages: `off` (uncompressed, the least CPU) or
-    /// `lz4` (Rerun's own file sink: smaller files, more CPU per frame).
-    #[arg(long, value_enum, value_name = "CODEC", default_value_t = FileCompression::Off)]
-    pub rerun_file_compression: FileCompression,
+    /// Whether the messages are compressed: `off` (the least CPU; larger files and more bytes
+    /// to a viewer) or `lz4` (Rerun's own sinks: smaller, more CPU per frame). Applies to
+    /// `save`, `serve`, `connect` and `spawn`.
+    #[arg(long, alias = "rerun-file-compression", value_enum, value_name = "CODEC", default_value_t = Compression::Off)]
+    pub rerun_compression: Compression,
 }
 
 impl Default for RerunArgs {
@@ -239,7 +243,7 @@ impl Default for RerunArgs {
             rerun_jpeg_quality: 80,
             rerun_image_codec: ImageCodec::Jpeg,
             rerun_depth_stride: 2,
-            rerun_file_compression: FileCompression::Off,
+            rerun_compression: Compression::Off,
         }
     }
 }
@@ -257,6 +261,8 @@ pub enum TelemetryError {
     MemoryLimit { value: String, message: String },
     #[error("could not open the Rerun file")]
     File(#[from] rrd_file::RrdFileError),
+    #[error(transparent)]
+    Serve(#[from] grpc_sink::GrpcServeError),
     #[error("could not start the scv-rerun thread")]
     Thread(#[source] std::io::Error),
     #[error("the scv-rerun thread ended while opening the recording")]
@@ -563,7 +569,7 @@ impl Telemetry {
             calibration: args.rerun_calibration,
         };
         let mode = args.rerun.clone();
-        let file_compression = args.rerun_file_compression;
+        let compression = args.rerun_compression;
         let thread_shared = shared.clone();
         // The recording is opened on the logging thread after its priority is
         // lowered, so Rerun's own threads (batcher, sinks, server) inherit it.
@@ -571,17 +577,16 @@ impl Telemetry {
             .name("scv-rerun".to_owned())
             .spawn(move || {
                 logger::lower_thread_priority();
-                let rec =
-                    match open_recording(&mode, memory_limit, file_compression, application_id) {
-                        Ok(rec) => {
-                            opened_tx.send(Ok(())).ok();
-                            rec
-                        }
-                        Err(err) => {
-                            opened_tx.send(Err(err)).ok();
-                            return;
-                        }
-                    };
+                let rec = match open_recording(&mode, memory_limit, compression, application_id) {
+                    Ok(rec) => {
+                        opened_tx.send(Ok(())).ok();
+                        rec
+                    }
+                    Err(err) => {
+                        opened_tx.send(Err(err)).ok();
+                        return;
+                    }
+                };
                 let mut logger = logger::Logger::new(rec, options, thread_shared);
                 let deadline = logger.run(receiver);
                 logger.finish(deadline);
@@ -669,7 +674,7 @@ impl Drop for Telemetry {
 fn open_recording(
     mode: &RerunMode,
     memory_limit: Option<rerun::MemoryLimit>,
-    file_compression: FileCompression,
+    compression: Compression,
     application_id: &'static str,
 ) -> Result<rerun::RecordingStream, TelemetryError> {
     let builder = rerun::RecordingStreamBuilder::new(application_id);
@@ -677,30 +682,67 @@ fn open_recording(
         mode: mode.clone(),
         source,
     };
-    match mode {
-        RerunMode::Off => Ok(rerun::RecordingStream::disabled()),
-        RerunMode::Spawn => builder.spawn().map_err(wrap),
-        RerunMode::Connect(url) => builder.connect_grpc_opts(url.clone()).map_err(wrap),
-        RerunMode::Serve { bind_ip, port } => {
+    // Rerun's own sinks compress; ours do not. Live sinks batch as Rerun's do (a few ms).
+    let with_sink = |builder: rerun::RecordingStreamBuilder,
+                     live: bool,
+                     sink: Box<dyn rerun::sink::LogSink>| {
+        let builder = if live {
+            builder.batcher_config(rerun::log::ChunkBatcherConfig::LOW_LATENCY)
+        } else {
+            builder
+        };
+        let rec = builder.buffered().map_err(wrap)?;
+        rec.set_sink(sink);
+        Ok(rec)
+    };
+    match (mode, compression) {
+        (RerunMode::Off, _) => Ok(rerun::RecordingStream::disabled()),
+        (RerunMode::Spawn, Compression::Lz4) => builder.spawn().map_err(wrap),
+        (RerunMode::Spawn, Compression::Off) => {
+            let port = rerun::spawn(&rerun::SpawnOptions::default())
+                .map_err(|source| wrap(source.into()))?
+                .port;
+            let url = format!("rerun+http://127.0.0.1:{port}/proxy");
+            let uri = grpc_sink::proxy_uri(&url).map_err(wrap)?;
+            with_sink(
+                builder,
+                true,
+                Box::new(grpc_sink::UncompressedGrpcSink::new(uri)),
+            )
+        }
+        (RerunMode::Connect(url), Compression::Lz4) => {
+            builder.connect_grpc_opts(url.clone()).map_err(wrap)
+        }
+        (RerunMode::Connect(url), Compression::Off) => {
+            let uri = grpc_sink::proxy_uri(url).map_err(wrap)?;
+            with_sink(
+                builder,
+                true,
+                Box::new(grpc_sink::UncompressedGrpcSink::new(uri)),
+            )
+        }
+        (RerunMode::Serve { bind_ip, port }, compression) => {
             let options = rerun::ServerOptions {
                 memory_limit: memory_limit
                     .unwrap_or_else(|| rerun::MemoryLimit::from_bytes(512 << 20)),
                 playback_behavior: rerun::PlaybackBehavior::NewestFirst,
                 ..Default::default()
             };
-            builder
-                .serve_grpc_opts(bind_ip, *port, options)
-                .map_err(wrap)
-        }
-        RerunMode::Save(path) => match file_compression {
-            FileCompression::Lz4 => builder.save(path).map_err(wrap),
-            FileCompression::Off => {
-                let sink = rrd_file::UncompressedFileSink::create(path)?;
-                let rec = builder.buffered().map_err(wrap)?;
-                rec.set_sink(Box::new(sink));
-                Ok(rec)
+            match compression {
+                Compression::Lz4 => builder
+                    .serve_grpc_opts(bind_ip, *port, options)
+                    .map_err(wrap),
+                Compression::Off => {
+                    let server = grpc_sink::UncompressedServer::start(bind_ip, *port, options)?;
+                    with_sink(builder, true, Box::new(server))
+                }
             }
-        },
+        }
+        (RerunMode::Save(path), Compression::Lz4) => builder.save(path).map_err(wrap),
+        (RerunMode::Save(path), Compression::Off) => {
+            let sink = rrd_file::UncompressedFileSink::create(path)?;
+            with_sink(builder, false, Box::new(sink))
+        }
     }
 }
 

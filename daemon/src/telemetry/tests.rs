@@ -249,26 +249,20 @@ fn cadence() {
 
 #[test]
 fn save_writes_entities_and_timelines() {
-    save_writes_entities_and_timelines_with(FileCompression::Off);
+    save_writes_entities_and_timelines_with(Compression::Off);
 }
 
 #[test]
 fn save_with_lz4_writes_the_same_entities() {
-    save_writes_entities_and_timelines_with(FileCompression::Lz4);
+    save_writes_entities_and_timelines_with(Compression::Lz4);
 }
 
-fn save_writes_entities_and_timelines_with(compression: FileCompression) {
-    let path = temp_path(&format!("save-{compression:?}.rrd"));
-    let telemetry = Telemetry::start(
-        &RerunArgs {
-            rerun_file_compression: compression,
-            ..args(RerunMode::Save(path.clone()))
-        },
-        "scvd test",
-    )
-    .unwrap()
-    .unwrap();
-    let frames = 12u64;
+/// Frames logged by the recording tests: internals on frames 0 and 10.
+const FRAMES: u64 = 12;
+
+/// Submits [`FRAMES`] frames and a warning, retrying until each is queued.
+fn log_every_frame(telemetry: &Telemetry) {
+    let frames = FRAMES;
     for sequence in 0..frames {
         // Retry until queued: this test wants every frame in the file.
         loop {
@@ -284,19 +278,57 @@ fn save_writes_entities_and_timelines_with(compression: FileCompression) {
     while !telemetry.log_text(Some("cam0"), "WARN", "a warning") {
         std::thread::sleep(Duration::from_millis(1));
     }
+}
+
+fn save_writes_entities_and_timelines_with(compression: Compression) {
+    let path = temp_path(&format!("save-{compression:?}.rrd"));
+    let telemetry = Telemetry::start(
+        &RerunArgs {
+            rerun_compression: compression,
+            ..args(RerunMode::Save(path.clone()))
+        },
+        "scvd test",
+    )
+    .unwrap()
+    .unwrap();
+    log_every_frame(&telemetry);
     let stats = telemetry.shutdown(Duration::from_secs(30));
-    assert_eq!(stats.submitted, frames);
-    assert_eq!(stats.logged, frames);
+    assert_eq!(stats.submitted, FRAMES);
+    assert_eq!(stats.logged, FRAMES);
     assert_eq!(stats.log_errors, 0);
 
     let (rows, timelines) = read_rrd(&path);
+    // Once per logged frame, and once more at shutdown.
+    check_recording(&rows, &timelines, FRAMES + 1);
+}
+
+/// The entities, timelines and row counts [`log_every_frame`] gives; `dropped_rows` is how
+/// often `/telemetry/dropped_frames` was written.
+fn check_recording(rows: &BTreeMap<String, usize>, timelines: &[String], dropped_rows: u64) {
+    let problems = recording_problems(rows, timelines, dropped_rows);
+    assert!(problems.is_empty(), "{problems:#?}\nrows: {rows:#?}");
+}
+
+/// What [`check_recording`] finds wrong, one line each.
+fn recording_problems(
+    rows: &BTreeMap<String, usize>,
+    timelines: &[String],
+    dropped_rows: u64,
+) -> Vec<String> {
+    let frames = FRAMES as usize;
+    let mut problems = Vec::new();
     for timeline in ["frame", "capture_time"] {
-        assert!(
-            timelines.iter().any(|t| t == timeline),
-            "{timeline} in {timelines:?}"
-        );
+        if !timelines.iter().any(|t| t == timeline) {
+            problems.push(format!("no timeline {timeline} in {timelines:?}"));
+        }
     }
-    let every_frame = [
+    let mut expect = |entity: &str, expected: usize| {
+        let actual = rows.get(entity).copied();
+        if actual != Some(expected) {
+            problems.push(format!("{entity}: {actual:?} rows, not {expected}"));
+        }
+    };
+    for entity in [
         "/cam0/input/left",
         "/cam0/input/right",
         "/cam0/output/disparity",
@@ -307,13 +339,8 @@ fn save_writes_entities_and_timelines_with(compression: FileCompression) {
         "/cam0/net/residuals",
         "/cam0/state/warm",
         "/cam0/metrics/epe_px",
-    ];
-    for entity in every_frame {
-        assert_eq!(
-            rows.get(entity).copied(),
-            Some(frames as usize),
-            "{entity}: {rows:?}"
-        );
+    ] {
+        expect(entity, frames);
     }
     // Internals every 10th frame: frames 0 and 10.
     for entity in [
@@ -324,18 +351,151 @@ fn save_writes_entities_and_timelines_with(compression: FileCompression) {
         "/cam0/net/iteration_disparity",
         "/cam0/scene/points",
     ] {
-        assert_eq!(rows.get(entity).copied(), Some(2), "{entity}: {rows:?}");
+        expect(entity, 2);
     }
-    assert!(rows.contains_key("/cam0/scene/camera"), "pinhole: {rows:?}");
+    // The pinhole is static.
+    expect("/cam0/scene/camera", 0);
     // One cold-start entry and the warning.
-    assert_eq!(rows.get("/cam0/log").copied(), Some(2), "{rows:?}");
+    expect("/cam0/log", 2);
     // Not measured here: only the static series name.
-    assert_eq!(rows.get("/cam0/timings/transport").copied(), Some(0));
-    // Once per logged frame, and once more at shutdown.
-    assert_eq!(
-        rows.get("/telemetry/dropped_frames").copied(),
-        Some(frames as usize + 1)
-    );
+    expect("/cam0/timings/transport", 0);
+    expect("/telemetry/dropped_frames", dropped_rows as usize);
+    problems
+}
+
+/// A port nothing listens on now.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Rows per entity path and the timelines of the recording `application_id` that a viewer
+/// connecting to the gRPC server on `port` receives, read until `done(rows)` or `timeout`.
+fn read_grpc(
+    port: u16,
+    application_id: &str,
+    timeout: Duration,
+    done: impl Fn(&BTreeMap<String, usize>, &[String]) -> bool,
+) -> (BTreeMap<String, usize>, Vec<String>) {
+    use re_log_channel::{DataSourceMessage, SmartMessagePayload};
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    let handle = re_async::AsyncRuntimeHandle::new_native(runtime.handle().clone());
+    let uri = grpc_sink::proxy_uri(&format!("rerun+http://127.0.0.1:{port}/proxy")).unwrap();
+    let receiver = rerun::external::re_grpc_client::stream(&handle, uri);
+    let mut rows = BTreeMap::new();
+    let mut timelines = Vec::new();
+    let deadline = std::time::Instant::now() + timeout;
+    while !done(&rows, &timelines) {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        let Ok(message) = receiver.recv_timeout(left) else {
+            break;
+        };
+        let SmartMessagePayload::Msg(DataSourceMessage::LogMsg(rerun::log::LogMsg::ArrowMsg(
+            store,
+            msg,
+        ))) = message.payload
+        else {
+            continue;
+        };
+        if store.kind() != rerun::StoreKind::Recording
+            || store.application_id().as_str() != application_id
+        {
+            continue;
+        }
+        let chunk = rerun::log::Chunk::from_arrow_msg(&msg).unwrap();
+        let entry = rows.entry(chunk.entity_path().to_string()).or_insert(0);
+        if !chunk.is_static() {
+            *entry += chunk.num_rows();
+            for timeline in chunk.timelines().keys() {
+                if !timelines.iter().any(|t: &String| t == timeline.as_str()) {
+                    timelines.push(timeline.as_str().to_owned());
+                }
+            }
+        }
+    }
+    (rows, timelines)
+}
+
+/// Whether a recording read so far is complete (its last chunks arrive in any order).
+fn complete(rows: &BTreeMap<String, usize>, timelines: &[String]) -> bool {
+    recording_problems(rows, timelines, FRAMES).is_empty()
+}
+
+#[test]
+fn serve_gives_a_late_viewer_every_entity() {
+    serve_gives_a_late_viewer_every_entity_with(Compression::Off);
+}
+
+#[test]
+fn serve_with_lz4_gives_a_late_viewer_the_same() {
+    serve_gives_a_late_viewer_every_entity_with(Compression::Lz4);
+}
+
+fn serve_gives_a_late_viewer_every_entity_with(compression: Compression) {
+    let port = free_port();
+    let mode = RerunMode::Serve {
+        bind_ip: "127.0.0.1".to_owned(),
+        port,
+    };
+    let telemetry = Telemetry::start(
+        &RerunArgs {
+            rerun_compression: compression,
+            ..args(mode)
+        },
+        "scvd test",
+    )
+    .unwrap()
+    .unwrap();
+    log_every_frame(&telemetry);
+    // The viewer connects after the frames: the server's history holds them.
+    let (rows, timelines) = read_grpc(port, "scvd test", Duration::from_secs(30), complete);
+    let stats = telemetry.shutdown(Duration::from_secs(30));
+    assert_eq!((stats.logged, stats.log_errors), (FRAMES, 0));
+    check_recording(&rows, &timelines, FRAMES);
+}
+
+#[test]
+fn connect_streams_every_entity_uncompressed() {
+    // A server of the daemon's own kind, fed by nothing but this test's recording.
+    let port = free_port();
+    let server =
+        grpc_sink::UncompressedServer::start("127.0.0.1", port, rerun::ServerOptions::default())
+            .unwrap();
+    let telemetry = Telemetry::start(
+        &args(RerunMode::Connect(format!(
+            "rerun+http://127.0.0.1:{port}/proxy"
+        ))),
+        "scvd test connect",
+    )
+    .unwrap()
+    .unwrap();
+    log_every_frame(&telemetry);
+    let (rows, timelines) = read_grpc(port, "scvd test connect", Duration::from_secs(30), complete);
+    telemetry.shutdown(Duration::from_secs(30));
+    drop(server);
+    check_recording(&rows, &timelines, FRAMES);
+}
+
+#[test]
+fn serving_on_a_port_in_use_names_the_address() {
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().port();
+    let mode = RerunMode::Serve {
+        bind_ip: "127.0.0.1".to_owned(),
+        port,
+    };
+    let Err(err) = Telemetry::start(&args(mode), "scvd test") else {
+        panic!("the port is taken");
+    };
+    let message = err.to_string();
+    assert!(message.contains(&format!("127.0.0.1:{port}")), "{message}");
 }
 
 #[test]
@@ -406,8 +566,21 @@ fn logging_threads_run_under_sched_idle() {
     let telemetry = Telemetry::start(&args(RerunMode::Save(path)), "scvd test")
         .unwrap()
         .unwrap();
-    // SCHED_IDLE is policy 5; the file writer is started from the logging thread and inherits it.
-    for name in ["scv-rerun", "scv-rrd-writer"] {
+    let serve = RerunMode::Serve {
+        bind_ip: "127.0.0.1".to_owned(),
+        port: free_port(),
+    };
+    let served = Telemetry::start(&args(serve), "scvd test")
+        .unwrap()
+        .unwrap();
+    // SCHED_IDLE is policy 5; the file writer, the gRPC server and Rerun's gRPC client (whose
+    // name the kernel cuts to 15 bytes) are started from the logging thread and inherit it.
+    for name in [
+        "scv-rerun",
+        "scv-rrd-writer",
+        "scv-rerun-grpc",
+        "message_proxy_c",
+    ] {
         let policies = thread_policies(name);
         assert!(!policies.is_empty(), "no thread named {name}");
         assert!(
@@ -415,6 +588,7 @@ fn logging_threads_run_under_sched_idle() {
             "{name}: policies {policies:?}"
         );
     }
+    served.shutdown(Duration::from_secs(10));
     // The calling (inference-side) thread keeps the normal policy.
     let own = std::fs::read_to_string("/proc/thread-self/stat").unwrap();
     let own_policy = own
@@ -485,25 +659,42 @@ fn derived_maps() {
     assert!((p[0] - 0.5).abs() < 1e-6);
     assert!(p[1] > 0.999);
 
-    let (error, stats) = logger::error_map(&[1.0, 5.0, 3.0], &[1.5, 1.0, f32::NAN]);
+    let maps = scv_kernels::maps::MapKernels::new();
+    let (error, stats) = logger::error_map(&maps, &[1.0, 5.0, 3.0], &[1.5, 1.0, f32::NAN]);
     // 0.5 px, 4 px and unknown, in 1/16 px.
     assert_eq!(error, [8, 64, 0]);
     // Saturates at 255/16 px.
-    assert_eq!(logger::error_map(&[100.0], &[0.0]).0, [255]);
+    assert_eq!(logger::error_map(&maps, &[100.0], &[0.0]).0, [255]);
     let (epe, bad) = stats.unwrap();
     assert!((epe - 2.25).abs() < 1e-9);
     assert!((bad - 0.5).abs() < 1e-9);
 
-    let q = logger::quantize_u16(&[1.5, -1.0, f32::INFINITY, 1000.0], 256.0);
-    assert_eq!(q, [128, 1, 0, 0, 0, 0, 255, 255]);
+    let q = logger::quantize_u16(&maps, &[1.5, -1.0, f32::INFINITY, 1000.0], 256.0);
+    assert_eq!(q, [384, 0, 0, 65535]);
     // Rounds to nearest: 0.3/256 px -> 0, 0.7/256 px -> 1.
-    assert_eq!(logger::quantize_u16(&[0.3, 0.7], 1.0), [0, 0, 1, 0]);
+    assert_eq!(logger::quantize_u16(&maps, &[0.3, 0.7], 1.0), [0, 1]);
+    // Pieces between pauses join up: a map longer than one piece.
+    let long: Vec<f32> = (0..100_000).map(|i| (i % 1000) as f32 / 4.0).collect();
+    let q = logger::quantize_u16(&maps, &long, 4.0);
+    assert!(
+        q.iter()
+            .enumerate()
+            .all(|(i, &v)| usize::from(v) == i % 1000)
+    );
 
     // Every 2nd pixel of a 3x3 map: (0,0), (2,0), (0,2), (2,2); f·B = 10 m·px.
     let disparity = [10.0, 0.0, 20.0, 0.0, 0.0, 0.0, -1.0, 0.0, f32::NAN];
-    let depth = logger::depth_image(&disparity, 3, 2, 10.0);
-    assert_eq!(depth, [0xe8, 0x03, 0xf4, 0x01, 0, 0, 0, 0]); // 1000 mm, 500 mm, unknown x2
-    assert_eq!(logger::depth_image(&disparity, 3, 1, 10.0).len(), 18);
+    let depth = logger::depth_image(&maps, &disparity, 3, 2, 10.0);
+    assert_eq!(depth, [1000, 500, 0, 0]); // mm; unknown x2
+    assert_eq!(logger::depth_image(&maps, &disparity, 3, 1, 10.0).len(), 9);
+    // Many pieces of rows, an odd row count and stride 3: the same as one pass.
+    let (w, h) = (640, 161);
+    let tall: Vec<f32> = (0..w * h).map(|i| 1.0 + (i % 97) as f32).collect();
+    let depth = logger::depth_image(&maps, &tall, w, 3, 10.0);
+    let mut one_pass = vec![0u16; w.div_ceil(3) * h.div_ceil(3)];
+    maps.depth_u16(&tall, w, 3, 10.0, 1000.0, &mut one_pass)
+        .unwrap();
+    assert_eq!(depth, one_pass);
 }
 
 #[test]

@@ -2092,6 +2092,15 @@ pub(crate) fn jpeg_strip(isa: Isa, job: &mut crate::jpeg::StripJob<'_>) {
     }
 }
 
+/// One map computation (`crate::maps`) with the given ISA's compilation of its loops.
+pub(crate) fn map_job(isa: Isa, job: &mut crate::maps::MapJob<'_>) {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma | Isa::Avx512 if isa.is_available() => x86::map_job(isa, job),
+        _ => crate::maps::run_job(job),
+    }
+}
+
 #[inline(always)]
 fn exp_slice_generic<S: Simd>(s: S, values: &mut [f32]) {
     for chunk in values.chunks_mut(S::LANES) {

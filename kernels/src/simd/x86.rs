@@ -405,6 +405,27 @@ pub(super) fn jpeg_strip(isa: Isa, job: &mut crate::jpeg::StripJob<'_>) {
 }
 
 #[target_feature(enable = "avx2,fma")]
+fn map_job_avx2_tf(job: &mut crate::maps::MapJob<'_>) {
+    crate::maps::run_job(job);
+}
+
+#[target_feature(enable = "avx512f")]
+fn map_job_avx512_tf(job: &mut crate::maps::MapJob<'_>) {
+    crate::maps::run_job(job);
+}
+
+/// One map computation compiled for `isa` (which the caller checked is available).
+pub(super) fn map_job(isa: Isa, job: &mut crate::maps::MapJob<'_>) {
+    match isa {
+        // SAFETY: the caller checked `isa.is_available()`.
+        Isa::Avx512 => unsafe { map_job_avx512_tf(job) },
+        // SAFETY: the caller checked `isa.is_available()`.
+        Isa::Avx2Fma => unsafe { map_job_avx2_tf(job) },
+        Isa::Scalar => crate::maps::run_job(job),
+    }
+}
+
+#[target_feature(enable = "avx2,fma")]
 fn fma_avx2_tf(rounds: usize) -> f32 {
     super::fma_chains(Avx2(()), rounds)
 }
