@@ -871,6 +871,36 @@ pub(super) fn encode_jpeg(
     Ok(out)
 }
 
+/// Allocations at least this large are mapped fresh from the kernel, and freed ones returned
+/// to it (glibc `M_MMAP_THRESHOLD`; its default starts at 128 KiB).
+const MMAP_THRESHOLD_BYTES: i32 = 64 << 20;
+/// Free memory at the top of the heap that glibc keeps instead of returning (`M_TRIM_THRESHOLD`).
+const TRIM_THRESHOLD_BYTES: i32 = 256 << 20;
+/// Malloc arenas (`M_ARENA_MAX`; glibc's default is eight per core).
+const ARENA_MAX: i32 = 2;
+
+/// Lets glibc reuse the memory of the buffers each logged frame allocates and frees instead of
+/// mapping fresh, zeroed pages for every one.
+///
+/// Rerun takes ownership of each map and image buffer (about 1.5 MB a 640x480 frame) and copies
+/// it into its own messages once or twice more; with glibc's defaults each of these is a fresh
+/// mapping, so every frame pays page faults and page zeroing for several megabytes. With
+/// large buffers served from the heap, kept when freed, and few arenas (the buffers are freed
+/// on other threads than the one that allocated them), the logging threads' CPU per 640x480
+/// frame fell by about 1 ms (docs/rerun.md). Process-wide; set only when telemetry starts.
+/// Elsewhere than glibc, nothing is changed.
+pub(super) fn reuse_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    #[expect(unsafe_code, reason = "mallopt has no safe wrapper")]
+    // SAFETY: mallopt takes two integers and only changes allocator parameters; glibc
+    // serialises it with allocation, so calling it while other threads allocate is allowed.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES);
+        libc::mallopt(libc::M_ARENA_MAX, ARENA_MAX);
+    }
+}
+
 /// Lowers the calling thread's scheduling priority so that inference threads
 /// get the CPU first (threads it starts inherit it); failure only costs
 /// priority, so it is ignored.

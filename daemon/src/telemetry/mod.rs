@@ -571,6 +571,7 @@ impl Telemetry {
         let mode = args.rerun.clone();
         let compression = args.rerun_compression;
         let thread_shared = shared.clone();
+        logger::reuse_freed_memory();
         // The recording is opened on the logging thread after its priority is
         // lowered, so Rerun's own threads (batcher, sinks, server) inherit it.
         let thread = std::thread::Builder::new()
