@@ -9,6 +9,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
+use anyhow::Context as _;
 use iceoryx2::prelude::ipc;
 use scv_client::ipc::create_node;
 use scv_client::protocol::{AnswerStatus, PixelFormat, ResetReason, StartKind};
@@ -56,7 +57,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         .cloned()
         .ok_or_else(|| anyhow::anyhow!("no stream given"))?;
     let telemetry = crate::telemetry::Telemetry::start(&args.rerun, "scvd demo")
-        .map_err(|e| anyhow::anyhow!("cannot start Rerun: {e}"))?;
+        .context("cannot start Rerun")?;
+    if let Some(url) = telemetry.as_ref().and_then(|t| t.viewer_url()) {
+        eprintln!("scvd: Rerun viewers connect to {url}");
+    }
     let daemon = Daemon::start(&daemon_args, telemetry.as_ref().map(|t| t.handle()))?;
     let (width, height) = args.size;
     println!(

@@ -104,47 +104,54 @@ pub struct UncompressedServer {
 }
 
 impl UncompressedServer {
-    /// Listens on `bind_ip:port` (checked here, so a port in use is an error now, not a log
-    /// line later) and connects the sink to it over loopback (or `bind_ip` when it names one
-    /// address). The server thread inherits the caller's scheduling priority.
+    /// Listens on `addr` (see [`listen_addr`]) and connects the sink to it over loopback (or
+    /// the address itself when it names one interface). The server thread inherits the
+    /// caller's scheduling priority.
     pub fn start(
-        bind_ip: &str,
-        port: u16,
+        addr: SocketAddr,
         options: re_grpc_server::ServerOptions,
     ) -> Result<Self, GrpcServeError> {
-        let addr: SocketAddr =
-            format!("{bind_ip}:{port}")
-                .parse()
-                .map_err(|source| GrpcServeError::Address {
-                    bind_ip: bind_ip.to_owned(),
-                    port,
-                    source,
-                })?;
-        // The server binds the address itself; binding it first gives the caller the error
-        // now and turns port 0 into the free port the server then takes.
-        let addr = TcpListener::bind(addr)
-            .and_then(|listener| listener.local_addr())
-            .map_err(|source| GrpcServeError::Listen { addr, source })?;
         let (stop, shutdown) = re_grpc_server::shutdown::shutdown();
         let server = std::thread::Builder::new()
             .name("scv-rerun-grpc".to_owned())
             .spawn(move || serve(addr, options, shutdown))
             .map_err(|source| GrpcServeError::Thread { addr, source })?;
-        let target = if addr.ip().is_unspecified() {
-            SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), addr.port())
-        } else {
-            addr
-        };
-        let uri = ProxyUri::new(Origin::from_scheme_and_socket_addr(
-            Scheme::RerunHttp,
-            target,
-        ));
         Ok(Self {
-            sink: Some(UncompressedGrpcSink::new(uri)),
+            sink: Some(UncompressedGrpcSink::new(viewer_uri(addr))),
             stop,
             server: Some(server),
         })
     }
+}
+
+/// The address to serve on for `bind_ip:port`, checked by binding it once: a port in use is
+/// an error now (naming the address), not a log line from the server later, and port 0 becomes
+/// the free port the server then takes.
+pub fn listen_addr(bind_ip: &str, port: u16) -> Result<SocketAddr, GrpcServeError> {
+    let addr: SocketAddr =
+        format!("{bind_ip}:{port}")
+            .parse()
+            .map_err(|source| GrpcServeError::Address {
+                bind_ip: bind_ip.to_owned(),
+                port,
+                source,
+            })?;
+    TcpListener::bind(addr)
+        .and_then(|listener| listener.local_addr())
+        .map_err(|source| GrpcServeError::Listen { addr, source })
+}
+
+/// Where a viewer on this machine reaches a server listening on `addr`.
+pub fn viewer_uri(addr: SocketAddr) -> ProxyUri {
+    let target = if addr.ip().is_unspecified() {
+        SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), addr.port())
+    } else {
+        addr
+    };
+    ProxyUri::new(Origin::from_scheme_and_socket_addr(
+        Scheme::RerunHttp,
+        target,
+    ))
 }
 
 /// The server thread's body: a one-thread tokio runtime running Rerun's server until

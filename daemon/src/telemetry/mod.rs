@@ -501,6 +501,7 @@ pub struct Telemetry {
     thread: Option<JoinHandle<()>>,
     done: Receiver<()>,
     mode: RerunMode,
+    viewer_url: Option<String>,
 }
 
 impl fmt::Debug for Telemetry {
@@ -579,8 +580,8 @@ impl Telemetry {
             .spawn(move || {
                 logger::lower_thread_priority();
                 let rec = match open_recording(&mode, memory_limit, compression, application_id) {
-                    Ok(rec) => {
-                        opened_tx.send(Ok(())).ok();
+                    Ok((rec, viewer_url)) => {
+                        opened_tx.send(Ok(viewer_url)).ok();
                         rec
                     }
                     Err(err) => {
@@ -594,14 +595,14 @@ impl Telemetry {
                 done_tx.send(()).ok();
             })
             .map_err(TelemetryError::Thread)?;
-        match opened.recv() {
-            Ok(Ok(())) => {}
+        let viewer_url = match opened.recv() {
+            Ok(Ok(url)) => url,
             Ok(Err(err)) => {
                 thread.join().ok();
                 return Err(err);
             }
             Err(_) => return Err(TelemetryError::ThreadDied),
-        }
+        };
         Ok(Some(Self {
             handle: TelemetryHandle {
                 sender,
@@ -611,7 +612,14 @@ impl Telemetry {
             thread: Some(thread),
             done,
             mode: args.rerun.clone(),
+            viewer_url,
         }))
+    }
+
+    /// Where viewers connect (`rerun+http://IP:PORT/proxy`) when this process serves them
+    /// (`--rerun serve`, with port 0 resolved); `None` for the other modes.
+    pub fn viewer_url(&self) -> Option<&str> {
+        self.viewer_url.as_deref()
     }
 
     /// A handle for another thread.
@@ -677,7 +685,7 @@ fn open_recording(
     memory_limit: Option<rerun::MemoryLimit>,
     compression: Compression,
     application_id: &'static str,
-) -> Result<rerun::RecordingStream, TelemetryError> {
+) -> Result<(rerun::RecordingStream, Option<String>), TelemetryError> {
     let builder = rerun::RecordingStreamBuilder::new(application_id);
     let wrap = |source| TelemetryError::Recording {
         mode: mode.clone(),
@@ -696,7 +704,7 @@ fn open_recording(
         rec.set_sink(sink);
         Ok(rec)
     };
-    match (mode, compression) {
+    let rec = match (mode, compression) {
         (RerunMode::Off, _) => Ok(rerun::RecordingStream::disabled()),
         (RerunMode::Spawn, Compression::Lz4) => builder.spawn().map_err(wrap),
         (RerunMode::Spawn, Compression::Off) => {
@@ -723,28 +731,32 @@ fn open_recording(
             )
         }
         (RerunMode::Serve { bind_ip, port }, compression) => {
+            let addr = grpc_sink::listen_addr(bind_ip, *port)?;
+            let url = grpc_sink::viewer_uri(addr).to_string();
             let options = rerun::ServerOptions {
                 memory_limit: memory_limit
                     .unwrap_or_else(|| rerun::MemoryLimit::from_bytes(512 << 20)),
                 playback_behavior: rerun::PlaybackBehavior::NewestFirst,
                 ..Default::default()
             };
-            match compression {
+            let rec = match compression {
                 Compression::Lz4 => builder
-                    .serve_grpc_opts(bind_ip, *port, options)
-                    .map_err(wrap),
+                    .serve_grpc_opts(bind_ip, addr.port(), options)
+                    .map_err(wrap)?,
                 Compression::Off => {
-                    let server = grpc_sink::UncompressedServer::start(bind_ip, *port, options)?;
-                    with_sink(builder, true, Box::new(server))
+                    let server = grpc_sink::UncompressedServer::start(addr, options)?;
+                    with_sink(builder, true, Box::new(server))?
                 }
-            }
+            };
+            return Ok((rec, Some(url)));
         }
         (RerunMode::Save(path), Compression::Lz4) => builder.save(path).map_err(wrap),
         (RerunMode::Save(path), Compression::Off) => {
             let sink = rrd_file::UncompressedFileSink::create(path)?;
             with_sink(builder, false, Box::new(sink))
         }
-    }
+    };
+    rec.map(|rec| (rec, None))
 }
 
 #[cfg(test)]

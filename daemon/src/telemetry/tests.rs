@@ -453,6 +453,10 @@ fn serve_gives_a_late_viewer_every_entity_with(compression: Compression) {
     )
     .unwrap()
     .unwrap();
+    assert_eq!(
+        telemetry.viewer_url(),
+        Some(format!("rerun+http://127.0.0.1:{port}/proxy").as_str())
+    );
     log_every_frame(&telemetry);
     // The viewer connects after the frames: the server's history holds them.
     let (rows, timelines) = read_grpc(port, "scvd test", Duration::from_secs(30), complete);
@@ -465,9 +469,16 @@ fn serve_gives_a_late_viewer_every_entity_with(compression: Compression) {
 fn connect_streams_every_entity_uncompressed() {
     // A server of the daemon's own kind, fed by nothing but this test's recording.
     let port = free_port();
-    let server =
-        grpc_sink::UncompressedServer::start("127.0.0.1", port, rerun::ServerOptions::default())
-            .unwrap();
+    let addr = grpc_sink::listen_addr("127.0.0.1", port).unwrap();
+    // Started from a SCHED_IDLE thread, as the daemon starts it, so that the policy test,
+    // running beside this one, sees only idle `scv-rerun-grpc` threads.
+    let server = std::thread::spawn(move || {
+        logger::lower_thread_priority();
+        grpc_sink::UncompressedServer::start(addr, rerun::ServerOptions::default())
+    })
+    .join()
+    .unwrap()
+    .unwrap();
     let telemetry = Telemetry::start(
         &args(RerunMode::Connect(format!(
             "rerun+http://127.0.0.1:{port}/proxy"
@@ -639,6 +650,10 @@ fn serve_without_viewer_accepts_frames() {
     )
     .unwrap()
     .unwrap();
+    // Port 0 became a real, announced port.
+    let url = telemetry.viewer_url().unwrap().to_owned();
+    assert!(url.starts_with("rerun+http://127.0.0.1:"), "{url}");
+    assert!(!url.contains(":0/"), "{url}");
     for sequence in 0..20 {
         if let Some(mut record) = telemetry.record() {
             fill(&mut record, sequence, sequence % 10 == 0);
