@@ -680,6 +680,8 @@ impl Drop for Telemetry {
     }
 }
 
+/// The recording for `mode` with its sink (ours for `--rerun-compression off`, Rerun's for
+/// `lz4`), and the address viewers connect to when this process serves them.
 fn open_recording(
     mode: &RerunMode,
     memory_limit: Option<rerun::MemoryLimit>,
