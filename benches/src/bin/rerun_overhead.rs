@@ -81,6 +81,12 @@ struct Args {
     /// a spinning thread of that scheduling class (see `--burn-percent`).
     #[arg(long, value_delimiter = ',', default_value = "off,save,serve")]
     modes: Vec<String>,
+    /// Leave the ground truth out, as a real camera stream would: no error map, no EPE.
+    #[arg(long)]
+    no_ground_truth: bool,
+    /// Leave the calibration out: no depth image, no point cloud.
+    #[arg(long)]
+    no_calibration: bool,
     /// CPU the `burn-*` modes' thread takes: this percentage of one core in every 20 ms
     /// (when it gets the core).
     #[arg(long, default_value_t = 25.0)]
@@ -342,7 +348,7 @@ fn main() -> anyhow::Result<()> {
     println!(
         "rerun_overhead: {width}x{height}, model {model_name} at input scale {input_scale}, isa {}, {} engine threads, {} cores, \
          {} timed frames x {} rounds per mode, cold {} / warm {} iterations, internals every {}, \
-         images every {}",
+         images every {}, ground truth {}, calibration {}",
         engine.isa().name(),
         engine.threads(),
         std::thread::available_parallelism().map_or(1, usize::from),
@@ -351,7 +357,9 @@ fn main() -> anyhow::Result<()> {
         args.cold_iters,
         args.warm_iters,
         args.internals_every,
-        args.images_every
+        args.images_every,
+        if args.no_ground_truth { "no" } else { "yes" },
+        if args.no_calibration { "no" } else { "yes" },
     );
 
     let mut results: Vec<Vec<RoundResult>> = args.modes.iter().map(|_| Vec::new()).collect();
@@ -419,7 +427,7 @@ fn main() -> anyhow::Result<()> {
                             left,
                             right,
                             disparity: &output,
-                            ground_truth: Some(gt),
+                            ground_truth: (!args.no_ground_truth).then_some(gt),
                             report: &report,
                             internals: if internals { engine.internals() } else { None },
                             levels: config.levels,
@@ -428,7 +436,7 @@ fn main() -> anyhow::Result<()> {
                             reset_reason: (!warm).then_some("first frame"),
                             transport: None,
                             total: None,
-                            calibration: Some(calibration),
+                            calibration: (!args.no_calibration).then_some(calibration),
                         });
                     }
                     latencies.push(frame_start.elapsed());
