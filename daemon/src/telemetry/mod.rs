@@ -38,6 +38,13 @@ pub use record::{Calibration, FrameRecord};
 pub const DEFAULT_PORT: u16 = 9876;
 /// Default URL for `--rerun connect`.
 pub const DEFAULT_CONNECT_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
+/// Rerun's batching time where no viewer is known to watch (`save`, `serve`): Rerun's own
+/// default for files. Fewer, larger messages; `serve` measured about 2 ms less CPU per 640x480
+/// frame than with 8 ms (docs/rerun.md).
+const UNWATCHED_FLUSH_MS: u64 = 200;
+/// Rerun's batching time towards a viewer (`connect`, `spawn`): Rerun's own for live streams.
+const WATCHED_FLUSH_MS: u64 = 8;
+
 /// Records queued for the logging thread before frames are dropped.
 const QUEUE_CAPACITY: usize = 4;
 /// Records in the pool: the queue, the one being logged, and a few being filled.
@@ -229,6 +236,12 @@ pub struct RerunArgs {
     /// `save`, `serve`, `connect` and `spawn`.
     #[arg(long, alias = "rerun-file-compression", value_enum, value_name = "CODEC", default_value_t = Compression::Off)]
     pub rerun_compression: Compression,
+    /// How long Rerun gathers logged rows before sending them on, in ms (a batch also leaves
+    /// once it holds 2 MiB). Default: 200 for `save` and `serve` (fewer, larger messages:
+    /// about 2 ms less CPU per 640x480 frame for `serve`; a viewer attached to `serve` sees
+    /// frames up to that much later), 8 for `connect` and `spawn`, where a viewer watches.
+    #[arg(long, value_name = "MS", value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    pub rerun_flush_ms: Option<u64>,
 }
 
 impl Default for RerunArgs {
@@ -244,6 +257,7 @@ impl Default for RerunArgs {
             rerun_image_codec: ImageCodec::Jpeg,
             rerun_depth_stride: 2,
             rerun_compression: Compression::Off,
+            rerun_flush_ms: None,
         }
     }
 }
@@ -571,6 +585,7 @@ impl Telemetry {
         };
         let mode = args.rerun.clone();
         let compression = args.rerun_compression;
+        let flush_ms = args.rerun_flush_ms;
         let thread_shared = shared.clone();
         logger::reuse_freed_memory();
         // The recording is opened on the logging thread after its priority is
@@ -579,7 +594,13 @@ impl Telemetry {
             .name("scv-rerun".to_owned())
             .spawn(move || {
                 logger::lower_thread_priority();
-                let rec = match open_recording(&mode, memory_limit, compression, application_id) {
+                let rec = match open_recording(
+                    &mode,
+                    memory_limit,
+                    compression,
+                    flush_ms,
+                    application_id,
+                ) {
                     Ok((rec, viewer_url)) => {
                         opened_tx.send(Ok(viewer_url)).ok();
                         rec
@@ -686,22 +707,28 @@ fn open_recording(
     mode: &RerunMode,
     memory_limit: Option<rerun::MemoryLimit>,
     compression: Compression,
+    flush_ms: Option<u64>,
     application_id: &'static str,
 ) -> Result<(rerun::RecordingStream, Option<String>), TelemetryError> {
-    let builder = rerun::RecordingStreamBuilder::new(application_id);
+    let watched = matches!(mode, RerunMode::Connect(_) | RerunMode::Spawn);
+    let flush_tick = Duration::from_millis(flush_ms.unwrap_or(if watched {
+        WATCHED_FLUSH_MS
+    } else {
+        UNWATCHED_FLUSH_MS
+    }));
+    let builder = rerun::RecordingStreamBuilder::new(application_id).batcher_config(
+        rerun::log::ChunkBatcherConfig {
+            flush_tick,
+            ..rerun::log::ChunkBatcherConfig::DEFAULT
+        },
+    );
     let wrap = |source| TelemetryError::Recording {
         mode: mode.clone(),
         source,
     };
-    // Rerun's own sinks compress; ours do not. Live sinks batch as Rerun's do (a few ms).
+    // Rerun's own sinks compress; ours do not.
     let with_sink = |builder: rerun::RecordingStreamBuilder,
-                     live: bool,
                      sink: Box<dyn rerun::sink::LogSink>| {
-        let builder = if live {
-            builder.batcher_config(rerun::log::ChunkBatcherConfig::LOW_LATENCY)
-        } else {
-            builder
-        };
         let rec = builder.buffered().map_err(wrap)?;
         rec.set_sink(sink);
         Ok(rec)
@@ -715,22 +742,14 @@ fn open_recording(
                 .port;
             let url = format!("rerun+http://127.0.0.1:{port}/proxy");
             let uri = grpc_sink::proxy_uri(&url).map_err(wrap)?;
-            with_sink(
-                builder,
-                true,
-                Box::new(grpc_sink::UncompressedGrpcSink::new(uri)),
-            )
+            with_sink(builder, Box::new(grpc_sink::UncompressedGrpcSink::new(uri)))
         }
         (RerunMode::Connect(url), Compression::Lz4) => {
             builder.connect_grpc_opts(url.clone()).map_err(wrap)
         }
         (RerunMode::Connect(url), Compression::Off) => {
             let uri = grpc_sink::proxy_uri(url).map_err(wrap)?;
-            with_sink(
-                builder,
-                true,
-                Box::new(grpc_sink::UncompressedGrpcSink::new(uri)),
-            )
+            with_sink(builder, Box::new(grpc_sink::UncompressedGrpcSink::new(uri)))
         }
         (RerunMode::Serve { bind_ip, port }, compression) => {
             let addr = grpc_sink::listen_addr(bind_ip, *port)?;
@@ -747,7 +766,7 @@ fn open_recording(
                     .map_err(wrap)?,
                 Compression::Off => {
                     let server = grpc_sink::UncompressedServer::start(addr, options)?;
-                    with_sink(builder, true, Box::new(server))?
+                    with_sink(builder, Box::new(server))?
                 }
             };
             return Ok((rec, Some(url)));
@@ -755,7 +774,7 @@ fn open_recording(
         (RerunMode::Save(path), Compression::Lz4) => builder.save(path).map_err(wrap),
         (RerunMode::Save(path), Compression::Off) => {
             let sink = rrd_file::UncompressedFileSink::create(path)?;
-            with_sink(builder, false, Box::new(sink))
+            with_sink(builder, Box::new(sink))
         }
     };
     rec.map(|rec| (rec, None))

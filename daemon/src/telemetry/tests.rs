@@ -194,8 +194,14 @@ fn clap_flags_parse() {
         "700,620.5,187,0.54",
         "--rerun-depth-stride",
         "1",
+        "--rerun-flush-ms",
+        "50",
+        "--rerun-file-compression",
+        "lz4",
     ])
     .unwrap();
+    assert_eq!(cli.rerun.rerun_flush_ms, Some(50));
+    assert_eq!(cli.rerun.rerun_compression, Compression::Lz4);
     assert_eq!(cli.rerun.rerun, RerunMode::Save("out.rrd".into()));
     assert_eq!(cli.rerun.rerun_internals_every, 5);
     assert_eq!(cli.rerun.rerun_images_every, 1);
@@ -216,6 +222,9 @@ fn clap_flags_parse() {
     assert!(Cli::try_parse_from(["scvd", "--rerun", "save"]).is_err());
     assert!(Cli::try_parse_from(["scvd", "--rerun-images-every", "0"]).is_err());
     assert!(Cli::try_parse_from(["scvd", "--rerun-calibration", "1,2,3"]).is_err());
+    assert!(Cli::try_parse_from(["scvd", "--rerun-flush-ms", "0"]).is_err());
+    assert_eq!(defaults.rerun.rerun_flush_ms, None);
+    assert_eq!(defaults.rerun.rerun_compression, Compression::Off);
 }
 
 #[test]
