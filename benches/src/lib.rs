@@ -3,6 +3,18 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+/// `WIDTHxHEIGHT` (e.g. `640x480`) as `(width, height)`; the error names what is wrong
+/// (a clap `value_parser` for the benches' `--size`).
+pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s
+        .split_once('x')
+        .ok_or_else(|| format!("size {s:?} is not WIDTHxHEIGHT"))?;
+    Ok((
+        w.parse().map_err(|e| format!("width {w:?}: {e}"))?,
+        h.parse().map_err(|e| format!("height {h:?}: {e}"))?,
+    ))
+}
+
 /// Median wall time of `reps` (at least 1) timed calls of `f`, after one untimed warm-up call.
 pub fn median_time(reps: usize, mut f: impl FnMut()) -> Duration {
     f();

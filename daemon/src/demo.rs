@@ -58,8 +58,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         .ok_or_else(|| anyhow::anyhow!("no stream given"))?;
     let telemetry = crate::telemetry::Telemetry::start(&args.rerun, "scvd demo")
         .context("cannot start Rerun")?;
-    if let Some(url) = telemetry.as_ref().and_then(|t| t.viewer_url()) {
-        eprintln!("scvd: Rerun viewers connect to {url}");
+    if let Some(telemetry) = &telemetry {
+        telemetry.announce();
     }
     let daemon = Daemon::start(&daemon_args, telemetry.as_ref().map(|t| t.handle()))?;
     let (width, height) = args.size;

@@ -228,8 +228,8 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let li = ImageRef::new(&left.rgb, width, height, 3 * width, PixelFormat::Rgb8)?;
     let ri = ImageRef::new(&right.rgb, width, height, 3 * width, PixelFormat::Rgb8)?;
     let telemetry = Telemetry::start(&args.rerun, "scvd infer").context("cannot start Rerun")?;
-    if let Some(url) = telemetry.as_ref().and_then(|t| t.viewer_url()) {
-        eprintln!("scvd: Rerun viewers connect to {url}");
+    if let Some(telemetry) = &telemetry {
+        telemetry.announce();
     }
     let mut disparity = vec![0f32; width * height];
     let mut times = Vec::with_capacity(args.repeat as usize);

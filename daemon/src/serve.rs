@@ -225,8 +225,8 @@ pub fn shipped_model_path(name: &str) -> PathBuf {
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let telemetry = crate::telemetry::Telemetry::start(&args.rerun, "scvd serve")
         .context("cannot start Rerun")?;
-    if let Some(url) = telemetry.as_ref().and_then(|t| t.viewer_url()) {
-        eprintln!("scvd: Rerun viewers connect to {url}");
+    if let Some(telemetry) = &telemetry {
+        telemetry.announce();
     }
     let daemon = Daemon::start(&args.daemon, telemetry.as_ref().map(|t| t.handle()))?;
     eprintln!(

@@ -77,7 +77,7 @@ pub(crate) enum MapJob<'a> {
         steps_per_px: f32,
         bad_threshold_px: f32,
         out: &'a mut [u8],
-        sums: ErrorSums,
+        sums: &'a mut ErrorSums,
     },
 }
 
@@ -180,19 +180,17 @@ impl MapKernels {
     ) -> Result<ErrorSums, MapError> {
         check_len("ground truth", disparity.len(), truth.len())?;
         check_len("output", disparity.len(), out.len())?;
+        let mut sums = ErrorSums::default();
         let mut job = MapJob::Error {
             disparity,
             truth,
             steps_per_px,
             bad_threshold_px,
             out,
-            sums: ErrorSums::default(),
+            sums: &mut sums,
         };
         crate::simd::map_job(self.isa, &mut job);
-        match job {
-            MapJob::Error { sums, .. } => Ok(sums),
-            MapJob::Quantize { .. } | MapJob::Depth { .. } => Ok(ErrorSums::default()),
-        }
+        Ok(sums)
     }
 }
 
@@ -238,7 +236,7 @@ pub(crate) fn run_job(job: &mut MapJob<'_>) {
             bad_threshold_px,
             out,
             sums,
-        } => *sums = error(disparity, truth, *steps_per_px, *bad_threshold_px, out),
+        } => **sums = error(disparity, truth, *steps_per_px, *bad_threshold_px, out),
     }
 }
 

@@ -21,19 +21,13 @@ struct Args {
     #[arg(long)]
     model: Option<PathBuf>,
     /// Frame sizes, WIDTHxHEIGHT, comma separated.
-    #[arg(long, value_delimiter = ',', value_parser = parse_size,
+    #[arg(long, value_delimiter = ',', value_parser = scv_bench::parse_size,
           default_value = "640x480,1242x375,1920x1080")]
     sizes: Vec<(usize, usize)>,
     /// Only the engine's Winograd 3x3 convolutions (default: also the direct baseline, side by
     /// side, with the ratios).
     #[arg(long)]
     no_baseline: bool,
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    s.split_once('x')
-        .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
-        .ok_or_else(|| format!("{s:?} is not WIDTHxHEIGHT"))
 }
 
 fn median(mut v: Vec<Duration>) -> f64 {

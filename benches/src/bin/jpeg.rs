@@ -16,8 +16,8 @@ use scv_kernels::{ImageRef, Isa, PixelFormat};
 #[derive(Parser)]
 struct Args {
     /// Image size.
-    #[arg(long, default_value = "640x480")]
-    size: String,
+    #[arg(long, default_value = "640x480", value_parser = scv_bench::parse_size)]
+    size: (usize, usize),
     /// Timed encodings per cell (the median is printed).
     #[arg(long, default_value_t = 41)]
     reps: usize,
@@ -40,11 +40,7 @@ fn psnr(jpeg: &[u8], original: &[u8], channels: usize) -> anyhow::Result<f64> {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let (w, h) = args
-        .size
-        .split_once('x')
-        .ok_or_else(|| anyhow::anyhow!("--size {:?} is not WxH", args.size))?;
-    let (width, height): (usize, usize) = (w.parse()?, h.parse()?);
+    let (width, height) = args.size;
     let scene = SyntheticScene::new(u32::try_from(width)?, u32::try_from(height)?);
     let mut rgb = vec![0u8; width * height * 3];
     let mut right = rgb.clone();

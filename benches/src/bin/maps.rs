@@ -14,8 +14,8 @@ use scv_kernels::maps::MapKernels;
 #[derive(Parser)]
 struct Args {
     /// Map size.
-    #[arg(long, default_value = "640x480")]
-    size: String,
+    #[arg(long, default_value = "640x480", value_parser = scv_bench::parse_size)]
+    size: (usize, usize),
     /// Timed runs per cell (the median is printed).
     #[arg(long, default_value_t = 101)]
     reps: usize,
@@ -68,13 +68,36 @@ fn plain_error(disparity: &[f32], truth: &[f32], out: &mut [u8]) -> (f64, u64, u
     (sum, valid, bad)
 }
 
+/// One table row: median microseconds of the plain loop, then of the kernels on every ISA
+/// this CPU has, with the ratio to the plain loop. Both write into `out`, which outlives the
+/// timing and is read by `black_box` (the work cannot be dropped).
+fn print_row<O: ?Sized>(
+    name: &str,
+    reps: usize,
+    out: &mut O,
+    mut plain: impl FnMut(&mut O),
+    mut kernel: impl FnMut(&MapKernels, &mut O),
+) {
+    let us = |d: std::time::Duration| d.as_secs_f64() * 1e6;
+    let base = us(median_time(reps, || {
+        plain(out);
+        std::hint::black_box(&*out);
+    }));
+    let mut cells = vec![format!("{base:.0}")];
+    for isa in Isa::available() {
+        let kernels = MapKernels::with_isa(isa);
+        let t = us(median_time(reps, || {
+            kernel(&kernels, out);
+            std::hint::black_box(&*out);
+        }));
+        cells.push(format!("{t:.0} ({:.1}x)", base / t));
+    }
+    println!("| {name} | {} |", cells.join(" | "));
+}
+
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let (w, h) = args
-        .size
-        .split_once('x')
-        .ok_or_else(|| anyhow::anyhow!("--size must be WIDTHxHEIGHT, not {:?}", args.size))?;
-    let (width, height): (usize, usize) = (w.parse()?, h.parse()?);
+    let (width, height) = args.size;
     let n = width * height;
     let disparity: Vec<f32> = (0..n)
         .map(|i| 5.0 + ((i * 7919) % 10007) as f32 / 100.0)
@@ -105,70 +128,41 @@ fn main() -> anyhow::Result<()> {
         names.join(" | ")
     });
     println!("|---|---|{}", "---|".repeat(Isa::available().len()));
-    let us = |d: std::time::Duration| d.as_secs_f64() * 1e6;
-
-    let base = us(median_time(args.reps, || {
-        plain_quantize(&disparity, &mut q);
-        std::hint::black_box(&q);
-    }));
-    let mut cells = vec![format!("{base:.0}")];
-    for isa in Isa::available() {
-        let k = MapKernels::with_isa(isa);
-        let t = us(median_time(args.reps, || {
-            k.quantize_u16(&disparity, DISPARITY_STEPS_PER_PX, &mut q)
-                .ok();
-            std::hint::black_box(&q);
-        }));
-        cells.push(format!("{t:.0} ({:.1}x)", base / t));
-    }
-    println!("| disparity u16 | {} |", cells.join(" | "));
-
-    let base = us(median_time(args.reps, || {
-        plain_depth(&disparity, width, &mut depth);
-        std::hint::black_box(&depth);
-    }));
-    let mut cells = vec![format!("{base:.0}")];
-    for isa in Isa::available() {
-        let k = MapKernels::with_isa(isa);
-        let t = us(median_time(args.reps, || {
-            k.depth_u16(
-                &disparity,
-                width,
-                DEPTH_STRIDE,
-                FOCAL_BASELINE_PX_M,
-                DEPTH_STEPS_PER_METER,
-                &mut depth,
-            )
-            .ok();
-            std::hint::black_box(&depth);
-        }));
-        cells.push(format!("{t:.0} ({:.1}x)", base / t));
-    }
-    println!(
-        "| depth u16, stride {DEPTH_STRIDE} | {} |",
-        cells.join(" | ")
+    print_row(
+        "disparity u16",
+        args.reps,
+        &mut q[..],
+        |q| plain_quantize(&disparity, q),
+        |k, q| {
+            k.quantize_u16(&disparity, DISPARITY_STEPS_PER_PX, q).ok();
+        },
     );
-
-    let base = us(median_time(args.reps, || {
-        std::hint::black_box(plain_error(&disparity, &truth, &mut error));
-    }));
-    let mut cells = vec![format!("{base:.0}")];
-    for isa in Isa::available() {
-        let k = MapKernels::with_isa(isa);
-        let t = us(median_time(args.reps, || {
-            std::hint::black_box(
-                k.error_u8(
-                    &disparity,
-                    &truth,
-                    ERROR_STEPS_PER_PX,
-                    BAD_THRESHOLD_PX,
-                    &mut error,
-                )
-                .ok(),
-            );
-        }));
-        cells.push(format!("{t:.0} ({:.1}x)", base / t));
-    }
-    println!("| error u8 + sums | {} |", cells.join(" | "));
+    print_row(
+        &format!("depth u16, stride {DEPTH_STRIDE}"),
+        args.reps,
+        &mut depth[..],
+        |depth| plain_depth(&disparity, width, depth),
+        |k, depth| {
+            let (f_b, steps) = (FOCAL_BASELINE_PX_M, DEPTH_STEPS_PER_METER);
+            k.depth_u16(&disparity, width, DEPTH_STRIDE, f_b, steps, depth)
+                .ok();
+        },
+    );
+    let mut sums = None;
+    print_row(
+        "error u8 + sums",
+        args.reps,
+        &mut error[..],
+        |error| {
+            std::hint::black_box(plain_error(&disparity, &truth, error));
+        },
+        |k, error| {
+            let steps = ERROR_STEPS_PER_PX;
+            sums = k
+                .error_u8(&disparity, &truth, steps, BAD_THRESHOLD_PX, error)
+                .ok();
+            std::hint::black_box(&sums);
+        },
+    );
     Ok(())
 }

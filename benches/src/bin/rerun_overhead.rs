@@ -41,7 +41,7 @@ use telemetry::{Calibration, Compression, FrameView, RerunArgs, RerunMode, Telem
 #[derive(Debug, Parser)]
 struct Args {
     /// Image size.
-    #[arg(long, default_value = "640x480", value_parser = parse_size)]
+    #[arg(long, default_value = "640x480", value_parser = scv_bench::parse_size)]
     size: (usize, usize),
     /// Timed frames per round and mode.
     #[arg(long, default_value_t = 40)]
@@ -91,16 +91,6 @@ struct Args {
     /// (when it gets the core).
     #[arg(long, default_value_t = 25.0)]
     burn_percent: f64,
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s
-        .split_once('x')
-        .ok_or_else(|| format!("size {s:?} is not WxH"))?;
-    Ok((
-        w.parse().map_err(|e| format!("width {w:?}: {e}"))?,
-        h.parse().map_err(|e| format!("height {h:?}: {e}"))?,
-    ))
 }
 
 /// CPU time of the whole process (all threads, live and exited), seconds.

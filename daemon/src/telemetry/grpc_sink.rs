@@ -89,10 +89,6 @@ impl LogSink for UncompressedGrpcSink {
                 err => SinkFlushError::failed(err.to_string()),
             })
     }
-
-    fn default_batcher_config(&self) -> rerun::log::ChunkBatcherConfig {
-        rerun::log::ChunkBatcherConfig::LOW_LATENCY
-    }
 }
 
 /// Rerun's gRPC server on a thread of its own (`scv-rerun-grpc`), and the sink that
@@ -188,10 +184,6 @@ impl LogSink for UncompressedServer {
             Some(sink) => sink.flush_blocking(timeout),
             None => Ok(()),
         }
-    }
-
-    fn default_batcher_config(&self) -> rerun::log::ChunkBatcherConfig {
-        rerun::log::ChunkBatcherConfig::LOW_LATENCY
     }
 }
 

@@ -353,7 +353,7 @@ impl Logger {
         self.log(
             &format!("{root}/output/disparity"),
             &rerun::DepthImage::from_gray16(
-                u16_blob(quantize_u16(&self.maps, disparity, DISPARITY_STEPS_PER_PX)),
+                blob(quantize_u16(&self.maps, disparity, DISPARITY_STEPS_PER_PX)),
                 resolution,
             )
             .with_meter(DISPARITY_STEPS_PER_PX)
@@ -401,7 +401,7 @@ impl Logger {
             );
         }
         let focal_baseline = calibration.focal_length_px * calibration.baseline_meters;
-        let depth_mm = u16_blob(depth_image(
+        let depth_mm = blob(depth_image(
             &self.maps,
             disparity,
             width,
@@ -423,8 +423,8 @@ impl Logger {
             && let Some((pixels, iw, ih, format)) = record.left.get()
             && (iw, ih) == (width, height)
         {
-            let (positions, colors) =
-                point_cloud(disparity, width, height, &calibration, pixels, format);
+            let depth_mm = depth_image(&self.maps, disparity, width, POINT_STRIDE, focal_baseline);
+            let (positions, colors) = point_cloud(&depth_mm, width, &calibration, pixels, format);
             self.log(
                 &format!("{root}/scene/points"),
                 &rerun::Points3D::new(positions)
@@ -509,7 +509,7 @@ impl Logger {
             self.log(
                 &format!("{root}/output/confidence"),
                 &rerun::DepthImage::from_data_type_and_bytes(
-                    f32_bytes(&top1_probability(k, h * w, costs)),
+                    blob(top1_probability(k, h * w, costs)),
                     [dim_u32(w), dim_u32(h)],
                     ChannelDatatype::F32,
                 )
@@ -641,15 +641,6 @@ fn to_f16(values: &[f32]) -> Vec<half::f16> {
     out
 }
 
-/// Little-endian bytes of f32 values.
-fn f32_bytes(values: &[f32]) -> Vec<u8> {
-    let mut out = vec![0u8; values.len() * 4];
-    for (o, v) in out.chunks_exact_mut(4).zip(values) {
-        o.copy_from_slice(&v.to_le_bytes());
-    }
-    out
-}
-
 /// Values a map loop handles between two [`pause`]s (a few tens of microseconds).
 const PAUSE_EVERY_VALUES: usize = 1 << 15;
 
@@ -680,30 +671,12 @@ pub(super) fn quantize_u16(maps: &MapKernels, values: &[f32], scale: f32) -> Vec
     out
 }
 
-/// A u16 image buffer for Rerun without a copy (its bytes are the host's, little-endian on
-/// every target the daemon builds for).
-fn u16_blob(values: Vec<u16>) -> rerun::datatypes::Blob {
+/// An image buffer for Rerun made from `values` without a copy (their bytes are the host's,
+/// little-endian on every target the daemon builds for).
+fn blob<T: rerun::external::arrow::datatypes::ArrowNativeType>(
+    values: Vec<T>,
+) -> rerun::datatypes::Blob {
     rerun::external::arrow::buffer::Buffer::from_vec(values).into()
-}
-
-/// Depth `f·B / d` in millimetres; 0 (unknown) for `d ≤ 0` or beyond 65.5 m.
-fn depth_u16(focal_baseline: f32, disparity: f32) -> u16 {
-    if !(disparity.is_finite() && disparity > 0.0) {
-        return 0;
-    }
-    // The order of `MapKernels::depth_u16`, so the points and the depth image agree.
-    let mm = focal_baseline * DEPTH_STEPS_PER_METER / disparity + 0.5;
-    if mm.is_finite() && mm < f32::from(u16::MAX) {
-        #[expect(
-            clippy::cast_possible_truncation,
-            clippy::cast_sign_loss,
-            reason = "checked to be in 0..u16::MAX"
-        )]
-        let mm = mm as u16;
-        mm
-    } else {
-        0
-    }
 }
 
 /// Depth in millimetres of every `stride`-th pixel in x and y of a `width`-wide disparity map
@@ -809,42 +782,39 @@ pub(super) fn top1_probability(k: usize, pixels: usize, costs: &[f32]) -> Vec<f3
         .collect()
 }
 
-/// Every `POINT_STRIDE`-th pixel with a valid disparity, back-projected into
-/// the left camera (RDF, metres) and coloured from the left image.
-fn point_cloud(
-    disparity: &[f32],
+/// The pixels of a depth image that keeps every `POINT_STRIDE`-th pixel of a `width`-wide
+/// frame ([`depth_image`], millimetres, 0 unknown), back-projected into the left camera (RDF,
+/// metres) and coloured from the left image.
+pub(super) fn point_cloud(
+    depth_mm: &[u16],
     width: usize,
-    height: usize,
     calibration: &Calibration,
     pixels: &[u8],
     format: ImageFormat,
 ) -> (Vec<[f32; 3]>, Vec<rerun::Color>) {
     let f = calibration.focal_length_px;
     let [cx, cy] = calibration.principal_point_px;
-    let fb = f * calibration.baseline_meters;
     let channels = format.channels();
+    let kept_width = width.div_ceil(POINT_STRIDE).max(1);
     let mut positions = Vec::new();
     let mut colors = Vec::new();
-    for y in (0..height).step_by(POINT_STRIDE) {
-        for x in (0..width).step_by(POINT_STRIDE) {
-            let i = y * width + x;
-            let Some(&d) = disparity.get(i) else { continue };
-            let mm = depth_u16(fb, d);
-            if mm == 0 {
-                continue;
-            }
-            let z = f32::from(mm) / DEPTH_STEPS_PER_METER;
-            #[expect(clippy::cast_precision_loss, reason = "image coordinates are small")]
-            let (u, v) = (x as f32, y as f32);
-            positions.push([(u - cx) * z / f, (v - cy) * z / f, z]);
-            let px = pixels.get(i * channels..(i + 1) * channels).unwrap_or(&[]);
-            colors.push(match (format, px) {
-                (ImageFormat::Rgb8, &[r, g, b]) => rerun::Color::from_rgb(r, g, b),
-                (ImageFormat::Bgr8, &[b, g, r]) => rerun::Color::from_rgb(r, g, b),
-                (ImageFormat::Gray8, &[l]) => rerun::Color::from_rgb(l, l, l),
-                _ => rerun::Color::from_rgb(128, 128, 128),
-            });
+    for (k, &mm) in depth_mm.iter().enumerate() {
+        if mm == 0 {
+            continue;
         }
+        let (x, y) = (k % kept_width * POINT_STRIDE, k / kept_width * POINT_STRIDE);
+        let i = y * width + x;
+        let z = f32::from(mm) / DEPTH_STEPS_PER_METER;
+        #[expect(clippy::cast_precision_loss, reason = "image coordinates are small")]
+        let (u, v) = (x as f32, y as f32);
+        positions.push([(u - cx) * z / f, (v - cy) * z / f, z]);
+        let px = pixels.get(i * channels..(i + 1) * channels).unwrap_or(&[]);
+        colors.push(match (format, px) {
+            (ImageFormat::Rgb8, &[r, g, b]) => rerun::Color::from_rgb(r, g, b),
+            (ImageFormat::Bgr8, &[b, g, r]) => rerun::Color::from_rgb(r, g, b),
+            (ImageFormat::Gray8, &[l]) => rerun::Color::from_rgb(l, l, l),
+            _ => rerun::Color::from_rgb(128, 128, 128),
+        });
     }
     (positions, colors)
 }

@@ -66,7 +66,8 @@ pub enum Compression {
     /// As they are, through the daemon's own sinks: the least CPU per frame; files about 25%
     /// larger at 640x480, and as much more on the wire to a viewer.
     Off,
-    /// LZ4, through Rerun's own sinks (about 2 ms more CPU per 640x480 frame).
+    /// LZ4, through Rerun's own sinks (more CPU per 640x480 frame: about 2.5 ms for `save`,
+    /// 0.6-1 ms for `serve`).
     Lz4,
 }
 
@@ -643,6 +644,13 @@ impl Telemetry {
         self.viewer_url.as_deref()
     }
 
+    /// Says on stderr where viewers connect, when this process serves them.
+    pub fn announce(&self) {
+        if let Some(url) = self.viewer_url() {
+            eprintln!("scvd: Rerun viewers connect to {url}");
+        }
+    }
+
     /// A handle for another thread.
     pub fn handle(&self) -> TelemetryHandle {
         self.handle.clone()
@@ -740,8 +748,8 @@ fn open_recording(
             let port = rerun::spawn(&rerun::SpawnOptions::default())
                 .map_err(|source| wrap(source.into()))?
                 .port;
-            let url = format!("rerun+http://127.0.0.1:{port}/proxy");
-            let uri = grpc_sink::proxy_uri(&url).map_err(wrap)?;
+            let viewer = std::net::SocketAddr::from((std::net::Ipv4Addr::LOCALHOST, port));
+            let uri = grpc_sink::viewer_uri(viewer);
             with_sink(builder, Box::new(grpc_sink::UncompressedGrpcSink::new(uri)))
         }
         (RerunMode::Connect(url), Compression::Lz4) => {

@@ -660,6 +660,7 @@ fn serve_without_viewer_accepts_frames() {
     .unwrap()
     .unwrap();
     // Port 0 became a real, announced port.
+    telemetry.announce();
     let url = telemetry.viewer_url().unwrap().to_owned();
     assert!(url.starts_with("rerun+http://127.0.0.1:"), "{url}");
     assert!(!url.contains(":0/"), "{url}");
@@ -719,6 +720,40 @@ fn derived_maps() {
     maps.depth_u16(&tall, w, 3, 10.0, 1000.0, &mut one_pass)
         .unwrap();
     assert_eq!(depth, one_pass);
+}
+
+#[test]
+fn point_cloud_back_projects_the_kept_pixels() {
+    // 6x5 frame, every 4th pixel kept: (0,0), (4,0), (0,4), (4,4); f = 100 px, c = (16, 8),
+    // f·B = 10 m·px. Disparity 10 px is 1 m, 20 px 0.5 m; (4,4) has none.
+    let calibration = Calibration {
+        focal_length_px: 100.0,
+        principal_point_px: [16.0, 8.0],
+        baseline_meters: 0.1,
+    };
+    let (w, h) = (6, 5);
+    let mut disparity = vec![10.0f32; w * h];
+    disparity[4] = 20.0;
+    disparity[4 * w + 4] = 0.0;
+    let maps = scv_kernels::maps::MapKernels::new();
+    let depth = logger::depth_image(&maps, &disparity, w, 4, 10.0);
+    assert_eq!(depth, [1000, 500, 1000, 0]);
+    let rgb: Vec<u8> = (0..w * h * 3).map(|i| i as u8).collect();
+    let (points, colours) = logger::point_cloud(&depth, w, &calibration, &rgb, ImageFormat::Rgb8);
+    let expected = [
+        [-0.16, -0.08, 1.0],
+        [(4.0 - 16.0) * 0.5 / 100.0, -0.04, 0.5],
+        [-0.16, (4.0 - 8.0) / 100.0, 1.0],
+    ];
+    assert_eq!(points.len(), expected.len());
+    for (p, e) in points.iter().zip(expected) {
+        for (a, b) in p.iter().zip(e) {
+            assert!((a - b).abs() < 1e-6, "{p:?} vs {e:?}");
+        }
+    }
+    // Colours of pixels 0, 4 and 24 (row 4, column 0).
+    let c = |i: usize| rerun::Color::from_rgb((3 * i) as u8, (3 * i + 1) as u8, (3 * i + 2) as u8);
+    assert_eq!(colours, [c(0), c(4), c(24)]);
 }
 
 #[test]
