@@ -11,8 +11,12 @@
 //! into the quantiser; it matches the textbook DCT-II within rounding (`tests/jpeg.rs` compares it
 //! with a naive transform written from the definition and checks that every tier writes the same
 //! bytes). The per-row work (colour conversion, subsampling, DCT, quantisation, Huffman
-//! coding) runs in the vector tier chosen at run time ([`Isa`]); the code is written as plain
-//! fixed-width array loops that each tier's compiler target vectorises.
+//! coding) runs in the vector tier chosen at run time ([`Isa`]): plain fixed-width array loops
+//! that each tier's compiler target vectorises, except the block transform, which the x86 tiers
+//! write with AVX2 intrinsics (`simd::x86`; eight rows of eight lanes and a register
+//! transpose) in the same operations and order as the portable one. The Huffman coder stores
+//! the pending bits after every code without branching on how full they are, into a scan
+//! buffer without byte stuffing; the stuffed bytes are inserted when the scan is copied out.
 //!
 //! An encoder keeps its working rows between images of the same width, so encoding a stream
 //! of equal-size frames allocates only the output.
@@ -179,7 +183,7 @@ pub(crate) struct ComponentTables {
     /// The quantiser steps in natural order, as written to the file.
     steps: [u8; 64],
     /// `1 / (8 · aᵤ · aᵥ · step)` in the DCT's output order (transposed natural order).
-    scale: [f32; 64],
+    pub(crate) scale: [f32; 64],
     dc: HuffmanCodes,
     ac: HuffmanCodes,
 }
@@ -236,6 +240,8 @@ pub struct JpegEncoder {
     luma: ComponentTables,
     chroma: ComponentTables,
     rows: StripRows,
+    /// The entropy-coded scan of the image being encoded, before byte stuffing.
+    scan: Vec<u8>,
 }
 
 /// Working rows for one strip (16 image rows for colour, 8 for grey), level-shifted f32.
@@ -312,6 +318,7 @@ impl JpegEncoder {
             luma: ComponentTables::new(&LUMA_QUANT, quality, &DC_LUMA, &AC_LUMA),
             chroma: ComponentTables::new(&CHROMA_QUANT, quality, &DC_CHROMA, &AC_CHROMA),
             rows: StripRows::default(),
+            scan: Vec::new(),
         }
     }
 
@@ -353,7 +360,7 @@ impl JpegEncoder {
             luma: &self.luma,
             chroma: &self.chroma,
             rows: &mut self.rows,
-            bits: BitWriter::new(out),
+            bits: BitWriter::new(&mut self.scan),
             dc_pred: [0; 3],
             y0: 0,
         };
@@ -362,7 +369,7 @@ impl JpegEncoder {
             crate::simd::jpeg_strip(self.isa, &mut job);
             pause();
         }
-        job.bits.finish();
+        job.bits.finish(out);
         out.extend_from_slice(&[0xFF, 0xD9]);
         Ok(())
     }
@@ -435,10 +442,49 @@ pub(crate) struct StripJob<'a> {
     y0: usize,
 }
 
-/// Converts, transforms and codes one strip (16 rows for colour, 8 for grey). Inlined into each
-/// vector tier's entry point so that the array loops compile for that tier.
+/// The forward DCT, quantisation and zig-zag of one block, as a vector tier implements it.
+pub(crate) trait BlockTransform: Copy {
+    /// Transforms the 8x8 block of level-shifted samples whose top-left sample is
+    /// `rows[row0 * row_len + col0]` (rows `row_len` long) with the quantiser of `tables`,
+    /// writing the coefficients in zig-zag order. Panics if the block is not inside `rows`.
+    fn transform(
+        self,
+        rows: &[f32],
+        row_len: usize,
+        row0: usize,
+        col0: usize,
+        tables: &ComponentTables,
+        zz: &mut [i32; 64],
+    );
+}
+
+/// The transform written as plain array loops ([`transform`]); each tier's compiler target
+/// vectorises what it can of them.
+#[derive(Clone, Copy)]
+pub(crate) struct ArrayTransform;
+
+impl BlockTransform for ArrayTransform {
+    #[inline(always)]
+    fn transform(
+        self,
+        rows: &[f32],
+        row_len: usize,
+        row0: usize,
+        col0: usize,
+        tables: &ComponentTables,
+        zz: &mut [i32; 64],
+    ) {
+        let mut block = [0f32; 64];
+        gather(rows, row_len, row0, col0, &mut block);
+        transform(&block, tables, zz);
+    }
+}
+
+/// Converts, transforms and codes one strip (16 rows for colour, 8 for grey) with the block
+/// transform `dct`. Inlined into each vector tier's entry point so that the array loops compile
+/// for that tier.
 #[inline(always)]
-pub(crate) fn encode_strip(job: &mut StripJob<'_>) {
+pub(crate) fn encode_strip(dct: impl BlockTransform, job: &mut StripJob<'_>) {
     let image = job.image;
     let colour = image.format() != PixelFormat::Gray8;
     let rows_per_strip = if colour { 16 } else { 8 };
@@ -469,7 +515,6 @@ pub(crate) fn encode_strip(job: &mut StripJob<'_>) {
         }
         pad_row(y_row, width);
     }
-    let mut block = [0f32; 64];
     let mut coefficients = [0i32; 64];
     if colour {
         let half = padded / 2;
@@ -477,23 +522,27 @@ pub(crate) fn encode_strip(job: &mut StripJob<'_>) {
         subsample(&job.rows.cr_full, padded, &mut job.rows.cr);
         for mx in 0..padded / 16 {
             for (by, bx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
-                gather(&job.rows.y, padded, by * 8, mx * 16 + bx * 8, &mut block);
-                transform(&block, job.luma, &mut coefficients);
+                let col0 = mx * 16 + bx * 8;
+                dct.transform(
+                    &job.rows.y,
+                    padded,
+                    by * 8,
+                    col0,
+                    job.luma,
+                    &mut coefficients,
+                );
                 job.bits.block(&coefficients, &mut job.dc_pred[0], job.luma);
             }
-            gather(&job.rows.cb, half, 0, mx * 8, &mut block);
-            transform(&block, job.chroma, &mut coefficients);
+            dct.transform(&job.rows.cb, half, 0, mx * 8, job.chroma, &mut coefficients);
             job.bits
                 .block(&coefficients, &mut job.dc_pred[1], job.chroma);
-            gather(&job.rows.cr, half, 0, mx * 8, &mut block);
-            transform(&block, job.chroma, &mut coefficients);
+            dct.transform(&job.rows.cr, half, 0, mx * 8, job.chroma, &mut coefficients);
             job.bits
                 .block(&coefficients, &mut job.dc_pred[2], job.chroma);
         }
     } else {
         for bx in 0..width.div_ceil(8) {
-            gather(&job.rows.y, padded, 0, bx * 8, &mut block);
-            transform(&block, job.luma, &mut coefficients);
+            dct.transform(&job.rows.y, padded, 0, bx * 8, job.luma, &mut coefficients);
             job.bits.block(&coefficients, &mut job.dc_pred[0], job.luma);
         }
     }
@@ -604,7 +653,7 @@ fn aan_columns(rows: &mut [[f32; 8]; 8]) {
 
 /// Forward DCT, quantisation and zig-zag of one level-shifted block.
 #[inline(always)]
-fn transform(block: &[f32; 64], tables: &ComponentTables, zz: &mut [i32; 64]) {
+pub(crate) fn transform(block: &[f32; 64], tables: &ComponentTables, zz: &mut [i32; 64]) {
     let mut rows = [[0f32; 8]; 8];
     for (dst, src) in rows.iter_mut().zip(block.chunks_exact(8)) {
         dst.copy_from_slice(src);
@@ -622,6 +671,12 @@ fn transform(block: &[f32; 64], tables: &ComponentTables, zz: &mut [i32; 64]) {
     for ((q, &c), &s) in q.iter_mut().zip(t.as_flattened()).zip(tables.scale.iter()) {
         *q = round_to_i32(c * s);
     }
+    zigzag_from_dct(&q, zz);
+}
+
+/// Reorders quantised coefficients from the DCT's output order into zig-zag order.
+#[inline(always)]
+pub(crate) fn zigzag_from_dct(q: &[i32; 64], zz: &mut [i32; 64]) {
     for (z, &i) in zz.iter_mut().zip(&ZIGZAG_FROM_DCT) {
         *z = q[usize::from(i)];
     }
@@ -665,50 +720,53 @@ fn category(v: i32) -> u32 {
     32 - v.unsigned_abs().leading_zeros()
 }
 
-/// MSB-first bit packer with 0xFF byte stuffing, writing into the output file.
+/// Bytes one block can add to the scan, with room for the 8-byte store that follows the last
+/// code: at most 11 + 11 bits of DC and 63 x (16 + 10) bits of AC codes, under 216 bytes.
+const BLOCK_MAX_BYTES: usize = 256;
+
+/// MSB-first bit packer writing the entropy-coded scan into a scratch buffer, without byte
+/// stuffing ([`stuff_bytes`] inserts it when the scan is copied into the file).
+///
+/// Every code is followed by an unconditional 8-byte store of the pending bits, of which the
+/// whole bytes are kept: no branch depends on how full the accumulator is, so the coding loop
+/// does not stall on mispredicted flushes.
 pub(crate) struct BitWriter<'a> {
-    out: &'a mut Vec<u8>,
+    buf: &'a mut Vec<u8>,
+    /// Bytes of `buf` that hold finished scan bytes.
+    pos: usize,
     bits: Bits,
 }
 
-/// Pending bits: the low `pending` bits of `acc`. Kept apart from the output so that the hot
-/// loop holds it in registers.
+/// Pending bits, left-aligned in `acc`: the top `count` (< 8 between codes) bits. Kept apart
+/// from the buffer so that the hot loop holds it in registers.
 #[derive(Clone, Copy)]
 struct Bits {
     acc: u64,
-    pending: u32,
+    count: u32,
 }
 
 impl Bits {
-    /// Appends the low `len` (≤ 32) bits of `bits`, writing whole 32-bit words to `out`.
+    /// Appends the low `len` (1..=32) bits of `bits` and stores the whole bytes at `buf[*pos..]`,
+    /// which must have 8 bytes of room.
     #[inline(always)]
-    fn put(&mut self, out: &mut Vec<u8>, bits: u32, len: u32) {
-        self.acc = (self.acc << len) | u64::from(bits);
-        self.pending += len;
-        if self.pending >= 32 {
-            self.pending -= 32;
-            #[expect(clippy::cast_possible_truncation, reason = "the 32 bits due")]
-            let word = (self.acc >> self.pending) as u32;
-            let bytes = word.to_be_bytes();
-            // A byte 0xFF is followed by a stuffed 0x00 (T.81 F.1.2.3).
-            if !bytes.contains(&0xFF) {
-                out.extend_from_slice(&bytes);
-            } else {
-                for b in bytes {
-                    out.push(b);
-                    if b == 0xFF {
-                        out.push(0);
-                    }
-                }
-            }
-        }
+    fn put(&mut self, buf: &mut [u8], pos: &mut usize, bits: u32, len: u32) {
+        // `count` < 8 and 1 <= `len` <= 32: the shift is in 25..=63.
+        self.acc |= u64::from(bits) << (64 - self.count - len);
+        self.count += len;
+        buf[*pos..*pos + 8].copy_from_slice(&self.acc.to_be_bytes());
+        let whole = self.count / 8;
+        *pos += whole as usize;
+        // `whole` <= 4: the shift stays below 64.
+        self.acc <<= whole * 8;
+        self.count -= whole * 8;
     }
 
     /// A Huffman code followed by `size` extra bits for `value`.
     #[inline(always)]
     fn code_and_value(
         &mut self,
-        out: &mut Vec<u8>,
+        buf: &mut [u8],
+        pos: &mut usize,
         codes: &HuffmanCodes,
         symbol: usize,
         value: i32,
@@ -719,7 +777,8 @@ impl Bits {
         let extra = (value - i32::from(value < 0)) as u32 & ((1u32 << size) - 1);
         let len = u32::from(codes.len[symbol]);
         self.put(
-            out,
+            buf,
+            pos,
             (u32::from(codes.code[symbol]) << size) | extra,
             len + size,
         );
@@ -727,22 +786,29 @@ impl Bits {
 }
 
 impl<'a> BitWriter<'a> {
-    fn new(out: &'a mut Vec<u8>) -> Self {
+    /// A writer that starts the scan at the beginning of `buf` (its contents are overwritten).
+    fn new(buf: &'a mut Vec<u8>) -> Self {
         Self {
-            out,
-            bits: Bits { acc: 0, pending: 0 },
+            buf,
+            pos: 0,
+            bits: Bits { acc: 0, count: 0 },
         }
     }
 
     /// Huffman-codes one quantised block (zig-zag order); `dc_pred` is the component's last DC.
     #[inline(always)]
     fn block(&mut self, zz: &[i32; 64], dc_pred: &mut i32, tables: &ComponentTables) {
-        let out = &mut *self.out;
+        if self.buf.len() < self.pos + BLOCK_MAX_BYTES {
+            let grown = (2 * self.buf.len()).max(self.pos + BLOCK_MAX_BYTES);
+            self.buf.resize(grown, 0);
+        }
+        let buf = self.buf.as_mut_slice();
+        let mut pos = self.pos;
         let mut bits = self.bits;
         let diff = zz[0] - *dc_pred;
         *dc_pred = zz[0];
         let size = category(diff);
-        bits.code_and_value(out, &tables.dc, size as usize, diff, size);
+        bits.code_and_value(buf, &mut pos, &tables.dc, size as usize, diff, size);
         let mut nonzero = nonzero_mask(zz) & !1;
         let mut last = 0u32;
         while nonzero != 0 {
@@ -752,7 +818,8 @@ impl<'a> BitWriter<'a> {
             while run > 15 {
                 // ZRL: sixteen zeros.
                 bits.put(
-                    out,
+                    buf,
+                    &mut pos,
                     u32::from(tables.ac.code[0xF0]),
                     u32::from(tables.ac.len[0xF0]),
                 );
@@ -760,33 +827,51 @@ impl<'a> BitWriter<'a> {
             }
             let value = zz[k as usize];
             let size = category(value);
-            bits.code_and_value(out, &tables.ac, ((run << 4) | size) as usize, value, size);
+            bits.code_and_value(
+                buf,
+                &mut pos,
+                &tables.ac,
+                ((run << 4) | size) as usize,
+                value,
+                size,
+            );
             last = k;
         }
         if last != 63 {
             // EOB.
             bits.put(
-                out,
+                buf,
+                &mut pos,
                 u32::from(tables.ac.code[0]),
                 u32::from(tables.ac.len[0]),
             );
         }
         self.bits = bits;
+        self.pos = pos;
     }
 
-    /// Pads the last byte with ones and writes what is pending.
-    fn finish(self) {
-        let mut bits = self.bits;
-        let pad = (8 - bits.pending % 8) % 8;
-        bits.put(self.out, (1 << pad) - 1, pad);
-        while bits.pending >= 8 {
-            bits.pending -= 8;
-            #[expect(clippy::cast_possible_truncation, reason = "one byte")]
-            let b = (bits.acc >> bits.pending) as u8;
-            self.out.push(b);
-            if b == 0xFF {
-                self.out.push(0);
+    /// Pads the last byte with ones and appends the scan, byte-stuffed, to `out`.
+    fn finish(mut self, out: &mut Vec<u8>) {
+        if self.bits.count > 0 {
+            if self.buf.len() < self.pos + 8 {
+                self.buf.resize(self.pos + 8, 0);
             }
+            let pad = 8 - self.bits.count;
+            self.bits
+                .put(self.buf.as_mut_slice(), &mut self.pos, (1 << pad) - 1, pad);
+        }
+        stuff_bytes(&self.buf[..self.pos], out);
+    }
+}
+
+/// Appends `scan` to `out` with a 0x00 after every 0xFF, so that no scan byte reads as a marker
+/// (T.81 F.1.2.3).
+fn stuff_bytes(scan: &[u8], out: &mut Vec<u8>) {
+    out.reserve(scan.len() + scan.len() / 64);
+    for piece in scan.split_inclusive(|&b| b == 0xFF) {
+        out.extend_from_slice(piece);
+        if piece.last() == Some(&0xFF) {
+            out.push(0);
         }
     }
 }
@@ -837,14 +922,14 @@ pub fn reference_block(block: &[f32; 64], quality: u8, luma: bool) -> [i32; 64] 
     zz
 }
 
-/// The encoder's own transform of one block (portable build), for comparison with
-/// [`reference_block`]; the vector tiers are checked to write the same bytes.
+/// The encoder's own transform of one block, as it runs on `isa` (the portable one where this
+/// CPU lacks `isa`), for comparison with [`reference_block`].
 #[cfg(any(test, feature = "reference"))]
-pub fn transform_block(block: &[f32; 64], quality: u8, luma: bool) -> [i32; 64] {
+pub fn transform_block_with(isa: Isa, block: &[f32; 64], quality: u8, luma: bool) -> [i32; 64] {
     let base = if luma { &LUMA_QUANT } else { &CHROMA_QUANT };
     let tables = ComponentTables::new(base, quality, &DC_LUMA, &AC_LUMA);
     let mut zz = [0i32; 64];
-    transform(block, &tables, &mut zz);
+    crate::simd::jpeg_block(isa, block, &tables, &mut zz);
     zz
 }
 

@@ -2,7 +2,7 @@
 //! the definition, identical bytes on every tier, and files that an independent decoder (the
 //! `image` crate) reads back close to the input. ISAs the machine lacks are reported as skipped.
 
-use scv_kernels::jpeg::{JpegEncoder, JpegError, reference_block, transform_block};
+use scv_kernels::jpeg::{JpegEncoder, JpegError, reference_block, transform_block_with};
 use scv_kernels::testing::{Rng, psnr_db as psnr};
 use scv_kernels::{ImageRef, Isa, PixelFormat};
 
@@ -42,6 +42,12 @@ fn test_image(width: usize, height: usize, channels: usize, seed: u64) -> Vec<u8
 
 #[test]
 fn transform_matches_the_dct_definition() {
+    for isa in isas() {
+        transform_matches_the_dct_definition_on(isa);
+    }
+}
+
+fn transform_matches_the_dct_definition_on(isa: Isa) {
     let mut rng = Rng::new(11);
     let mut mismatches = 0;
     for case in 0..300 {
@@ -59,13 +65,13 @@ fn transform_matches_the_dct_definition() {
         }
         for quality in [10, 50, 80, 95, 100] {
             for luma in [true, false] {
-                let ours = transform_block(&block, quality, luma);
+                let ours = transform_block_with(isa, &block, quality, luma);
                 let naive = reference_block(&block, quality, luma);
                 for (k, (&a, &b)) in ours.iter().zip(&naive).enumerate() {
                     // f32 against f64 may round a coefficient that sits on .5 the other way.
                     assert!(
                         (a - b).abs() <= 1,
-                        "case {case} q{quality} luma {luma}: coefficient {k}: {a} vs {b}"
+                        "{isa}: case {case} q{quality} luma {luma}: coefficient {k}: {a} vs {b}"
                     );
                     mismatches += usize::from(a != b);
                 }
@@ -73,7 +79,10 @@ fn transform_matches_the_dct_definition() {
         }
     }
     // 300 blocks x 10 settings x 64 coefficients: off-by-one roundings stay rare.
-    assert!(mismatches < 300, "{mismatches} coefficients off by one");
+    assert!(
+        mismatches < 300,
+        "{isa}: {mismatches} coefficients off by one"
+    );
 }
 
 #[test]

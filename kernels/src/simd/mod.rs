@@ -2088,7 +2088,22 @@ pub(crate) fn jpeg_strip(isa: Isa, job: &mut crate::jpeg::StripJob<'_>) {
     match isa {
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2Fma | Isa::Avx512 if isa.is_available() => x86::jpeg_strip(isa, job),
-        _ => crate::jpeg::encode_strip(job),
+        _ => crate::jpeg::encode_strip(crate::jpeg::ArrayTransform, job),
+    }
+}
+
+/// The block transform of one JPEG block as the encoder runs it on `isa` (for tests).
+#[cfg(any(test, feature = "reference"))]
+pub(crate) fn jpeg_block(
+    isa: Isa,
+    block: &[f32; 64],
+    tables: &crate::jpeg::ComponentTables,
+    zz: &mut [i32; 64],
+) {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma | Isa::Avx512 if isa.is_available() => x86::jpeg_block(isa, block, tables, zz),
+        _ => crate::jpeg::transform(block, tables, zz),
     }
 }
 

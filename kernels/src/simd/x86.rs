@@ -385,22 +385,190 @@ pub(super) fn exp_slice(isa: Isa, values: &mut [f32]) {
 
 #[target_feature(enable = "avx2,fma")]
 fn jpeg_strip_avx2_tf(job: &mut crate::jpeg::StripJob<'_>) {
-    crate::jpeg::encode_strip(job);
+    crate::jpeg::encode_strip(Avx2(()), job);
 }
 
+/// As `jpeg_strip_avx2_tf` with BMI1/BMI2/LZCNT: the bit packer's variable shifts become
+/// single-µop `shlx`/`shrx` and the magnitude categories `lzcnt` (about 6% of an encoding).
+#[target_feature(enable = "avx2,fma,bmi1,bmi2,lzcnt")]
+fn jpeg_strip_avx2_bmi_tf(job: &mut crate::jpeg::StripJob<'_>) {
+    crate::jpeg::encode_strip(Avx2(()), job);
+}
+
+// AVX-512F implies AVX2 and FMA: the 8-wide block transform is the AVX2 one (a block is one
+// 256-bit register per row), with the rest of the strip compiled for AVX-512.
 #[target_feature(enable = "avx512f")]
 fn jpeg_strip_avx512_tf(job: &mut crate::jpeg::StripJob<'_>) {
-    crate::jpeg::encode_strip(job);
+    crate::jpeg::encode_strip(Avx2(()), job);
+}
+
+#[target_feature(enable = "avx512f,bmi1,bmi2,lzcnt")]
+fn jpeg_strip_avx512_bmi_tf(job: &mut crate::jpeg::StripJob<'_>) {
+    crate::jpeg::encode_strip(Avx2(()), job);
+}
+
+/// Whether the CPU has the bit-manipulation extensions every AVX2 CPU has in practice (but a
+/// virtual machine may hide).
+fn has_bmi() -> bool {
+    is_x86_feature_detected!("bmi1")
+        && is_x86_feature_detected!("bmi2")
+        && is_x86_feature_detected!("lzcnt")
 }
 
 /// One JPEG strip compiled for `isa` (which the caller checked is available).
 pub(super) fn jpeg_strip(isa: Isa, job: &mut crate::jpeg::StripJob<'_>) {
     match isa {
+        // SAFETY: the caller checked `isa.is_available()`; `has_bmi` checked the rest.
+        Isa::Avx512 if has_bmi() => unsafe { jpeg_strip_avx512_bmi_tf(job) },
         // SAFETY: the caller checked `isa.is_available()`.
         Isa::Avx512 => unsafe { jpeg_strip_avx512_tf(job) },
+        // SAFETY: the caller checked `isa.is_available()`; `has_bmi` checked the rest.
+        Isa::Avx2Fma if has_bmi() => unsafe { jpeg_strip_avx2_bmi_tf(job) },
         // SAFETY: the caller checked `isa.is_available()`.
         Isa::Avx2Fma => unsafe { jpeg_strip_avx2_tf(job) },
-        Isa::Scalar => crate::jpeg::encode_strip(job),
+        Isa::Scalar => crate::jpeg::encode_strip(crate::jpeg::ArrayTransform, job),
+    }
+}
+
+#[cfg(any(test, feature = "reference"))]
+#[target_feature(enable = "avx2,fma")]
+fn jpeg_block_avx2_tf(
+    block: &[f32; 64],
+    tables: &crate::jpeg::ComponentTables,
+    zz: &mut [i32; 64],
+) {
+    crate::jpeg::BlockTransform::transform(Avx2(()), block, 8, 0, 0, tables, zz);
+}
+
+/// One block through the transform of `isa`'s strips (which the caller checked is available).
+#[cfg(any(test, feature = "reference"))]
+pub(super) fn jpeg_block(
+    isa: Isa,
+    block: &[f32; 64],
+    tables: &crate::jpeg::ComponentTables,
+    zz: &mut [i32; 64],
+) {
+    match isa {
+        // SAFETY: the caller checked `isa.is_available()`; both tiers use the AVX2 transform.
+        Isa::Avx512 | Isa::Avx2Fma => unsafe { jpeg_block_avx2_tf(block, tables, zz) },
+        Isa::Scalar => crate::jpeg::transform(block, tables, zz),
+    }
+}
+
+/// One pass of the AAN DCT down eight rows of eight lanes (the same operations, in the same
+/// order, as `crate::jpeg::aan_columns`, so the results are bit-identical).
+#[inline(always)]
+fn aan_pass(d: [__m256; 8]) -> [__m256; 8] {
+    const C4: f32 = std::f32::consts::FRAC_1_SQRT_2;
+    const C6: f32 = 0.382_683_43;
+    const C2_MINUS_C6: f32 = 0.541_196_1;
+    const C2_PLUS_C6: f32 = 1.306_562_9;
+    // SAFETY: only reached from functions compiled with AVX2 (the `Avx2` token's contract).
+    unsafe {
+        let add = |a, b| _mm256_add_ps(a, b);
+        let sub = |a, b| _mm256_sub_ps(a, b);
+        let mul = |a, b| _mm256_mul_ps(a, b);
+        let s07 = add(d[0], d[7]);
+        let t07 = sub(d[0], d[7]);
+        let s16 = add(d[1], d[6]);
+        let t16 = sub(d[1], d[6]);
+        let s25 = add(d[2], d[5]);
+        let t25 = sub(d[2], d[5]);
+        let s34 = add(d[3], d[4]);
+        let t34 = sub(d[3], d[4]);
+        let e0 = add(s07, s34);
+        let e3 = sub(s07, s34);
+        let e1 = add(s16, s25);
+        let e2 = sub(s16, s25);
+        let z1 = mul(add(e2, e3), _mm256_set1_ps(C4));
+        let o0 = add(t34, t25);
+        let o1 = add(t25, t16);
+        let o2 = add(t16, t07);
+        let z5 = mul(sub(o0, o2), _mm256_set1_ps(C6));
+        let z2 = add(mul(_mm256_set1_ps(C2_MINUS_C6), o0), z5);
+        let z4 = add(mul(_mm256_set1_ps(C2_PLUS_C6), o2), z5);
+        let z3 = mul(o1, _mm256_set1_ps(C4));
+        let z11 = add(t07, z3);
+        let z13 = sub(t07, z3);
+        [
+            add(e0, e1),
+            add(z11, z4),
+            add(e3, z1),
+            sub(z13, z2),
+            sub(e0, e1),
+            add(z13, z2),
+            sub(e3, z1),
+            sub(z11, z4),
+        ]
+    }
+}
+
+/// Transposes an 8x8 block held as eight rows.
+#[inline(always)]
+fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
+    // SAFETY: only reached from functions compiled with AVX2 (the `Avx2` token's contract).
+    unsafe {
+        let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+        let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+        let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+        let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+        let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+        let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+        let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+        let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+        let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+        let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+        let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+        let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        [
+            _mm256_permute2f128_ps::<0x20>(u0, u4),
+            _mm256_permute2f128_ps::<0x20>(u1, u5),
+            _mm256_permute2f128_ps::<0x20>(u2, u6),
+            _mm256_permute2f128_ps::<0x20>(u3, u7),
+            _mm256_permute2f128_ps::<0x31>(u0, u4),
+            _mm256_permute2f128_ps::<0x31>(u1, u5),
+            _mm256_permute2f128_ps::<0x31>(u2, u6),
+            _mm256_permute2f128_ps::<0x31>(u3, u7),
+        ]
+    }
+}
+
+impl crate::jpeg::BlockTransform for Avx2 {
+    #[inline(always)]
+    fn transform(
+        self,
+        rows: &[f32],
+        row_len: usize,
+        row0: usize,
+        col0: usize,
+        tables: &crate::jpeg::ComponentTables,
+        zz: &mut [i32; 64],
+    ) {
+        let first = row0 * row_len + col0;
+        assert!(
+            col0 + 8 <= row_len && first + 7 * row_len + 8 <= rows.len(),
+            "JPEG block at row {row0}, column {col0} is outside rows of {row_len} x {}",
+            rows.len() / row_len.max(1)
+        );
+        // SAFETY: the assertion keeps every row's eight samples inside `rows`; AVX2 is available
+        // (token). `_mm256_cvtps_epi32` rounds to nearest, ties to even (the default MXCSR mode),
+        // as `crate::jpeg::round_to_i32` does.
+        unsafe {
+            let p = rows.as_ptr().add(first);
+            let d: [__m256; 8] = std::array::from_fn(|r| _mm256_loadu_ps(p.add(r * row_len)));
+            let t = aan_pass(transpose8(aan_pass(d)));
+            let mut q = [0i32; 64];
+            for (u, v) in t.iter().enumerate() {
+                let scale = _mm256_loadu_ps(tables.scale.as_ptr().add(u * 8));
+                let rounded = _mm256_cvtps_epi32(_mm256_mul_ps(*v, scale));
+                _mm256_storeu_si256(q.as_mut_ptr().add(u * 8).cast(), rounded);
+            }
+            crate::jpeg::zigzag_from_dct(&q, zz);
+        }
     }
 }
 
