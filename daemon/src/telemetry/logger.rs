@@ -350,21 +350,30 @@ impl Logger {
         } else {
             DEFAULT_MAX_DISPARITY_PX
         };
+        let truth = record
+            .ground_truth
+            .get()
+            .filter(|&([_, gh, gw], _)| (gh, gw) == (height, width))
+            .map(|(_, gt)| gt);
+        let calibration = record.calibration.or(self.options.calibration);
+        let stride = self.options.depth_stride.max(1);
+        let depth = calibration.map(|c| DepthRequest {
+            stride,
+            focal_baseline: c.focal_length_px * c.baseline_meters,
+        });
+        // One pass over the disparity for all its maps: each piece is read from memory once.
+        let maps = frame_maps(&self.maps, disparity, width, truth, depth);
+
         self.log(
             &format!("{root}/output/disparity"),
-            &rerun::DepthImage::from_gray16(
-                blob(quantize_u16(&self.maps, disparity, DISPARITY_STEPS_PER_PX)),
-                resolution,
-            )
-            .with_meter(DISPARITY_STEPS_PER_PX)
-            .with_colormap(rerun::components::Colormap::Turbo)
-            .with_depth_range([0.0, f64::from(max_disparity * DISPARITY_STEPS_PER_PX)]),
+            &rerun::DepthImage::from_gray16(blob(maps.disparity), resolution)
+                .with_meter(DISPARITY_STEPS_PER_PX)
+                .with_colormap(rerun::components::Colormap::Turbo)
+                .with_depth_range([0.0, f64::from(max_disparity * DISPARITY_STEPS_PER_PX)]),
         );
 
-        if let Some(([_, gh, gw], gt)) = record.ground_truth.get()
-            && (gh, gw) == (height, width)
-        {
-            self.log_error_map(root, disparity, gt, resolution);
+        if let Some((error, stats)) = maps.error {
+            self.log_errors(root, error, stats, resolution);
         } else if let Some(state) = self.streams.get_mut(&record.stream) {
             let truth = state.pending_truth.iter().position(|k| {
                 k.sequence == record.sequence && (k.width, k.height) == (width, height)
@@ -381,11 +390,10 @@ impl Logger {
             }
         }
 
-        let Some(calibration) = record.calibration.or(self.options.calibration) else {
+        let (Some(calibration), Some(depth_mm)) = (calibration, maps.depth) else {
             return;
         };
         let pinhole_path = format!("{root}/scene/camera");
-        let stride = self.options.depth_stride.max(1);
         let (depth_width, depth_height) = (width.div_ceil(stride), height.div_ceil(stride));
         let state = self.streams.get_mut(&record.stream);
         let changed = state
@@ -401,18 +409,11 @@ impl Logger {
             );
         }
         let focal_baseline = calibration.focal_length_px * calibration.baseline_meters;
-        let depth_mm = blob(depth_image(
-            &self.maps,
-            disparity,
-            width,
-            stride,
-            focal_baseline,
-        ));
         let far_mm = (f64::from(focal_baseline) / 2.0).min(65.0) * f64::from(DEPTH_STEPS_PER_METER);
         self.log(
             &format!("{pinhole_path}/depth"),
             &rerun::DepthImage::from_gray16(
-                depth_mm,
+                blob(depth_mm),
                 [dim_u32(depth_width), dim_u32(depth_height)],
             )
             .with_meter(DEPTH_STEPS_PER_METER)
@@ -436,6 +437,16 @@ impl Logger {
 
     fn log_error_map(&self, root: &str, disparity: &[f32], gt: &[f32], resolution: [u32; 2]) {
         let (error, stats) = error_map(&self.maps, disparity, gt);
+        self.log_errors(root, error, stats, resolution);
+    }
+
+    fn log_errors(
+        &self,
+        root: &str,
+        error: Vec<u8>,
+        stats: Option<(f64, f64)>,
+        resolution: [u32; 2],
+    ) {
         self.log(
             &format!("{root}/output/error"),
             &rerun::DepthImage::from_data_type_and_bytes(error, resolution, ChannelDatatype::U8)
@@ -656,19 +667,88 @@ pub(super) fn pause() {
     std::thread::yield_now();
 }
 
-/// `round(v · scale)` as u16 (`MapKernels::quantize_u16`: non-finite and negative values
-/// become 0, large ones saturate), in pieces with a [`pause`] between them.
-pub(super) fn quantize_u16(maps: &MapKernels, values: &[f32], scale: f32) -> Vec<u16> {
-    let mut out = vec![0u16; values.len()];
-    for (out, values) in out
-        .chunks_mut(PAUSE_EVERY_VALUES)
-        .zip(values.chunks(PAUSE_EVERY_VALUES))
-    {
-        // The pieces have equal lengths, which is all the kernel checks.
-        maps.quantize_u16(values, scale, out).ok();
+/// The depth image a frame's maps include: every `stride`-th pixel, `focal_baseline` (focal
+/// length in pixels times baseline in metres) over the disparity.
+#[derive(Clone, Copy)]
+pub(super) struct DepthRequest {
+    pub stride: usize,
+    pub focal_baseline: f32,
+}
+
+/// An error map in 1/16 px and `(mean error, fraction above 2 px)` over its valid pixels
+/// ([`error_map`]).
+pub(super) type ErrorMap = (Vec<u8>, Option<(f64, f64)>);
+
+/// The maps of one frame's disparity: its quantisation to u16 in 1/256 px
+/// (`MapKernels::quantize_u16`: non-finite and negative values become 0, large ones saturate), the error map
+/// and its statistics when ground truth is given ([`error_map`]), and depth when asked
+/// ([`depth_image`]).
+pub(super) struct FrameMaps {
+    pub disparity: Vec<u16>,
+    pub error: Option<ErrorMap>,
+    pub depth: Option<Vec<u16>>,
+}
+
+/// [`FrameMaps`] of a `width`-wide disparity map in one pass of pieces of rows (a multiple of
+/// the depth stride), each read from memory once for all the maps while it is in cache, with a
+/// [`pause`] after each piece. The same values as the three functions called one by one.
+pub(super) fn frame_maps(
+    maps: &MapKernels,
+    disparity: &[f32],
+    width: usize,
+    truth: Option<&[f32]>,
+    depth: Option<DepthRequest>,
+) -> FrameMaps {
+    let width = width.max(1);
+    let height = disparity.len() / width;
+    let disparity = &disparity[..height * width];
+    let truth = truth.filter(|gt| gt.len() >= disparity.len());
+    let stride = depth.map_or(1, |d| d.stride.max(1));
+    let depth_width = width.div_ceil(stride);
+    let mut quantized = vec![0u16; disparity.len()];
+    let mut error = truth.map(|_| vec![0u8; disparity.len()]);
+    let mut depth_mm = depth.map(|_| vec![0u16; depth_width * height.div_ceil(stride)]);
+    let mut sums = scv_kernels::maps::ErrorSums::default();
+    let rows_per_piece = (PAUSE_EVERY_VALUES / width / stride).max(1) * stride;
+    let piece = rows_per_piece * width;
+    for (index, rows) in disparity.chunks(piece).enumerate() {
+        let start = index * piece;
+        let range = start..start + rows.len();
+        // Equal lengths (and whole rows for depth): all the kernels check.
+        maps.quantize_u16(rows, DISPARITY_STEPS_PER_PX, &mut quantized[range.clone()])
+            .ok();
+        if let (Some(error), Some(gt)) = (error.as_mut(), truth)
+            && let Ok(part) = maps.error_u8(
+                rows,
+                &gt[range.clone()],
+                ERROR_STEPS_PER_PX,
+                BAD_THRESHOLD_PX,
+                &mut error[range],
+            )
+        {
+            sums += part;
+        }
+        if let (Some(out), Some(request)) = (depth_mm.as_mut(), depth) {
+            let out_start = index * (rows_per_piece / stride) * depth_width;
+            let out_rows = rows.len() / width;
+            let out_len = out_rows.div_ceil(stride) * depth_width;
+            maps.depth_u16(
+                rows,
+                width,
+                stride,
+                request.focal_baseline,
+                DEPTH_STEPS_PER_METER,
+                &mut out[out_start..out_start + out_len],
+            )
+            .ok();
+        }
         pause();
     }
-    out
+    FrameMaps {
+        disparity: quantized,
+        error: error.map(|e| (e, sums.mean_and_bad_fraction())),
+        depth: depth_mm,
+    }
 }
 
 /// An image buffer for Rerun made from `values` without a copy (their bytes are the host's,

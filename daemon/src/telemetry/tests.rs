@@ -694,18 +694,13 @@ fn derived_maps() {
     assert!((epe - 2.25).abs() < 1e-9);
     assert!((bad - 0.5).abs() < 1e-9);
 
-    let q = logger::quantize_u16(&maps, &[1.5, -1.0, f32::INFINITY, 1000.0], 256.0);
-    assert_eq!(q, [384, 0, 0, 65535]);
+    // The disparity in 1/256 px: non-finite and negative values are 0, large ones saturate.
+    let quantize = |values: &[f32]| logger::frame_maps(&maps, values, values.len(), None, None);
+    let q = quantize(&[1.5, -1.0, f32::INFINITY, 1000.0]);
+    assert_eq!(q.disparity, [384, 0, 0, 65535]);
+    assert!(q.error.is_none() && q.depth.is_none());
     // Rounds to nearest: 0.3/256 px -> 0, 0.7/256 px -> 1.
-    assert_eq!(logger::quantize_u16(&maps, &[0.3, 0.7], 1.0), [0, 1]);
-    // Pieces between pauses join up: a map longer than one piece.
-    let long: Vec<f32> = (0..100_000).map(|i| (i % 1000) as f32 / 4.0).collect();
-    let q = logger::quantize_u16(&maps, &long, 4.0);
-    assert!(
-        q.iter()
-            .enumerate()
-            .all(|(i, &v)| usize::from(v) == i % 1000)
-    );
+    assert_eq!(quantize(&[0.3 / 256.0, 0.7 / 256.0]).disparity, [0, 1]);
 
     // Every 2nd pixel of a 3x3 map: (0,0), (2,0), (0,2), (2,2); f·B = 10 m·px.
     let disparity = [10.0, 0.0, 20.0, 0.0, 0.0, 0.0, -1.0, 0.0, f32::NAN];
@@ -720,6 +715,57 @@ fn derived_maps() {
     maps.depth_u16(&tall, w, 3, 10.0, 1000.0, &mut one_pass)
         .unwrap();
     assert_eq!(depth, one_pass);
+}
+
+#[test]
+fn frame_maps_in_pieces_match_whole_map_kernels() {
+    let maps = scv_kernels::maps::MapKernels::new();
+    // Many pieces of rows, odd sizes, strides 1-4, NaN / negative / unknown pixels.
+    for (w, h) in [(640, 161), (333, 250), (7, 5)] {
+        let n = w * h;
+        let disparity: Vec<f32> = (0..n)
+            .map(|i| match i % 211 {
+                0 => f32::NAN,
+                1 => -3.0,
+                k => k as f32 / 3.0,
+            })
+            .collect();
+        let truth: Vec<f32> = (0..n)
+            .map(|i| {
+                if i % 17 == 0 {
+                    f32::INFINITY
+                } else {
+                    (i % 199) as f32 / 3.1
+                }
+            })
+            .collect();
+        let mut quantized = vec![0u16; n];
+        maps.quantize_u16(&disparity, 256.0, &mut quantized)
+            .unwrap();
+        let mut error = vec![0u8; n];
+        let sums = maps
+            .error_u8(&disparity, &truth, 16.0, 2.0, &mut error)
+            .unwrap();
+        for stride in 1..=4 {
+            let request = logger::DepthRequest {
+                stride,
+                focal_baseline: 12.5,
+            };
+            let got = logger::frame_maps(&maps, &disparity, w, Some(&truth), Some(request));
+            assert_eq!(got.disparity, quantized, "{w}x{h} stride {stride}");
+            let (got_error, stats) = got.error.unwrap();
+            assert_eq!(got_error, error, "{w}x{h} stride {stride}");
+            let (epe, bad) = stats.unwrap();
+            let (want_epe, want_bad) = sums.mean_and_bad_fraction().unwrap();
+            // Pieces sum in a different order: f32 partial sums agree to rounding.
+            assert!((epe - want_epe).abs() < 1e-5 * want_epe, "{epe} vs {want_epe}");
+            assert!((bad - want_bad).abs() < 1e-12);
+            let mut depth = vec![0u16; w.div_ceil(stride) * h.div_ceil(stride)];
+            maps.depth_u16(&disparity, w, stride, 12.5, 1000.0, &mut depth)
+                .unwrap();
+            assert_eq!(got.depth.unwrap(), depth, "{w}x{h} stride {stride}");
+        }
+    }
 }
 
 #[test]
