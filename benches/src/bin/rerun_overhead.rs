@@ -8,8 +8,10 @@
 //! each frame's latency (inference plus the hand-off to the logger), printed as
 //! p50/p99 per mode, while the logging threads use the idle time between frames.
 //!
-//! Modes run interleaved (`--rounds` times each, in turn) so that machine
-//! noise hits all of them alike; the median round of each is reported.
+//! Modes run interleaved (`--rounds` times each, in turn, the order rotating by one mode
+//! each round) so that machine noise hits all of them alike; the median round of each is
+//! reported, and, as the figure to compare, the median over rounds of each mode's frames/s
+//! relative to the baseline's in the same round (with the spread of those ratios).
 //!
 //! `cargo run --release -p scv-bench --bin rerun_overhead -- --size 640x480 --frames 40`
 
@@ -355,7 +357,9 @@ fn main() -> anyhow::Result<()> {
     let mut results: Vec<Vec<RoundResult>> = args.modes.iter().map(|_| Vec::new()).collect();
     let mut sequence = 0u64;
     for round in 0..args.rounds {
-        for (m, mode) in args.modes.iter().enumerate() {
+        let n = args.modes.len();
+        for m in (0..n).map(|i| (i + round) % n) {
+            let mode = &args.modes[m];
             let telemetry = Telemetry::start(&mode_args(mode, &dir, round, &args)?, "scv-bench")?;
             let burner = mode
                 .strip_prefix("burn-")
@@ -490,6 +494,22 @@ fn main() -> anyhow::Result<()> {
         cpu.first().copied().unwrap_or(0.0),
     );
     let base = args.modes.first().map_or("-", String::as_str);
+    // Per-round frames/s relative to the baseline's round: machine drift between rounds
+    // cancels out of each ratio.
+    let paired: Vec<(f64, f64, f64)> = results
+        .iter()
+        .map(|rounds| {
+            let mut ratios: Vec<f64> = rounds
+                .iter()
+                .zip(results.first().into_iter().flatten())
+                .map(|(r, b)| (r.fps / b.fps - 1.0) * 100.0)
+                .collect();
+            ratios.sort_by(f64::total_cmp);
+            let lo = ratios.first().copied().unwrap_or(0.0);
+            let hi = ratios.last().copied().unwrap_or(0.0);
+            (median(ratios), lo, hi)
+        })
+        .collect();
     println!();
     // Latency percentiles over every timed frame of every round.
     let percentile = |rounds: &[RoundResult], q: f64| {
@@ -513,23 +533,24 @@ fn main() -> anyhow::Result<()> {
         None => println!("frames back to back"),
     }
     println!(
-        "| mode | frames/s (median of {}) | vs {base} | frame latency p50 / p99 ms (all rounds) | p50 vs {base} | CPU ms/frame (median) | extra CPU vs {base} | logging threads CPU ms/frame (median) | dropped / logged (all rounds) |",
+        "| mode | frames/s (median of {}) | vs {base} | vs {base}, paired by round: median (min .. max) | frame latency p50 / p99 ms (all rounds) | p50 vs {base} | CPU ms/frame (median) | extra CPU vs {base} | logging threads CPU ms/frame (median) | dropped / logged (all rounds) |",
         args.rounds
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
-    for ((((mode, fps), cpu), logging), rounds) in args
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    for (((((mode, fps), cpu), logging), rounds), (paired, lo, hi)) in args
         .modes
         .iter()
         .zip(&fps)
         .zip(&cpu)
         .zip(&logging)
         .zip(&results)
+        .zip(&paired)
     {
         let dropped: u64 = rounds.iter().map(|r| r.dropped).sum();
         let logged: u64 = rounds.iter().map(|r| r.logged).sum();
         let (p50, p99) = (percentile(rounds, 0.5), percentile(rounds, 0.99));
         println!(
-            "| {mode} | {fps:.2} | {:+.1}% | {p50:.1} / {p99:.1} | {:+.1}% | {cpu:.0} | {:+.1}% | {logging:.1} | {dropped} / {logged} |",
+            "| {mode} | {fps:.2} | {:+.1}% | {paired:+.1}% ({lo:+.1} .. {hi:+.1}) | {p50:.1} / {p99:.1} | {:+.1}% | {cpu:.0} | {:+.1}% | {logging:.1} | {dropped} / {logged} |",
             (fps / base_fps - 1.0) * 100.0,
             (p50 / base_p50 - 1.0) * 100.0,
             (cpu / base_cpu - 1.0) * 100.0,
