@@ -758,7 +758,10 @@ fn frame_maps_in_pieces_match_whole_map_kernels() {
             let (epe, bad) = stats.unwrap();
             let (want_epe, want_bad) = sums.mean_and_bad_fraction().unwrap();
             // Pieces sum in a different order: f32 partial sums agree to rounding.
-            assert!((epe - want_epe).abs() < 1e-5 * want_epe, "{epe} vs {want_epe}");
+            assert!(
+                (epe - want_epe).abs() < 1e-5 * want_epe,
+                "{epe} vs {want_epe}"
+            );
             assert!((bad - want_bad).abs() < 1e-12);
             let mut depth = vec![0u16; w.div_ceil(stride) * h.div_ceil(stride)];
             maps.depth_u16(&disparity, w, stride, 12.5, 1000.0, &mut depth)
