@@ -723,6 +723,11 @@ fn category(v: i32) -> u32 {
 /// Bytes one block can add to the scan, with room for the 8-byte store that follows the last
 /// code: at most 11 + 11 bits of DC and 63 x (16 + 10) bits of AC codes, under 216 bytes.
 const BLOCK_MAX_BYTES: usize = 256;
+/// The part of the scan buffer a block is coded into: positions below [`BLOCK_MAX_BYTES`] and
+/// the 8-byte store at each. Indexing it at `pos % BLOCK_MAX_BYTES` (which is `pos`) needs no
+/// bounds check.
+const WINDOW_BYTES: usize = BLOCK_MAX_BYTES + 8;
+type Window = [u8; WINDOW_BYTES];
 
 /// MSB-first bit packer writing the entropy-coded scan into a scratch buffer, without byte
 /// stuffing ([`stuff_bytes`] inserts it when the scan is copied into the file).
@@ -746,14 +751,15 @@ struct Bits {
 }
 
 impl Bits {
-    /// Appends the low `len` (1..=32) bits of `bits` and stores the whole bytes at `buf[*pos..]`,
-    /// which must have 8 bytes of room.
+    /// Appends the low `len` (1..=32) bits of `bits` and stores the whole bytes at
+    /// `window[*pos..]` (`*pos` < [`BLOCK_MAX_BYTES`]).
     #[inline(always)]
-    fn put(&mut self, buf: &mut [u8], pos: &mut usize, bits: u32, len: u32) {
+    fn put(&mut self, window: &mut Window, pos: &mut usize, bits: u32, len: u32) {
         // `count` < 8 and 1 <= `len` <= 32: the shift is in 25..=63.
         self.acc |= u64::from(bits) << (64 - self.count - len);
         self.count += len;
-        buf[*pos..*pos + 8].copy_from_slice(&self.acc.to_be_bytes());
+        let at = *pos % BLOCK_MAX_BYTES;
+        window[at..at + 8].copy_from_slice(&self.acc.to_be_bytes());
         let whole = self.count / 8;
         *pos += whole as usize;
         // `whole` <= 4: the shift stays below 64.
@@ -765,7 +771,7 @@ impl Bits {
     #[inline(always)]
     fn code_and_value(
         &mut self,
-        buf: &mut [u8],
+        buf: &mut Window,
         pos: &mut usize,
         codes: &HuffmanCodes,
         symbol: usize,
@@ -798,13 +804,9 @@ impl<'a> BitWriter<'a> {
     /// Huffman-codes one quantised block (zig-zag order); `dc_pred` is the component's last DC.
     #[inline(always)]
     fn block(&mut self, zz: &[i32; 64], dc_pred: &mut i32, tables: &ComponentTables) {
-        if self.buf.len() < self.pos + BLOCK_MAX_BYTES {
-            let grown = (2 * self.buf.len()).max(self.pos + BLOCK_MAX_BYTES);
-            self.buf.resize(grown, 0);
-        }
-        let buf = self.buf.as_mut_slice();
-        let mut pos = self.pos;
         let mut bits = self.bits;
+        let buf = self.window();
+        let mut pos = 0;
         let diff = zz[0] - *dc_pred;
         *dc_pred = zz[0];
         let size = category(diff);
@@ -847,18 +849,29 @@ impl<'a> BitWriter<'a> {
             );
         }
         self.bits = bits;
-        self.pos = pos;
+        self.pos += pos;
+    }
+
+    /// The buffer from the current position, grown to hold a block.
+    #[inline(always)]
+    fn window(&mut self) -> &mut Window {
+        if self.buf.len() < self.pos + WINDOW_BYTES {
+            let grown = (2 * self.buf.len()).max(self.pos + WINDOW_BYTES);
+            self.buf.resize(grown, 0);
+        }
+        self.buf[self.pos..]
+            .first_chunk_mut::<WINDOW_BYTES>()
+            .expect("the scan buffer was just grown to hold a block")
     }
 
     /// Pads the last byte with ones and appends the scan, byte-stuffed, to `out`.
     fn finish(mut self, out: &mut Vec<u8>) {
         if self.bits.count > 0 {
-            if self.buf.len() < self.pos + 8 {
-                self.buf.resize(self.pos + 8, 0);
-            }
             let pad = 8 - self.bits.count;
-            self.bits
-                .put(self.buf.as_mut_slice(), &mut self.pos, (1 << pad) - 1, pad);
+            let mut bits = self.bits;
+            let mut pos = 0;
+            bits.put(self.window(), &mut pos, (1 << pad) - 1, pad);
+            self.pos += pos;
         }
         stuff_bytes(&self.buf[..self.pos], out);
     }
