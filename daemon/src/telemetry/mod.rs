@@ -243,6 +243,13 @@ pub struct RerunArgs {
     /// frames up to that much later), 8 for `connect` and `spawn`, where a viewer watches.
     #[arg(long, value_name = "MS", value_parser = clap::value_parser!(u64).range(1..=10_000))]
     pub rerun_flush_ms: Option<u64>,
+    /// End a `save` file with Rerun's footer: a manifest of every chunk, which Rerun's tools use
+    /// for random access. Off by default: the manifest keeps metadata of every chunk in memory
+    /// for as long as the recording runs (it grows without bound in a long-running daemon) and
+    /// costs about 0.3 ms of CPU per 640x480 frame; `rerun rrd optimize in.rrd > out.rrd` adds
+    /// one to a finished file.
+    #[arg(long)]
+    pub rerun_file_footer: bool,
 }
 
 impl Default for RerunArgs {
@@ -259,6 +266,7 @@ impl Default for RerunArgs {
             rerun_depth_stride: 2,
             rerun_compression: Compression::Off,
             rerun_flush_ms: None,
+            rerun_file_footer: false,
         }
     }
 }
@@ -587,6 +595,7 @@ impl Telemetry {
         let mode = args.rerun.clone();
         let compression = args.rerun_compression;
         let flush_ms = args.rerun_flush_ms;
+        let file_footer = args.rerun_file_footer;
         let thread_shared = shared.clone();
         logger::reuse_freed_memory();
         // The recording is opened on the logging thread after its priority is
@@ -600,6 +609,7 @@ impl Telemetry {
                     memory_limit,
                     compression,
                     flush_ms,
+                    file_footer,
                     application_id,
                 ) {
                     Ok((rec, viewer_url)) => {
@@ -710,12 +720,14 @@ impl Drop for Telemetry {
 }
 
 /// The recording for `mode` with its sink (ours for `--rerun-compression off`, Rerun's for
-/// `lz4`), and the address viewers connect to when this process serves them.
+/// `lz4`; a `save` file ends with the chunk manifest only if `file_footer`), and the address
+/// viewers connect to when this process serves them.
 fn open_recording(
     mode: &RerunMode,
     memory_limit: Option<rerun::MemoryLimit>,
     compression: Compression,
     flush_ms: Option<u64>,
+    file_footer: bool,
     application_id: &'static str,
 ) -> Result<(rerun::RecordingStream, Option<String>), TelemetryError> {
     let watched = matches!(mode, RerunMode::Connect(_) | RerunMode::Spawn);
@@ -779,9 +791,16 @@ fn open_recording(
             };
             return Ok((rec, Some(url)));
         }
-        (RerunMode::Save(path), Compression::Lz4) => builder.save(path).map_err(wrap),
+        (RerunMode::Save(path), Compression::Lz4) => {
+            let options = rerun::sink::FileSinkOptions {
+                write_footer: file_footer,
+            };
+            let sink = rerun::sink::FileSink::with_options(path, options)
+                .map_err(|source| wrap(source.into()))?;
+            with_sink(builder, Box::new(sink))
+        }
         (RerunMode::Save(path), Compression::Off) => {
-            let sink = rrd_file::UncompressedFileSink::create(path)?;
+            let sink = rrd_file::UncompressedFileSink::create(path, file_footer)?;
             with_sink(builder, Box::new(sink))
         }
     };

@@ -4,9 +4,10 @@
 //! out; on the daemon's per-frame maps (a 16-bit disparity, an 8-bit error map,
 //! a depth image) that compression costs about 2 ms of CPU per 640x480 frame,
 //! taken from inference when the engine keeps every core busy. This sink writes
-//! the same stream format (header, messages, footer with the chunk manifest)
-//! with compression off, which every Rerun 0.36 reader accepts; the file is
-//! larger (see `docs/rerun.md`); `rerun rrd optimize in.rrd > out.rrd` compacts and compresses it.
+//! the same stream format (header, messages, end marker, and on request the footer with the
+//! chunk manifest) with compression off, which every Rerun 0.36 reader accepts; the file is
+//! larger (see `docs/rerun.md`); `rerun rrd optimize in.rrd > out.rrd` compacts and compresses
+//! it and adds the manifest.
 
 use std::fs::File;
 use std::io::BufWriter;
@@ -73,7 +74,8 @@ enum Command {
 }
 
 /// Writes Rerun messages, uncompressed, to one `.rrd` file on a thread of its
-/// own (`scv-rrd-writer`). Dropping the sink writes the footer and closes the file.
+/// own (`scv-rrd-writer`). Dropping the sink ends the stream (with the footer, if asked for)
+/// and closes the file.
 pub struct UncompressedFileSink {
     /// `None` once dropping has begun.
     sender: Option<SyncSender<Command>>,
@@ -83,14 +85,15 @@ pub struct UncompressedFileSink {
 
 impl UncompressedFileSink {
     /// Creates (or truncates) `path`, writes the stream header and starts the writer thread.
+    /// With `footer`, the file ends with Rerun's chunk manifest (kept in memory until then).
     ///
     /// The thread inherits the caller's scheduling priority.
-    pub fn create(path: &Path) -> Result<Self, RrdFileError> {
+    pub fn create(path: &Path, footer: bool) -> Result<Self, RrdFileError> {
         let file = File::create(path).map_err(|source| RrdFileError::Create {
             path: path.to_owned(),
             source,
         })?;
-        let encoder = Encoder::new_eager(
+        let mut encoder = Encoder::new_eager(
             CrateVersion::LOCAL,
             EncodingOptions::PROTOBUF_UNCOMPRESSED,
             BufWriter::with_capacity(WRITE_BUFFER_BYTES, PausingFile(file)),
@@ -99,6 +102,9 @@ impl UncompressedFileSink {
             path: path.to_owned(),
             source,
         })?;
+        if !footer {
+            encoder.do_not_emit_footer();
+        }
         let (sender, receiver) = mpsc::sync_channel(QUEUE_MESSAGES);
         let thread_path = path.to_owned();
         let writer = std::thread::Builder::new()
@@ -117,7 +123,7 @@ impl UncompressedFileSink {
 }
 
 /// The writer thread: appends every message; after the first failure it says
-/// so once and discards the rest (the daemon goes on); at the end, the footer.
+/// so once and discards the rest (the daemon goes on); at the end, the end marker (and footer).
 fn write_messages(
     path: &Path,
     mut encoder: Encoder<BufWriter<PausingFile>>,
@@ -188,7 +194,7 @@ impl LogSink for UncompressedFileSink {
 
 impl Drop for UncompressedFileSink {
     fn drop(&mut self) {
-        // Closing the channel lets the writer drain it, write the footer and end.
+        // Closing the channel lets the writer drain it, end the stream and stop.
         self.sender.take();
         if let Some(writer) = self.writer.take() {
             writer.join().ok();

@@ -258,12 +258,34 @@ fn cadence() {
 
 #[test]
 fn save_writes_entities_and_timelines() {
-    save_writes_entities_and_timelines_with(Compression::Off);
+    save_writes_entities_and_timelines_with(Compression::Off, false);
 }
 
 #[test]
 fn save_with_lz4_writes_the_same_entities() {
-    save_writes_entities_and_timelines_with(Compression::Lz4);
+    save_writes_entities_and_timelines_with(Compression::Lz4, false);
+}
+
+#[test]
+fn save_with_a_footer_writes_the_chunk_manifest() {
+    save_writes_entities_and_timelines_with(Compression::Off, true);
+    save_writes_entities_and_timelines_with(Compression::Lz4, true);
+}
+
+/// The recording's manifest in the footer of the `.rrd` file at `path`, if it has a footer.
+fn recording_manifest(path: &Path) -> Option<rerun::external::re_log_encoding::RawRrdManifest> {
+    let file = std::fs::File::open(path).unwrap();
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .unwrap();
+    let footer = runtime
+        .block_on(rerun::external::re_log_encoding::read_rrd_footer(&file))
+        .unwrap()?;
+    footer
+        .manifests
+        .into_iter()
+        .find(|(id, _)| id.kind() == rerun::StoreKind::Recording)
+        .map(|(_, manifest)| manifest)
 }
 
 /// Frames logged by the recording tests: internals on frames 0 and 10.
@@ -289,11 +311,12 @@ fn log_every_frame(telemetry: &Telemetry) {
     }
 }
 
-fn save_writes_entities_and_timelines_with(compression: Compression) {
-    let path = temp_path(&format!("save-{compression:?}.rrd"));
+fn save_writes_entities_and_timelines_with(compression: Compression, footer: bool) {
+    let path = temp_path(&format!("save-{compression:?}-{footer}.rrd"));
     let telemetry = Telemetry::start(
         &RerunArgs {
             rerun_compression: compression,
+            rerun_file_footer: footer,
             ..args(RerunMode::Save(path.clone()))
         },
         "scvd test",
@@ -309,6 +332,12 @@ fn save_writes_entities_and_timelines_with(compression: Compression) {
     let (rows, timelines) = read_rrd(&path);
     // Once per logged frame, and once more at shutdown.
     check_recording(&rows, &timelines, FRAMES + 1);
+    let manifest = recording_manifest(&path);
+    assert_eq!(
+        manifest.is_some(),
+        footer,
+        "{compression:?}: footer asked for: {footer}"
+    );
 }
 
 /// The entities, timelines and row counts [`log_every_frame`] gives; `dropped_rows` is how
@@ -536,7 +565,7 @@ fn save_to_a_path_that_cannot_be_created_names_it() {
 fn a_full_disk_is_reported_and_logging_goes_on() {
     // Every write to /dev/full fails with ENOSPC: the sink says so (naming the file), drops
     // what follows, and the daemon side neither blocks nor fails.
-    let sink = rrd_file::UncompressedFileSink::create(Path::new("/dev/full")).unwrap();
+    let sink = rrd_file::UncompressedFileSink::create(Path::new("/dev/full"), false).unwrap();
     let err = rerun::sink::LogSink::flush_blocking(&sink, Duration::from_secs(10)).unwrap_err();
     assert!(err.to_string().contains("/dev/full"), "{err}");
     drop(sink);
