@@ -78,7 +78,7 @@ struct Args {
     /// Camera rate, frames/s: frames start on a fixed schedule instead of back to back.
     #[arg(long)]
     rate: Option<f64>,
-    /// Modes to compare (the first is the baseline): off, save, save-lz4, save-footer (with the chunk manifest), serve, or any
+    /// Modes to compare (the first is the baseline): off, save, save-lz4, save-no-footer (`--rerun-file-footer false`), serve, or any
     /// `--rerun` value; `burn-nice19`, `burn-idle` and `burn-normal` run with Rerun off beside
     /// a spinning thread of that scheduling class (see `--burn-percent`).
     #[arg(long, value_delimiter = ',', default_value = "off,save,serve")]
@@ -277,7 +277,7 @@ fn mode_args(
     };
     let rerun = match mode {
         "off" | "burn-nice19" | "burn-idle" | "burn-normal" => RerunMode::Off,
-        "save" | "save-lz4" | "save-footer" => {
+        "save" | "save-lz4" | "save-no-footer" => {
             RerunMode::Save(dir.join(format!("round{round}-{mode}.rrd")))
         }
         "serve" | "serve-lz4" => RerunMode::Serve {
@@ -291,7 +291,7 @@ fn mode_args(
         rerun_internals_every: args.internals_every,
         rerun_images_every: args.images_every,
         rerun_compression: compression,
-        rerun_file_footer: mode == "save-footer",
+        rerun_file_footer: mode != "save-no-footer",
         ..RerunArgs::default()
     })
 }

@@ -243,12 +243,12 @@ pub struct RerunArgs {
     /// frames up to that much later), 8 for `connect` and `spawn`, where a viewer watches.
     #[arg(long, value_name = "MS", value_parser = clap::value_parser!(u64).range(1..=10_000))]
     pub rerun_flush_ms: Option<u64>,
-    /// End a `save` file with Rerun's footer: a manifest of every chunk, which Rerun's tools use
-    /// for random access. Off by default: the manifest keeps metadata of every chunk in memory
-    /// for as long as the recording runs (it grows without bound in a long-running daemon) and
-    /// costs about 0.3 ms of CPU per 640x480 frame; `rerun rrd optimize in.rrd > out.rrd` adds
-    /// one to a finished file.
-    #[arg(long)]
+    /// End a `save` file with Rerun's footer, the manifest of every chunk: Rerun's tools use it
+    /// for random access, and `rerun rrd verify` requires it. The manifest keeps metadata of
+    /// every chunk in memory until the file is closed, so it grows for as long as the daemon
+    /// records; `false` leaves it out for recordings of many hours (then `rerun rrd optimize
+    /// in.rrd > out.rrd` adds one to the finished file).
+    #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
     pub rerun_file_footer: bool,
 }
 
@@ -266,7 +266,7 @@ impl Default for RerunArgs {
             rerun_depth_stride: 2,
             rerun_compression: Compression::Off,
             rerun_flush_ms: None,
-            rerun_file_footer: false,
+            rerun_file_footer: true,
         }
     }
 }

@@ -198,8 +198,11 @@ fn clap_flags_parse() {
         "50",
         "--rerun-file-compression",
         "lz4",
+        "--rerun-file-footer",
+        "false",
     ])
     .unwrap();
+    assert!(!cli.rerun.rerun_file_footer);
     assert_eq!(cli.rerun.rerun_flush_ms, Some(50));
     assert_eq!(cli.rerun.rerun_compression, Compression::Lz4);
     assert_eq!(cli.rerun.rerun, RerunMode::Save("out.rrd".into()));
@@ -225,6 +228,11 @@ fn clap_flags_parse() {
     assert!(Cli::try_parse_from(["scvd", "--rerun-flush-ms", "0"]).is_err());
     assert_eq!(defaults.rerun.rerun_flush_ms, None);
     assert_eq!(defaults.rerun.rerun_compression, Compression::Off);
+    assert!(defaults.rerun.rerun_file_footer);
+    assert_eq!(
+        RerunArgs::default().rerun_file_footer,
+        defaults.rerun.rerun_file_footer
+    );
 }
 
 #[test]
@@ -258,18 +266,18 @@ fn cadence() {
 
 #[test]
 fn save_writes_entities_and_timelines() {
-    save_writes_entities_and_timelines_with(Compression::Off, false);
+    save_writes_entities_and_timelines_with(Compression::Off, true);
 }
 
 #[test]
 fn save_with_lz4_writes_the_same_entities() {
-    save_writes_entities_and_timelines_with(Compression::Lz4, false);
+    save_writes_entities_and_timelines_with(Compression::Lz4, true);
 }
 
 #[test]
-fn save_with_a_footer_writes_the_chunk_manifest() {
-    save_writes_entities_and_timelines_with(Compression::Off, true);
-    save_writes_entities_and_timelines_with(Compression::Lz4, true);
+fn save_without_a_footer_leaves_the_chunk_manifest_out() {
+    save_writes_entities_and_timelines_with(Compression::Off, false);
+    save_writes_entities_and_timelines_with(Compression::Lz4, false);
 }
 
 /// The recording's manifest in the footer of the `.rrd` file at `path`, if it has a footer.
