@@ -340,12 +340,46 @@ fn save_writes_entities_and_timelines_with(compression: Compression, footer: boo
     let (rows, timelines) = read_rrd(&path);
     // Once per logged frame, and once more at shutdown.
     check_recording(&rows, &timelines, FRAMES + 1);
+    check_frame_times(&path);
     let manifest = recording_manifest(&path);
     assert_eq!(
         manifest.is_some(),
         footer,
         "{compression:?}: footer asked for: {footer}"
     );
+}
+
+/// Every row of every temporal chunk in the recording at `path` is on the `frame` and
+/// `capture_time` timelines at the time [`fill`] gave its frame (whether it went through
+/// Rerun's batcher or was logged as a chunk of its own).
+fn check_frame_times(path: &Path) {
+    let mut file = std::fs::File::open(path).unwrap();
+    let stores =
+        rerun::ChunkStore::from_rrd_reader(&rerun::ChunkStoreConfig::default(), &mut file).unwrap();
+    let mut checked = 0;
+    for (id, store) in &stores {
+        if id.kind() != rerun::StoreKind::Recording {
+            continue;
+        }
+        for chunk in store.iter_physical_chunks() {
+            let entity = chunk.entity_path().to_string();
+            if chunk.is_static() || entity.starts_with("/telemetry") {
+                continue;
+            }
+            let timelines = chunk.timelines();
+            let frame = timelines
+                .get(&rerun::TimelineName::from("frame"))
+                .unwrap_or_else(|| panic!("{entity}: no frame timeline"));
+            let capture = timelines
+                .get(&rerun::TimelineName::from("capture_time"))
+                .unwrap_or_else(|| panic!("{entity}: no capture_time timeline"));
+            for (&sequence, &nanos) in frame.times_raw().iter().zip(capture.times_raw()) {
+                assert_eq!(nanos, 5_000_000_000 + 33_000_000 * sequence, "{entity}");
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked > 0);
 }
 
 /// The entities, timelines and row counts [`log_every_frame`] gives; `dropped_rows` is how
