@@ -194,6 +194,26 @@ impl MapKernels {
     }
 }
 
+impl MapKernels {
+    /// Copies `src` into `dst` (equal lengths). On the vector tiers the stores are
+    /// non-temporal: the copy does not pull `dst` into this core's caches (nor read it first),
+    /// which makes handing a frame's buffers to another thread cheaper for the thread that
+    /// copies; the copy is complete and visible to other threads once this returns and the
+    /// buffer is handed over with the usual synchronisation (a channel, a mutex).
+    pub fn copy_f32(&self, src: &[f32], dst: &mut [f32]) -> Result<(), MapError> {
+        check_len("copy's destination", src.len(), dst.len())?;
+        crate::simd::stream_copy_f32(self.isa, src, dst);
+        Ok(())
+    }
+
+    /// As [`Self::copy_f32`], for bytes.
+    pub fn copy_u8(&self, src: &[u8], dst: &mut [u8]) -> Result<(), MapError> {
+        check_len("copy's destination", src.len(), dst.len())?;
+        crate::simd::stream_copy_u8(self.isa, src, dst);
+        Ok(())
+    }
+}
+
 fn check_len(what: &'static str, expected: usize, actual: usize) -> Result<(), MapError> {
     if expected == actual {
         Ok(())

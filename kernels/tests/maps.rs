@@ -1,4 +1,5 @@
-//! The map kernels on every ISA against per-pixel references written from their rules.
+//! The map kernels on every ISA against per-pixel references written from their rules, and the
+//! streaming copies against `copy_from_slice`.
 
 use scv_kernels::Isa;
 use scv_kernels::maps::{ErrorSums, MapError, MapKernels};
@@ -207,4 +208,65 @@ fn wrong_lengths_are_refused_with_what_was_wrong() {
         }
     );
     assert!(kernels.depth_u16(&[], 0, 1, 1.0, 1.0, &mut []).is_err());
+}
+
+#[test]
+fn streaming_copies_match_copy_from_slice_at_every_length_and_alignment() {
+    let bytes: Vec<u8> = (0..5000u32).map(|i| (i * 131 % 251) as u8).collect();
+    let floats = values(3000, 9, 100.0);
+    for isa in isas() {
+        let maps = MapKernels::with_isa(isa);
+        // Lengths around the 32- and 64-byte blocks, offsets that misalign source and
+        // destination differently, and a frame-sized copy.
+        let lengths = (0..200).chain([255, 256, 257, 1000, 4096, 4900]);
+        for len in lengths {
+            for (src_off, dst_off) in [(0, 0), (1, 0), (0, 3), (5, 17), (31, 1), (63, 62)] {
+                let src = &bytes[src_off..src_off + len];
+                let mut dst = vec![0xAAu8; len + 64];
+                maps.copy_u8(src, &mut dst[dst_off..dst_off + len]).unwrap();
+                assert_eq!(
+                    &dst[dst_off..dst_off + len],
+                    src,
+                    "{isa}: {len} bytes at +{src_off} -> +{dst_off}"
+                );
+                assert!(
+                    dst[..dst_off].iter().all(|&b| b == 0xAA),
+                    "{isa}: wrote before the destination"
+                );
+                assert!(
+                    dst[dst_off + len..].iter().all(|&b| b == 0xAA),
+                    "{isa}: wrote past the destination"
+                );
+            }
+        }
+        for (len, off) in [
+            (0, 0),
+            (1, 0),
+            (15, 1),
+            (16, 3),
+            (17, 7),
+            (1000, 5),
+            (2990, 9),
+        ] {
+            let src = &floats[off..off + len];
+            let mut dst = vec![0.0f32; len];
+            maps.copy_f32(src, &mut dst).unwrap();
+            // Bit for bit, NaNs included.
+            assert!(
+                src.iter()
+                    .zip(&dst)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{isa}: {len} f32"
+            );
+        }
+        assert_eq!(
+            maps.copy_f32(&floats[..4], &mut [0.0; 3]),
+            Err(MapError::Length {
+                what: "copy's destination",
+                expected: 4,
+                actual: 3
+            })
+        );
+        assert!(maps.copy_u8(&bytes[..2], &mut [0; 5]).is_err());
+    }
 }

@@ -240,6 +240,9 @@ struct RoundResult {
     logged: u64,
     /// Per timed frame: inference plus the hand-off to the logger.
     latencies: Vec<Duration>,
+    /// Per timed frame: the hand-off alone (`submit_frame`: the copy into a pooled record), on
+    /// the inference thread.
+    handoffs: Vec<Duration>,
 }
 
 fn load_model(args: &Args) -> anyhow::Result<(Arc<Model>, String)> {
@@ -375,7 +378,8 @@ fn main() -> anyhow::Result<()> {
                 .map(|fps| Duration::from_secs_f64(1.0 / fps.max(1e-3)));
             let mut run = |n: u64,
                            sequence: &mut u64,
-                           latencies: &mut Vec<Duration>|
+                           latencies: &mut Vec<Duration>,
+                           handoffs: &mut Vec<Duration>|
              -> anyhow::Result<Duration> {
                 let start = Instant::now();
                 let mut next = start;
@@ -416,6 +420,7 @@ fn main() -> anyhow::Result<()> {
                         &mut output,
                     )?;
                     if let Some(handle) = &handle {
+                        let handoff_start = Instant::now();
                         #[expect(clippy::cast_precision_loss, reason = "small integer")]
                         handle.submit_frame(&FrameView {
                             stream: "bench",
@@ -435,16 +440,18 @@ fn main() -> anyhow::Result<()> {
                             total: None,
                             calibration: (!args.no_calibration).then_some(calibration),
                         });
+                        handoffs.push(handoff_start.elapsed());
                     }
                     latencies.push(frame_start.elapsed());
                 }
                 Ok(start.elapsed())
             };
-            run(args.warmup, &mut sequence, &mut Vec::new())?;
+            run(args.warmup, &mut sequence, &mut Vec::new(), &mut Vec::new())?;
             let cpu_before = process_cpu_seconds();
             let logging_before = logging_threads_cpu_seconds();
             let mut latencies = Vec::with_capacity(usize::try_from(args.frames).unwrap_or(0));
-            let elapsed = run(args.frames, &mut sequence, &mut latencies)?;
+            let mut handoffs = Vec::with_capacity(latencies.capacity());
+            let elapsed = run(args.frames, &mut sequence, &mut latencies, &mut handoffs)?;
             let cpu = process_cpu_seconds() - cpu_before;
             let logging = logging_threads_cpu_seconds() - logging_before;
             #[expect(clippy::cast_precision_loss, reason = "small frame counts")]
@@ -470,6 +477,7 @@ fn main() -> anyhow::Result<()> {
                     dropped: stats.dropped,
                     logged: stats.logged,
                     latencies,
+                    handoffs,
                 });
             }
         }
@@ -536,10 +544,10 @@ fn main() -> anyhow::Result<()> {
         None => println!("frames back to back"),
     }
     println!(
-        "| mode | frames/s (median of {}) | vs {base} | vs {base}, paired by round: median (min .. max) | frame latency p50 / p99 ms (all rounds) | p50 vs {base} | CPU ms/frame (median) | extra CPU vs {base} | logging threads CPU ms/frame (median) | dropped / logged (all rounds) |",
+        "| mode | frames/s (median of {}) | vs {base} | vs {base}, paired by round: median (min .. max) | frame latency p50 / p99 ms (all rounds) | p50 vs {base} | CPU ms/frame (median) | extra CPU vs {base} | logging threads CPU ms/frame (median) | hand-off p50 µs | dropped / logged (all rounds) |",
         args.rounds
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for (((((mode, fps), cpu), logging), rounds), (paired, lo, hi)) in args
         .modes
         .iter()
@@ -552,8 +560,14 @@ fn main() -> anyhow::Result<()> {
         let dropped: u64 = rounds.iter().map(|r| r.dropped).sum();
         let logged: u64 = rounds.iter().map(|r| r.logged).sum();
         let (p50, p99) = (percentile(rounds, 0.5), percentile(rounds, 0.99));
+        let mut handoffs: Vec<f64> = rounds
+            .iter()
+            .flat_map(|r| r.handoffs.iter().map(|d| d.as_secs_f64() * 1e6))
+            .collect();
+        handoffs.sort_by(f64::total_cmp);
+        let handoff = handoffs.get(handoffs.len() / 2).copied().unwrap_or(0.0);
         println!(
-            "| {mode} | {fps:.2} | {:+.1}% | {paired:+.1}% ({lo:+.1} .. {hi:+.1}) | {p50:.1} / {p99:.1} | {:+.1}% | {cpu:.0} | {:+.1}% | {logging:.1} | {dropped} / {logged} |",
+            "| {mode} | {fps:.2} | {:+.1}% | {paired:+.1}% ({lo:+.1} .. {hi:+.1}) | {p50:.1} / {p99:.1} | {:+.1}% | {cpu:.0} | {:+.1}% | {logging:.1} | {handoff:.0} | {dropped} / {logged} |",
             (fps / base_fps - 1.0) * 100.0,
             (p50 / base_p50 - 1.0) * 100.0,
             (cpu / base_cpu - 1.0) * 100.0,

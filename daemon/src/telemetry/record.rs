@@ -2,12 +2,24 @@
 //! buffers that are reused from frame to frame.
 //!
 //! The inference side fills a record with plain copies (`set_*` methods that
-//! `clear()` and `extend_from_slice`, so once a record has seen a frame of a
-//! size it never allocates again for that size) and hands it to
+//! copy into buffers kept at the last frame's size, with the kernels' streaming
+//! copy: non-temporal stores that leave the inference core's caches alone; once
+//! a record has seen a frame of a size it never allocates again for that size)
+//! and hands it to
 //! [`super::Telemetry::submit`]. All conversion (JPEG, quantisation,
 //! confidence, depth, point clouds) happens on the `scv-rerun` thread.
 
 use std::time::Duration;
+
+use scv_kernels::maps::MapKernels;
+
+/// Gives `buf` exactly `len` elements: nothing to do when a frame has the size of the last one
+/// (the usual case), so the copy that follows writes the buffer only once.
+fn fit<T: Copy + Default>(buf: &mut Vec<T>, len: usize) {
+    if buf.len() != len {
+        buf.resize(len, T::default());
+    }
+}
 
 /// Why a record could not take a buffer.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
@@ -79,12 +91,17 @@ impl Image8 {
                 actual: bytes.len(),
             });
         }
-        self.data.clear();
+        let copier = MapKernels::new();
+        fit(&mut self.data, row * height);
         if row_stride_bytes == row {
-            self.data.extend_from_slice(&bytes[..needed]);
+            copier.copy_u8(&bytes[..needed], &mut self.data).ok();
         } else {
-            for line in bytes.chunks(row_stride_bytes).take(height) {
-                self.data.extend_from_slice(&line[..row]);
+            for (line, out) in bytes
+                .chunks(row_stride_bytes)
+                .zip(self.data.chunks_exact_mut(row))
+            {
+                // Whole rows on both sides: the lengths agree.
+                copier.copy_u8(&line[..row], out).ok();
             }
         }
         self.width = width;
@@ -138,8 +155,9 @@ impl Planes {
                 actual: values.len(),
             });
         };
-        self.data.clear();
-        self.data.extend_from_slice(values);
+        fit(&mut self.data, needed);
+        // Equal lengths, which is all the copy checks.
+        MapKernels::new().copy_f32(values, &mut self.data).ok();
         self.dims = dims;
         self.present = true;
         Ok(())

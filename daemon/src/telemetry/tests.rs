@@ -995,3 +995,39 @@ fn input_images_are_jpeg_by_default_and_exact_pixels_with_the_raw_codec() {
         assert!(!components.contains(not), "{codec:?}: {components:?}");
     }
 }
+
+#[test]
+fn records_copy_strided_images_and_follow_size_changes() {
+    let mut image = super::record::Image8::default();
+    // 5x3 RGB rows of 15 bytes in a stride of 19; then a smaller and a larger packed image.
+    let strided: Vec<u8> = (0..19 * 2 + 15).map(|i| i as u8).collect();
+    image.set(&strided, 5, 3, 19, ImageFormat::Rgb8).unwrap();
+    let (data, w, h, format) = image.get().unwrap();
+    assert_eq!((w, h, format), (5, 3, ImageFormat::Rgb8));
+    let expected: Vec<u8> = (0..3)
+        .flat_map(|r| (r * 19..r * 19 + 15).map(|i| i as u8))
+        .collect();
+    assert_eq!(data, expected.as_slice());
+    for (w, h) in [(2, 2), (640, 480), (3, 1)] {
+        let packed: Vec<u8> = (0..w * h).map(|i| (i * 7) as u8).collect();
+        image.set(&packed, w, h, w, ImageFormat::Gray8).unwrap();
+        assert_eq!(image.get().unwrap().0, packed.as_slice(), "{w}x{h}");
+    }
+    // A stride shorter than a row, or too few bytes, is refused and names the problem.
+    assert!(image.set(&strided, 5, 3, 14, ImageFormat::Rgb8).is_err());
+    assert!(
+        image
+            .set(&strided[..40], 5, 3, 19, ImageFormat::Rgb8)
+            .is_err()
+    );
+
+    let mut planes = super::record::Planes::default();
+    for (p, h, w) in [(1, 4, 5), (2, 3, 3), (1, 480, 640), (1, 4, 5)] {
+        let values: Vec<f32> = (0..p * h * w).map(|i| i as f32 * 0.5 - 3.0).collect();
+        planes.set(p, h, w, &values).unwrap();
+        let (dims, got) = planes.get().unwrap();
+        assert_eq!(dims, [p, h, w]);
+        assert_eq!(got, values.as_slice());
+    }
+    assert!(planes.set(2, 2, 2, &[0.0; 7]).is_err());
+}

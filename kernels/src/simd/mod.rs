@@ -2107,6 +2107,35 @@ pub(crate) fn jpeg_block(
     }
 }
 
+/// `dst.copy_from_slice(src)` (equal lengths, checked by the caller) with the non-temporal
+/// stores of `isa` where it has them.
+pub(crate) fn stream_copy_u8(isa: Isa, src: &[u8], dst: &mut [u8]) {
+    assert_eq!(src.len(), dst.len(), "stream copy of unequal lengths");
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma | Isa::Avx512 if isa.is_available() => x86::stream_copy(isa, src, dst),
+        _ => dst.copy_from_slice(src),
+    }
+}
+
+/// As [`stream_copy_u8`], for f32.
+pub(crate) fn stream_copy_f32(isa: Isa, src: &[f32], dst: &mut [f32]) {
+    assert_eq!(src.len(), dst.len(), "stream copy of unequal lengths");
+    // SAFETY: f32 has no padding and every byte pattern is a valid u8 (and the bytes written
+    // back are those of valid f32 values); the byte views cover exactly the two slices, which
+    // cannot overlap (`dst` is borrowed mutably).
+    let (src_bytes, dst_bytes) = unsafe {
+        (
+            std::slice::from_raw_parts(src.as_ptr().cast::<u8>(), std::mem::size_of_val(src)),
+            std::slice::from_raw_parts_mut(
+                dst.as_mut_ptr().cast::<u8>(),
+                std::mem::size_of_val(dst),
+            ),
+        )
+    };
+    stream_copy_u8(isa, src_bytes, dst_bytes);
+}
+
 /// One map computation (`crate::maps`) with the given ISA's compilation of its loops.
 pub(crate) fn map_job(isa: Isa, job: &mut crate::maps::MapJob<'_>) {
     match isa {

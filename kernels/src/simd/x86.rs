@@ -572,6 +572,59 @@ impl crate::jpeg::BlockTransform for Avx2 {
     }
 }
 
+/// Copies with 32-byte non-temporal stores, from the first 32-byte boundary of `dst`.
+#[target_feature(enable = "avx2")]
+fn stream_copy_avx2_tf(src: &[u8], dst: &mut [u8]) {
+    let len = src.len().min(dst.len());
+    let head = dst.as_ptr().align_offset(32).min(len);
+    dst[..head].copy_from_slice(&src[..head]);
+    let body = (len - head) / 32 * 32;
+    // SAFETY: `head + body <= len`, so every 32-byte load and store is inside `src` and `dst`;
+    // `dst + head` is 32-byte aligned (as `_mm256_stream_si256` requires) and each step keeps
+    // it so. The fence orders the non-temporal stores before whatever publishes the buffer.
+    unsafe {
+        let (s, d) = (src.as_ptr().add(head), dst.as_mut_ptr().add(head));
+        for i in (0..body).step_by(32) {
+            let v = _mm256_loadu_si256(s.add(i).cast());
+            _mm256_stream_si256(d.add(i).cast(), v);
+        }
+        _mm_sfence();
+    }
+    dst[head + body..len].copy_from_slice(&src[head + body..len]);
+}
+
+/// Copies with 64-byte non-temporal stores, from the first 64-byte boundary of `dst`.
+#[target_feature(enable = "avx512f")]
+fn stream_copy_avx512_tf(src: &[u8], dst: &mut [u8]) {
+    let len = src.len().min(dst.len());
+    let head = dst.as_ptr().align_offset(64).min(len);
+    dst[..head].copy_from_slice(&src[..head]);
+    let body = (len - head) / 64 * 64;
+    // SAFETY: `head + body <= len`, so every 64-byte load and store is inside `src` and `dst`;
+    // `dst + head` is 64-byte aligned (as `_mm512_stream_si512` requires) and each step keeps
+    // it so. The fence orders the non-temporal stores before whatever publishes the buffer.
+    unsafe {
+        let (s, d) = (src.as_ptr().add(head), dst.as_mut_ptr().add(head));
+        for i in (0..body).step_by(64) {
+            let v = _mm512_loadu_si512(s.add(i).cast());
+            _mm512_stream_si512(d.add(i).cast(), v);
+        }
+        _mm_sfence();
+    }
+    dst[head + body..len].copy_from_slice(&src[head + body..len]);
+}
+
+/// A copy with `isa`'s non-temporal stores (which the caller checked is available).
+pub(super) fn stream_copy(isa: Isa, src: &[u8], dst: &mut [u8]) {
+    match isa {
+        // SAFETY: the caller checked `isa.is_available()`.
+        Isa::Avx512 => unsafe { stream_copy_avx512_tf(src, dst) },
+        // SAFETY: the caller checked `isa.is_available()`.
+        Isa::Avx2Fma => unsafe { stream_copy_avx2_tf(src, dst) },
+        Isa::Scalar => dst.copy_from_slice(src),
+    }
+}
+
 #[target_feature(enable = "avx2,fma")]
 fn map_job_avx2_tf(job: &mut crate::maps::MapJob<'_>) {
     crate::maps::run_job(job);
