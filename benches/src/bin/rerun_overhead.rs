@@ -89,6 +89,9 @@ struct Args {
     /// Leave the calibration out: no depth image, no point cloud.
     #[arg(long)]
     no_calibration: bool,
+    /// `--rerun-flush-ms` for every mode (default: the daemon's, 200 ms for save and serve).
+    #[arg(long)]
+    flush_ms: Option<u64>,
     /// CPU the `burn-*` modes' thread takes: this percentage of one core in every 20 ms
     /// (when it gets the core).
     #[arg(long, default_value_t = 25.0)]
@@ -294,6 +297,7 @@ fn mode_args(
         rerun_internals_every: args.internals_every,
         rerun_images_every: args.images_every,
         rerun_compression: compression,
+        rerun_flush_ms: args.flush_ms,
         rerun_file_footer: mode != "save-no-footer",
         ..RerunArgs::default()
     })

@@ -38,10 +38,12 @@ pub use record::{Calibration, FrameRecord};
 pub const DEFAULT_PORT: u16 = 9876;
 /// Default URL for `--rerun connect`.
 pub const DEFAULT_CONNECT_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
-/// Rerun's batching time where no viewer is known to watch (`save`, `serve`): Rerun's own
-/// default for files. Fewer, larger messages; `serve` measured about 2 ms less CPU per 640x480
-/// frame than with 8 ms (docs/rerun.md).
-const UNWATCHED_FLUSH_MS: u64 = 200;
+/// Rerun's batching time where no viewer is known to watch (`save`, `serve`). Every entity's
+/// rows leave as one chunk per batch (or once an entity holds 2 MiB), and each chunk costs
+/// Rerun's encoder and writer a fixed amount: at 640x480 the logging threads measured about
+/// 7 ms per frame at 200 ms (Rerun's file default), 5.3-6.1 at 500 and 5.3-5.7 at 1000, with
+/// no gain beyond (docs/rerun.md). A viewer attached to `serve` sees a frame up to this late.
+const UNWATCHED_FLUSH_MS: u64 = 1000;
 /// Rerun's batching time towards a viewer (`connect`, `spawn`): Rerun's own for live streams.
 const WATCHED_FLUSH_MS: u64 = 8;
 
@@ -237,10 +239,11 @@ pub struct RerunArgs {
     /// `save`, `serve`, `connect` and `spawn`.
     #[arg(long, alias = "rerun-file-compression", value_enum, value_name = "CODEC", default_value_t = Compression::Off)]
     pub rerun_compression: Compression,
-    /// How long Rerun gathers logged rows before sending them on, in ms (a batch also leaves
-    /// once it holds 2 MiB). Default: 200 for `save` and `serve` (fewer, larger messages:
-    /// about 2 ms less CPU per 640x480 frame for `serve`; a viewer attached to `serve` sees
-    /// frames up to that much later), 8 for `connect` and `spawn`, where a viewer watches.
+    /// How long Rerun gathers logged rows before sending them on, in ms (an entity's rows also
+    /// leave once they hold 2 MiB). Default: 1000 for `save` and `serve` (fewer chunks: about
+    /// 1.5 ms less CPU per 640x480 frame than 200 ms; a viewer attached to `serve` sees frames
+    /// up to a second late, and a killed daemon's file lacks up to the last second), 8 for
+    /// `connect` and `spawn`, where a viewer watches.
     #[arg(long, value_name = "MS", value_parser = clap::value_parser!(u64).range(1..=10_000))]
     pub rerun_flush_ms: Option<u64>,
     /// End a `save` file with Rerun's footer, the manifest of every chunk: Rerun's tools use it
