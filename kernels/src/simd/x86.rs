@@ -572,46 +572,46 @@ impl crate::jpeg::BlockTransform for Avx2 {
     }
 }
 
-/// Copies with 32-byte non-temporal stores, from the first 32-byte boundary of `dst`.
-#[target_feature(enable = "avx2")]
-fn stream_copy_avx2_tf(src: &[u8], dst: &mut [u8]) {
+/// Copies `src` into `dst` (the shorter length): plain copies up to the first `BLOCK`-byte
+/// boundary of `dst` and after the last whole block, `stream_block(src, dst)` for each
+/// `BLOCK`-byte block in between (an unaligned load and an aligned non-temporal store), then a
+/// store fence, which orders those stores before whatever publishes the buffer.
+#[inline(always)]
+fn stream_copy_blocks<const BLOCK: usize>(
+    src: &[u8],
+    dst: &mut [u8],
+    stream_block: impl Fn(*const u8, *mut u8),
+) {
     let len = src.len().min(dst.len());
-    let head = dst.as_ptr().align_offset(32).min(len);
+    let head = dst.as_ptr().align_offset(BLOCK).min(len);
     dst[..head].copy_from_slice(&src[..head]);
-    let body = (len - head) / 32 * 32;
-    // SAFETY: `head + body <= len`, so every 32-byte load and store is inside `src` and `dst`;
-    // `dst + head` is 32-byte aligned (as `_mm256_stream_si256` requires) and each step keeps
-    // it so. The fence orders the non-temporal stores before whatever publishes the buffer.
-    unsafe {
-        let (s, d) = (src.as_ptr().add(head), dst.as_mut_ptr().add(head));
-        for i in (0..body).step_by(32) {
-            let v = _mm256_loadu_si256(s.add(i).cast());
-            _mm256_stream_si256(d.add(i).cast(), v);
-        }
-        _mm_sfence();
+    let body = (len - head) / BLOCK * BLOCK;
+    let (s, d) = (src[head..].as_ptr(), dst[head..].as_mut_ptr());
+    for offset in (0..body).step_by(BLOCK) {
+        // SAFETY: `head + body <= len`, so the block at `offset` lies inside both slices.
+        stream_block(unsafe { s.add(offset) }, unsafe { d.add(offset) });
     }
+    // SAFETY: SSE is part of x86-64.
+    unsafe { _mm_sfence() };
     dst[head + body..len].copy_from_slice(&src[head + body..len]);
 }
 
-/// Copies with 64-byte non-temporal stores, from the first 64-byte boundary of `dst`.
+#[target_feature(enable = "avx2")]
+fn stream_copy_avx2_tf(src: &[u8], dst: &mut [u8]) {
+    // SAFETY: `stream_copy_blocks` passes 32 readable bytes at `s` and 32 writable bytes at
+    // `d`, 32-byte aligned (as `_mm256_stream_si256` requires); AVX2 is enabled here.
+    stream_copy_blocks::<32>(src, dst, |s, d| unsafe {
+        _mm256_stream_si256(d.cast(), _mm256_loadu_si256(s.cast()));
+    });
+}
+
 #[target_feature(enable = "avx512f")]
 fn stream_copy_avx512_tf(src: &[u8], dst: &mut [u8]) {
-    let len = src.len().min(dst.len());
-    let head = dst.as_ptr().align_offset(64).min(len);
-    dst[..head].copy_from_slice(&src[..head]);
-    let body = (len - head) / 64 * 64;
-    // SAFETY: `head + body <= len`, so every 64-byte load and store is inside `src` and `dst`;
-    // `dst + head` is 64-byte aligned (as `_mm512_stream_si512` requires) and each step keeps
-    // it so. The fence orders the non-temporal stores before whatever publishes the buffer.
-    unsafe {
-        let (s, d) = (src.as_ptr().add(head), dst.as_mut_ptr().add(head));
-        for i in (0..body).step_by(64) {
-            let v = _mm512_loadu_si512(s.add(i).cast());
-            _mm512_stream_si512(d.add(i).cast(), v);
-        }
-        _mm_sfence();
-    }
-    dst[head + body..len].copy_from_slice(&src[head + body..len]);
+    // SAFETY: `stream_copy_blocks` passes 64 readable bytes at `s` and 64 writable bytes at
+    // `d`, 64-byte aligned (as `_mm512_stream_si512` requires); AVX-512F is enabled here.
+    stream_copy_blocks::<64>(src, dst, |s, d| unsafe {
+        _mm512_stream_si512(d.cast(), _mm512_loadu_si512(s.cast()));
+    });
 }
 
 /// A copy with `isa`'s non-temporal stores (which the caller checked is available).
