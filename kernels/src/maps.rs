@@ -1,6 +1,7 @@
 //! Per-pixel maps for visualising a disparity: quantised disparity, depth from disparity,
 //! and the error against a ground truth, with the same per-ISA compilation as the network's
-//! kernels (the daemon logs these maps every frame).
+//! kernels (the daemon logs these maps every frame); and the streaming copy the daemon hands
+//! each frame's buffers to its logger with.
 //!
 //! Every function takes its output slice from the caller and checks the lengths; the values
 //! follow the rules written on each function, identically on every ISA (the tests compare
@@ -192,9 +193,7 @@ impl MapKernels {
         crate::simd::map_job(self.isa, &mut job);
         Ok(sums)
     }
-}
 
-impl MapKernels {
     /// Copies `src` into `dst` (equal lengths). On the vector tiers the stores are
     /// non-temporal: the copy does not pull `dst` into this core's caches (nor read it first),
     /// which makes handing a frame's buffers to another thread cheaper for the thread that

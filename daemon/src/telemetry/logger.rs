@@ -362,7 +362,7 @@ impl Logger {
             focal_baseline: c.focal_length_px * c.baseline_meters,
         });
         // One pass over the disparity for all its maps: each piece is read from memory once.
-        let maps = frame_maps(&self.maps, disparity, width, truth, depth);
+        let maps = frame_maps(&self.maps, disparity, width, true, truth, depth);
 
         self.log(
             &format!("{root}/output/disparity"),
@@ -372,8 +372,8 @@ impl Logger {
                 .with_depth_range([0.0, f64::from(max_disparity * DISPARITY_STEPS_PER_PX)]),
         );
 
-        if let Some((error, stats)) = maps.error {
-            self.log_errors(root, error, stats, resolution);
+        if let Some(error) = maps.error {
+            self.log_errors(root, error, resolution);
         } else if let Some(state) = self.streams.get_mut(&record.stream) {
             let truth = state.pending_truth.iter().position(|k| {
                 k.sequence == record.sequence && (k.width, k.height) == (width, height)
@@ -390,7 +390,8 @@ impl Logger {
             }
         }
 
-        let (Some(calibration), Some(depth_mm)) = (calibration, maps.depth) else {
+        let (Some(calibration), Some(request), Some(depth_mm)) = (calibration, depth, maps.depth)
+        else {
             return;
         };
         let pinhole_path = format!("{root}/scene/camera");
@@ -408,7 +409,7 @@ impl Logger {
                 &depth_pinhole(&calibration, stride, depth_width, depth_height),
             );
         }
-        let focal_baseline = calibration.focal_length_px * calibration.baseline_meters;
+        let focal_baseline = request.focal_baseline;
         let far_mm = (f64::from(focal_baseline) / 2.0).min(65.0) * f64::from(DEPTH_STEPS_PER_METER);
         self.log(
             &format!("{pinhole_path}/depth"),
@@ -436,17 +437,10 @@ impl Logger {
     }
 
     fn log_error_map(&self, root: &str, disparity: &[f32], gt: &[f32], resolution: [u32; 2]) {
-        let (error, stats) = error_map(&self.maps, disparity, gt);
-        self.log_errors(root, error, stats, resolution);
+        self.log_errors(root, error_map(&self.maps, disparity, gt), resolution);
     }
 
-    fn log_errors(
-        &self,
-        root: &str,
-        error: Vec<u8>,
-        stats: Option<(f64, f64)>,
-        resolution: [u32; 2],
-    ) {
+    fn log_errors(&self, root: &str, (error, stats): ErrorMap, resolution: [u32; 2]) {
         self.log(
             &format!("{root}/output/error"),
             &rerun::DepthImage::from_data_type_and_bytes(error, resolution, ChannelDatatype::U8)
@@ -679,23 +673,25 @@ pub(super) struct DepthRequest {
 /// ([`error_map`]).
 pub(super) type ErrorMap = (Vec<u8>, Option<(f64, f64)>);
 
-/// The maps of one frame's disparity: its quantisation to u16 in 1/256 px
-/// (`MapKernels::quantize_u16`: non-finite and negative values become 0, large ones saturate), the error map
-/// and its statistics when ground truth is given ([`error_map`]), and depth when asked
-/// ([`depth_image`]).
+/// The maps of one frame's disparity, each when asked for (else empty or `None`): its
+/// quantisation to u16 in 1/256 px (`MapKernels::quantize_u16`: non-finite and negative values
+/// become 0, large ones saturate), the error map and its statistics against a ground truth,
+/// and a depth image.
 pub(super) struct FrameMaps {
     pub disparity: Vec<u16>,
     pub error: Option<ErrorMap>,
     pub depth: Option<Vec<u16>>,
 }
 
-/// [`FrameMaps`] of a `width`-wide disparity map in one pass of pieces of rows (a multiple of
-/// the depth stride), each read from memory once for all the maps while it is in cache, with a
-/// [`pause`] after each piece. The same values as the three functions called one by one.
+/// [`FrameMaps`] of a `width`-wide disparity map (the quantised disparity if `quantize`, the
+/// error map against `truth`, the depth of `depth`) in one pass of pieces of rows (a multiple
+/// of the depth stride), each read from memory once for all the maps while it is in cache,
+/// with a [`pause`] after each piece: the same values as the whole-map kernels.
 pub(super) fn frame_maps(
     maps: &MapKernels,
     disparity: &[f32],
     width: usize,
+    quantize: bool,
     truth: Option<&[f32]>,
     depth: Option<DepthRequest>,
 ) -> FrameMaps {
@@ -705,7 +701,11 @@ pub(super) fn frame_maps(
     let truth = truth.filter(|gt| gt.len() >= disparity.len());
     let stride = depth.map_or(1, |d| d.stride.max(1));
     let depth_width = width.div_ceil(stride);
-    let mut quantized = vec![0u16; disparity.len()];
+    let mut quantized = if quantize {
+        vec![0u16; disparity.len()]
+    } else {
+        Vec::new()
+    };
     let mut error = truth.map(|_| vec![0u8; disparity.len()]);
     let mut depth_mm = depth.map(|_| vec![0u16; depth_width * height.div_ceil(stride)]);
     let mut sums = scv_kernels::maps::ErrorSums::default();
@@ -715,8 +715,10 @@ pub(super) fn frame_maps(
         let start = index * piece;
         let range = start..start + rows.len();
         // Equal lengths (and whole rows for depth): all the kernels check.
-        maps.quantize_u16(rows, DISPARITY_STEPS_PER_PX, &mut quantized[range.clone()])
-            .ok();
+        if quantize {
+            maps.quantize_u16(rows, DISPARITY_STEPS_PER_PX, &mut quantized[range.clone()])
+                .ok();
+        }
         if let (Some(error), Some(gt)) = (error.as_mut(), truth)
             && let Ok(part) = maps.error_u8(
                 rows,
@@ -760,7 +762,7 @@ fn blob<T: rerun::external::arrow::datatypes::ArrowNativeType>(
 }
 
 /// Depth in millimetres of every `stride`-th pixel in x and y of a `width`-wide disparity map
-/// (`MapKernels::depth_u16`; 0 is unknown), in pieces of rows with a [`pause`] between them.
+/// (`MapKernels::depth_u16`; 0 is unknown), through [`frame_maps`].
 pub(super) fn depth_image(
     maps: &MapKernels,
     disparity: &[f32],
@@ -768,32 +770,16 @@ pub(super) fn depth_image(
     stride: usize,
     focal_baseline: f32,
 ) -> Vec<u16> {
-    let stride = stride.max(1);
     if width == 0 {
         return Vec::new();
     }
-    let height = disparity.len() / width;
-    let disparity = &disparity[..height * width];
-    let out_w = width.div_ceil(stride);
-    let mut out = vec![0u16; out_w * height.div_ceil(stride)];
-    let rows_per_piece = (PAUSE_EVERY_VALUES / width).max(1);
-    for (out, rows) in out
-        .chunks_mut(out_w * rows_per_piece)
-        .zip(disparity.chunks(width * stride * rows_per_piece))
-    {
-        // Whole rows, and the output rows those keep: what the kernel checks.
-        maps.depth_u16(
-            rows,
-            width,
-            stride,
-            focal_baseline,
-            DEPTH_STEPS_PER_METER,
-            out,
-        )
-        .ok();
-        pause();
-    }
-    out
+    let request = DepthRequest {
+        stride,
+        focal_baseline,
+    };
+    frame_maps(maps, disparity, width, false, None, Some(request))
+        .depth
+        .unwrap_or_default()
 }
 
 /// The camera of the depth image: the full-resolution pinhole scaled to the
@@ -821,28 +807,14 @@ fn depth_pinhole(
 
 /// `|d − gt|` in 1/16 px as u8 (saturating at 255 = 15.94 px), where the ground truth
 /// is valid (finite, ≥ 0; otherwise 0), and `(mean error, fraction above
-/// 2 px)` over the valid pixels (`MapKernels::error_u8`), in pieces with a [`pause`] between.
-pub(super) fn error_map(
-    maps: &MapKernels,
-    disparity: &[f32],
-    gt: &[f32],
-) -> (Vec<u8>, Option<(f64, f64)>) {
+/// 2 px)` over the valid pixels (`MapKernels::error_u8`), over the values both maps have,
+/// through [`frame_maps`].
+pub(super) fn error_map(maps: &MapKernels, disparity: &[f32], gt: &[f32]) -> ErrorMap {
     let n = disparity.len().min(gt.len());
-    let (disparity, gt) = (&disparity[..n], &gt[..n]);
-    let mut out = vec![0u8; n];
-    let mut sums = scv_kernels::maps::ErrorSums::default();
-    for ((out, disparity), gt) in out
-        .chunks_mut(PAUSE_EVERY_VALUES)
-        .zip(disparity.chunks(PAUSE_EVERY_VALUES))
-        .zip(gt.chunks(PAUSE_EVERY_VALUES))
-    {
-        // Equal lengths, which is all the kernel checks.
-        if let Ok(piece) = maps.error_u8(disparity, gt, ERROR_STEPS_PER_PX, BAD_THRESHOLD_PX, out) {
-            sums += piece;
-        }
-        pause();
-    }
-    (out, sums.mean_and_bad_fraction())
+    // Width 1: the rules are per pixel, and rows of one value are cut into the usual pieces.
+    frame_maps(maps, &disparity[..n], 1, false, Some(&gt[..n]), None)
+        .error
+        .unwrap_or_default()
 }
 
 /// Probability of the best candidate under a softmax over the K kept costs

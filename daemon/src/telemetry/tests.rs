@@ -764,9 +764,17 @@ fn derived_maps() {
     let (epe, bad) = stats.unwrap();
     assert!((epe - 2.25).abs() < 1e-9);
     assert!((bad - 0.5).abs() < 1e-9);
+    // Many pieces, and a ground truth longer than the disparity: the values both have.
+    let long: Vec<f32> = (0..100_000).map(|i| (i % 1000) as f32 / 8.0).collect();
+    let truth: Vec<f32> = (0..100_007).map(|i| (i % 997) as f32 / 8.0).collect();
+    let mut whole = vec![0u8; long.len()];
+    maps.error_u8(&long, &truth[..long.len()], 16.0, 2.0, &mut whole)
+        .unwrap();
+    assert_eq!(logger::error_map(&maps, &long, &truth).0, whole);
 
     // The disparity in 1/256 px: non-finite and negative values are 0, large ones saturate.
-    let quantize = |values: &[f32]| logger::frame_maps(&maps, values, values.len(), None, None);
+    let quantize =
+        |values: &[f32]| logger::frame_maps(&maps, values, values.len(), true, None, None);
     let q = quantize(&[1.5, -1.0, f32::INFINITY, 1000.0]);
     assert_eq!(q.disparity, [384, 0, 0, 65535]);
     assert!(q.error.is_none() && q.depth.is_none());
@@ -822,7 +830,7 @@ fn frame_maps_in_pieces_match_whole_map_kernels() {
                 stride,
                 focal_baseline: 12.5,
             };
-            let got = logger::frame_maps(&maps, &disparity, w, Some(&truth), Some(request));
+            let got = logger::frame_maps(&maps, &disparity, w, true, Some(&truth), Some(request));
             assert_eq!(got.disparity, quantized, "{w}x{h} stride {stride}");
             let (got_error, stats) = got.error.unwrap();
             assert_eq!(got_error, error, "{w}x{h} stride {stride}");
