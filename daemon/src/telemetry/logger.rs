@@ -51,6 +51,8 @@ pub(super) struct LoggerOptions {
     pub calibration: Option<Calibration>,
     /// The depth image keeps every n-th pixel in x and y (at least 1).
     pub depth_stride: usize,
+    /// The batching time: every entity's rows are sent on at least this often.
+    pub flush_every: Duration,
 }
 
 /// Why an input image could not be JPEG-encoded.
@@ -116,6 +118,8 @@ pub(super) struct Logger {
     /// The input images' encoder (its working rows are kept between frames).
     jpeg: JpegEncoder,
     maps: MapKernels,
+    /// When the batcher was last told to send every entity's rows on.
+    last_flush: Instant,
 }
 
 impl Logger {
@@ -134,6 +138,7 @@ impl Logger {
             jpeg_capacity: 0,
             jpeg: JpegEncoder::with_clamped_quality(options.jpeg_quality),
             maps: MapKernels::new(),
+            last_flush: Instant::now(),
         };
         logger.log_static(
             "/telemetry/dropped_frames",
@@ -169,8 +174,27 @@ impl Logger {
                 }
                 Message::Shutdown { deadline } => return Some(deadline),
             }
+            self.flush_when_due();
         }
         None
+    }
+
+    /// Sends every entity's pending rows on once [`LoggerOptions::flush_every`] has passed.
+    ///
+    /// Rerun's batcher flushes on its own timer, but it skips a tick after any entity reached
+    /// its byte limit (2 MiB) in between: at 640x480 the disparity does so every fourth frame,
+    /// so without this the scalar series and small images would stay in memory until the
+    /// recording closed, unseen by a viewer of `serve` and lost from a killed daemon's file.
+    fn flush_when_due(&mut self) {
+        if self.last_flush.elapsed() < self.options.flush_every {
+            return;
+        }
+        self.last_flush = Instant::now();
+        if let Err(err) = self.rec.flush_async()
+            && self.shared.log_errors.fetch_add(1, Ordering::Relaxed) == 0
+        {
+            eprintln!("scvd: warning: Rerun flush failed (further errors are only counted): {err}");
+        }
     }
 
     /// Flushes until `deadline` and closes the stream (writing the file

@@ -39,7 +39,8 @@ pub const DEFAULT_PORT: u16 = 9876;
 /// Default URL for `--rerun connect`.
 pub const DEFAULT_CONNECT_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
 /// Rerun's batching time where no viewer is known to watch (`save`, `serve`). Every entity's
-/// rows leave as one chunk per batch (or once an entity holds 2 MiB), and each chunk costs
+/// rows leave as one chunk per batch (or once an entity holds 2 MiB; the logging thread flushes
+/// every entity at this interval itself, since Rerun skips a tick after such a flush), and each chunk costs
 /// Rerun's encoder and writer a fixed amount: at 640x480 the logging threads measured about
 /// 7 ms per frame at 200 ms (Rerun's file default), 5.3-6.1 at 500 and 5.3-5.7 at 1000, with
 /// no gain beyond (docs/rerun.md). A viewer attached to `serve` sees a frame up to this late.
@@ -594,6 +595,7 @@ impl Telemetry {
             image_codec: args.rerun_image_codec,
             depth_stride: usize::try_from(args.rerun_depth_stride).unwrap_or(1).max(1),
             calibration: args.rerun_calibration,
+            flush_every: flush_tick(&args.rerun, args.rerun_flush_ms),
         };
         let mode = args.rerun.clone();
         let compression = args.rerun_compression;
@@ -722,6 +724,16 @@ impl Drop for Telemetry {
     }
 }
 
+/// The batching time of `mode` (`--rerun-flush-ms`, else the mode's default).
+fn flush_tick(mode: &RerunMode, flush_ms: Option<u64>) -> Duration {
+    let watched = matches!(mode, RerunMode::Connect(_) | RerunMode::Spawn);
+    Duration::from_millis(flush_ms.unwrap_or(if watched {
+        WATCHED_FLUSH_MS
+    } else {
+        UNWATCHED_FLUSH_MS
+    }))
+}
+
 /// The recording for `mode` with its sink (ours for `--rerun-compression off`, Rerun's for
 /// `lz4`; a `save` file ends with the chunk manifest only if `file_footer`), and the address
 /// viewers connect to when this process serves them.
@@ -733,12 +745,7 @@ fn open_recording(
     file_footer: bool,
     application_id: &'static str,
 ) -> Result<(rerun::RecordingStream, Option<String>), TelemetryError> {
-    let watched = matches!(mode, RerunMode::Connect(_) | RerunMode::Spawn);
-    let flush_tick = Duration::from_millis(flush_ms.unwrap_or(if watched {
-        WATCHED_FLUSH_MS
-    } else {
-        UNWATCHED_FLUSH_MS
-    }));
+    let flush_tick = flush_tick(mode, flush_ms);
     let builder = rerun::RecordingStreamBuilder::new(application_id).batcher_config(
         rerun::log::ChunkBatcherConfig {
             flush_tick,

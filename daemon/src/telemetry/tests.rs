@@ -349,6 +349,86 @@ fn save_writes_entities_and_timelines_with(compression: Compression, footer: boo
     );
 }
 
+/// Rows of each non-static chunk of `entity` in the recording at `path`, as written (the store
+/// reads them without compacting).
+fn chunk_rows_of(path: &Path, entity: &str) -> Vec<usize> {
+    let mut file = std::fs::File::open(path).unwrap();
+    let config = rerun::ChunkStoreConfig::COMPACTION_DISABLED;
+    let stores = rerun::ChunkStore::from_rrd_reader(&config, &mut file).unwrap();
+    let mut rows = Vec::new();
+    for (id, store) in &stores {
+        if id.kind() != rerun::StoreKind::Recording {
+            continue;
+        }
+        for chunk in store.iter_physical_chunks() {
+            if !chunk.is_static() && chunk.entity_path().to_string() == entity {
+                rows.push(chunk.num_rows());
+            }
+        }
+    }
+    rows
+}
+
+#[test]
+fn every_entity_is_sent_on_each_batch_while_large_maps_fill_the_batcher() {
+    // 512x512: every few disparity maps (512 KiB each as u16) reach the batcher's 2 MiB limit,
+    // which makes Rerun skip its next timed flush; at one frame per 10 ms that happens before
+    // every 250 ms tick, so only the logger's own flushes send the scalar series on.
+    let path = temp_path("large-maps.rrd");
+    let telemetry = Telemetry::start(
+        &RerunArgs {
+            rerun_flush_ms: Some(250),
+            ..args(RerunMode::Save(path.clone()))
+        },
+        "scvd test",
+    )
+    .unwrap()
+    .unwrap();
+    let (w, h) = (512, 512);
+    let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 13 % 251) as u8).collect();
+    let disparity: Vec<f32> = (0..w * h).map(|i| 2.0 + (i % w) as f32 * 0.1).collect();
+    let frames = 100;
+    for sequence in 0..frames {
+        loop {
+            if let Some(mut record) = telemetry.record() {
+                record.set_stream("cam0");
+                record.sequence = sequence;
+                record.capture_time_nanos = 1 + 10_000_000 * sequence;
+                record
+                    .left
+                    .set(&rgb, w, h, w * 3, ImageFormat::Rgb8)
+                    .unwrap();
+                record
+                    .right
+                    .set(&rgb, w, h, w * 3, ImageFormat::Rgb8)
+                    .unwrap();
+                record.disparity.set(1, h, w, &disparity).unwrap();
+                record.max_disparity_px = 64.0;
+                record.timings = StageTimings {
+                    total: Some(Duration::from_millis(10)),
+                    ..StageTimings::default()
+                };
+                if telemetry.submit(record) {
+                    break;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let stats = telemetry.shutdown(Duration::from_secs(30));
+    assert_eq!(stats.logged, frames);
+    assert_eq!(stats.log_errors, 0);
+    let rows = chunk_rows_of(&path, "/cam0/timings/total");
+    assert_eq!(rows.iter().sum::<usize>(), 100, "chunks: {rows:?}");
+    // Over a second or more at a 250 ms batch: several chunks, none holding most of the rows.
+    assert!(
+        rows.len() >= 3 && rows.iter().all(|&r| r <= 60),
+        "the timings left in {} chunk(s) of {rows:?} rows",
+        rows.len()
+    );
+}
+
 /// Every row of every temporal chunk in the recording at `path` is on the `frame` and
 /// `capture_time` timelines at the time [`fill`] gave its frame (whether it went through
 /// Rerun's batcher or was logged as a chunk of its own).
