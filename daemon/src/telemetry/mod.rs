@@ -39,12 +39,18 @@ pub const DEFAULT_PORT: u16 = 9876;
 /// Default URL for `--rerun connect`.
 pub const DEFAULT_CONNECT_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
 /// Rerun's batching time where no viewer is known to watch (`save`, `serve`). Every entity's
-/// rows leave as one chunk per batch (or once an entity holds 2 MiB; the logging thread flushes
-/// every entity at this interval itself, since Rerun skips a tick after such a flush), and each chunk costs
-/// Rerun's encoder and writer a fixed amount: at 640x480 the logging threads measured about
-/// 7 ms per frame at 200 ms (Rerun's file default), 5.3-6.1 at 500 and 5.3-5.7 at 1000, with
-/// no gain beyond (docs/rerun.md). A viewer attached to `serve` sees a frame up to this late.
+/// rows leave as one chunk per batch (or once they hold [`BATCH_MAX_BYTES`]; the logging thread
+/// flushes every entity at this interval itself, because Rerun skips its next tick after such
+/// a flush), and each chunk costs Rerun's encoder and writer a fixed amount: at 640x480 the
+/// logging threads measured about 7 ms per frame at 200 ms (Rerun's file default) against
+/// 5.3-5.7 at 1000 (docs/rerun.md). A viewer attached to `serve` sees a frame up to this late.
 const UNWATCHED_FLUSH_MS: u64 = 1000;
+/// Bytes of one entity's rows at which Rerun's batcher sends them on before the batch time is
+/// up (Rerun's default is 2 MiB). At 640x480 a second of disparity maps is about 12 MB, so with
+/// 2 MiB the map entities left as five or more chunks a second, and the logging threads
+/// measured 0.5-1.4 ms more CPU per frame than with 16 MiB (one chunk a second; docs/rerun.md).
+/// Bounds the memory an entity's pending rows take at larger sizes.
+const BATCH_MAX_BYTES: u64 = 16 << 20;
 /// Rerun's batching time towards a viewer (`connect`, `spawn`): Rerun's own for live streams.
 const WATCHED_FLUSH_MS: u64 = 8;
 
@@ -749,6 +755,7 @@ fn open_recording(
     let builder = rerun::RecordingStreamBuilder::new(application_id).batcher_config(
         rerun::log::ChunkBatcherConfig {
             flush_tick,
+            flush_num_bytes: BATCH_MAX_BYTES,
             ..rerun::log::ChunkBatcherConfig::DEFAULT
         },
     );

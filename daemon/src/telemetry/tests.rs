@@ -371,9 +371,10 @@ fn chunk_rows_of(path: &Path, entity: &str) -> Vec<usize> {
 
 #[test]
 fn every_entity_is_sent_on_each_batch_while_large_maps_fill_the_batcher() {
-    // 512x512: every few disparity maps (512 KiB each as u16) reach the batcher's 2 MiB limit,
-    // which makes Rerun skip its next timed flush; at one frame per 10 ms that happens before
-    // every 250 ms tick, so only the logger's own flushes send the scalar series on.
+    // 1024x1024: every eight disparity maps (2 MiB each as u16) reach the batcher's byte limit
+    // (`BATCH_MAX_BYTES`), which makes Rerun skip its next timed flush; at one frame per 10 ms
+    // that happens before every 250 ms tick, so only the logger's own flushes send the scalar
+    // series on.
     let path = temp_path("large-maps.rrd");
     let telemetry = Telemetry::start(
         &RerunArgs {
@@ -384,8 +385,8 @@ fn every_entity_is_sent_on_each_batch_while_large_maps_fill_the_batcher() {
     )
     .unwrap()
     .unwrap();
-    let (w, h) = (512, 512);
-    let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 13 % 251) as u8).collect();
+    let (w, h) = (1024, 1024);
+    assert!(8 * w * h * 2 >= usize::try_from(BATCH_MAX_BYTES).unwrap());
     let disparity: Vec<f32> = (0..w * h).map(|i| 2.0 + (i % w) as f32 * 0.1).collect();
     let frames = 100;
     for sequence in 0..frames {
@@ -394,14 +395,6 @@ fn every_entity_is_sent_on_each_batch_while_large_maps_fill_the_batcher() {
                 record.set_stream("cam0");
                 record.sequence = sequence;
                 record.capture_time_nanos = 1 + 10_000_000 * sequence;
-                record
-                    .left
-                    .set(&rgb, w, h, w * 3, ImageFormat::Rgb8)
-                    .unwrap();
-                record
-                    .right
-                    .set(&rgb, w, h, w * 3, ImageFormat::Rgb8)
-                    .unwrap();
                 record.disparity.set(1, h, w, &disparity).unwrap();
                 record.max_disparity_px = 64.0;
                 record.timings = StageTimings {
