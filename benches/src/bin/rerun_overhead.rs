@@ -45,11 +45,14 @@ struct Args {
     /// Image size.
     #[arg(long, default_value = "640x480", value_parser = scv_bench::parse_size)]
     size: (usize, usize),
-    /// Timed frames per round and mode.
-    #[arg(long, default_value_t = 40)]
+    /// Timed frames per round and mode. Rerun's batches leave once a second (`save`, `serve`),
+    /// so a window of a few seconds is needed for the logging threads' work in it to match the
+    /// frames in it.
+    #[arg(long, default_value_t = 60)]
     frames: u64,
-    /// Untimed frames before each round.
-    #[arg(long, default_value_t = 3)]
+    /// Untimed frames before each round: at least a batch interval's worth, so that the timed
+    /// window starts with the logging pipeline in its steady state.
+    #[arg(long, default_value_t = 30)]
     warmup: u64,
     /// Rounds (each runs every mode once).
     #[arg(long, default_value_t = 3)]
@@ -89,7 +92,7 @@ struct Args {
     /// Leave the calibration out: no depth image, no point cloud.
     #[arg(long)]
     no_calibration: bool,
-    /// `--rerun-flush-ms` for every mode (default: the daemon's, 200 ms for save and serve).
+    /// `--rerun-flush-ms` for every mode (default: the daemon's, 1000 ms for save and serve).
     #[arg(long)]
     flush_ms: Option<u64>,
     /// CPU the `burn-*` modes' thread takes: this percentage of one core in every 20 ms
@@ -366,6 +369,7 @@ fn main() -> anyhow::Result<()> {
 
     let mut results: Vec<Vec<RoundResult>> = args.modes.iter().map(|_| Vec::new()).collect();
     let mut sequence = 0u64;
+    let mut warned_short_window = false;
     for round in 0..args.rounds {
         let n = args.modes.len();
         for m in (0..n).map(|i| (i + round) % n) {
@@ -456,6 +460,17 @@ fn main() -> anyhow::Result<()> {
             let mut latencies = Vec::with_capacity(usize::try_from(args.frames).unwrap_or(0));
             let mut handoffs = Vec::with_capacity(latencies.capacity());
             let elapsed = run(args.frames, &mut sequence, &mut latencies, &mut handoffs)?;
+            let batch = Duration::from_millis(args.flush_ms.unwrap_or(1000));
+            if telemetry.is_some() && elapsed < 3 * batch && !warned_short_window {
+                warned_short_window = true;
+                eprintln!(
+                    "note: a timed window of {:.1} s holds few of Rerun's {:.1} s batches; the \
+                     logging threads' CPU and frames/s in it are not steady-state figures (more \
+                     --frames)",
+                    elapsed.as_secs_f64(),
+                    batch.as_secs_f64()
+                );
+            }
             let cpu = process_cpu_seconds() - cpu_before;
             let logging = logging_threads_cpu_seconds() - logging_before;
             #[expect(clippy::cast_precision_loss, reason = "small frame counts")]
