@@ -105,6 +105,10 @@ fn keep(ring: &mut VecDeque<Kept>, sequence: u64, capture: u64, dims: [usize; 2]
     ring.push_back(kept);
 }
 
+/// The shortest interval at which the logging thread flushes every entity itself
+/// ([`Logger::flush_when_due`]).
+const MIN_FORCED_FLUSH: Duration = Duration::from_millis(100);
+
 pub(super) struct Logger {
     rec: rerun::RecordingStream,
     options: LoggerOptions,
@@ -179,14 +183,17 @@ impl Logger {
         None
     }
 
-    /// Sends every entity's pending rows on once [`LoggerOptions::flush_every`] has passed.
+    /// Sends every entity's pending rows on once [`LoggerOptions::flush_every`] (at least
+    /// [`MIN_FORCED_FLUSH`]) has passed.
     ///
     /// Rerun's batcher flushes on its own timer, but it skips a tick after any entity reached
-    /// its byte limit (2 MiB) in between: at 640x480 the disparity does so every fourth frame,
-    /// so without this the scalar series and small images would stay in memory until the
-    /// recording closed, unseen by a viewer of `serve` and lost from a killed daemon's file.
+    /// its byte limit in between (Rerun's 2 MiB: every fourth 640x480 disparity; ours, 16 MiB:
+    /// every 4K one), so without this the scalar series and small images could stay in memory
+    /// until the recording closed, unseen by a viewer and lost from a killed daemon's file. The
+    /// lower bound keeps the short batches of `connect` and `spawn` (8 ms) from a flush of the
+    /// whole pipeline, which waits for the batcher, after every frame.
     fn flush_when_due(&mut self) {
-        if self.last_flush.elapsed() < self.options.flush_every {
+        if self.last_flush.elapsed() < self.options.flush_every.max(MIN_FORCED_FLUSH) {
             return;
         }
         self.last_flush = Instant::now();
