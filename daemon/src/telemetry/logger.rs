@@ -75,6 +75,8 @@ struct StreamState {
     recent: VecDeque<Kept>,
     /// Ground truth that arrived before its frame's disparity.
     pending_truth: VecDeque<Kept>,
+    /// Frames since ground truth last came for this stream (with the frame or on its own).
+    frames_without_truth: usize,
 }
 
 /// A plane kept until its counterpart (disparity or ground truth) arrives.
@@ -89,6 +91,10 @@ struct Kept {
 
 /// Frames (per stream) whose disparity or ground truth waits for the other.
 const KEPT_FRAMES: usize = 8;
+/// Frames without any ground truth after which a stream's disparities are no longer kept for
+/// it (a camera stream has none; copying each disparity for nothing cost about 0.1 ms and kept
+/// [`KEPT_FRAMES`] full-resolution maps per stream). Ground truth arriving again resumes it.
+const KEEP_WITHOUT_TRUTH_FRAMES: usize = 2 * KEPT_FRAMES;
 
 /// Keeps a copy of `values` in `ring`, reusing the oldest entry's buffer.
 fn keep(ring: &mut VecDeque<Kept>, sequence: u64, capture: u64, dims: [usize; 2], values: &[f32]) {
@@ -404,20 +410,33 @@ impl Logger {
         );
 
         if let Some(error) = maps.error {
+            if let Some(state) = self.streams.get_mut(&record.stream) {
+                state.frames_without_truth = 0;
+            }
             self.log_errors(root, error, resolution);
         } else if let Some(state) = self.streams.get_mut(&record.stream) {
             let truth = state.pending_truth.iter().position(|k| {
                 k.sequence == record.sequence && (k.width, k.height) == (width, height)
             });
             match truth.and_then(|i| state.pending_truth.remove(i)) {
-                Some(truth) => self.log_error_map(root, disparity, &truth.values, resolution),
-                None => keep(
-                    &mut state.recent,
-                    record.sequence,
-                    record.capture_time_nanos,
-                    [height, width],
-                    disparity,
-                ),
+                Some(truth) => {
+                    state.frames_without_truth = 0;
+                    self.log_error_map(root, disparity, &truth.values, resolution);
+                }
+                None if state.frames_without_truth < KEEP_WITHOUT_TRUTH_FRAMES => {
+                    state.frames_without_truth += 1;
+                    keep(
+                        &mut state.recent,
+                        record.sequence,
+                        record.capture_time_nanos,
+                        [height, width],
+                        disparity,
+                    );
+                }
+                None => {
+                    // No ground truth for a while: stop copying, and free what is kept.
+                    state.recent = VecDeque::new();
+                }
             }
         }
 
@@ -502,6 +521,7 @@ impl Logger {
         let Some(state) = self.streams.get_mut(&record.stream) else {
             return;
         };
+        state.frames_without_truth = 0;
         let found = state
             .recent
             .iter()

@@ -1032,6 +1032,57 @@ fn ground_truth_pairs_with_its_frame_in_either_order() {
     );
 }
 
+#[test]
+fn a_stream_without_ground_truth_stops_keeping_disparities_until_some_arrives() {
+    let path = temp_path("no-truth.rrd");
+    let telemetry = Telemetry::start(
+        &RerunArgs {
+            rerun_lossless: true,
+            ..args(RerunMode::Save(path.clone()))
+        },
+        "scvd test",
+    )
+    .unwrap()
+    .unwrap();
+    let gt = vec![3.0f32; 32 * 16];
+    let truth = |sequence| {
+        // The queue may be full for a moment: retry until queued.
+        while !telemetry.submit_ground_truth("cam0", sequence, 32, 16, &gt) {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    };
+    let frame = |sequence| {
+        let mut record = telemetry.record().unwrap();
+        fill(&mut record, sequence, false);
+        record.ground_truth.clear();
+        assert!(telemetry.submit(record));
+    };
+    // Frame 12's truth comes two frames late and pairs (its disparity was kept).
+    for sequence in 0..14 {
+        frame(sequence);
+    }
+    truth(12);
+    // Then 27 frames without truth: after 16 the stream stops keeping disparities (and frees
+    // those it kept), so frame 40's truth, right after its frame, finds nothing; its arrival
+    // resumes keeping, and frame 41 pairs with the truth that follows it.
+    for sequence in 14..41 {
+        frame(sequence);
+    }
+    truth(40);
+    frame(41);
+    truth(41);
+    let stats = telemetry.shutdown(Duration::from_secs(30));
+    // (A retried ground truth counts as dropped; every frame is logged.)
+    assert_eq!(stats.logged, 42);
+    let (rows, _) = read_rrd(&path);
+    assert_eq!(rows.get("/cam0/output/error").copied(), Some(2), "{rows:?}");
+    assert_eq!(
+        rows.get("/cam0/output/disparity").copied(),
+        Some(42),
+        "{rows:?}"
+    );
+}
+
 /// Component identifiers logged under `entity` (e.g. `Image:buffer`).
 fn components_of(path: &Path, entity: &str) -> std::collections::BTreeSet<String> {
     let mut file = std::fs::File::open(path).unwrap();
