@@ -374,7 +374,8 @@ fn main() -> anyhow::Result<()> {
         let n = args.modes.len();
         for m in (0..n).map(|i| (i + round) % n) {
             let mode = &args.modes[m];
-            let telemetry = Telemetry::start(&mode_args(mode, &dir, round, &args)?, "scv-bench")?;
+            let rerun_args = mode_args(mode, &dir, round, &args)?;
+            let telemetry = Telemetry::start(&rerun_args, "scv-bench")?;
             let burner = mode
                 .strip_prefix("burn-")
                 .map(|class| Burner::start(class, args.burn_percent))
@@ -460,15 +461,17 @@ fn main() -> anyhow::Result<()> {
             let mut latencies = Vec::with_capacity(usize::try_from(args.frames).unwrap_or(0));
             let mut handoffs = Vec::with_capacity(latencies.capacity());
             let elapsed = run(args.frames, &mut sequence, &mut latencies, &mut handoffs)?;
-            let batch = Duration::from_millis(args.flush_ms.unwrap_or(1000));
-            if telemetry.is_some() && elapsed < 3 * batch && !warned_short_window {
+            let batch = telemetry
+                .as_ref()
+                .map(|_| telemetry::flush_tick(&rerun_args.rerun, rerun_args.rerun_flush_ms));
+            if batch.is_some_and(|batch| elapsed < 3 * batch) && !warned_short_window {
                 warned_short_window = true;
                 eprintln!(
                     "note: a timed window of {:.1} s holds few of Rerun's {:.1} s batches; the \
                      logging threads' CPU and frames/s in it are not steady-state figures (more \
                      --frames)",
                     elapsed.as_secs_f64(),
-                    batch.as_secs_f64()
+                    batch.unwrap_or_default().as_secs_f64()
                 );
             }
             let cpu = process_cpu_seconds() - cpu_before;

@@ -41,15 +41,14 @@ pub const DEFAULT_CONNECT_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
 /// Rerun's batching time where no viewer is known to watch (`save`, `serve`). Every entity's
 /// rows leave as one chunk per batch (or once they hold [`BATCH_MAX_BYTES`]; the logging thread
 /// flushes every entity at this interval itself, because Rerun skips its next tick after such
-/// a flush), and each chunk costs Rerun's encoder and writer a fixed amount: at 640x480 the
-/// logging threads measured about 7 ms per frame at 200 ms (Rerun's file default) against
-/// 5.3-5.7 at 1000 (docs/rerun.md). A viewer attached to `serve` sees a frame up to this late.
+/// a flush), and each chunk costs Rerun's encoder and writer a fixed amount, so longer batches
+/// cost less CPU. A viewer attached to `serve` sees a frame up to this late.
 const UNWATCHED_FLUSH_MS: u64 = 1000;
 /// Bytes of one entity's rows at which Rerun's batcher sends them on before the batch time is
-/// up (Rerun's default is 2 MiB). At 640x480 a second of disparity maps is about 12 MB, so with
-/// 2 MiB the map entities left as five or more chunks a second, and the logging threads
-/// measured 0.5-1.4 ms more CPU per frame than with 16 MiB (one chunk a second; docs/rerun.md).
-/// Bounds the memory an entity's pending rows take at larger sizes.
+/// up (Rerun's default is 2 MiB). At 640x480 a second of disparity maps is about 12 MB: with
+/// 2 MiB each map entity left as five or more chunks a second, with this as one (logging
+/// threads 6.3 / 7.8 against 5.9 / 7.3 ms per frame, save / serve, in a steady-state pair;
+/// docs/rerun.md). Bounds the memory an entity's pending rows take at larger sizes.
 const BATCH_MAX_BYTES: u64 = 16 << 20;
 /// Rerun's batching time towards a viewer (`connect`, `spawn`): Rerun's own for live streams.
 const WATCHED_FLUSH_MS: u64 = 8;
@@ -731,7 +730,7 @@ impl Drop for Telemetry {
 }
 
 /// The batching time of `mode` (`--rerun-flush-ms`, else the mode's default).
-fn flush_tick(mode: &RerunMode, flush_ms: Option<u64>) -> Duration {
+pub fn flush_tick(mode: &RerunMode, flush_ms: Option<u64>) -> Duration {
     let watched = matches!(mode, RerunMode::Connect(_) | RerunMode::Spawn);
     Duration::from_millis(flush_ms.unwrap_or(if watched {
         WATCHED_FLUSH_MS

@@ -81,24 +81,28 @@ fn fill(record: &mut FrameRecord, sequence: u64, internals: bool) {
     record.reset_reason = (sequence == 0).then_some("first frame");
 }
 
+/// The chunks of the recording store (not the blueprint) in an .rrd file, as written (read
+/// without compaction).
+fn recording_chunks(path: &Path) -> Vec<std::sync::Arc<rerun::log::Chunk>> {
+    let mut file = std::fs::File::open(path).unwrap();
+    let config = rerun::ChunkStoreConfig::COMPACTION_DISABLED;
+    let stores = rerun::ChunkStore::from_rrd_reader(&config, &mut file).unwrap();
+    stores
+        .iter()
+        .filter(|(id, _)| id.kind() == rerun::StoreKind::Recording)
+        .flat_map(|(_, store)| store.iter_physical_chunks().cloned().collect::<Vec<_>>())
+        .collect()
+}
+
 /// Rows per entity path (non-static chunks) and the timelines seen, of the
 /// recording store in an .rrd file.
 fn read_rrd(path: &Path) -> (BTreeMap<String, usize>, Vec<String>) {
-    let mut file = std::fs::File::open(path).unwrap();
-    let stores =
-        rerun::ChunkStore::from_rrd_reader(&rerun::ChunkStoreConfig::default(), &mut file).unwrap();
     let mut rows = BTreeMap::new();
     let mut timelines = std::collections::BTreeSet::new();
-    for (id, store) in &stores {
-        if id.kind() != rerun::StoreKind::Recording {
-            continue;
-        }
-        for chunk in store.iter_physical_chunks() {
-            if chunk.is_static() {
-                rows.entry(chunk.entity_path().to_string()).or_insert(0);
-                continue;
-            }
-            *rows.entry(chunk.entity_path().to_string()).or_insert(0) += chunk.num_rows();
+    for chunk in recording_chunks(path) {
+        let count = rows.entry(chunk.entity_path().to_string()).or_insert(0);
+        if !chunk.is_static() {
+            *count += chunk.num_rows();
             timelines.extend(chunk.timelines().keys().map(|t| t.as_str().to_owned()));
         }
     }
@@ -349,24 +353,13 @@ fn save_writes_entities_and_timelines_with(compression: Compression, footer: boo
     );
 }
 
-/// Rows of each non-static chunk of `entity` in the recording at `path`, as written (the store
-/// reads them without compacting).
+/// Rows of each non-static chunk of `entity` in the recording at `path`, as written.
 fn chunk_rows_of(path: &Path, entity: &str) -> Vec<usize> {
-    let mut file = std::fs::File::open(path).unwrap();
-    let config = rerun::ChunkStoreConfig::COMPACTION_DISABLED;
-    let stores = rerun::ChunkStore::from_rrd_reader(&config, &mut file).unwrap();
-    let mut rows = Vec::new();
-    for (id, store) in &stores {
-        if id.kind() != rerun::StoreKind::Recording {
-            continue;
-        }
-        for chunk in store.iter_physical_chunks() {
-            if !chunk.is_static() && chunk.entity_path().to_string() == entity {
-                rows.push(chunk.num_rows());
-            }
-        }
-    }
-    rows
+    recording_chunks(path)
+        .iter()
+        .filter(|chunk| !chunk.is_static() && chunk.entity_path().to_string() == entity)
+        .map(|chunk| chunk.num_rows())
+        .collect()
 }
 
 #[test]
@@ -426,30 +419,22 @@ fn every_entity_is_sent_on_each_batch_while_large_maps_fill_the_batcher() {
 /// `capture_time` timelines at the time [`fill`] gave its frame (whether it went through
 /// Rerun's batcher or was logged as a chunk of its own).
 fn check_frame_times(path: &Path) {
-    let mut file = std::fs::File::open(path).unwrap();
-    let stores =
-        rerun::ChunkStore::from_rrd_reader(&rerun::ChunkStoreConfig::default(), &mut file).unwrap();
     let mut checked = 0;
-    for (id, store) in &stores {
-        if id.kind() != rerun::StoreKind::Recording {
+    for chunk in recording_chunks(path) {
+        let entity = chunk.entity_path().to_string();
+        if chunk.is_static() || entity.starts_with("/telemetry") {
             continue;
         }
-        for chunk in store.iter_physical_chunks() {
-            let entity = chunk.entity_path().to_string();
-            if chunk.is_static() || entity.starts_with("/telemetry") {
-                continue;
-            }
-            let timelines = chunk.timelines();
-            let frame = timelines
-                .get(&rerun::TimelineName::from("frame"))
-                .unwrap_or_else(|| panic!("{entity}: no frame timeline"));
-            let capture = timelines
-                .get(&rerun::TimelineName::from("capture_time"))
-                .unwrap_or_else(|| panic!("{entity}: no capture_time timeline"));
-            for (&sequence, &nanos) in frame.times_raw().iter().zip(capture.times_raw()) {
-                assert_eq!(nanos, 5_000_000_000 + 33_000_000 * sequence, "{entity}");
-                checked += 1;
-            }
+        let timelines = chunk.timelines();
+        let frame = timelines
+            .get(&rerun::TimelineName::from("frame"))
+            .unwrap_or_else(|| panic!("{entity}: no frame timeline"));
+        let capture = timelines
+            .get(&rerun::TimelineName::from("capture_time"))
+            .unwrap_or_else(|| panic!("{entity}: no capture_time timeline"));
+        for (&sequence, &nanos) in frame.times_raw().iter().zip(capture.times_raw()) {
+            assert_eq!(nanos, 5_000_000_000 + 33_000_000 * sequence, "{entity}");
+            checked += 1;
         }
     }
     assert!(checked > 0);
@@ -991,9 +976,9 @@ fn jpeg_of_each_format_decodes() {
     ));
 }
 
-#[test]
-fn ground_truth_pairs_with_its_frame_in_either_order() {
-    let path = temp_path("truth.rrd");
+/// A lossless `save` to `name` for the ground-truth pairing tests, and a 32x16 ground truth.
+fn truth_recording(name: &str) -> (Telemetry, PathBuf, Vec<f32>) {
+    let path = temp_path(name);
     let telemetry = Telemetry::start(
         &RerunArgs {
             rerun_lossless: true,
@@ -1003,13 +988,21 @@ fn ground_truth_pairs_with_its_frame_in_either_order() {
     )
     .unwrap()
     .unwrap();
-    let gt = vec![3.0f32; 32 * 16];
-    let frame = |sequence| {
-        let mut record = telemetry.record().unwrap();
-        fill(&mut record, sequence, false);
-        record.ground_truth.clear();
-        assert!(telemetry.submit(record));
-    };
+    (telemetry, path, vec![3.0f32; 32 * 16])
+}
+
+/// Submits frame `sequence` of `cam0` without ground truth in its record.
+fn submit_without_truth(telemetry: &Telemetry, sequence: u64) {
+    let mut record = telemetry.record().unwrap();
+    fill(&mut record, sequence, false);
+    record.ground_truth.clear();
+    assert!(telemetry.submit(record));
+}
+
+#[test]
+fn ground_truth_pairs_with_its_frame_in_either_order() {
+    let (telemetry, path, gt) = truth_recording("truth.rrd");
+    let frame = |sequence| submit_without_truth(&telemetry, sequence);
     // Truth first, then the frame; then a frame, then its truth; frame 2 never gets one.
     assert!(telemetry.submit_ground_truth("cam0", 0, 32, 16, &gt));
     frame(0);
@@ -1034,29 +1027,14 @@ fn ground_truth_pairs_with_its_frame_in_either_order() {
 
 #[test]
 fn a_stream_without_ground_truth_stops_keeping_disparities_until_some_arrives() {
-    let path = temp_path("no-truth.rrd");
-    let telemetry = Telemetry::start(
-        &RerunArgs {
-            rerun_lossless: true,
-            ..args(RerunMode::Save(path.clone()))
-        },
-        "scvd test",
-    )
-    .unwrap()
-    .unwrap();
-    let gt = vec![3.0f32; 32 * 16];
+    let (telemetry, path, gt) = truth_recording("no-truth.rrd");
     let truth = |sequence| {
         // The queue may be full for a moment: retry until queued.
         while !telemetry.submit_ground_truth("cam0", sequence, 32, 16, &gt) {
             std::thread::sleep(Duration::from_millis(1));
         }
     };
-    let frame = |sequence| {
-        let mut record = telemetry.record().unwrap();
-        fill(&mut record, sequence, false);
-        record.ground_truth.clear();
-        assert!(telemetry.submit(record));
-    };
+    let frame = |sequence| submit_without_truth(&telemetry, sequence);
     // Frame 12's truth comes two frames late and pairs (its disparity was kept).
     for sequence in 0..14 {
         frame(sequence);
