@@ -83,7 +83,9 @@ struct Args {
     rate: Option<f64>,
     /// Modes to compare (the first is the baseline): off, save, save-lz4, save-no-footer (`--rerun-file-footer false`), serve, or any
     /// `--rerun` value; `burn-nice19`, `burn-idle` and `burn-normal` run with Rerun off beside
-    /// a spinning thread of that scheduling class (see `--burn-percent`).
+    /// a spinning thread of that scheduling class (see `--burn-percent`); `burn-idle-copy`
+    /// copies 8 MiB buffers instead of spinning, `burn-idle-yield` yields its core every
+    /// 20 µs, `burn-idle-copy-yield` copies 128 KiB between yields (all under `SCHED_IDLE`).
     #[arg(long, value_delimiter = ',', default_value = "off,save,serve")]
     modes: Vec<String>,
     /// Leave the ground truth out, as a real camera stream would: no error map, no EPE.
@@ -141,6 +143,18 @@ fn logging_threads_cpu_seconds() -> f64 {
     seconds
 }
 
+/// What a burner does with its share of the core.
+#[derive(Clone, Copy)]
+enum BurnWork {
+    Spin,
+    /// Spins 20 µs at a time, yielding between.
+    SpinYielding,
+    /// Copies between two 8 MiB buffers, one copy at a time.
+    Copy,
+    /// Copies 128 KiB at a time, yielding between.
+    CopyYielding,
+}
+
 /// A thread that spins for a share of every 20 ms in a given scheduling class, standing in
 /// for logging work of a known CPU cost (its CPU shows in the logging-threads column).
 struct Burner {
@@ -152,12 +166,20 @@ impl Burner {
     const PERIOD: Duration = Duration::from_millis(20);
 
     fn start(class: &str, percent: f64) -> anyhow::Result<Self> {
-        let class = match class {
-            "nice19" | "idle" | "normal" => class.to_owned(),
-            other => {
-                anyhow::bail!("unknown burner class {other:?}; expected nice19, idle or normal")
-            }
+        // The `idle-*` variants tell the cost of sharing the cores (spin) from that of sharing
+        // caches and memory bandwidth (copy), and long stretches on a core from short ones
+        // (yield).
+        let (class, work) = match class {
+            "nice19" | "idle" | "normal" => (class, BurnWork::Spin),
+            "idle-copy" => ("idle", BurnWork::Copy),
+            "idle-yield" => ("idle", BurnWork::SpinYielding),
+            "idle-copy-yield" => ("idle", BurnWork::CopyYielding),
+            other => anyhow::bail!(
+                "unknown burner class {other:?}; expected nice19, idle, idle-copy, idle-yield, \
+                 idle-copy-yield or normal"
+            ),
         };
+        let class = class.to_owned();
         let on = Self::PERIOD.mul_f64((percent / 100.0).clamp(0.0, 1.0));
         let stop = Arc::new(AtomicBool::new(false));
         let thread_stop = stop.clone();
@@ -165,6 +187,11 @@ impl Burner {
             .name("burner".to_owned())
             .spawn(move || {
                 set_scheduling_class(&class);
+                let copy_bytes = match work {
+                    BurnWork::Copy | BurnWork::CopyYielding => 8 << 20,
+                    BurnWork::Spin | BurnWork::SpinYielding => 0,
+                };
+                let (mut from, mut to) = (vec![1u8; copy_bytes], vec![0u8; copy_bytes]);
                 let mut next = Instant::now();
                 while !thread_stop.load(Ordering::Relaxed) {
                     next += Self::PERIOD;
@@ -172,7 +199,29 @@ impl Burner {
                     let cpu_start = thread_cpu_time();
                     while thread_cpu_time().saturating_sub(cpu_start) < on && Instant::now() < next
                     {
-                        std::hint::spin_loop();
+                        match work {
+                            BurnWork::Spin => std::hint::spin_loop(),
+                            BurnWork::SpinYielding => {
+                                let until = Instant::now() + Duration::from_micros(20);
+                                while Instant::now() < until {
+                                    std::hint::spin_loop();
+                                }
+                                std::thread::yield_now();
+                            }
+                            BurnWork::Copy => {
+                                to.copy_from_slice(&from);
+                                std::mem::swap(&mut from, &mut to);
+                            }
+                            BurnWork::CopyYielding => {
+                                for (to, from) in
+                                    to.chunks_mut(128 << 10).zip(from.chunks(128 << 10))
+                                {
+                                    to.copy_from_slice(from);
+                                    std::thread::yield_now();
+                                }
+                                std::mem::swap(&mut from, &mut to);
+                            }
+                        }
                     }
                     std::thread::sleep(next.saturating_duration_since(Instant::now()));
                 }
@@ -285,7 +334,7 @@ fn mode_args(
         Compression::Off
     };
     let rerun = match mode {
-        "off" | "burn-nice19" | "burn-idle" | "burn-normal" => RerunMode::Off,
+        burn if burn == "off" || burn.starts_with("burn-") => RerunMode::Off,
         "save" | "save-lz4" | "save-no-footer" => {
             RerunMode::Save(dir.join(format!("round{round}-{mode}.rrd")))
         }
