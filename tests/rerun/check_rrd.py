@@ -4,7 +4,10 @@
 Usage: check_rrd.py FILE.rrd
 Prints one JSON object:
   {"recordings": N, "blueprints": N,
-   "entities": {"/cam/input/left": rows, ...},      # temporal rows, recording stores only
+   "entities": {"/cam/input/left": rows, ...},      # temporal rows, recording stores only:
+                                                    # those of the entity's most written
+                                                    # component (an image's buffer and its
+                                                    # small components come in separate chunks)
    "static_entities": ["/cam/scene/camera", ...],
    "timelines": ["capture_time", "frame", "log_time"]}
 """
@@ -19,7 +22,8 @@ def main() -> int:
     reader = RrdReader(path)
     recordings = reader.recordings()
     blueprints = reader.blueprints()
-    entities: dict[str, int] = {}
+    # Rows holding each component, per entity.
+    components: dict[str, dict[str, int]] = {}
     static: set[str] = set()
     timelines: set[str] = set()
     for chunk in (c for store in recordings for c in reader.stream(store=store)):
@@ -27,8 +31,16 @@ def main() -> int:
         if not names:
             static.add(chunk.entity_path)
             continue
-        entities[chunk.entity_path] = entities.get(chunk.entity_path, 0) + chunk.num_rows
+        counts = components.setdefault(chunk.entity_path, {})
+        batch = chunk.to_record_batch()
+        for field, column in zip(batch.schema, batch.columns):
+            meta = field.metadata or {}
+            if meta.get(b"rerun:kind") != b"data":
+                continue
+            component = meta.get(b"rerun:component", field.name.encode()).decode()
+            counts[component] = counts.get(component, 0) + len(column) - column.null_count
         timelines.update(names)
+    entities = {entity: max(counts.values(), default=0) for entity, counts in components.items()}
     print(
         json.dumps(
             {

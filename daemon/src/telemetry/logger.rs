@@ -9,7 +9,7 @@
 use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
-use std::sync::mpsc::Receiver;
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::time::{Duration, Instant};
 
 use rerun::datatypes::{ChannelDatatype, TensorBuffer, TensorData};
@@ -17,8 +17,9 @@ use scv_kernels::jpeg::JpegEncoder;
 use scv_kernels::maps::MapKernels;
 use scv_kernels::{ImageRef, PixelFormat};
 
+use super::blob_batch::BlobBatch;
 use super::record::{Calibration, FrameRecord, ImageFormat};
-use super::{Message, Shared, blueprint};
+use super::{BATCH_MAX_BYTES, Message, Shared, blueprint};
 
 /// Colour range of the disparity image when the record does not say.
 const DEFAULT_MAX_DISPARITY_PX: f32 = 192.0;
@@ -77,6 +78,79 @@ struct StreamState {
     pending_truth: VecDeque<Kept>,
     /// Frames since ground truth last came for this stream (with the frame or on its own).
     frames_without_truth: usize,
+    /// The rows of the stream's maps not yet sent ([`BlobBatch`]).
+    maps: StreamMaps,
+}
+
+/// A stream's map batches, created with their first row.
+#[derive(Default)]
+struct StreamMaps {
+    disparity: Option<BlobBatch<u16>>,
+    error: Option<BlobBatch<u8>>,
+    depth: Option<BlobBatch<u16>>,
+}
+
+impl std::fmt::Debug for StreamMaps {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StreamMaps")
+            .field("pending_rows", &self.rows())
+            .finish()
+    }
+}
+
+impl StreamMaps {
+    /// Rows waiting in the batches.
+    fn rows(&self) -> usize {
+        self.disparity.as_ref().map_or(0, BlobBatch::rows)
+            + self.error.as_ref().map_or(0, BlobBatch::rows)
+            + self.depth.as_ref().map_or(0, BlobBatch::rows)
+    }
+
+    /// Sends every batch's rows.
+    fn send(&mut self, rec: &rerun::RecordingStream, shared: &Shared) {
+        let results = [
+            self.disparity.as_mut().map(|b| b.send(rec)),
+            self.error.as_mut().map(|b| b.send(rec)),
+            self.depth.as_mut().map(|b| b.send(rec)),
+        ];
+        for err in results.into_iter().flatten().filter_map(Result::err) {
+            count_failure(shared, &err);
+        }
+    }
+}
+
+/// The batch of a depth image's buffer at `path`, made on first use.
+fn depth_buffer_batch<'a, T: rerun::external::arrow::datatypes::ArrowNativeType>(
+    batch: &'a mut Option<BlobBatch<T>>,
+    path: &str,
+) -> &'a mut BlobBatch<T> {
+    batch.get_or_insert_with(|| {
+        BlobBatch::new(
+            path,
+            rerun::DepthImage::descriptor_buffer(),
+            <rerun::components::ImageBuffer as rerun::Loggable>::arrow_datatype(),
+            usize::try_from(BATCH_MAX_BYTES).unwrap_or(usize::MAX),
+        )
+    })
+}
+
+/// The error map's components other than its pixels, for a `resolution` map.
+fn error_fields(resolution: [u32; 2]) -> rerun::DepthImage {
+    rerun::DepthImage::update_fields()
+        .with_format(rerun::components::ImageFormat::depth(
+            resolution,
+            ChannelDatatype::U8,
+        ))
+        .with_meter(ERROR_STEPS_PER_PX)
+        .with_colormap(rerun::components::Colormap::Inferno)
+        .with_depth_range([0.0, ERROR_RANGE_PX * f64::from(ERROR_STEPS_PER_PX)])
+}
+
+/// Counts a logging failure, saying so on the first.
+fn count_failure(shared: &Shared, err: &dyn std::fmt::Display) {
+    if shared.log_errors.fetch_add(1, Ordering::Relaxed) == 0 {
+        eprintln!("scvd: warning: Rerun logging failed (further errors are only counted): {err}");
+    }
 }
 
 /// A plane kept until its counterpart (disparity or ground truth) arrives.
@@ -158,9 +232,26 @@ impl Logger {
     }
 
     /// Handles messages until `Shutdown` (returns its deadline) or until every
-    /// sender is gone (returns `None`).
+    /// sender is gone (returns `None`). While map rows wait in a batch, it wakes up for the
+    /// next flush even when no message comes (a camera that stopped sending).
     pub(super) fn run(&mut self, receiver: Receiver<Message>) -> Option<Instant> {
-        for message in receiver {
+        loop {
+            let message = if self.has_pending_maps() {
+                let due = self.last_flush + self.flush_interval();
+                match receiver.recv_timeout(due.saturating_duration_since(Instant::now())) {
+                    Ok(message) => message,
+                    Err(RecvTimeoutError::Timeout) => {
+                        self.flush_when_due();
+                        continue;
+                    }
+                    Err(RecvTimeoutError::Disconnected) => return None,
+                }
+            } else {
+                match receiver.recv() {
+                    Ok(message) => message,
+                    Err(_) => return None,
+                }
+            };
             match message {
                 Message::Frame(record) => {
                     self.log_frame(&record);
@@ -186,7 +277,16 @@ impl Logger {
             }
             self.flush_when_due();
         }
-        None
+    }
+
+    /// How often every entity's rows are sent on ([`Logger::flush_when_due`]).
+    fn flush_interval(&self) -> Duration {
+        self.options.flush_every.max(MIN_FORCED_FLUSH)
+    }
+
+    /// Whether any stream's map batch holds rows.
+    fn has_pending_maps(&self) -> bool {
+        self.streams.values().any(|state| state.maps.rows() > 0)
     }
 
     /// Sends every entity's pending rows on once [`LoggerOptions::flush_every`] (at least
@@ -199,10 +299,11 @@ impl Logger {
     /// lower bound keeps the short batches of `connect` and `spawn` (8 ms) from a flush of the
     /// whole pipeline, which waits for the batcher, after every frame.
     fn flush_when_due(&mut self) {
-        if self.last_flush.elapsed() < self.options.flush_every.max(MIN_FORCED_FLUSH) {
+        if self.last_flush.elapsed() < self.flush_interval() {
             return;
         }
         self.last_flush = Instant::now();
+        self.send_map_batches();
         if let Err(err) = self.rec.flush_async()
             && self.shared.log_errors.fetch_add(1, Ordering::Relaxed) == 0
         {
@@ -215,6 +316,7 @@ impl Logger {
     /// dropped, since dropping it would wait for the sink.
     pub(super) fn finish(mut self, deadline: Option<Instant>) {
         self.report_drops();
+        self.send_map_batches();
         let timeout = deadline
             .map(|d| d.saturating_duration_since(Instant::now()))
             .unwrap_or(DEFAULT_FLUSH);
@@ -241,10 +343,13 @@ impl Logger {
     }
 
     fn count_error(&self, err: &rerun::RecordingStreamError) {
-        if self.shared.log_errors.fetch_add(1, Ordering::Relaxed) == 0 {
-            eprintln!(
-                "scvd: warning: Rerun logging failed (further errors are only counted): {err}"
-            );
+        count_failure(&self.shared, err);
+    }
+
+    /// Sends every stream's map batches.
+    fn send_map_batches(&mut self) {
+        for state in self.streams.values_mut() {
+            state.maps.send(&self.rec, &self.shared);
         }
     }
 
@@ -398,22 +503,77 @@ impl Logger {
             stride,
             focal_baseline: c.focal_length_px * c.baseline_meters,
         });
-        // One pass over the disparity for all its maps: each piece is read from memory once.
-        let maps = frame_maps(&self.maps, disparity, width, true, truth, depth);
+        // One pass over the disparity for all its maps, written straight into the rows of the
+        // stream's batches: each piece is read from memory once.
+        let disparity_path = format!("{root}/output/disparity");
+        let error_path = format!("{root}/output/error");
+        let depth_path = format!("{root}/scene/camera/depth");
+        let Some(state) = self.streams.get_mut(&record.stream) else {
+            return;
+        };
+        let time = self.rec.now();
+        let n = width * height;
+        let (depth_width, depth_height) = (width.div_ceil(stride), height.div_ceil(stride));
+        let disparity_fields = rerun::DepthImage::update_fields()
+            .with_format(rerun::components::ImageFormat::depth(
+                resolution,
+                ChannelDatatype::U16,
+            ))
+            .with_meter(DISPARITY_STEPS_PER_PX)
+            .with_colormap(rerun::components::Colormap::Turbo)
+            .with_depth_range([0.0, f64::from(max_disparity * DISPARITY_STEPS_PER_PX)]);
+        let (quantized, disparity_sent) = depth_buffer_batch(
+            &mut state.maps.disparity,
+            &disparity_path,
+        )
+        .push_row(&self.rec, time.clone(), &disparity_fields, n);
+        let (error_row, error_sent) =
+            match truth {
+                Some(_) => {
+                    let (row, sent) = depth_buffer_batch(&mut state.maps.error, &error_path)
+                        .push_row(&self.rec, time.clone(), &error_fields(resolution), n);
+                    (Some(row), sent)
+                }
+                None => (None, Ok(())),
+            };
+        let (depth_row, depth_sent) =
+            match depth {
+                Some(request) => {
+                    // Depth beyond half the focal length times the baseline (disparity under 2 px)
+                    // or 65 m (u16 millimetres) is past the colour range.
+                    let far_mm = (f64::from(request.focal_baseline) / 2.0).min(65.0)
+                        * f64::from(DEPTH_STEPS_PER_METER);
+                    let fields = rerun::DepthImage::update_fields()
+                        .with_format(rerun::components::ImageFormat::depth(
+                            [dim_u32(depth_width), dim_u32(depth_height)],
+                            ChannelDatatype::U16,
+                        ))
+                        .with_meter(DEPTH_STEPS_PER_METER)
+                        .with_colormap(rerun::components::Colormap::Turbo)
+                        .with_depth_range([0.0, far_mm]);
+                    let (row, sent) = depth_buffer_batch(&mut state.maps.depth, &depth_path)
+                        .push_row(&self.rec, time, &fields, depth_len(width, height, stride));
+                    (Some(row), sent)
+                }
+                None => (None, Ok(())),
+            };
+        let rows = MapRows {
+            quantized: Some(quantized),
+            error: error_row,
+            depth: depth_row,
+        };
+        let error_stats = frame_maps_into(&self.maps, disparity, width, truth, depth, rows);
+        for sent in [disparity_sent, error_sent, depth_sent] {
+            if let Err(err) = sent {
+                count_failure(&self.shared, &err);
+            }
+        }
 
-        self.log(
-            &format!("{root}/output/disparity"),
-            &rerun::DepthImage::from_gray16(blob(maps.disparity), resolution)
-                .with_meter(DISPARITY_STEPS_PER_PX)
-                .with_colormap(rerun::components::Colormap::Turbo)
-                .with_depth_range([0.0, f64::from(max_disparity * DISPARITY_STEPS_PER_PX)]),
-        );
-
-        if let Some(error) = maps.error {
+        if truth.is_some() {
             if let Some(state) = self.streams.get_mut(&record.stream) {
                 state.frames_without_truth = 0;
             }
-            self.log_errors(root, error, resolution);
+            self.log_error_stats(root, error_stats);
         } else if let Some(state) = self.streams.get_mut(&record.stream) {
             let truth = state.pending_truth.iter().position(|k| {
                 k.sequence == record.sequence && (k.width, k.height) == (width, height)
@@ -421,7 +581,7 @@ impl Logger {
             match truth.and_then(|i| state.pending_truth.remove(i)) {
                 Some(truth) => {
                     state.frames_without_truth = 0;
-                    self.log_error_map(root, disparity, &truth.values, resolution);
+                    self.log_error_map(&record.stream, root, disparity, &truth.values, resolution);
                 }
                 None if state.frames_without_truth < KEEP_WITHOUT_TRUTH_FRAMES => {
                     state.frames_without_truth += 1;
@@ -440,12 +600,10 @@ impl Logger {
             }
         }
 
-        let (Some(calibration), Some(request), Some(depth_mm)) = (calibration, depth, maps.depth)
-        else {
+        let (Some(calibration), Some(request)) = (calibration, depth) else {
             return;
         };
         let pinhole_path = format!("{root}/scene/camera");
-        let (depth_width, depth_height) = (width.div_ceil(stride), height.div_ceil(stride));
         let state = self.streams.get_mut(&record.stream);
         let changed = state
             .as_ref()
@@ -460,17 +618,6 @@ impl Logger {
             );
         }
         let focal_baseline = request.focal_baseline;
-        let far_mm = (f64::from(focal_baseline) / 2.0).min(65.0) * f64::from(DEPTH_STEPS_PER_METER);
-        self.log(
-            &format!("{pinhole_path}/depth"),
-            &rerun::DepthImage::from_gray16(
-                blob(depth_mm),
-                [dim_u32(depth_width), dim_u32(depth_height)],
-            )
-            .with_meter(DEPTH_STEPS_PER_METER)
-            .with_colormap(rerun::components::Colormap::Turbo)
-            .with_depth_range([0.0, far_mm]),
-        );
         if record.internals.any()
             && let Some((pixels, iw, ih, format)) = record.left.get()
             && (iw, ih) == (width, height)
@@ -486,18 +633,42 @@ impl Logger {
         }
     }
 
-    fn log_error_map(&self, root: &str, disparity: &[f32], gt: &[f32], resolution: [u32; 2]) {
-        self.log_errors(root, error_map(&self.maps, disparity, gt), resolution);
+    /// Logs the error map of `disparity` against `gt` (of the stream `stream`, rooted at
+    /// `root`), at the current frame time.
+    fn log_error_map(
+        &mut self,
+        stream: &str,
+        root: &str,
+        disparity: &[f32],
+        gt: &[f32],
+        resolution: [u32; 2],
+    ) {
+        let Some(state) = self.streams.get_mut(stream) else {
+            return;
+        };
+        let n = disparity.len().min(gt.len());
+        let path = format!("{root}/output/error");
+        let (row, sent) = depth_buffer_batch(&mut state.maps.error, &path).push_row(
+            &self.rec,
+            self.rec.now(),
+            &error_fields(resolution),
+            n,
+        );
+        if let Err(err) = sent {
+            count_failure(&self.shared, &err);
+        }
+        let rows = MapRows {
+            quantized: None,
+            error: Some(row),
+            depth: None,
+        };
+        // Width 1: the rules are per pixel, and rows of one value are cut into the usual pieces.
+        let stats = frame_maps_into(&self.maps, &disparity[..n], 1, Some(&gt[..n]), None, rows);
+        self.log_error_stats(root, stats);
     }
 
-    fn log_errors(&self, root: &str, (error, stats): ErrorMap, resolution: [u32; 2]) {
-        self.log(
-            &format!("{root}/output/error"),
-            &rerun::DepthImage::from_data_type_and_bytes(error, resolution, ChannelDatatype::U8)
-                .with_meter(ERROR_STEPS_PER_PX)
-                .with_colormap(rerun::components::Colormap::Inferno)
-                .with_depth_range([0.0, ERROR_RANGE_PX * f64::from(ERROR_STEPS_PER_PX)]),
-        );
+    /// The error map's statistics (the map itself is in the stream's error batch).
+    fn log_error_stats(&self, root: &str, stats: Option<(f64, f64)>) {
         if let Some((epe, bad)) = stats {
             self.log(
                 &format!("{root}/metrics/epe_px"),
@@ -537,7 +708,8 @@ impl Logger {
             return;
         };
         self.set_frame_time(frame.sequence, frame.capture_time_nanos);
-        self.log_error_map(&root, &frame.values, gt, [dim_u32(width), dim_u32(height)]);
+        let resolution = [dim_u32(width), dim_u32(height)];
+        self.log_error_map(&record.stream, &root, &frame.values, gt, resolution);
     }
 
     fn set_frame_time(&self, sequence: u64, capture_time_nanos: u64) {
@@ -722,12 +894,14 @@ pub(super) struct DepthRequest {
 
 /// An error map in 1/16 px and `(mean error, fraction above 2 px)` over its valid pixels
 /// ([`error_map`]).
+#[cfg(test)]
 pub(super) type ErrorMap = (Vec<u8>, Option<(f64, f64)>);
 
 /// The maps of one frame's disparity, each when asked for (else empty or `None`): its
 /// quantisation to u16 in 1/256 px (`MapKernels::quantize_u16`: non-finite and negative values
 /// become 0, large ones saturate), the error map and its statistics against a ground truth,
 /// and a depth image.
+#[cfg(test)]
 pub(super) struct FrameMaps {
     pub disparity: Vec<u16>,
     pub error: Option<ErrorMap>,
@@ -735,9 +909,8 @@ pub(super) struct FrameMaps {
 }
 
 /// [`FrameMaps`] of a `width`-wide disparity map (the quantised disparity if `quantize`, the
-/// error map against `truth`, the depth of `depth`) in one pass of pieces of rows (a multiple
-/// of the depth stride), each read from memory once for all the maps while it is in cache,
-/// with a [`pause`] after each piece: the same values as the whole-map kernels.
+/// error map against `truth`, the depth of `depth`), through [`frame_maps_into`].
+#[cfg(test)]
 pub(super) fn frame_maps(
     maps: &MapKernels,
     disparity: &[f32],
@@ -748,17 +921,66 @@ pub(super) fn frame_maps(
 ) -> FrameMaps {
     let width = width.max(1);
     let height = disparity.len() / width;
+    let n = height * width;
+    let truth = truth.filter(|gt| gt.len() >= n);
+    let depth_len = depth.map_or(0, |d| depth_len(width, height, d.stride));
+    let mut quantized = if quantize { vec![0u16; n] } else { Vec::new() };
+    let mut error = truth.map(|_| vec![0u8; n]);
+    let mut depth_mm = depth.map(|_| vec![0u16; depth_len]);
+    let rows = MapRows {
+        quantized: quantize.then_some(quantized.as_mut_slice()),
+        error: error.as_deref_mut(),
+        depth: depth_mm.as_deref_mut(),
+    };
+    let stats = frame_maps_into(maps, disparity, width, truth, depth, rows);
+    FrameMaps {
+        disparity: quantized,
+        error: error.map(|e| (e, stats)),
+        depth: depth_mm,
+    }
+}
+
+/// Values of the depth image of a `width x height` disparity map at `stride`.
+pub(super) fn depth_len(width: usize, height: usize, stride: usize) -> usize {
+    let stride = stride.max(1);
+    width.div_ceil(stride) * height.div_ceil(stride)
+}
+
+/// Where [`frame_maps_into`] writes each map it is asked for: the quantised disparity and
+/// the error map with one value per disparity value, the depth image with
+/// [`depth_len`] values. A map of another length is left as it is.
+pub(super) struct MapRows<'a> {
+    pub quantized: Option<&'a mut [u16]>,
+    pub error: Option<&'a mut [u8]>,
+    pub depth: Option<&'a mut [u16]>,
+}
+
+/// Writes the maps of a `width`-wide disparity map into `rows` (the error map against
+/// `truth`, the depth image of `depth`) in one pass of pieces of rows (a multiple of the depth
+/// stride), each read from memory once for all the maps while it is in cache, with a
+/// [`pause`] after each piece: the same values as the whole-map kernels. Returns the error
+/// map's statistics when it was written.
+pub(super) fn frame_maps_into(
+    maps: &MapKernels,
+    disparity: &[f32],
+    width: usize,
+    truth: Option<&[f32]>,
+    depth: Option<DepthRequest>,
+    rows: MapRows<'_>,
+) -> Option<(f64, f64)> {
+    let width = width.max(1);
+    let height = disparity.len() / width;
     let disparity = &disparity[..height * width];
-    let truth = truth.filter(|gt| gt.len() >= disparity.len());
+    let n = disparity.len();
+    let truth = truth.filter(|gt| gt.len() >= n);
     let stride = depth.map_or(1, |d| d.stride.max(1));
     let depth_width = width.div_ceil(stride);
-    let mut quantized = if quantize {
-        vec![0u16; disparity.len()]
-    } else {
-        Vec::new()
-    };
-    let mut error = truth.map(|_| vec![0u8; disparity.len()]);
-    let mut depth_mm = depth.map(|_| vec![0u16; depth_width * height.div_ceil(stride)]);
+    let mut quantized = rows.quantized.filter(|q| q.len() == n);
+    let mut error = rows.error.filter(|e| e.len() == n && truth.is_some());
+    let mut depth_mm = rows
+        .depth
+        .filter(|d| depth.is_some() && d.len() == depth_len(width, height, stride));
+    let wrote_error = error.is_some();
     let mut sums = scv_kernels::maps::ErrorSums::default();
     let rows_per_piece = (PAUSE_EVERY_VALUES / width / stride).max(1) * stride;
     let piece = rows_per_piece * width;
@@ -766,11 +988,11 @@ pub(super) fn frame_maps(
         let start = index * piece;
         let range = start..start + rows.len();
         // Equal lengths (and whole rows for depth): all the kernels check.
-        if quantize {
+        if let Some(quantized) = quantized.as_deref_mut() {
             maps.quantize_u16(rows, DISPARITY_STEPS_PER_PX, &mut quantized[range.clone()])
                 .ok();
         }
-        if let (Some(error), Some(gt)) = (error.as_mut(), truth)
+        if let (Some(error), Some(gt)) = (error.as_deref_mut(), truth)
             && let Ok(part) = maps.error_u8(
                 rows,
                 &gt[range.clone()],
@@ -781,7 +1003,7 @@ pub(super) fn frame_maps(
         {
             sums += part;
         }
-        if let (Some(out), Some(request)) = (depth_mm.as_mut(), depth) {
+        if let (Some(out), Some(request)) = (depth_mm.as_deref_mut(), depth) {
             let out_start = index * (rows_per_piece / stride) * depth_width;
             let out_rows = rows.len() / width;
             let out_len = out_rows.div_ceil(stride) * depth_width;
@@ -797,11 +1019,7 @@ pub(super) fn frame_maps(
         }
         pause();
     }
-    FrameMaps {
-        disparity: quantized,
-        error: error.map(|e| (e, sums.mean_and_bad_fraction())),
-        depth: depth_mm,
-    }
+    wrote_error.then(|| sums.mean_and_bad_fraction()).flatten()
 }
 
 /// An image buffer for Rerun made from `values` without a copy (their bytes are the host's,
@@ -813,7 +1031,7 @@ fn blob<T: rerun::external::arrow::datatypes::ArrowNativeType>(
 }
 
 /// Depth in millimetres of every `stride`-th pixel in x and y of a `width`-wide disparity map
-/// (`MapKernels::depth_u16`; 0 is unknown), through [`frame_maps`].
+/// (`MapKernels::depth_u16`; 0 is unknown), through [`frame_maps_into`].
 pub(super) fn depth_image(
     maps: &MapKernels,
     disparity: &[f32],
@@ -828,9 +1046,14 @@ pub(super) fn depth_image(
         stride,
         focal_baseline,
     };
-    frame_maps(maps, disparity, width, false, None, Some(request))
-        .depth
-        .unwrap_or_default()
+    let mut depth = vec![0u16; depth_len(width, disparity.len() / width, stride)];
+    let rows = MapRows {
+        quantized: None,
+        error: None,
+        depth: Some(&mut depth),
+    };
+    frame_maps_into(maps, disparity, width, None, Some(request), rows);
+    depth
 }
 
 /// The camera of the depth image: the full-resolution pinhole scaled to the
@@ -859,7 +1082,8 @@ fn depth_pinhole(
 /// `|d − gt|` in 1/16 px as u8 (saturating at 255 = 15.94 px), where the ground truth
 /// is valid (finite, ≥ 0; otherwise 0), and `(mean error, fraction above
 /// 2 px)` over the valid pixels (`MapKernels::error_u8`), over the values both maps have,
-/// through [`frame_maps`].
+/// through [`frame_maps_into`].
+#[cfg(test)]
 pub(super) fn error_map(maps: &MapKernels, disparity: &[f32], gt: &[f32]) -> ErrorMap {
     let n = disparity.len().min(gt.len());
     // Width 1: the rules are per pixel, and rows of one value are cut into the usual pieces.

@@ -15,6 +15,7 @@
 //! The entity layout, the CLI syntax and the blueprint are described in
 //! `docs/rerun.md`.
 
+mod blob_batch;
 mod blueprint;
 mod frame;
 mod grpc_sink;

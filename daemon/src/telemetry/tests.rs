@@ -94,19 +94,58 @@ fn recording_chunks(path: &Path) -> Vec<std::sync::Arc<rerun::log::Chunk>> {
         .collect()
 }
 
-/// Rows per entity path (non-static chunks) and the timelines seen, of the
+/// Rows holding each component (e.g. `DepthImage:buffer`), per entity path, over non-static
+/// chunks; an entity seen only in static chunks has no components.
+type ComponentRows = BTreeMap<String, BTreeMap<String, usize>>;
+
+/// Adds `chunk`'s rows to `counts`.
+fn count_component_rows(counts: &mut ComponentRows, chunk: &rerun::log::Chunk) {
+    let entity = counts.entry(chunk.entity_path().to_string()).or_default();
+    if chunk.is_static() {
+        return;
+    }
+    for column in chunk.components().values() {
+        use rerun::external::arrow::array::Array as _;
+        let list = &column.list_array;
+        let valid = list.len() - list.null_count();
+        *entity
+            .entry(column.descriptor.component.to_string())
+            .or_insert(0) += valid;
+    }
+}
+
+/// Rows per entity: those of its most often written component (an image's buffer and its
+/// small components travel in different chunks, at the same frames). Panics when an image's
+/// buffer and format were not written equally often: a frame would lack one of them.
+fn entity_rows(counts: &ComponentRows) -> BTreeMap<String, usize> {
+    counts
+        .iter()
+        .map(|(entity, components)| {
+            let buffers = components.iter().find(|(c, _)| c.ends_with(":buffer"));
+            let formats = components.iter().find(|(c, _)| c.ends_with(":format"));
+            if let (Some((_, b)), Some((_, f))) = (buffers, formats) {
+                assert_eq!(b, f, "{entity}: {b} buffers but {f} formats");
+            }
+            (
+                entity.clone(),
+                components.values().copied().max().unwrap_or(0),
+            )
+        })
+        .collect()
+}
+
+/// Rows per entity path ([`entity_rows`]) and the timelines seen, of the
 /// recording store in an .rrd file.
 fn read_rrd(path: &Path) -> (BTreeMap<String, usize>, Vec<String>) {
-    let mut rows = BTreeMap::new();
+    let mut counts = ComponentRows::new();
     let mut timelines = std::collections::BTreeSet::new();
     for chunk in recording_chunks(path) {
-        let count = rows.entry(chunk.entity_path().to_string()).or_insert(0);
+        count_component_rows(&mut counts, &chunk);
         if !chunk.is_static() {
-            *count += chunk.num_rows();
             timelines.extend(chunk.timelines().keys().map(|t| t.as_str().to_owned()));
         }
     }
-    (rows, timelines.into_iter().collect())
+    (entity_rows(&counts), timelines.into_iter().collect())
 }
 
 #[test]
@@ -527,6 +566,7 @@ fn read_grpc(
     let handle = re_async::AsyncRuntimeHandle::new_native(runtime.handle().clone());
     let uri = grpc_sink::proxy_uri(&format!("rerun+http://127.0.0.1:{port}/proxy")).unwrap();
     let receiver = rerun::external::re_grpc_client::stream(&handle, uri);
+    let mut counts = ComponentRows::new();
     let mut rows = BTreeMap::new();
     let mut timelines = Vec::new();
     let deadline = std::time::Instant::now() + timeout;
@@ -548,9 +588,9 @@ fn read_grpc(
             continue;
         }
         let chunk = rerun::log::Chunk::from_arrow_msg(&msg).unwrap();
-        let entry = rows.entry(chunk.entity_path().to_string()).or_insert(0);
+        count_component_rows(&mut counts, &chunk);
+        rows = entity_rows(&counts);
         if !chunk.is_static() {
-            *entry += chunk.num_rows();
             for timeline in chunk.timelines().keys() {
                 if !timelines.iter().any(|t: &String| t == timeline.as_str()) {
                     timelines.push(timeline.as_str().to_owned());
