@@ -106,12 +106,47 @@ impl<T: ArrowNativeType> BlobBatch<T> {
         fields: &dyn rerun::AsComponents,
         len: usize,
     ) -> (&mut [T], Result<(), BlobBatchError>) {
-        let fields: Vec<(ComponentDescriptor, ArrayRef)> = fields
-            .as_serialized_batches()
-            .into_iter()
-            .filter(|batch| batch.descriptor != self.descriptor)
-            .map(|batch| (batch.descriptor, batch.array))
-            .collect();
+        let fields = self.field_batches(fields);
+        let sent = self.make_room(rec, &time, &fields, len);
+        let start = self.values.len();
+        self.values.resize(start + len, T::default());
+        self.end_row(time, fields);
+        (&mut self.values[start..], sent)
+    }
+
+    /// As [`BlobBatch::push_row`] for a row of a length known only once written: `write`
+    /// appends the row's values (about `expected_len`) to the batch's; when it fails, what it
+    /// appended is taken off again and no row is added.
+    ///
+    /// Returns what `write` returned, and whether sending the earlier rows failed.
+    pub(super) fn push_row_with<R, E>(
+        &mut self,
+        rec: &rerun::RecordingStream,
+        time: TimePoint,
+        fields: &dyn rerun::AsComponents,
+        expected_len: usize,
+        write: impl FnOnce(&mut Vec<T>) -> Result<R, E>,
+    ) -> (Result<R, E>, Result<(), BlobBatchError>) {
+        let fields = self.field_batches(fields);
+        let sent = self.make_room(rec, &time, &fields, expected_len);
+        let start = self.values.len();
+        let written = write(&mut self.values);
+        match written {
+            Ok(_) => self.end_row(time, fields),
+            Err(_) => self.values.truncate(start),
+        }
+        (written, sent)
+    }
+
+    /// Sends the batch before a row of about `len` values at `time` with `fields` when it
+    /// would not fit, or would not share its timelines and components; makes room for it.
+    fn make_room(
+        &mut self,
+        rec: &rerun::RecordingStream,
+        time: &TimePoint,
+        fields: &[(ComponentDescriptor, ArrayRef)],
+        len: usize,
+    ) -> Result<(), BlobBatchError> {
         let mut sent = Ok(());
         let full = (self.values.len() + len) * size_of::<T>() > self.max_bytes;
         let other_timelines = self
@@ -127,16 +162,32 @@ impl<T: ArrowNativeType> BlobBatch<T> {
         if self.rows() > 0 && (full || other_timelines || other_fields) {
             sent = self.send(rec);
         }
-        if self.values.capacity() == 0 {
-            self.values.reserve(self.last_len.max(len) + len);
+        let wanted = self.last_len.max(len) + len;
+        if self.values.capacity() - self.values.len() < len {
+            self.values.reserve(wanted);
         }
-        let start = self.values.len();
-        self.values.resize(start + len, T::default());
-        self.ends.push(start + len);
+        sent
+    }
+
+    /// Ends the row whose values were just appended.
+    fn end_row(&mut self, time: TimePoint, fields: Vec<(ComponentDescriptor, ArrayRef)>) {
+        self.ends.push(self.values.len());
         self.row_ids.push(RowId::new());
         self.times.push(time);
         self.fields.push(fields);
-        (&mut self.values[start..], sent)
+    }
+
+    /// The components of `fields` other than the batch's own.
+    fn field_batches(
+        &self,
+        fields: &dyn rerun::AsComponents,
+    ) -> Vec<(ComponentDescriptor, ArrayRef)> {
+        fields
+            .as_serialized_batches()
+            .into_iter()
+            .filter(|batch| batch.descriptor != self.descriptor)
+            .map(|batch| (batch.descriptor, batch.array))
+            .collect()
     }
 
     /// Sends the waiting rows as one chunk through `rec` (nothing when there are none). The
@@ -339,6 +390,36 @@ mod tests {
             .get(&TimelineName::from("frame"))
             .expect("the frame timeline");
         assert_eq!(frames.times_raw(), [0, 1, 2]);
+    }
+
+    #[test]
+    fn a_row_written_in_place_is_kept_only_when_writing_succeeds() {
+        let (rec, storage) = rerun::RecordingStreamBuilder::new("blob-batch")
+            .memory()
+            .unwrap();
+        let mut batch = batch(1 << 20);
+        rec.set_time_sequence("frame", 0);
+        let (written, sent) = batch.push_row_with(&rec, rec.now(), &fields(), 2, |values| {
+            values.extend([1u16, 2, 3]);
+            Ok::<_, ()>(3)
+        });
+        assert_eq!((written, sent.is_ok()), (Ok(3), true));
+        let (failed, _) = batch.push_row_with(&rec, rec.now(), &fields(), 2, |values| {
+            values.push(9);
+            Err::<usize, _>("the encoder failed halfway")
+        });
+        assert!(failed.is_err());
+        assert_eq!(batch.rows(), 1, "the failed row is not added");
+        batch.send(&rec).unwrap();
+        let rows: Vec<Vec<u8>> = sent_chunks(&rec, &storage)
+            .iter()
+            .flat_map(rows_of)
+            .collect();
+        assert_eq!(
+            rows,
+            [vec![1, 0, 2, 0, 3, 0]],
+            "and its values are taken off"
+        );
     }
 
     #[test]

@@ -85,6 +85,8 @@ struct StreamState {
 /// A stream's map batches, created with their first row.
 #[derive(Default)]
 struct StreamMaps {
+    left: Option<BlobBatch<u8>>,
+    right: Option<BlobBatch<u8>>,
     disparity: Option<BlobBatch<u16>>,
     error: Option<BlobBatch<u8>>,
     depth: Option<BlobBatch<u16>>,
@@ -101,7 +103,9 @@ impl std::fmt::Debug for StreamMaps {
 impl StreamMaps {
     /// Rows waiting in the batches.
     fn rows(&self) -> usize {
-        self.disparity.as_ref().map_or(0, BlobBatch::rows)
+        self.left.as_ref().map_or(0, BlobBatch::rows)
+            + self.right.as_ref().map_or(0, BlobBatch::rows)
+            + self.disparity.as_ref().map_or(0, BlobBatch::rows)
             + self.error.as_ref().map_or(0, BlobBatch::rows)
             + self.depth.as_ref().map_or(0, BlobBatch::rows)
     }
@@ -109,6 +113,8 @@ impl StreamMaps {
     /// Sends every batch's rows.
     fn send(&mut self, rec: &rerun::RecordingStream, shared: &Shared) {
         let results = [
+            self.left.as_mut().map(|b| b.send(rec)),
+            self.right.as_mut().map(|b| b.send(rec)),
             self.disparity.as_mut().map(|b| b.send(rec)),
             self.error.as_mut().map(|b| b.send(rec)),
             self.depth.as_mut().map(|b| b.send(rec)),
@@ -454,22 +460,44 @@ impl Logger {
                 );
                 continue;
             }
-            match encode_jpeg(
-                &mut self.jpeg,
-                data,
-                width,
-                height,
-                format,
+            let Some(state) = self.streams.get_mut(&record.stream) else {
+                return;
+            };
+            let path = format!("{root}/input/{side}");
+            let batch = match side {
+                "left" => &mut state.maps.left,
+                _ => &mut state.maps.right,
+            }
+            .get_or_insert_with(|| {
+                BlobBatch::new(
+                    &path,
+                    rerun::EncodedImage::descriptor_blob(),
+                    <rerun::components::Blob as rerun::Loggable>::arrow_datatype(),
+                    usize::try_from(BATCH_MAX_BYTES).unwrap_or(usize::MAX),
+                )
+            });
+            let fields =
+                rerun::EncodedImage::update_fields().with_media_type(rerun::MediaType::JPEG);
+            let jpeg = &mut self.jpeg;
+            // The encoder appends the file to the batch's bytes.
+            let (encoded, sent) = batch.push_row_with(
+                &self.rec,
+                self.rec.now(),
+                &fields,
                 self.jpeg_capacity,
-            ) {
-                Ok(jpeg) => {
+                |bytes| {
+                    let start = bytes.len();
+                    let encoded = encode_jpeg(jpeg, data, width, height, format, bytes);
+                    encoded.map(|()| bytes.len() - start)
+                },
+            );
+            if let Err(err) = sent {
+                count_failure(&self.shared, &err);
+            }
+            match encoded {
+                Ok(len) => {
                     // A little headroom: the next frame's JPEG is rarely much larger.
-                    self.jpeg_capacity = jpeg.len() + jpeg.len() / 8 + 4096;
-                    self.log(
-                        &format!("{root}/input/{side}"),
-                        &rerun::EncodedImage::from_file_contents(jpeg)
-                            .with_media_type(rerun::MediaType::JPEG),
-                    );
+                    self.jpeg_capacity = len + len / 8 + 4096;
                 }
                 Err(err) => self.log(
                     &format!("{root}/log"),
@@ -1154,8 +1182,8 @@ pub(super) fn encode_jpeg(
     width: usize,
     height: usize,
     format: ImageFormat,
-    capacity: usize,
-) -> Result<Vec<u8>, JpegError> {
+    out: &mut Vec<u8>,
+) -> Result<(), JpegError> {
     let format = match format {
         ImageFormat::Gray8 => PixelFormat::Gray8,
         ImageFormat::Rgb8 => PixelFormat::Rgb8,
@@ -1163,9 +1191,8 @@ pub(super) fn encode_jpeg(
     };
     let row_bytes = width.saturating_mul(format.bytes_per_pixel());
     let image = ImageRef::new(data, width, height, row_bytes, format)?;
-    let mut out = Vec::with_capacity(capacity.max(data.len() / 16));
-    encoder.encode_pausing(image, &mut out, pause)?;
-    Ok(out)
+    encoder.encode_pausing(image, out, pause)?;
+    Ok(())
 }
 
 /// Allocations at least this large are mapped fresh from the kernel, and freed ones returned

@@ -993,8 +993,12 @@ fn jpeg_of_each_format_decodes() {
         (&grey, ImageFormat::Gray8, image::ColorType::L8),
     ] {
         let mut encoder = scv_kernels::jpeg::JpegEncoder::with_clamped_quality(80);
-        let jpeg = logger::encode_jpeg(&mut encoder, data, w, h, format, 0).unwrap();
-        let decoded = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg)
+        // Appended after what the buffer holds.
+        let mut jpeg = vec![7u8; 3];
+        logger::encode_jpeg(&mut encoder, data, w, h, format, &mut jpeg).unwrap();
+        assert_eq!(jpeg[..3], [7, 7, 7]);
+        let jpeg = &jpeg[3..];
+        let decoded = image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg)
             .unwrap_or_else(|e| panic!("{format:?}: {e}"));
         assert_eq!(
             (decoded.width(), decoded.height(), decoded.color()),
@@ -1004,14 +1008,28 @@ fn jpeg_of_each_format_decodes() {
     }
     let mut encoder = scv_kernels::jpeg::JpegEncoder::with_clamped_quality(80);
     assert!(matches!(
-        logger::encode_jpeg(&mut encoder, &[0; 70_000], 70_000, 1, ImageFormat::Gray8, 0),
+        logger::encode_jpeg(
+            &mut encoder,
+            &[0; 70_000],
+            70_000,
+            1,
+            ImageFormat::Gray8,
+            &mut Vec::new()
+        ),
         Err(logger::JpegError::Encode(
             scv_kernels::jpeg::JpegError::TooLarge { .. }
         ))
     ));
     // A buffer shorter than the size says is refused, not read past.
     assert!(matches!(
-        logger::encode_jpeg(&mut encoder, &[0; 10], 4, 4, ImageFormat::Rgb8, 0),
+        logger::encode_jpeg(
+            &mut encoder,
+            &[0; 10],
+            4,
+            4,
+            ImageFormat::Rgb8,
+            &mut Vec::new()
+        ),
         Err(logger::JpegError::Image(_))
     ));
 }
