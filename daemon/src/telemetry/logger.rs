@@ -298,10 +298,12 @@ impl Logger {
     /// Sends every entity's pending rows on once [`LoggerOptions::flush_every`] (at least
     /// [`MIN_FORCED_FLUSH`]) has passed.
     ///
-    /// Rerun's batcher flushes on its own timer, but it skips a tick after any entity reached
-    /// its byte limit in between (Rerun's 2 MiB: every fourth 640x480 disparity; ours, 16 MiB:
-    /// every 4K one), so without this the scalar series and small images could stay in memory
-    /// until the recording closed, unseen by a viewer and lost from a killed daemon's file. The
+    /// The maps and JPEGs wait in the logger's own batches ([`BlobBatch`]), sent here. Rerun's
+    /// batcher, which takes the other rows, flushes on its own timer, but it skips a tick after
+    /// any entity reached its byte limit ([`BATCH_MAX_BYTES`]: every ninth 640x480 frame with
+    /// `--rerun-image-codec raw`) in between, so without the flush here the scalar series
+    /// could stay in memory until the recording closed, unseen by a viewer and lost from a
+    /// killed daemon's file. The
     /// lower bound keeps the short batches of `connect` and `spawn` (8 ms) from a flush of the
     /// whole pipeline, which waits for the batcher, after every frame.
     fn flush_when_due(&mut self) {

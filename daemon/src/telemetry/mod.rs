@@ -45,11 +45,12 @@ pub const DEFAULT_CONNECT_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
 /// a flush), and each chunk costs Rerun's encoder and writer a fixed amount, so longer batches
 /// cost less CPU. A viewer attached to `serve` sees a frame up to this late.
 const UNWATCHED_FLUSH_MS: u64 = 1000;
-/// Bytes of one entity's rows at which Rerun's batcher sends them on before the batch time is
-/// up (Rerun's default is 2 MiB). At 640x480 a second of disparity maps is about 12 MB: with
-/// 2 MiB each map entity left as five or more chunks a second, with this as one (logging
-/// threads 6.3 / 7.8 against 5.9 / 7.3 ms per frame, save / serve, in a steady-state pair;
-/// docs/rerun.md). Bounds the memory an entity's pending rows take at larger sizes.
+/// Bytes of one entity's rows at which they are sent on before the batch time is up, by the
+/// logger's own map and JPEG batches and by Rerun's batcher (whose default is 2 MiB). At
+/// 640x480 a second of disparity maps is about 12 MB, one chunk a second with this limit
+/// (with 2 MiB, five or more: logging threads 6.3 / 7.8 against 5.9 / 7.3 ms per frame, save /
+/// serve, in a steady-state pair; docs/rerun.md). Bounds the memory an entity's pending rows
+/// take at larger sizes.
 const BATCH_MAX_BYTES: u64 = 16 << 20;
 /// Rerun's batching time towards a viewer (`connect`, `spawn`): Rerun's own for live streams.
 const WATCHED_FLUSH_MS: u64 = 8;

@@ -402,15 +402,17 @@ fn chunk_rows_of(path: &Path, entity: &str) -> Vec<usize> {
 }
 
 #[test]
-fn every_entity_is_sent_on_each_batch_while_large_maps_fill_the_batcher() {
-    // 1024x1024: every eight disparity maps (2 MiB each as u16) reach the batcher's byte limit
-    // (`BATCH_MAX_BYTES`), which makes Rerun skip its next timed flush; at one frame per 10 ms
-    // that happens before every 250 ms tick, so only the logger's own flushes send the scalar
-    // series on.
-    let path = temp_path("large-maps.rrd");
+fn every_entity_is_sent_on_each_batch_while_large_images_fill_the_batcher() {
+    // 1024x1024 raw grey images (1 MiB each; the maps and JPEGs have batches of their own):
+    // every sixteen reach the batcher's byte limit (`BATCH_MAX_BYTES`), which makes Rerun skip
+    // its next timed flush; at one frame per 10 ms that happens before every 250 ms tick, so
+    // only the logger's own flushes send the scalar series on. The disparity fills a map
+    // batch every eight frames, sent at once.
+    let path = temp_path("large-images.rrd");
     let telemetry = Telemetry::start(
         &RerunArgs {
             rerun_flush_ms: Some(250),
+            rerun_image_codec: ImageCodec::Raw,
             ..args(RerunMode::Save(path.clone()))
         },
         "scvd test",
@@ -418,8 +420,9 @@ fn every_entity_is_sent_on_each_batch_while_large_maps_fill_the_batcher() {
     .unwrap()
     .unwrap();
     let (w, h) = (1024, 1024);
-    assert!(8 * w * h * 2 >= usize::try_from(BATCH_MAX_BYTES).unwrap());
+    assert!(16 * w * h >= usize::try_from(BATCH_MAX_BYTES).unwrap());
     let disparity: Vec<f32> = (0..w * h).map(|i| 2.0 + (i % w) as f32 * 0.1).collect();
+    let grey: Vec<u8> = (0..w * h).map(|i| (i % 251) as u8).collect();
     let frames = 100;
     for sequence in 0..frames {
         loop {
@@ -428,6 +431,7 @@ fn every_entity_is_sent_on_each_batch_while_large_maps_fill_the_batcher() {
                 record.sequence = sequence;
                 record.capture_time_nanos = 1 + 10_000_000 * sequence;
                 record.disparity.set(1, h, w, &disparity).unwrap();
+                record.left.set(&grey, w, h, w, ImageFormat::Gray8).unwrap();
                 record.max_disparity_px = 64.0;
                 record.timings = StageTimings {
                     total: Some(Duration::from_millis(10)),
@@ -444,6 +448,15 @@ fn every_entity_is_sent_on_each_batch_while_large_maps_fill_the_batcher() {
     let stats = telemetry.shutdown(Duration::from_secs(30));
     assert_eq!(stats.logged, frames);
     assert_eq!(stats.log_errors, 0);
+    assert_eq!(
+        chunk_rows_of(&path, "/cam0/input/left")
+            .iter()
+            .sum::<usize>(),
+        100
+    );
+    let maps = chunk_rows_of(&path, "/cam0/output/disparity");
+    assert_eq!(maps.iter().sum::<usize>(), 100);
+    assert!(maps.iter().all(|&r| r <= 8), "map chunks of {maps:?} rows");
     let rows = chunk_rows_of(&path, "/cam0/timings/total");
     assert_eq!(rows.iter().sum::<usize>(), 100, "chunks: {rows:?}");
     // Over a second or more at a 250 ms batch: several chunks, none holding most of the rows.
