@@ -1,10 +1,10 @@
-//! Large per-frame images (the disparity, error and depth maps) gathered into chunks by the
-//! logging thread itself, written in place and sent without a copy.
+//! Large per-frame images (the input JPEGs, the disparity, error and depth maps) gathered into
+//! chunks by the logging thread itself, written in place and sent without a copy.
 //!
-//! Through `RecordingStream::log`, every map is its own allocation, which Rerun's batcher
+//! Through `RecordingStream::log`, every image is its own allocation, which Rerun's batcher
 //! copies into one chunk per entity each batch (and copies again to trim it); here the map
-//! kernels write each frame's row straight into the end of the entity's batch, and the batch's
-//! buffer becomes the chunk's buffer. Each row also carries the image's small components
+//! kernels write each frame's row straight into the end of the entity's batch (the JPEG
+//! encoder appends its file to it), and the batch's buffer becomes the chunk's buffer. Each row also carries the image's small components
 //! (format, meter, colour map and range) in the same chunk: Rerun's image views join an
 //! image's components by row, so a buffer whose format came in another row is not drawn.
 
