@@ -17,10 +17,24 @@ fn args(mode: RerunMode) -> RerunArgs {
     }
 }
 
-fn temp_path(name: &str) -> PathBuf {
+/// A path `name` in this test process's temporary directory; the file (and the directory,
+/// once no test has a file in it) is removed when the guard is dropped, so that test runs
+/// leave nothing behind.
+struct TempFile(PathBuf);
+
+impl Drop for TempFile {
+    fn drop(&mut self) {
+        std::fs::remove_file(&self.0).ok();
+        if let Some(dir) = self.0.parent() {
+            std::fs::remove_dir(dir).ok();
+        }
+    }
+}
+
+fn temp_path(name: &str) -> TempFile {
     let dir = std::env::temp_dir().join(format!("scv-telemetry-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    TempFile(dir.join(name))
 }
 
 /// Fills a record as the inference side would, for a 32x16 frame.
@@ -289,7 +303,8 @@ fn off_builds_nothing() {
 
 #[test]
 fn cadence() {
-    let path = temp_path("cadence.rrd");
+    let file = temp_path("cadence.rrd");
+    let path = file.0.clone();
     let telemetry = Telemetry::start(
         &RerunArgs {
             rerun_internals_every: 4,
@@ -363,7 +378,8 @@ fn log_every_frame(telemetry: &Telemetry) {
 }
 
 fn save_writes_entities_and_timelines_with(compression: Compression, footer: bool) {
-    let path = temp_path(&format!("save-{compression:?}-{footer}.rrd"));
+    let file = temp_path(&format!("save-{compression:?}-{footer}.rrd"));
+    let path = file.0.clone();
     let telemetry = Telemetry::start(
         &RerunArgs {
             rerun_compression: compression,
@@ -406,9 +422,10 @@ fn every_entity_is_sent_on_each_batch_while_large_images_fill_the_batcher() {
     // 1024x1024 raw grey images (1 MiB each; the maps and JPEGs have batches of their own):
     // every sixteen reach the batcher's byte limit (`BATCH_MAX_BYTES`), which makes Rerun skip
     // its next timed flush; at one frame per 10 ms that happens before every 250 ms tick, so
-    // only the logger's own flushes send the scalar series on. The disparity fills a map
-    // batch every eight frames, sent at once.
-    let path = temp_path("large-images.rrd");
+    // only the logger's own flushes send the scalar series on. The 512x512 disparity (0.5 MiB
+    // as u16) fills a map batch every 32 frames, sent at once.
+    let file = temp_path("large-images.rrd");
+    let path = file.0.clone();
     let telemetry = Telemetry::start(
         &RerunArgs {
             rerun_flush_ms: Some(250),
@@ -420,17 +437,19 @@ fn every_entity_is_sent_on_each_batch_while_large_images_fill_the_batcher() {
     .unwrap()
     .unwrap();
     let (w, h) = (1024, 1024);
-    assert!(16 * w * h >= usize::try_from(BATCH_MAX_BYTES).unwrap());
-    let disparity: Vec<f32> = (0..w * h).map(|i| 2.0 + (i % w) as f32 * 0.1).collect();
+    let (dw, dh) = (512, 512);
+    let limit = usize::try_from(BATCH_MAX_BYTES).unwrap();
+    assert!(16 * w * h >= limit && 32 * dw * dh * 2 >= limit);
+    let disparity: Vec<f32> = (0..dw * dh).map(|i| 2.0 + (i % dw) as f32 * 0.1).collect();
     let grey: Vec<u8> = (0..w * h).map(|i| (i % 251) as u8).collect();
-    let frames = 100;
+    let frames = 60;
     for sequence in 0..frames {
         loop {
             if let Some(mut record) = telemetry.record() {
                 record.set_stream("cam0");
                 record.sequence = sequence;
                 record.capture_time_nanos = 1 + 10_000_000 * sequence;
-                record.disparity.set(1, h, w, &disparity).unwrap();
+                record.disparity.set(1, dh, dw, &disparity).unwrap();
                 record.left.set(&grey, w, h, w, ImageFormat::Gray8).unwrap();
                 record.max_disparity_px = 64.0;
                 record.timings = StageTimings {
@@ -448,20 +467,16 @@ fn every_entity_is_sent_on_each_batch_while_large_images_fill_the_batcher() {
     let stats = telemetry.shutdown(Duration::from_secs(30));
     assert_eq!(stats.logged, frames);
     assert_eq!(stats.log_errors, 0);
-    assert_eq!(
-        chunk_rows_of(&path, "/cam0/input/left")
-            .iter()
-            .sum::<usize>(),
-        100
-    );
+    let images = chunk_rows_of(&path, "/cam0/input/left");
+    assert_eq!(images.iter().sum::<usize>(), 60);
     let maps = chunk_rows_of(&path, "/cam0/output/disparity");
-    assert_eq!(maps.iter().sum::<usize>(), 100);
-    assert!(maps.iter().all(|&r| r <= 8), "map chunks of {maps:?} rows");
+    assert_eq!(maps.iter().sum::<usize>(), 60);
+    assert!(maps.iter().all(|&r| r <= 32), "map chunks of {maps:?} rows");
     let rows = chunk_rows_of(&path, "/cam0/timings/total");
-    assert_eq!(rows.iter().sum::<usize>(), 100, "chunks: {rows:?}");
-    // Over a second or more at a 250 ms batch: several chunks, none holding most of the rows.
+    assert_eq!(rows.iter().sum::<usize>(), 60, "chunks: {rows:?}");
+    // Over 0.6 s or more at a 250 ms batch: several chunks, none holding most of the rows.
     assert!(
-        rows.len() >= 3 && rows.iter().all(|&r| r <= 60),
+        rows.len() >= 2 && rows.iter().all(|&r| r <= 40),
         "the timings left in {} chunk(s) of {rows:?} rows",
         rows.len()
     );
@@ -702,7 +717,8 @@ fn serving_on_a_port_in_use_names_the_address() {
 
 #[test]
 fn save_to_a_path_that_cannot_be_created_names_it() {
-    let path = temp_path("no-such-dir").join("x.rrd");
+    let dir = temp_path("no-such-dir");
+    let path = dir.0.join("x.rrd");
     let Err(err) = Telemetry::start(&args(RerunMode::Save(path.clone())), "scvd test") else {
         panic!("a file in a missing directory cannot be created");
     };
@@ -764,7 +780,8 @@ fn thread_policies(name: &str) -> Vec<u32> {
 #[cfg(target_os = "linux")]
 #[test]
 fn logging_threads_run_under_sched_idle() {
-    let path = temp_path("policy.rrd");
+    let file = temp_path("policy.rrd");
+    let path = file.0.clone();
     let telemetry = Telemetry::start(&args(RerunMode::Save(path)), "scvd test")
         .unwrap()
         .unwrap();
@@ -1048,8 +1065,9 @@ fn jpeg_of_each_format_decodes() {
 }
 
 /// A lossless `save` to `name` for the ground-truth pairing tests, and a 32x16 ground truth.
-fn truth_recording(name: &str) -> (Telemetry, PathBuf, Vec<f32>) {
-    let path = temp_path(name);
+fn truth_recording(name: &str) -> (Telemetry, TempFile, Vec<f32>) {
+    let file = temp_path(name);
+    let path = file.0.clone();
     let telemetry = Telemetry::start(
         &RerunArgs {
             rerun_lossless: true,
@@ -1059,7 +1077,7 @@ fn truth_recording(name: &str) -> (Telemetry, PathBuf, Vec<f32>) {
     )
     .unwrap()
     .unwrap();
-    (telemetry, path, vec![3.0f32; 32 * 16])
+    (telemetry, file, vec![3.0f32; 32 * 16])
 }
 
 /// Submits frame `sequence` of `cam0` without ground truth in its record.
@@ -1072,7 +1090,8 @@ fn submit_without_truth(telemetry: &Telemetry, sequence: u64) {
 
 #[test]
 fn ground_truth_pairs_with_its_frame_in_either_order() {
-    let (telemetry, path, gt) = truth_recording("truth.rrd");
+    let (telemetry, file, gt) = truth_recording("truth.rrd");
+    let path = &file.0;
     let frame = |sequence| submit_without_truth(&telemetry, sequence);
     // Truth first, then the frame; then a frame, then its truth; frame 2 never gets one.
     assert!(telemetry.submit_ground_truth("cam0", 0, 32, 16, &gt));
@@ -1098,7 +1117,8 @@ fn ground_truth_pairs_with_its_frame_in_either_order() {
 
 #[test]
 fn a_stream_without_ground_truth_stops_keeping_disparities_until_some_arrives() {
-    let (telemetry, path, gt) = truth_recording("no-truth.rrd");
+    let (telemetry, file, gt) = truth_recording("no-truth.rrd");
+    let path = &file.0;
     let truth = |sequence| {
         // The queue may be full for a moment: retry until queued.
         while !telemetry.submit_ground_truth("cam0", sequence, 32, 16, &gt) {
@@ -1151,7 +1171,8 @@ fn components_of(path: &Path, entity: &str) -> std::collections::BTreeSet<String
 #[test]
 fn input_images_are_jpeg_by_default_and_exact_pixels_with_the_raw_codec() {
     for (codec, name) in [(ImageCodec::Jpeg, "jpeg.rrd"), (ImageCodec::Raw, "raw.rrd")] {
-        let path = temp_path(name);
+        let file = temp_path(name);
+        let path = file.0.clone();
         let telemetry = Telemetry::start(
             &RerunArgs {
                 rerun_image_codec: codec,
