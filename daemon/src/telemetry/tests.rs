@@ -1101,7 +1101,7 @@ fn ground_truth_pairs_with_its_frame_in_either_order() {
     frame(2);
     let stats = telemetry.shutdown(Duration::from_secs(30));
     assert_eq!((stats.logged, stats.dropped), (3, 0));
-    let (rows, _) = read_rrd(&path);
+    let (rows, _) = read_rrd(path);
     assert_eq!(rows.get("/cam0/output/error").copied(), Some(2), "{rows:?}");
     assert_eq!(
         rows.get("/cam0/metrics/epe_px").copied(),
@@ -1143,7 +1143,7 @@ fn a_stream_without_ground_truth_stops_keeping_disparities_until_some_arrives() 
     let stats = telemetry.shutdown(Duration::from_secs(30));
     // (A retried ground truth counts as dropped; every frame is logged.)
     assert_eq!(stats.logged, 42);
-    let (rows, _) = read_rrd(&path);
+    let (rows, _) = read_rrd(path);
     assert_eq!(rows.get("/cam0/output/error").copied(), Some(2), "{rows:?}");
     assert_eq!(
         rows.get("/cam0/output/disparity").copied(),
