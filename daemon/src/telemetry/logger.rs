@@ -203,7 +203,8 @@ pub(super) struct Logger {
     /// Stream names in the order they appeared (the blueprint's tabs).
     stream_roots: Vec<String>,
     reported_dropped: u64,
-    /// Size of the last JPEG, to size the next one's buffer in one allocation.
+    /// Bytes the next JPEG is expected to take (the last one and some headroom): what its
+    /// batch makes room for before the encoder appends it.
     jpeg_capacity: usize,
     /// The input images' encoder (its working rows are kept between frames).
     jpeg: JpegEncoder,
