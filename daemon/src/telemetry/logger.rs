@@ -125,20 +125,35 @@ impl StreamMaps {
     }
 }
 
-/// The batch of a depth image's buffer at `path`, made on first use.
-fn depth_buffer_batch<'a, T: rerun::external::arrow::datatypes::ArrowNativeType>(
-    batch: &'a mut Option<BlobBatch<T>>,
+/// The batch in `slot` for `descriptor` (a byte-list component of type `datatype`) at
+/// `path`, made on first use.
+fn batch_in<'a, T: rerun::external::arrow::datatypes::ArrowNativeType>(
+    slot: &'a mut Option<BlobBatch<T>>,
     path: &str,
+    descriptor: fn() -> rerun::ComponentDescriptor,
+    datatype: fn() -> rerun::external::arrow::datatypes::DataType,
 ) -> &'a mut BlobBatch<T> {
-    batch.get_or_insert_with(|| {
-        BlobBatch::new(
-            path,
-            rerun::DepthImage::descriptor_buffer(),
-            <rerun::components::ImageBuffer as rerun::Loggable>::arrow_datatype(),
-            usize::try_from(BATCH_MAX_BYTES).unwrap_or(usize::MAX),
-        )
+    slot.get_or_insert_with(|| {
+        let max_bytes = usize::try_from(BATCH_MAX_BYTES).unwrap_or(usize::MAX);
+        BlobBatch::new(path, descriptor(), datatype(), max_bytes)
     })
 }
+
+/// The batch of a depth image's buffer at `path`, made on first use.
+fn depth_buffer_batch<'a, T: rerun::external::arrow::datatypes::ArrowNativeType>(
+    slot: &'a mut Option<BlobBatch<T>>,
+    path: &str,
+) -> &'a mut BlobBatch<T> {
+    batch_in(
+        slot,
+        path,
+        rerun::DepthImage::descriptor_buffer,
+        <rerun::components::ImageBuffer as rerun::Loggable>::arrow_datatype,
+    )
+}
+
+/// A stream's batch of the left or the right input image.
+type ImageSlot = fn(&mut StreamMaps) -> &mut Option<BlobBatch<u8>>;
 
 /// The error map's components other than its pixels, for a `resolution` map.
 fn error_fields(resolution: [u32; 2]) -> rerun::DepthImage {
@@ -304,9 +319,9 @@ impl Logger {
     /// any entity reached its byte limit ([`BATCH_MAX_BYTES`]: every ninth 640x480 frame with
     /// `--rerun-image-codec raw`) in between, so without the flush here the scalar series
     /// could stay in memory until the recording closed, unseen by a viewer and lost from a
-    /// killed daemon's file. The
-    /// lower bound keeps the short batches of `connect` and `spawn` (8 ms) from a flush of the
-    /// whole pipeline, which waits for the batcher, after every frame.
+    /// killed daemon's file. The lower bound keeps the short batches of `connect` and `spawn`
+    /// (8 ms) from a flush of the whole pipeline, which waits for the batcher, after every
+    /// frame.
     fn flush_when_due(&mut self) {
         if self.last_flush.elapsed() < self.flush_interval() {
             return;
@@ -442,7 +457,11 @@ impl Logger {
     }
 
     fn log_images(&mut self, root: &str, record: &FrameRecord) {
-        for (side, image) in [("left", &record.left), ("right", &record.right)] {
+        let sides: [(&str, _, ImageSlot); 2] = [
+            ("left", &record.left, |maps| &mut maps.left),
+            ("right", &record.right, |maps| &mut maps.right),
+        ];
+        for (side, image, slot) in sides {
             let Some((data, width, height, format)) = image.get() else {
                 continue;
             };
@@ -467,18 +486,12 @@ impl Logger {
                 return;
             };
             let path = format!("{root}/input/{side}");
-            let batch = match side {
-                "left" => &mut state.maps.left,
-                _ => &mut state.maps.right,
-            }
-            .get_or_insert_with(|| {
-                BlobBatch::new(
-                    &path,
-                    rerun::EncodedImage::descriptor_blob(),
-                    <rerun::components::Blob as rerun::Loggable>::arrow_datatype(),
-                    usize::try_from(BATCH_MAX_BYTES).unwrap_or(usize::MAX),
-                )
-            });
+            let batch = batch_in(
+                slot(&mut state.maps),
+                &path,
+                rerun::EncodedImage::descriptor_blob,
+                <rerun::components::Blob as rerun::Loggable>::arrow_datatype,
+            );
             let fields =
                 rerun::EncodedImage::update_fields().with_media_type(rerun::MediaType::JPEG);
             let jpeg = &mut self.jpeg;
@@ -583,7 +596,7 @@ impl Logger {
                         .with_colormap(rerun::components::Colormap::Turbo)
                         .with_depth_range([0.0, far_mm]);
                     let (row, sent) = depth_buffer_batch(&mut state.maps.depth, &depth_path)
-                        .push_row(&self.rec, time, &fields, depth_len(width, height, stride));
+                        .push_row(&self.rec, time, &fields, depth_width * depth_height);
                     (Some(row), sent)
                 }
                 None => (None, Ok(())),
