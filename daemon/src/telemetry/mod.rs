@@ -17,6 +17,7 @@
 
 mod blob_batch;
 mod blueprint;
+mod direct_file;
 mod frame;
 mod grpc_sink;
 mod logger;

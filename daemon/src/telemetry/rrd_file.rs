@@ -7,10 +7,10 @@
 //! the same stream format (header, messages, end marker, and on request the footer with the
 //! chunk manifest) with compression off, which every Rerun 0.36 reader accepts; the file is
 //! larger (see `docs/rerun.md`); `rerun rrd optimize in.rrd > out.rrd` compacts and compresses
-//! it and adds the manifest.
+//! it and adds the manifest. The file is written with `O_DIRECT` where the filesystem allows it
+//! ([`DirectFile`]): past the page cache, which takes the kernel's copy and its writeback off
+//! the cores the engine runs on.
 
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender};
 use std::thread::JoinHandle;
@@ -21,29 +21,11 @@ use rerun::external::re_log_encoding::{EncodeError, Encoder, EncodingOptions};
 use rerun::log::LogMsg;
 use rerun::sink::{LogSink, SinkFlushError};
 
+use super::direct_file::{DirectFile, WriteMode};
+
 /// Messages (chunks) queued between Rerun's batcher and the writer thread; when
 /// the disk is slower, the batcher waits, then the daemon's own queue drops frames.
 const QUEUE_MESSAGES: usize = 1024;
-/// Write buffer: small messages (and each message's header) are gathered; a message at least
-/// this large goes straight to the file without a copy into the buffer.
-const WRITE_BUFFER_BYTES: usize = 64 << 10;
-/// Bytes per `write` call: the writer yields its core between them (see [`super::logger::pause`]).
-const WRITE_PIECE_BYTES: usize = 256 << 10;
-
-/// Writes in pieces of [`WRITE_PIECE_BYTES`], offering the core to other threads between them.
-struct PausingFile(File);
-
-impl std::io::Write for PausingFile {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        let n = self.0.write(&buf[..buf.len().min(WRITE_PIECE_BYTES)])?;
-        super::logger::pause();
-        Ok(n)
-    }
-
-    fn flush(&mut self) -> std::io::Result<()> {
-        self.0.flush()
-    }
-}
 
 /// Why the file sink could not start.
 #[derive(Debug, thiserror::Error)]
@@ -89,14 +71,16 @@ impl UncompressedFileSink {
     ///
     /// The thread inherits the caller's scheduling priority.
     pub fn create(path: &Path, footer: bool) -> Result<Self, RrdFileError> {
-        let file = File::create(path).map_err(|source| RrdFileError::Create {
-            path: path.to_owned(),
-            source,
-        })?;
+        let file = DirectFile::create(path, WriteMode::Direct, super::logger::pause).map_err(
+            |source| RrdFileError::Create {
+                path: path.to_owned(),
+                source,
+            },
+        )?;
         let mut encoder = Encoder::new_eager(
             CrateVersion::LOCAL,
             EncodingOptions::PROTOBUF_UNCOMPRESSED,
-            BufWriter::with_capacity(WRITE_BUFFER_BYTES, PausingFile(file)),
+            file,
         )
         .map_err(|source| RrdFileError::Header {
             path: path.to_owned(),
@@ -124,11 +108,7 @@ impl UncompressedFileSink {
 
 /// The writer thread: appends every message; after the first failure it says
 /// so once and discards the rest (the daemon goes on); at the end, the end marker (and footer).
-fn write_messages(
-    path: &Path,
-    mut encoder: Encoder<BufWriter<PausingFile>>,
-    receiver: &Receiver<Command>,
-) {
+fn write_messages(path: &Path, mut encoder: Encoder<DirectFile>, receiver: &Receiver<Command>) {
     let mut failure: Option<String> = None;
     let fail = |failure: &mut Option<String>, what: &str, err: &EncodeError| {
         let message = format!("{what} the Rerun file {} failed: {err}", path.display());
