@@ -132,7 +132,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         .map_err(|_| anyhow::anyhow!("the demo camera thread panicked"))?;
     daemon.shutdown()?;
     if let Some(t) = telemetry {
-        t.shutdown(Duration::from_secs(10));
+        let stats = t.shutdown(Duration::from_secs(10));
+        eprintln!("scvd demo: rerun: {stats}");
     }
     let reason = reason?;
     let summary = summary?;

@@ -320,7 +320,8 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         writeln!(err, "  wrote {}", path.display())?;
     }
     if let Some(t) = telemetry {
-        t.shutdown(Duration::from_secs(10));
+        let stats = t.shutdown(Duration::from_secs(10));
+        writeln!(err, "  rerun: {stats}")?;
     }
     Ok(())
 }

@@ -246,7 +246,8 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     eprintln!("scvd: {reason}; finishing the frames in flight");
     let result = daemon.shutdown();
     if let Some(t) = telemetry {
-        t.shutdown(Duration::from_secs(10));
+        let stats = t.shutdown(Duration::from_secs(10));
+        eprintln!("scvd: rerun: {stats}");
     }
     result
 }

@@ -83,8 +83,13 @@ fn with_venv_path(program: impl AsRef<std::ffi::OsStr>) -> Command {
     cmd
 }
 
-/// `scvd infer --repeat FRAMES --rerun save=…` on a synthetic pair.
+/// `scvd infer --repeat FRAMES --rerun save=…` on a synthetic pair, every frame logged.
 fn record_infer(dir: &Path) -> PathBuf {
+    record_infer_with(dir, &["--rerun-lossless"]).0
+}
+
+/// `scvd infer --repeat FRAMES --rerun save=…` with `extra` flags; the file and stderr.
+fn record_infer_with(dir: &Path, extra: &[&str]) -> (PathBuf, String) {
     let (w, h) = (160u32, 96u32);
     let scene = SyntheticScene::new(w, h);
     let stride = w as usize * 3;
@@ -108,9 +113,17 @@ fn record_infer(dir: &Path) -> PathBuf {
         .args(["--repeat", &FRAMES.to_string(), "--warm-iters", "3"])
         .arg(format!("--rerun=save={}", rrd.display()))
         .args(["--rerun-internals-every", &INTERNALS_EVERY.to_string()])
-        .args(["--rerun-calibration", "160,80,48,0.1", "--rerun-lossless"]);
-    ok(cmd);
-    rrd
+        .args(["--rerun-calibration", "160,80,48,0.1"])
+        .args(extra);
+    let what = format!("{cmd:?}");
+    let out = run(cmd);
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(
+        out.status.success(),
+        "{what} failed ({}):\n{stderr}",
+        out.status
+    );
+    (rrd, stderr)
 }
 
 /// The `"key": value` number after `"entity":` in check_rrd.py's JSON.
@@ -192,6 +205,45 @@ fn infer_recording_has_the_entities_timelines_and_counts() {
         );
     }
     assert!(json.contains("\"/infer/scene/camera\""), "pinhole: {json}");
+}
+
+/// Over `--rerun-cpu-limit`, frames keep their timings and state but lose their images, maps
+/// and internals, and the recording says so and counts them.
+#[test]
+fn over_the_cpu_limit_frames_are_logged_without_images() {
+    let dir = TempDir::new("cpu-limit");
+    // 0.0001% of the cores: over as soon as the first reading is taken.
+    let (rrd, stderr) = record_infer_with(&dir.0, &["--rerun-cpu-limit", "0.0001"]);
+    let thinned: u64 = stderr
+        .split("frames logged, ")
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no thinned count in stderr:\n{stderr}"));
+    assert!(thinned > 0, "{stderr}");
+
+    let mut check = Command::new(scv_e2e::python());
+    check
+        .arg(scv_e2e::workspace_root().join("tests/rerun/check_rrd.py"))
+        .arg(&rrd);
+    let json = ok(check);
+    let logged = rows(&json, "/infer/timings/total").unwrap_or(0);
+    let with_images = rows(&json, "/infer/output/disparity").unwrap_or(0);
+    assert!(logged > 0, "{json}");
+    assert_eq!(
+        with_images + thinned,
+        logged,
+        "every logged frame has its disparity unless it was thinned: {json}\n{stderr}"
+    );
+    assert_eq!(
+        rows(&json, "/infer/input/left"),
+        Some(with_images),
+        "{json}"
+    );
+    assert!(
+        rows(&json, "/telemetry/thinned_frames").is_some_and(|n| n > 0),
+        "{json}"
+    );
 }
 
 #[test]

@@ -38,7 +38,7 @@ use scv_kernels::{
     Engine, EngineOptions, ImageRef, InferRequest, Model, ModelConfig, PixelFormat, WarmStart,
 };
 
-use telemetry::{Calibration, Compression, FrameView, RerunArgs, RerunMode, Telemetry};
+use telemetry::{Calibration, Compression, CpuLimit, FrameView, RerunArgs, RerunMode, Telemetry};
 
 #[derive(Debug, Parser)]
 struct Args {
@@ -81,8 +81,9 @@ struct Args {
     /// Camera rate, frames/s: frames start on a fixed schedule instead of back to back.
     #[arg(long)]
     rate: Option<f64>,
-    /// Modes to compare (the first is the baseline): off, save, save-lz4, save-no-footer (`--rerun-file-footer false`), serve, or any
-    /// `--rerun` value; `burn-nice19`, `burn-idle` and `burn-normal` run with Rerun off beside
+    /// Modes to compare (the first is the baseline): off, save, save-lz4, save-no-footer
+    /// (`--rerun-file-footer false`), serve, or any `--rerun` value; a `-unlimited` suffix
+    /// (`save-unlimited`, `serve-unlimited`) lifts `--cpu-limit`; `burn-nice19`, `burn-idle` and `burn-normal` run with Rerun off beside
     /// a spinning thread of that scheduling class (see `--burn-percent`); `burn-idle-copy`
     /// copies 8 MiB buffers instead of spinning, `burn-idle-yield` yields its core every
     /// 20 µs, `burn-idle-copy-yield` copies 128 KiB between yields (all under `SCHED_IDLE`).
@@ -97,6 +98,10 @@ struct Args {
     /// `--rerun-flush-ms` for every mode (default: the daemon's, 1000 ms for save and serve).
     #[arg(long)]
     flush_ms: Option<u64>,
+    /// `--rerun-cpu-limit` for every mode but those named `*-unlimited` (`save-unlimited`,
+    /// `serve-unlimited`: no limit).
+    #[arg(long, default_value = "5", value_parser = telemetry::parse_cpu_limit)]
+    cpu_limit: CpuLimit,
     /// CPU the `burn-*` modes' thread takes: this percentage of one core in every 20 ms
     /// (when it gets the core).
     #[arg(long, default_value_t = 25.0)]
@@ -292,6 +297,8 @@ struct RoundResult {
     /// CPU of the logging threads (`logging_threads_cpu_seconds`) per timed frame, milliseconds.
     logging_ms_per_frame: f64,
     dropped: u64,
+    /// Frames logged without images over the CPU limit.
+    thinned: u64,
     logged: u64,
     /// Per timed frame: inference plus the hand-off to the logger.
     latencies: Vec<Duration>,
@@ -328,6 +335,10 @@ fn mode_args(
     round: usize,
     args: &Args,
 ) -> anyhow::Result<RerunArgs> {
+    let (mode, unlimited) = match mode.strip_suffix("-unlimited") {
+        Some(base) => (base, true),
+        None => (mode, false),
+    };
     let compression = if mode.ends_with("-lz4") {
         Compression::Lz4
     } else {
@@ -351,6 +362,11 @@ fn mode_args(
         rerun_compression: compression,
         rerun_flush_ms: args.flush_ms,
         rerun_file_footer: mode != "save-no-footer",
+        rerun_cpu_limit: if unlimited {
+            CpuLimit(None)
+        } else {
+            args.cpu_limit
+        },
         ..RerunArgs::default()
     })
 }
@@ -537,8 +553,8 @@ fn main() -> anyhow::Result<()> {
                 .unwrap_or_default();
             println!(
                 "  round {round} {mode:>6}: {fps:7.2} frames/s, {cpu_ms_per_frame:6.1} CPU ms/frame, \
-                 {logging_ms_per_frame:5.1} of it logging threads (dropped {}, logged {})",
-                stats.dropped, stats.logged
+                 {logging_ms_per_frame:5.1} of it logging threads (dropped {}, thinned {}, logged {})",
+                stats.dropped, stats.thinned, stats.logged
             );
             if let Some(r) = results.get_mut(m) {
                 r.push(RoundResult {
@@ -546,6 +562,7 @@ fn main() -> anyhow::Result<()> {
                     cpu_ms_per_frame,
                     logging_ms_per_frame,
                     dropped: stats.dropped,
+                    thinned: stats.thinned,
                     logged: stats.logged,
                     latencies,
                     handoffs,
@@ -615,7 +632,7 @@ fn main() -> anyhow::Result<()> {
         None => println!("frames back to back"),
     }
     println!(
-        "| mode | frames/s (median of {}) | vs {base} | vs {base}, paired by round: median (min .. max) | frame latency p50 / p99 ms (all rounds) | p50 vs {base} | CPU ms/frame (median) | extra CPU vs {base} | logging threads CPU ms/frame (median) | hand-off p50 µs | dropped / logged (all rounds) |",
+        "| mode | frames/s (median of {}) | vs {base} | vs {base}, paired by round: median (min .. max) | frame latency p50 / p99 ms (all rounds) | p50 vs {base} | CPU ms/frame (median) | extra CPU vs {base} | logging threads CPU ms/frame (median) | hand-off p50 µs | dropped / thinned / logged (all rounds) |",
         args.rounds
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
@@ -629,6 +646,7 @@ fn main() -> anyhow::Result<()> {
         .zip(&paired)
     {
         let dropped: u64 = rounds.iter().map(|r| r.dropped).sum();
+        let thinned: u64 = rounds.iter().map(|r| r.thinned).sum();
         let logged: u64 = rounds.iter().map(|r| r.logged).sum();
         let (p50, p99) = (percentile(rounds, 0.5), percentile(rounds, 0.99));
         let mut handoffs: Vec<f64> = rounds
@@ -638,7 +656,7 @@ fn main() -> anyhow::Result<()> {
         handoffs.sort_by(f64::total_cmp);
         let handoff = handoffs.get(handoffs.len() / 2).copied().unwrap_or(0.0);
         println!(
-            "| {mode} | {fps:.2} | {:+.1}% | {paired:+.1}% ({lo:+.1} .. {hi:+.1}) | {p50:.1} / {p99:.1} | {:+.1}% | {cpu:.0} | {:+.1}% | {logging:.1} | {handoff:.0} | {dropped} / {logged} |",
+            "| {mode} | {fps:.2} | {:+.1}% | {paired:+.1}% ({lo:+.1} .. {hi:+.1}) | {p50:.1} / {p99:.1} | {:+.1}% | {cpu:.0} | {:+.1}% | {logging:.1} | {handoff:.0} | {dropped} / {thinned} / {logged} |",
             (fps / base_fps - 1.0) * 100.0,
             (p50 / base_p50 - 1.0) * 100.0,
             (cpu / base_cpu - 1.0) * 100.0,

@@ -2,6 +2,7 @@
 //! the copy of it into a pooled [`FrameRecord`] — the single call the
 //! inference side makes per frame ([`TelemetryHandle::submit_frame`]).
 
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use scv_kernels::{ImageRef, InferReport, Internals, PixelFormat};
@@ -127,14 +128,22 @@ impl FrameRecord {
 }
 
 impl TelemetryHandle {
-    /// Copies `frame` into a pooled record and queues it; never blocks.
-    /// Returns whether it was queued (false: dropped and counted, or a size
+    /// Copies `frame` into a pooled record and queues it; never blocks. While the logging
+    /// is over `--rerun-cpu-limit`, the images, maps and internals are left out (counted as a
+    /// thinned frame). Returns whether it was queued (false: dropped and counted, or a size
     /// mismatch, which is logged as a text entry of the stream).
     pub fn submit_frame(&self, frame: &FrameView<'_>) -> bool {
         let Some(mut record) = self.record() else {
             return false;
         };
-        if let Err(err) = record.fill(frame, self.wants_images(frame.sequence)) {
+        let mut images = self.wants_images(frame.sequence);
+        let mut frame = *frame;
+        let thinned = (images || frame.internals.is_some()) && self.over_cpu_limit();
+        if thinned {
+            images = false;
+            frame.internals = None;
+        }
+        if let Err(err) = record.fill(&frame, images) {
             self.shared.give_back(record);
             self.log_text(
                 Some(frame.stream),
@@ -143,6 +152,10 @@ impl TelemetryHandle {
             );
             return false;
         }
-        self.submit(record)
+        let queued = self.submit(record);
+        if queued && thinned {
+            self.shared.thinned.fetch_add(1, Ordering::Relaxed);
+        }
+        queued
     }
 }

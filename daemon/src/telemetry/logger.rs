@@ -18,6 +18,7 @@ use scv_kernels::maps::MapKernels;
 use scv_kernels::{ImageRef, PixelFormat};
 
 use super::blob_batch::BlobBatch;
+use super::cpu_budget::{self, CpuBudget, LoggingCpuMeter};
 use super::record::{Calibration, FrameRecord, ImageFormat};
 use super::{BATCH_MAX_BYTES, Message, Shared, blueprint};
 
@@ -54,6 +55,20 @@ pub(super) struct LoggerOptions {
     pub depth_stride: usize,
     /// The batching time: every entity's rows are sent on at least this often.
     pub flush_every: Duration,
+    /// `--rerun-cpu-limit` in percent of all cores (`None`: no limit).
+    pub cpu_limit_percent: Option<f64>,
+}
+
+/// `--rerun-cpu-limit` at work: the budget, the meter, and when it last read.
+struct CpuLimiter {
+    budget: CpuBudget,
+    meter: LoggingCpuMeter,
+    percent: f64,
+    cores: usize,
+    started: Instant,
+    last_sample: Option<Instant>,
+    /// Whether the text entry saying the limit applies was logged.
+    announced: bool,
 }
 
 /// Why an input image could not be JPEG-encoded.
@@ -226,6 +241,7 @@ pub(super) struct Logger {
     maps: MapKernels,
     /// When the batcher was last told to send every entity's rows on.
     last_flush: Instant,
+    limiter: Option<CpuLimiter>,
 }
 
 impl Logger {
@@ -245,11 +261,36 @@ impl Logger {
             jpeg: JpegEncoder::with_clamped_quality(options.jpeg_quality),
             maps: MapKernels::new(),
             last_flush: Instant::now(),
+            limiter: options.cpu_limit_percent.map(|percent| {
+                let cores = std::thread::available_parallelism().map_or(1, usize::from);
+                let mut budget = CpuBudget::new(percent, cores);
+                let mut meter = LoggingCpuMeter::default();
+                // The first reading: what the recording's start took counts.
+                if let Some(cpu_nanos) = meter.logging_cpu_nanos() {
+                    budget.update(0, cpu_nanos);
+                }
+                CpuLimiter {
+                    budget,
+                    meter,
+                    percent,
+                    cores,
+                    started: Instant::now(),
+                    last_sample: None,
+                    announced: false,
+                }
+            }),
         };
         logger.log_static(
             "/telemetry/dropped_frames",
             &rerun::SeriesLines::new().with_names(["dropped frames (total)"]),
         );
+        if logger.limiter.is_some() {
+            logger.log_static(
+                "/telemetry/thinned_frames",
+                &rerun::SeriesLines::new()
+                    .with_names(["frames without images: over the CPU limit (total)"]),
+            );
+        }
         logger
     }
 
@@ -298,6 +339,43 @@ impl Logger {
                 Message::Shutdown { deadline } => return Some(deadline),
             }
             self.flush_when_due();
+            self.apply_cpu_limit();
+        }
+    }
+
+    /// Reads the logging threads' CPU (at most every [`cpu_budget::SAMPLE_EVERY`]) and tells
+    /// the inference side whether it is over `--rerun-cpu-limit`.
+    fn apply_cpu_limit(&mut self) {
+        let Some(limiter) = &mut self.limiter else {
+            return;
+        };
+        let now = Instant::now();
+        if limiter
+            .last_sample
+            .is_some_and(|last| now.duration_since(last) < cpu_budget::SAMPLE_EVERY)
+        {
+            return;
+        }
+        limiter.last_sample = Some(now);
+        let Some(cpu_nanos) = limiter.meter.logging_cpu_nanos() else {
+            return;
+        };
+        let wall_nanos =
+            u64::try_from(now.duration_since(limiter.started).as_nanos()).unwrap_or(u64::MAX);
+        let over = limiter.budget.update(wall_nanos, cpu_nanos);
+        self.shared.over_cpu_limit.store(over, Ordering::Relaxed);
+        if over && !limiter.announced {
+            limiter.announced = true;
+            let text = format!(
+                "Rerun logging over its CPU limit ({}% of {} cores, --rerun-cpu-limit): while it \
+                 is, frames are logged without images, maps and internals \
+                 (/telemetry/thinned_frames counts them)",
+                limiter.percent, limiter.cores
+            );
+            self.log(
+                "/telemetry/log",
+                &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::WARN),
+            );
         }
     }
 
@@ -377,8 +455,16 @@ impl Logger {
         }
     }
 
-    /// Logs the cumulative drop count, and a text entry when it grew.
+    /// Logs the cumulative drop (and thinning) counts, and a text entry when drops grew.
     fn report_drops(&mut self) {
+        if self.limiter.is_some() {
+            let thinned = self.shared.thinned.load(Ordering::Relaxed);
+            #[expect(clippy::cast_precision_loss, reason = "a frame count far below 2^52")]
+            self.log(
+                "/telemetry/thinned_frames",
+                &rerun::Scalars::single(thinned as f64),
+            );
+        }
         let dropped = self.shared.dropped.load(Ordering::Relaxed);
         #[expect(clippy::cast_precision_loss, reason = "a frame count far below 2^52")]
         self.log(

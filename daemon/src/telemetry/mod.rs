@@ -17,6 +17,7 @@
 
 mod blob_batch;
 mod blueprint;
+mod cpu_budget;
 mod direct_file;
 mod frame;
 mod grpc_sink;
@@ -203,6 +204,9 @@ fn parse_calibration(s: &str) -> Result<Calibration, String> {
     })
 }
 
+/// `--rerun-cpu-limit`'s default, percent of all cores.
+pub const DEFAULT_CPU_LIMIT_PERCENT: f64 = 5.0;
+
 /// The `--rerun*` flags of `scvd infer`, `scvd serve` and `scvd demo`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RerunArgs {
@@ -262,6 +266,39 @@ pub struct RerunArgs {
     /// in.rrd > out.rrd` adds one to the finished file).
     #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
     pub rerun_file_footer: bool,
+    /// The most CPU the logging threads may take, in percent of all cores (averaged over a
+    /// second), or `none`. Above it, frames are logged without their images, maps and
+    /// internals (timings, residuals and state still are) and counted in
+    /// `/telemetry/thinned_frames`: on a machine the engine keeps busy, the frames/s lost to
+    /// logging is about this share. Not applied with `--rerun-lossless`.
+    #[arg(long, value_name = "PERCENT|none", default_value = "5", value_parser = parse_cpu_limit)]
+    pub rerun_cpu_limit: CpuLimit,
+}
+
+/// `--rerun-cpu-limit`: a share of all cores, in percent, or no limit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CpuLimit(pub Option<f64>);
+
+impl fmt::Display for CpuLimit {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.0 {
+            Some(percent) => write!(f, "{percent}"),
+            None => f.write_str("none"),
+        }
+    }
+}
+
+/// Parses `none` or a percentage above 0 and at most 100.
+pub fn parse_cpu_limit(s: &str) -> Result<CpuLimit, String> {
+    if s.eq_ignore_ascii_case("none") {
+        return Ok(CpuLimit(None));
+    }
+    match s.trim_end_matches('%').parse::<f64>() {
+        Ok(percent) if percent > 0.0 && percent <= 100.0 => Ok(CpuLimit(Some(percent))),
+        _ => Err(format!(
+            "CPU limit {s:?} must be a percentage of all cores above 0 and at most 100, or `none`"
+        )),
+    }
 }
 
 impl Default for RerunArgs {
@@ -279,6 +316,7 @@ impl Default for RerunArgs {
             rerun_compression: Compression::Off,
             rerun_flush_ms: None,
             rerun_file_footer: true,
+            rerun_cpu_limit: CpuLimit(Some(DEFAULT_CPU_LIMIT_PERCENT)),
         }
     }
 }
@@ -311,10 +349,24 @@ pub struct TelemetryStats {
     pub submitted: u64,
     /// Frames dropped because the logging thread was behind.
     pub dropped: u64,
+    /// Frames logged without their images, maps and internals because the logging threads
+    /// were over `--rerun-cpu-limit`.
+    pub thinned: u64,
     /// Records fully logged.
     pub logged: u64,
     /// Rerun calls that returned an error.
     pub log_errors: u64,
+}
+
+impl fmt::Display for TelemetryStats {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{} frames logged, {} of them without images over --rerun-cpu-limit; {} dropped \
+             (logging behind); {} Rerun errors",
+            self.logged, self.thinned, self.dropped, self.log_errors
+        )
+    }
 }
 
 /// What the logging thread receives.
@@ -344,9 +396,12 @@ struct Shared {
     returned: Condvar,
     submitted: AtomicU64,
     dropped: AtomicU64,
+    thinned: AtomicU64,
     logged: AtomicU64,
     log_errors: AtomicU64,
     closing: AtomicBool,
+    /// Set by the logging thread while its threads are over `--rerun-cpu-limit`.
+    over_cpu_limit: AtomicBool,
 }
 
 impl Shared {
@@ -362,6 +417,7 @@ impl Shared {
         TelemetryStats {
             submitted: self.submitted.load(Ordering::Relaxed),
             dropped: self.dropped.load(Ordering::Relaxed),
+            thinned: self.thinned.load(Ordering::Relaxed),
             logged: self.logged.load(Ordering::Relaxed),
             log_errors: self.log_errors.load(Ordering::Relaxed),
         }
@@ -396,16 +452,24 @@ impl fmt::Debug for TelemetryHandle {
 
 impl TelemetryHandle {
     /// Whether the frame with this sequence number should capture the network
-    /// internals (ask the engine for them only then).
+    /// internals (ask the engine for them only then): on their cadence, and not while the
+    /// logging is over `--rerun-cpu-limit`.
     pub fn wants_internals(&self, sequence: u64) -> bool {
         self.cadence.internals_every > 0
             && sequence.is_multiple_of(u64::from(self.cadence.internals_every))
+            && !self.over_cpu_limit()
     }
 
     /// Whether the frame with this sequence number logs images (copy them
-    /// into the record only then).
+    /// into the record only then): their cadence, whatever the CPU limit says.
     pub fn wants_images(&self, sequence: u64) -> bool {
         sequence.is_multiple_of(u64::from(self.cadence.images_every))
+    }
+
+    /// Whether the logging threads are over `--rerun-cpu-limit` now (never with
+    /// `--rerun-lossless`).
+    pub fn over_cpu_limit(&self) -> bool {
+        !self.cadence.lossless && self.shared.over_cpu_limit.load(Ordering::Relaxed)
     }
 
     /// A cleared record from the pool, or `None` (counted as a dropped frame)
@@ -586,9 +650,11 @@ impl Telemetry {
             returned: Condvar::new(),
             submitted: AtomicU64::new(0),
             dropped: AtomicU64::new(0),
+            thinned: AtomicU64::new(0),
             logged: AtomicU64::new(0),
             log_errors: AtomicU64::new(0),
             closing: AtomicBool::new(false),
+            over_cpu_limit: AtomicBool::new(false),
         });
         let (sender, receiver) = mpsc::sync_channel(QUEUE_CAPACITY);
         let (done_tx, done) = mpsc::sync_channel(1);
@@ -604,6 +670,11 @@ impl Telemetry {
             depth_stride: usize::try_from(args.rerun_depth_stride).unwrap_or(1).max(1),
             calibration: args.rerun_calibration,
             flush_every: flush_tick(&args.rerun, args.rerun_flush_ms),
+            cpu_limit_percent: if args.rerun_lossless {
+                None
+            } else {
+                args.rerun_cpu_limit.0
+            },
         };
         let mode = args.rerun.clone();
         let compression = args.rerun_compression;

@@ -5,9 +5,12 @@ use std::time::Duration;
 use super::record::{ImageFormat, StageTimings};
 use super::*;
 
+/// The tests' settings: `mode`, a calibration, and no CPU limit (tests count every frame's rows;
+/// the limit has tests of its own).
 fn args(mode: RerunMode) -> RerunArgs {
     RerunArgs {
         rerun: mode,
+        rerun_cpu_limit: CpuLimit(None),
         rerun_calibration: Some(Calibration {
             focal_length_px: 100.0,
             principal_point_px: [16.0, 8.0],
