@@ -438,6 +438,20 @@ impl Logger {
         pause();
     }
 
+    /// Logs `value` at `path` now as a chunk of its own, past Rerun's batcher: for the internals
+    /// (megabytes a frame, one row per entity and batch interval), whose rows the batcher would
+    /// copy once more into its chunks.
+    fn log_chunk<AS: rerun::AsComponents>(&self, path: &str, value: &AS) {
+        let chunk = rerun::log::Chunk::builder(path)
+            .with_archetype(rerun::log::RowId::new(), self.rec.now(), value)
+            .build();
+        match chunk {
+            Ok(chunk) => self.rec.send_chunk(chunk),
+            Err(err) => count_failure(&self.shared, &err),
+        }
+        pause();
+    }
+
     fn log_static<AS: ?Sized + rerun::AsComponents>(&self, path: &str, value: &AS) {
         if let Err(err) = self.rec.log_static(path, value) {
             self.count_error(&err);
@@ -864,7 +878,7 @@ impl Logger {
             DEFAULT_MAX_DISPARITY_PX
         }) / 4.0;
         if let Some(([k, h, w], costs)) = internals.topk_cost.get() {
-            self.log(
+            self.log_chunk(
                 &format!("{root}/output/confidence"),
                 &rerun::DepthImage::from_data_type_and_bytes(
                     blob(top1_probability(k, h * w, costs)),
@@ -875,13 +889,13 @@ impl Logger {
                 .with_colormap(rerun::components::Colormap::Viridis)
                 .with_depth_range([0.0, 1.0]),
             );
-            self.log(
+            self.log_chunk(
                 &format!("{root}/net/topk_cost"),
                 &rerun::Tensor::new(tensor([k, h, w], costs, ["k", "height", "width"])),
             );
         }
         if let Some((dims, disp)) = internals.topk_disparity.get() {
-            self.log(
+            self.log_chunk(
                 &format!("{root}/net/topk_disparity"),
                 &rerun::Tensor::new(tensor(dims, disp, ["k", "height", "width"]))
                     .with_value_range([0.0, max_quarter]),
@@ -893,7 +907,7 @@ impl Logger {
                 .filter(|&l| l > 0 && c.is_multiple_of(l))
                 .unwrap_or(1);
             let shape = [levels, c / levels, h, w].map(dim_u64);
-            self.log(
+            self.log_chunk(
                 &format!("{root}/net/encoded_cost"),
                 &rerun::Tensor::new(
                     TensorData::new(shape.to_vec(), TensorBuffer::F16(to_f16(encoded).into()))
@@ -906,7 +920,7 @@ impl Logger {
             );
         }
         if let Some((dims, iters)) = internals.iteration_disparity.get() {
-            self.log(
+            self.log_chunk(
                 &format!("{root}/net/iteration_disparity"),
                 &rerun::Tensor::new(tensor(dims, iters, ["iteration", "height", "width"]))
                     .with_value_range([0.0, max_quarter]),
