@@ -5,8 +5,8 @@
 //! busy they still take CPU from it: the engine's idle workers yield their core to them and wait
 //! for it until the scheduler's next tick (docs/rerun.md, "Overhead"). There the frames/s lost
 //! is about the logging threads' CPU over the engine's. [`CpuBudget`] keeps that CPU within a
-//! share of all cores: a token bucket filled at the limit's rate, holding at most a quarter of
-//! a second of it, emptied by the CPU the logging threads used ([`LoggingCpuMeter`]). While it
+//! share of all cores: a token bucket filled at the limit's rate, holding at most one second
+//! of it, emptied by the CPU the logging threads used ([`LoggingCpuMeter`]). While it
 //! is empty, frames are logged without their images, maps and internals (their timings,
 //! residuals and state still are), and counted.
 
@@ -40,10 +40,11 @@ pub struct CpuBudget {
 
 impl CpuBudget {
     /// Wall time whose allowance the bucket can hold: how much a burst may take beyond the
-    /// limit (the `.rrd` writer's work on each batch, a camera that starts). Short, so that over
-    /// a few seconds the logging stays close to the limit and the frames left without images
-    /// are spread out rather than in long runs.
-    pub const BURST: Duration = Duration::from_millis(250);
+    /// limit. One second: the logging's work comes in bursts of about that period (the
+    /// `.rrd` writer and the gRPC client take each batch, sent every `--rerun-flush-ms`, 1000 ms
+    /// for `save` and `serve`, in one go), and a shorter bucket would leave frames without
+    /// images after every batch even where the logging's average is well within the limit.
+    pub const BURST: Duration = Duration::from_secs(1);
 
     /// A budget of `percent` of `cores` cores; starts full.
     pub fn new(percent: f64, cores: usize) -> Self {
@@ -57,7 +58,7 @@ impl CpuBudget {
     }
 
     fn burst_nanos() -> f64 {
-        #[expect(clippy::cast_precision_loss, reason = "a fraction of a second in nanoseconds")]
+        #[expect(clippy::cast_precision_loss, reason = "one second in nanoseconds")]
         let nanos = Self::BURST.as_nanos() as f64;
         nanos
     }
@@ -161,13 +162,13 @@ mod tests {
 
     #[test]
     fn a_budget_starts_full_and_allows_one_burst() {
-        // 5% of 2 cores: 100 ms of CPU per second, a bucket of 25 ms.
+        // 5% of 2 cores: 100 ms of CPU per second, a bucket of 100 ms.
         let mut budget = CpuBudget::new(5.0, 2);
         assert!(!budget.update(0, 0));
-        // 20 ms of logging CPU within 10 ms: the burst covers it.
-        assert!(!budget.update(10 * MS, 20 * MS));
-        // 10 ms more at once: 5 + 1 - 10 < 0.
-        assert!(budget.update(20 * MS, 30 * MS));
+        // 90 ms of logging CPU within 10 ms: the burst covers it.
+        assert!(!budget.update(10 * MS, 90 * MS));
+        // 20 ms more at once: 100 + 1 - 110 < 0.
+        assert!(budget.update(20 * MS, 110 * MS));
         assert!(budget.is_over());
     }
 
@@ -177,27 +178,30 @@ mod tests {
         budget.update(0, 0);
         // 10 ms of CPU every 100 ms is exactly 5% of two cores: never over.
         for step in 1..=100 {
-            assert!(!budget.update(step * 100 * MS, step * 10 * MS), "step {step}");
+            assert!(
+                !budget.update(step * 100 * MS, step * 10 * MS),
+                "step {step}"
+            );
         }
-        // 15 ms every 100 ms drains 5 ms a step from the 15 ms left after each step at the
-        // limit: over at the 4th step.
+        // 15 ms every 100 ms drains 5 ms a step from the 90 ms left after the last step: over
+        // at the 19th step.
         let (wall, cpu) = (100 * 100 * MS, 100 * 10 * MS);
         let over_at = (1..=40)
             .find(|&step| budget.update(wall + step * 100 * MS, cpu + step * 15 * MS))
             .unwrap();
-        assert_eq!(over_at, 4);
+        assert_eq!(over_at, 19);
         // Idle again: the bucket refills, the limit lifts at the next reading.
-        assert!(!budget.update(wall + 5 * 100 * MS, cpu + 4 * 15 * MS));
+        assert!(!budget.update(wall + 41 * 100 * MS, cpu + 19 * 15 * MS));
     }
 
     #[test]
     fn the_bucket_holds_at_most_one_burst() {
         let mut budget = CpuBudget::new(10.0, 1);
         budget.update(0, 0);
-        // A long idle stretch does not bank more than a burst's allowance (25 ms).
+        // A long idle stretch does not bank more than a second's allowance (100 ms).
         budget.update(60_000 * MS, 0);
-        assert!(!budget.update(60_001 * MS, 25 * MS));
-        assert!(budget.update(60_002 * MS, 27 * MS));
+        assert!(!budget.update(60_001 * MS, 100 * MS));
+        assert!(budget.update(60_002 * MS, 102 * MS));
     }
 
     #[test]

@@ -267,7 +267,7 @@ pub struct RerunArgs {
     #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
     pub rerun_file_footer: bool,
     /// The most CPU the logging threads may take, in percent of all cores (a token bucket that
-    /// holds a quarter of a second of it), or `none`. Above it, frames are logged without their
+    /// holds one second of it), or `none`. Above it, frames are logged without their
     /// images, maps and internals (timings, residuals and state still are) and counted in
     /// `/telemetry/thinned_frames`: on a machine the engine keeps busy, the frames/s lost to
     /// logging is about this share. Not applied with `--rerun-lossless`.
