@@ -83,9 +83,10 @@ fn with_venv_path(program: impl AsRef<std::ffi::OsStr>) -> Command {
     cmd
 }
 
-/// `scvd infer --repeat FRAMES --rerun save=…` on a synthetic pair, every frame logged.
+/// `scvd infer --repeat FRAMES --rerun save=…` on a synthetic pair, every frame logged: with
+/// `--rerun-lossless`, which also lifts a CPU limit that would otherwise thin every frame.
 fn record_infer(dir: &Path) -> PathBuf {
-    record_infer_with(dir, &["--rerun-lossless"]).0
+    record_infer_with(dir, &["--rerun-lossless", "--rerun-cpu-limit", "0.0001"]).0
 }
 
 /// `scvd infer --repeat FRAMES --rerun save=…` with `extra` flags; the file and stderr.

@@ -293,6 +293,27 @@ fn clap_flags_parse() {
         RerunArgs::default().rerun_file_footer,
         defaults.rerun.rerun_file_footer
     );
+    // The CPU limit: a percentage of all cores, or none.
+    assert_eq!(
+        defaults.rerun.rerun_cpu_limit,
+        CpuLimit(Some(DEFAULT_CPU_LIMIT_PERCENT))
+    );
+    assert_eq!(
+        RerunArgs::default().rerun_cpu_limit,
+        defaults.rerun.rerun_cpu_limit
+    );
+    let limit = |value: &str| {
+        Cli::try_parse_from(["scvd", "--rerun-cpu-limit", value])
+            .map(|cli| cli.rerun.rerun_cpu_limit)
+    };
+    assert_eq!(limit("none").unwrap(), CpuLimit(None));
+    assert_eq!(limit("2.5").unwrap(), CpuLimit(Some(2.5)));
+    assert_eq!(limit("10%").unwrap(), CpuLimit(Some(10.0)));
+    for bad in ["0", "150", "lots", ""] {
+        let err = limit(bad).unwrap_err().to_string();
+        assert!(err.contains("percentage of all cores"), "{bad:?}: {err}");
+    }
+    assert_eq!(CpuLimit(None).to_string(), "none");
 }
 
 #[test]
