@@ -208,10 +208,10 @@ fn infer_recording_has_the_entities_timelines_and_counts() {
     assert!(json.contains("\"/infer/scene/camera\""), "pinhole: {json}");
 }
 
-/// Over `--rerun-cpu-limit`, frames keep their timings and state but lose their images, maps
-/// and internals, and the recording says so and counts them.
+/// Over `--rerun-cpu-limit`, frames keep their disparity, timings and state but lose their
+/// input images, depth and internals, and the recording says so and counts them.
 #[test]
-fn over_the_cpu_limit_frames_are_logged_without_images() {
+fn over_the_cpu_limit_frames_keep_only_their_disparity() {
     let dir = TempDir::new("cpu-limit");
     // 0.0001% of the cores: over as soon as the first reading is taken.
     let (rrd, stderr) = record_infer_with(&dir.0, &["--rerun-cpu-limit", "0.0001"]);
@@ -229,16 +229,22 @@ fn over_the_cpu_limit_frames_are_logged_without_images() {
         .arg(&rrd);
     let json = ok(check);
     let logged = rows(&json, "/infer/timings/total").unwrap_or(0);
-    let with_images = rows(&json, "/infer/output/disparity").unwrap_or(0);
+    let with_images = rows(&json, "/infer/input/left").unwrap_or(0);
     assert!(logged > 0, "{json}");
     assert_eq!(
         with_images + thinned,
         logged,
-        "every logged frame has its disparity unless it was thinned: {json}\n{stderr}"
+        "every logged frame has its input images unless it was thinned: {json}\n{stderr}"
+    );
+    // The disparity stays on every frame; the depth (and error map) only on full ones.
+    assert_eq!(
+        rows(&json, "/infer/output/disparity"),
+        Some(logged),
+        "{json}"
     );
     assert_eq!(
-        rows(&json, "/infer/input/left"),
-        Some(with_images),
+        rows(&json, "/infer/scene/camera/depth").unwrap_or(0),
+        with_images,
         "{json}"
     );
     assert!(

@@ -7,8 +7,8 @@
 //! is about the logging threads' CPU over the engine's. [`CpuBudget`] keeps that CPU within a
 //! share of all cores: a token bucket filled at the limit's rate, holding at most one second
 //! of it, emptied by the CPU the logging threads used ([`LoggingCpuMeter`]). While it
-//! is empty, frames are logged without their images, maps and internals (their timings,
-//! residuals and state still are), and counted.
+//! is empty, frames are logged without their input images, error map, depth and internals
+//! (their disparity, timings, residuals and state still are), and counted.
 
 use std::collections::HashMap;
 use std::time::Duration;

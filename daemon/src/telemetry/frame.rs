@@ -129,8 +129,8 @@ impl FrameRecord {
 
 impl TelemetryHandle {
     /// Copies `frame` into a pooled record and queues it; never blocks. While the logging
-    /// is over `--rerun-cpu-limit`, the images, maps and internals are left out (counted as a
-    /// thinned frame). Returns whether it was queued (false: dropped and counted, or a size
+    /// is over `--rerun-cpu-limit`, the input images, the ground truth and the internals are left
+    /// out and of the maps only the disparity is logged (counted as a thinned frame). Returns whether it was queued (false: dropped and counted, or a size
     /// mismatch, which is logged as a text entry of the stream).
     pub fn submit_frame(&self, frame: &FrameView<'_>) -> bool {
         let Some(mut record) = self.record() else {
@@ -143,7 +143,16 @@ impl TelemetryHandle {
             images = false;
             frame.internals = None;
         }
-        if let Err(err) = record.fill(&frame, images) {
+        let filled = record.fill(&frame, images).and_then(|()| {
+            if thinned {
+                // The disparity, the service's output, stays on every frame.
+                let (width, height) = (frame.left.width(), frame.left.height());
+                record.disparity.set(1, height, width, frame.disparity)?;
+                record.disparity_only = true;
+            }
+            Ok(())
+        });
+        if let Err(err) = filled {
             self.shared.give_back(record);
             self.log_text(
                 Some(frame.stream),

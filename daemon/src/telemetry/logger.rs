@@ -288,7 +288,7 @@ impl Logger {
             logger.log_static(
                 "/telemetry/thinned_frames",
                 &rerun::SeriesLines::new()
-                    .with_names(["frames without images: over the CPU limit (total)"]),
+                    .with_names(["frames with only the disparity: over the CPU limit (total)"]),
             );
         }
         logger
@@ -368,8 +368,8 @@ impl Logger {
             limiter.announced = true;
             let text = format!(
                 "Rerun logging over its CPU limit ({}% of {} cores, --rerun-cpu-limit): while it \
-                 is, frames are logged without images, maps and internals \
-                 (/telemetry/thinned_frames counts them)",
+                 is, frames are logged with their disparity but without input images, error \
+                 map, depth and internals (/telemetry/thinned_frames counts them)",
                 limiter.percent, limiter.cores
             );
             self.log(
@@ -636,12 +636,17 @@ impl Logger {
         } else {
             DEFAULT_MAX_DISPARITY_PX
         };
+        let light = record.disparity_only;
         let truth = record
             .ground_truth
             .get()
-            .filter(|&([_, gh, gw], _)| (gh, gw) == (height, width))
+            .filter(|&([_, gh, gw], _)| !light && (gh, gw) == (height, width))
             .map(|(_, gt)| gt);
-        let calibration = record.calibration.or(self.options.calibration);
+        let calibration = if light {
+            None
+        } else {
+            record.calibration.or(self.options.calibration)
+        };
         let stride = self.options.depth_stride.max(1);
         let depth = calibration.map(|c| DepthRequest {
             stride,
@@ -718,7 +723,7 @@ impl Logger {
                 state.frames_without_truth = 0;
             }
             self.log_error_stats(root, error_stats);
-        } else if let Some(state) = self.streams.get_mut(&record.stream) {
+        } else if !light && let Some(state) = self.streams.get_mut(&record.stream) {
             let truth = state.pending_truth.iter().position(|k| {
                 k.sequence == record.sequence && (k.width, k.height) == (width, height)
             });

@@ -267,8 +267,9 @@ pub struct RerunArgs {
     #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
     pub rerun_file_footer: bool,
     /// The most CPU the logging threads may take, in percent of all cores (a token bucket that
-    /// holds one second of it), or `none`. Above it, frames are logged without their
-    /// images, maps and internals (timings, residuals and state still are) and counted in
+    /// holds one second of it), or `none`. Above it, frames are logged without their input
+    /// images, error map, depth and internals (the disparity, timings, residuals and state still
+    /// are) and counted in
     /// `/telemetry/thinned_frames`: on a machine the engine keeps busy, the frames/s lost to
     /// logging is about this share. Not applied with `--rerun-lossless`.
     #[arg(long, value_name = "PERCENT|none", default_value = "5", value_parser = parse_cpu_limit)]

@@ -322,6 +322,9 @@ pub struct FrameRecord {
     pub warm: bool,
     /// Why the stream's warm state was reset before this frame (cold frames).
     pub reset_reason: Option<&'static str>,
+    /// Logged over `--rerun-cpu-limit`: of the maps only the disparity (no error map, depth or
+    /// point cloud, and it is not kept for a ground truth that arrives later).
+    pub disparity_only: bool,
 }
 
 impl FrameRecord {
@@ -353,6 +356,7 @@ impl FrameRecord {
         self.timings = StageTimings::default();
         self.warm = false;
         self.reset_reason = None;
+        self.disparity_only = false;
     }
 }
 
