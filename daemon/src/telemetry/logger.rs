@@ -250,6 +250,27 @@ impl Logger {
         options: LoggerOptions,
         shared: Arc<Shared>,
     ) -> Self {
+        let limiter = options.cpu_limit_percent.map(|percent| {
+            let cores = std::thread::available_parallelism().map_or(1, usize::from);
+            let mut budget = CpuBudget::new(percent, cores);
+            let mut meter = LoggingCpuMeter::default();
+            // The first reading: what the logging threads took so far (opening the
+            // recording) counts against the bucket.
+            if let Some(cpu_nanos) = meter.logging_cpu_nanos() {
+                budget.update(0, 0);
+                let over = budget.update(0, cpu_nanos);
+                shared.over_cpu_limit.store(over, Ordering::Relaxed);
+            }
+            CpuLimiter {
+                budget,
+                meter,
+                percent,
+                cores,
+                started: Instant::now(),
+                last_sample: None,
+                announced: false,
+            }
+        });
         let logger = Self {
             rec,
             options,
@@ -261,24 +282,7 @@ impl Logger {
             jpeg: JpegEncoder::with_clamped_quality(options.jpeg_quality),
             maps: MapKernels::new(),
             last_flush: Instant::now(),
-            limiter: options.cpu_limit_percent.map(|percent| {
-                let cores = std::thread::available_parallelism().map_or(1, usize::from);
-                let mut budget = CpuBudget::new(percent, cores);
-                let mut meter = LoggingCpuMeter::default();
-                // The first reading: what the recording's start took counts.
-                if let Some(cpu_nanos) = meter.logging_cpu_nanos() {
-                    budget.update(0, cpu_nanos);
-                }
-                CpuLimiter {
-                    budget,
-                    meter,
-                    percent,
-                    cores,
-                    started: Instant::now(),
-                    last_sample: None,
-                    announced: false,
-                }
-            }),
+            limiter,
         };
         logger.log_static(
             "/telemetry/dropped_frames",

@@ -689,7 +689,9 @@ impl Telemetry {
             .name("scv-rerun".to_owned())
             .spawn(move || {
                 logger::lower_thread_priority();
-                let rec = match open_recording(
+                // The logger is made (and has taken its first CPU reading, `--rerun-cpu-limit`)
+                // before `start` returns, so the first frame already sees the limit's state.
+                let mut logger = match open_recording(
                     &mode,
                     memory_limit,
                     compression,
@@ -698,15 +700,15 @@ impl Telemetry {
                     application_id,
                 ) {
                     Ok((rec, viewer_url)) => {
+                        let logger = logger::Logger::new(rec, options, thread_shared);
                         opened_tx.send(Ok(viewer_url)).ok();
-                        rec
+                        logger
                     }
                     Err(err) => {
                         opened_tx.send(Err(err)).ok();
                         return;
                     }
                 };
-                let mut logger = logger::Logger::new(rec, options, thread_shared);
                 let deadline = logger.run(receiver);
                 logger.finish(deadline);
                 done_tx.send(()).ok();
