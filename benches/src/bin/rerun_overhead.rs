@@ -83,8 +83,9 @@ struct Args {
     rate: Option<f64>,
     /// Modes to compare (the first is the baseline): off, save, save-lz4, save-no-footer
     /// (`--rerun-file-footer false`), serve, or any `--rerun` value; a `-unlimited` suffix
-    /// (`save-unlimited`, `serve-unlimited`) lifts `--cpu-limit`; `burn-nice19`, `burn-idle` and `burn-normal` run with Rerun off beside
-    /// a spinning thread of that scheduling class (see `--burn-percent`); `burn-idle-copy`
+    /// (`save-unlimited`, `serve-unlimited`) lifts `--cpu-limit`; `burn-nice19`, `burn-idle`
+    /// and `burn-normal` run with Rerun off beside a spinning thread of that scheduling class
+    /// (see `--burn-percent`); `burn-idle-copy`
     /// copies 8 MiB buffers instead of spinning, `burn-idle-yield` yields its core every
     /// 20 µs, `burn-idle-copy-yield` copies 128 KiB between yields (all under `SCHED_IDLE`).
     #[arg(long, value_delimiter = ',', default_value = "off,save,serve")]
@@ -297,7 +298,7 @@ struct RoundResult {
     /// CPU of the logging threads (`logging_threads_cpu_seconds`) per timed frame, milliseconds.
     logging_ms_per_frame: f64,
     dropped: u64,
-    /// Frames logged without images over the CPU limit.
+    /// Frames logged with only their disparity, over the CPU limit.
     thinned: u64,
     logged: u64,
     /// Per timed frame: inference plus the hand-off to the logger.

@@ -301,6 +301,13 @@ mod tests {
     use super::*;
     use rerun::external::arrow::array::AsArray as _;
 
+    /// A recording kept in memory, and its storage.
+    fn memory_recording() -> (rerun::RecordingStream, rerun::sink::MemorySinkStorage) {
+        rerun::RecordingStreamBuilder::new("blob-batch")
+            .memory()
+            .unwrap()
+    }
+
     /// The chunks `rec` (a memory recording) sent so far.
     fn sent_chunks(
         rec: &rerun::RecordingStream,
@@ -355,9 +362,7 @@ mod tests {
 
     #[test]
     fn rows_become_one_chunk_with_their_bytes_and_times() {
-        let (rec, storage) = rerun::RecordingStreamBuilder::new("blob-batch")
-            .memory()
-            .unwrap();
+        let (rec, storage) = memory_recording();
         let mut batch = batch(1 << 20);
         for frame in 0..3u16 {
             rec.set_time_sequence("frame", i64::from(frame));
@@ -394,9 +399,7 @@ mod tests {
 
     #[test]
     fn a_row_written_in_place_is_kept_only_when_writing_succeeds() {
-        let (rec, storage) = rerun::RecordingStreamBuilder::new("blob-batch")
-            .memory()
-            .unwrap();
+        let (rec, storage) = memory_recording();
         let mut batch = batch(1 << 20);
         rec.set_time_sequence("frame", 0);
         let (written, sent) = batch.push_row_with(&rec, rec.now(), &fields(), 2, |values| {
@@ -424,9 +427,7 @@ mod tests {
 
     #[test]
     fn a_full_batch_or_other_timelines_send_the_rows_before_the_new_one() {
-        let (rec, storage) = rerun::RecordingStreamBuilder::new("blob-batch")
-            .memory()
-            .unwrap();
+        let (rec, storage) = memory_recording();
         // Room for two rows of 4 values.
         let mut batch = batch(16);
         rec.set_time_sequence("frame", 0);

@@ -35,7 +35,8 @@ pub struct CpuBudget {
     rate: f64,
     /// Tokens in CPU nanoseconds; below zero: over the limit.
     tokens: f64,
-    last: Option<(u64, u64)>,
+    /// The last reading, `(wall, cpu)` nanoseconds; the count starts at `(0, 0)`.
+    last: (u64, u64),
 }
 
 impl CpuBudget {
@@ -46,14 +47,14 @@ impl CpuBudget {
     /// images after every batch even where the logging's average is well within the limit.
     pub const BURST: Duration = Duration::from_secs(1);
 
-    /// A budget of `percent` of `cores` cores; starts full.
+    /// A budget of `percent` of `cores` cores; starts full, at wall time 0 with no CPU used.
     pub fn new(percent: f64, cores: usize) -> Self {
         #[expect(clippy::cast_precision_loss, reason = "core counts are small")]
         let rate = percent / 100.0 * cores.max(1) as f64;
         Self {
             rate,
             tokens: rate * Self::burst_nanos(),
-            last: None,
+            last: (0, 0),
         }
     }
 
@@ -63,20 +64,19 @@ impl CpuBudget {
         nanos
     }
 
-    /// Takes a reading: `wall_nanos` (a monotonic clock) and `cpu_nanos`, the logging threads'
-    /// CPU so far (it may fall, when a logging thread ends: that reading only restarts the
-    /// count). Returns whether the logging is over its limit.
+    /// Takes a reading: `wall_nanos` (on the clock the budget started at 0) and `cpu_nanos`, the
+    /// logging threads' CPU so far (it may fall, when a logging thread ends: that reading only
+    /// restarts the count). Returns whether the logging is over its limit.
     pub fn update(&mut self, wall_nanos: u64, cpu_nanos: u64) -> bool {
-        if let Some((last_wall, last_cpu)) = self.last {
-            #[expect(clippy::cast_precision_loss, reason = "differences of a few seconds")]
-            let (wall, cpu) = (
-                wall_nanos.saturating_sub(last_wall) as f64,
-                cpu_nanos.saturating_sub(last_cpu) as f64,
-            );
-            let full = self.rate * Self::burst_nanos();
-            self.tokens = (self.tokens + self.rate * wall).min(full) - cpu;
-        }
-        self.last = Some((wall_nanos, cpu_nanos));
+        let (last_wall, last_cpu) = self.last;
+        #[expect(clippy::cast_precision_loss, reason = "differences of a few seconds")]
+        let (wall, cpu) = (
+            wall_nanos.saturating_sub(last_wall) as f64,
+            cpu_nanos.saturating_sub(last_cpu) as f64,
+        );
+        let full = self.rate * Self::burst_nanos();
+        self.tokens = (self.tokens + self.rate * wall).min(full) - cpu;
+        self.last = (wall_nanos, cpu_nanos);
         self.is_over()
     }
 
@@ -205,8 +205,15 @@ mod tests {
     }
 
     #[test]
+    fn cpu_used_before_the_first_reading_counts() {
+        // 5% of 2 cores: a bucket of 100 ms.
+        assert!(!CpuBudget::new(5.0, 2).update(0, 100 * MS));
+        assert!(CpuBudget::new(5.0, 2).update(0, 101 * MS));
+    }
+
+    #[test]
     fn a_falling_cpu_reading_restarts_the_count() {
-        let mut budget = CpuBudget::new(5.0, 2);
+        let mut budget = CpuBudget::new(50.0, 2);
         budget.update(0, 500 * MS);
         // A logging thread ended: the sum fell; nothing is charged.
         assert!(!budget.update(100 * MS, 100 * MS));

@@ -59,22 +59,40 @@ fn copy_image(dst: &mut super::record::Image8, src: &ImageRef<'_>) -> Result<(),
     )
 }
 
+/// Which of a frame's images and maps a record takes ([`FrameRecord::fill`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameContent {
+    /// The input images, the disparity and the ground truth: the frame's every map.
+    Everything,
+    /// Of the maps only the disparity (over `--rerun-cpu-limit`).
+    DisparityOnly,
+    /// No image or map (frames off the `--rerun-images-every` cadence).
+    ScalarsOnly,
+}
+
 impl FrameRecord {
-    /// Copies `frame` into this record; images only when `images`, the
-    /// engine's internals only when `frame.internals` is set.
-    pub fn fill(&mut self, frame: &FrameView<'_>, images: bool) -> Result<(), RecordError> {
+    /// Copies `frame` into this record: its images and maps as `content` says, the engine's
+    /// internals when `frame.internals` is set, and always its timings and state.
+    pub fn fill(
+        &mut self,
+        frame: &FrameView<'_>,
+        content: FrameContent,
+    ) -> Result<(), RecordError> {
         self.set_stream(frame.stream);
         self.sequence = frame.sequence;
         self.capture_time_nanos = frame.capture_time_nanos;
         let (width, height) = (frame.left.width(), frame.left.height());
-        if images {
+        if content == FrameContent::Everything {
             copy_image(&mut self.left, &frame.left)?;
             copy_image(&mut self.right, &frame.right)?;
-            self.disparity.set(1, height, width, frame.disparity)?;
             if let Some(gt) = frame.ground_truth {
                 self.ground_truth.set(1, height, width, gt)?;
             }
         }
+        if content != FrameContent::ScalarsOnly {
+            self.disparity.set(1, height, width, frame.disparity)?;
+        }
+        self.disparity_only = content == FrameContent::DisparityOnly;
         self.calibration = frame.calibration;
         self.max_disparity_px = frame.max_disparity_px;
         self.set_residuals(frame.report.residuals());
@@ -128,30 +146,28 @@ impl FrameRecord {
 }
 
 impl TelemetryHandle {
-    /// Copies `frame` into a pooled record and queues it; never blocks. While the logging
-    /// is over `--rerun-cpu-limit`, the input images, the ground truth and the internals are left
-    /// out and of the maps only the disparity is logged (counted as a thinned frame). Returns whether it was queued (false: dropped and counted, or a size
-    /// mismatch, which is logged as a text entry of the stream).
+    /// Copies `frame` into a pooled record and queues it; never blocks. While the logging is
+    /// over `--rerun-cpu-limit`, the input images, the ground truth and the internals are left
+    /// out and of the maps only the disparity is taken (counted as a thinned frame). Returns
+    /// whether it was queued (false: dropped and counted, or a size mismatch, which is logged
+    /// as a text entry of the stream).
     pub fn submit_frame(&self, frame: &FrameView<'_>) -> bool {
         let Some(mut record) = self.record() else {
             return false;
         };
-        let mut images = self.wants_images(frame.sequence);
+        let images = self.wants_images(frame.sequence);
         let mut frame = *frame;
         let thinned = (images || frame.internals.is_some()) && self.over_cpu_limit();
+        let content = match (images, thinned) {
+            (false, _) => FrameContent::ScalarsOnly,
+            (true, false) => FrameContent::Everything,
+            // The disparity, the service's output, stays on every frame of the cadence.
+            (true, true) => FrameContent::DisparityOnly,
+        };
         if thinned {
-            images = false;
             frame.internals = None;
         }
-        let filled = record.fill(&frame, images).and_then(|()| {
-            if thinned {
-                // The disparity, the service's output, stays on every frame.
-                let (width, height) = (frame.left.width(), frame.left.height());
-                record.disparity.set(1, height, width, frame.disparity)?;
-                record.disparity_only = true;
-            }
-            Ok(())
-        });
+        let filled = record.fill(&frame, content);
         if let Err(err) = filled {
             self.shared.give_back(record);
             self.log_text(

@@ -257,7 +257,6 @@ impl Logger {
             // The first reading: what the logging threads took so far (opening the
             // recording) counts against the bucket.
             if let Some(cpu_nanos) = meter.logging_cpu_nanos() {
-                budget.update(0, 0);
                 let over = budget.update(0, cpu_nanos);
                 shared.over_cpu_limit.store(over, Ordering::Relaxed);
             }
@@ -640,11 +639,13 @@ impl Logger {
         } else {
             DEFAULT_MAX_DISPARITY_PX
         };
+        // A thinned frame (its record took no ground truth): no depth, and its disparity is
+        // not kept for a ground truth that arrives later.
         let light = record.disparity_only;
         let truth = record
             .ground_truth
             .get()
-            .filter(|&([_, gh, gw], _)| !light && (gh, gw) == (height, width))
+            .filter(|&([_, gh, gw], _)| (gh, gw) == (height, width))
             .map(|(_, gt)| gt);
         let calibration = if light {
             None

@@ -269,9 +269,8 @@ pub struct RerunArgs {
     /// The most CPU the logging threads may take, in percent of all cores (a token bucket that
     /// holds one second of it), or `none`. Above it, frames are logged without their input
     /// images, error map, depth and internals (the disparity, timings, residuals and state still
-    /// are) and counted in
-    /// `/telemetry/thinned_frames`: on a machine the engine keeps busy, the frames/s lost to
-    /// logging is about this share. Not applied with `--rerun-lossless`.
+    /// are) and counted in `/telemetry/thinned_frames`: on a machine the engine keeps busy, the
+    /// frames/s lost to logging is about this share. Not applied with `--rerun-lossless`.
     #[arg(long, value_name = "PERCENT|none", default_value = "5", value_parser = parse_cpu_limit)]
     pub rerun_cpu_limit: CpuLimit,
 }
@@ -350,8 +349,8 @@ pub struct TelemetryStats {
     pub submitted: u64,
     /// Frames dropped because the logging thread was behind.
     pub dropped: u64,
-    /// Frames logged without their images, maps and internals because the logging threads
-    /// were over `--rerun-cpu-limit`.
+    /// Frames logged with only their disparity (no input images, other maps or internals)
+    /// because the logging threads were over `--rerun-cpu-limit`.
     pub thinned: u64,
     /// Records fully logged.
     pub logged: u64,
