@@ -3,7 +3,7 @@
 //! inference side makes per frame ([`TelemetryHandle::submit_frame`]).
 
 use std::sync::atomic::Ordering;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use scv_kernels::{ImageRef, InferReport, Internals, PixelFormat};
 
@@ -151,7 +151,22 @@ impl TelemetryHandle {
     /// out and of the maps only the disparity is taken (counted as a thinned frame). Returns
     /// whether it was queued (false: dropped and counted, or a size mismatch, which is logged
     /// as a text entry of the stream).
+    ///
+    /// Call it once per frame of a stream, right after the engine's work on it: the time from
+    /// one call's end to the next call's end, less the next frame's engine time and this
+    /// hand-off, is what the limit takes as the engine's idle time.
     pub fn submit_frame(&self, frame: &FrameView<'_>) -> bool {
+        let handoff_start = Instant::now();
+        let queued = self.queue_frame(frame);
+        let now = Instant::now();
+        let busy = frame.report.timings.total + now.saturating_duration_since(handoff_start);
+        if let Ok(mut idle) = self.shared.engine_idle.lock() {
+            idle.frame_done(frame.stream, busy, now);
+        }
+        queued
+    }
+
+    fn queue_frame(&self, frame: &FrameView<'_>) -> bool {
         let Some(mut record) = self.record() else {
             return false;
         };

@@ -66,6 +66,8 @@ struct CpuLimiter {
     percent: f64,
     cores: usize,
     started: Instant,
+    /// The engine's idle time since `started` ([`cpu_budget::EngineIdle`]).
+    engine_idle: Duration,
     last_sample: Option<Instant>,
     /// Whether the text entry saying the limit applies was logged.
     announced: bool,
@@ -257,7 +259,7 @@ impl Logger {
             // The first reading: what the logging threads took so far (opening the
             // recording) counts against the bucket.
             if let Some(cpu_nanos) = meter.logging_cpu_nanos() {
-                let over = budget.update(0, cpu_nanos);
+                let over = budget.update(0, cpu_nanos, 0);
                 shared.over_cpu_limit.store(over, Ordering::Relaxed);
             }
             CpuLimiter {
@@ -266,6 +268,7 @@ impl Logger {
                 percent,
                 cores,
                 started: Instant::now(),
+                engine_idle: Duration::ZERO,
                 last_sample: None,
                 announced: false,
             }
@@ -363,15 +366,21 @@ impl Logger {
         let Some(cpu_nanos) = limiter.meter.logging_cpu_nanos() else {
             return;
         };
-        let wall_nanos =
-            u64::try_from(now.duration_since(limiter.started).as_nanos()).unwrap_or(u64::MAX);
-        let over = limiter.budget.update(wall_nanos, cpu_nanos);
+        if let Ok(mut idle) = self.shared.engine_idle.lock() {
+            limiter.engine_idle += idle.take(now);
+        }
+        let nanos = |d: Duration| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX);
+        let over = limiter.budget.update(
+            nanos(now.duration_since(limiter.started)),
+            cpu_nanos,
+            nanos(limiter.engine_idle),
+        );
         self.shared.over_cpu_limit.store(over, Ordering::Relaxed);
         if over && !limiter.announced {
             limiter.announced = true;
             let text = format!(
-                "Rerun logging over its CPU limit ({}% of {} cores, --rerun-cpu-limit): while it \
-                 is, frames are logged with their disparity but without input images, error \
+                "Rerun logging over its CPU limit ({}% of {} cores beyond the time the engine \
+                 waits for frames, --rerun-cpu-limit): while it is, frames are logged with their disparity but without input images, error \
                  map, depth and internals (/telemetry/thinned_frames counts them)",
                 limiter.percent, limiter.cores
             );

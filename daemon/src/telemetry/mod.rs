@@ -402,6 +402,8 @@ struct Shared {
     closing: AtomicBool,
     /// Set by the logging thread while its threads are over `--rerun-cpu-limit`.
     over_cpu_limit: AtomicBool,
+    /// The inference threads' waits between frames, which the CPU limit gives the logging.
+    engine_idle: Mutex<cpu_budget::EngineIdle>,
 }
 
 impl Shared {
@@ -655,6 +657,7 @@ impl Telemetry {
             log_errors: AtomicU64::new(0),
             closing: AtomicBool::new(false),
             over_cpu_limit: AtomicBool::new(false),
+            engine_idle: Mutex::new(cpu_budget::EngineIdle::new(Instant::now())),
         });
         let (sender, receiver) = mpsc::sync_channel(QUEUE_CAPACITY);
         let (done_tx, done) = mpsc::sync_channel(1);
