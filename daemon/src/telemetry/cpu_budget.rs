@@ -7,7 +7,7 @@
 //! is about the logging threads' CPU over the engine's. [`CpuBudget`] keeps that CPU within a
 //! share of all cores plus the time the engine leaves them idle: a token bucket filled at the
 //! limit's rate and by every core for as long as the engine waits for its next frame
-//! ([`EngineIdle`]), holding at most one second of the limit, emptied by the CPU the logging
+//! ([`EngineIdle`]), holding at most one second of either, emptied by the CPU the logging
 //! threads used ([`LoggingCpuMeter`]). A camera-paced engine leaves the logging all it needs;
 //! one that runs back to back leaves it the limit. While the bucket is empty, frames are
 //! logged without their input images, error map, depth and internals (their disparity,
@@ -34,8 +34,8 @@ const LOGGING_THREAD_PREFIXES: [&str; 6] = [
 pub const ACTIVE_WITHIN: Duration = Duration::from_secs(1);
 
 /// A token bucket of CPU time: filled at `share` of all cores and by all cores while the engine
-/// is idle, holding at most [`CpuBudget::BURST`] of the share's rate, drained by what the
-/// logging threads used.
+/// is idle, holding at most [`CpuBudget::BURST`] of the share's rate or of the idle time's
+/// recent rate, whichever is more, drained by what the logging threads used.
 #[derive(Debug, Clone)]
 pub struct CpuBudget {
     /// CPU nanoseconds allowed per wall nanosecond (limit percent / 100 x cores).
@@ -44,6 +44,9 @@ pub struct CpuBudget {
     cores: f64,
     /// Tokens in CPU nanoseconds; below zero: over the limit.
     tokens: f64,
+    /// CPU nanoseconds per wall nanosecond the engine's idle time has been adding lately (a
+    /// moving average over about [`CpuBudget::BURST`]).
+    idle_rate: f64,
     /// The last reading, `(wall, cpu, engine idle)` nanoseconds; the count starts at `(0, 0, 0)`.
     last: (u64, u64, u64),
 }
@@ -65,6 +68,7 @@ impl CpuBudget {
             rate,
             cores,
             tokens: rate * Self::burst_nanos(),
+            idle_rate: 0.0,
             last: (0, 0, 0),
         }
     }
@@ -88,8 +92,14 @@ impl CpuBudget {
             cpu_nanos.saturating_sub(last_cpu) as f64,
             engine_idle_nanos.saturating_sub(last_idle) as f64,
         );
-        let full = self.rate * Self::burst_nanos();
-        self.tokens = (self.tokens + self.rate * wall + self.cores * idle).min(full) - cpu;
+        let credit = self.cores * idle;
+        if wall > 0.0 {
+            let weight = (wall / Self::burst_nanos()).min(1.0);
+            self.idle_rate += weight * (credit / wall - self.idle_rate);
+        }
+        // One second of what fills the bucket: the limit, or lately the engine's idle time.
+        let full = self.rate.max(self.idle_rate) * Self::burst_nanos();
+        self.tokens = (self.tokens + self.rate * wall + credit).min(full) - cpu;
         self.last = (wall_nanos, cpu_nanos, engine_idle_nanos);
         self.is_over()
     }
@@ -303,6 +313,23 @@ mod tests {
             .find(|&step| budget.update(wall + step * 100 * MS, cpu + step * 50 * MS, idle))
             .unwrap();
         assert_eq!(over_at, 2);
+    }
+
+    #[test]
+    fn the_bucket_holds_a_second_of_the_engines_recent_idle_time() {
+        // 5% of 2 cores holds 100 ms; an engine idle half the time adds a core, 1 s a second.
+        let mut budget = CpuBudget::new(5.0, 2);
+        for step in 1..=50 {
+            budget.update(step * 100 * MS, 0, step * 50 * MS);
+        }
+        // A burst of 300 ms of logging fits in what the idle time filled...
+        assert!(!budget.update(51 * 100 * MS, 300 * MS, 51 * 50 * MS));
+        // ... and would not with the limit alone.
+        let mut limit_only = CpuBudget::new(5.0, 2);
+        for step in 1..=50 {
+            limit_only.update(step * 100 * MS, 0, 0);
+        }
+        assert!(limit_only.update(51 * 100 * MS, 300 * MS, 0));
     }
 
     #[test]
