@@ -1257,3 +1257,82 @@ fn records_copy_strided_images_and_follow_size_changes() {
     }
     assert!(planes.set(2, 2, 2, &[0.0; 7]).is_err());
 }
+
+/// A stream that waits for its frames leaves the engine's cores to the logging: under a limit
+/// that back to back thins every frame (`scvd infer --rerun-cpu-limit 0.0001`,
+/// tests/tests/rerun.rs), camera-paced frames keep their images once a reading has seen the
+/// waits.
+#[test]
+fn a_camera_paced_stream_keeps_its_images_under_a_tiny_cpu_limit() {
+    use scv_kernels::{
+        Engine, EngineOptions, ImageRef, InferRequest, InputScale, Model, PixelFormat, WarmStart,
+    };
+    let model = Model::load(crate::serve::shipped_model_path("fast")).unwrap();
+    let mut engine = Engine::new(
+        std::sync::Arc::new(model),
+        EngineOptions {
+            threads: 1,
+            isa: None,
+            thread_name: "scv-kernel-test".to_owned(),
+            direct_convolutions: false,
+            input_scale: InputScale::ONE,
+        },
+    )
+    .unwrap();
+    let file = temp_path("paced.rrd");
+    let telemetry = Telemetry::start(
+        &RerunArgs {
+            rerun_cpu_limit: CpuLimit(Some(0.0001)),
+            ..args(RerunMode::Save(file.0.clone()))
+        },
+        "scvd test",
+    )
+    .unwrap()
+    .unwrap();
+    let handle = telemetry.handle();
+    let (w, h) = (64, 32);
+    let pixels: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
+    let image = ImageRef::new(&pixels, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let mut disparity = vec![0f32; w * h];
+    let mut thinned_after_warm_up = 0;
+    for sequence in 0..40u64 {
+        std::thread::sleep(Duration::from_millis(40));
+        let request = InferRequest {
+            iters: 2,
+            warm: WarmStart::Cold,
+            capture_internals: false,
+        };
+        let report = engine
+            .infer(image, image, &request, &mut disparity)
+            .unwrap();
+        assert!(handle.submit_frame(&FrameView {
+            stream: "cam0",
+            sequence,
+            capture_time_nanos: sequence * 40_000_000,
+            left: image,
+            right: image,
+            disparity: &disparity,
+            ground_truth: None,
+            report: &report,
+            internals: None,
+            levels: 5,
+            max_disparity_px: 64.0,
+            warm: false,
+            reset_reason: None,
+            transport: None,
+            total: None,
+            calibration: None,
+        }));
+        // The first frames may be thinned: opening the recording took more than the limit,
+        // and the first gap only starts the count.
+        if sequence == 19 {
+            thinned_after_warm_up = handle.stats().thinned;
+        }
+    }
+    let stats = telemetry.shutdown(Duration::from_secs(30));
+    assert_eq!((stats.logged, stats.dropped), (40, 0), "{stats:?}");
+    assert_eq!(
+        stats.thinned, thinned_after_warm_up,
+        "camera-paced frames were thinned after the warm-up: {stats:?}"
+    );
+}
