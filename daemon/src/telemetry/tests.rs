@@ -1267,7 +1267,13 @@ fn a_camera_paced_stream_keeps_its_images_under_a_tiny_cpu_limit() {
     use scv_kernels::{
         Engine, EngineOptions, ImageRef, InferRequest, InputScale, Model, PixelFormat, WarmStart,
     };
-    let model = Model::load(crate::serve::shipped_model_path("fast")).unwrap();
+    // The shipped model (this module is also compiled into the benches, one level below the
+    // workspace root like the daemon).
+    let model = Model::load(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../models/fast.safetensors"
+    ))
+    .unwrap();
     let mut engine = Engine::new(
         std::sync::Arc::new(model),
         EngineOptions {
