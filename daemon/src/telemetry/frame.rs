@@ -154,12 +154,18 @@ impl TelemetryHandle {
     ///
     /// Call it once per frame of a stream, right after the engine's work on it: the time from
     /// one call's end to the next call's end, less the next frame's engine time and this
-    /// hand-off, is what the limit takes as the engine's idle time.
+    /// hand-off, is what the limit takes as the engine's idle time; the hand-off itself counts
+    /// as logging CPU.
     pub fn submit_frame(&self, frame: &FrameView<'_>) -> bool {
         let handoff_start = Instant::now();
         let queued = self.queue_frame(frame);
         let now = Instant::now();
-        let busy = frame.report.timings.total + now.saturating_duration_since(handoff_start);
+        let handoff = now.saturating_duration_since(handoff_start);
+        self.shared.handoff_nanos.fetch_add(
+            u64::try_from(handoff.as_nanos()).unwrap_or(u64::MAX),
+            Ordering::Relaxed,
+        );
+        let busy = frame.report.timings.total + handoff;
         if let Ok(mut idle) = self.shared.engine_idle.lock() {
             idle.frame_done(frame.stream, busy, now);
         }

@@ -370,9 +370,11 @@ impl Logger {
             limiter.engine_idle += idle.take(now);
         }
         let nanos = |d: Duration| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX);
+        // The inference threads' hand-offs are logging work too.
+        let handoff_nanos = self.shared.handoff_nanos.load(Ordering::Relaxed);
         let over = limiter.budget.update(
             nanos(now.duration_since(limiter.started)),
-            cpu_nanos,
+            cpu_nanos.saturating_add(handoff_nanos),
             nanos(limiter.engine_idle),
         );
         self.shared.over_cpu_limit.store(over, Ordering::Relaxed);

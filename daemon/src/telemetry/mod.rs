@@ -404,6 +404,9 @@ struct Shared {
     over_cpu_limit: AtomicBool,
     /// The inference threads' waits between frames, which the CPU limit gives the logging.
     engine_idle: Mutex<cpu_budget::EngineIdle>,
+    /// Time the inference threads spent handing frames over (copying them into records), in
+    /// nanoseconds: logging work that the CPU limit charges with the logging threads' own.
+    handoff_nanos: AtomicU64,
 }
 
 impl Shared {
@@ -658,6 +661,7 @@ impl Telemetry {
             closing: AtomicBool::new(false),
             over_cpu_limit: AtomicBool::new(false),
             engine_idle: Mutex::new(cpu_budget::EngineIdle::new(Instant::now())),
+            handoff_nanos: AtomicU64::new(0),
         });
         let (sender, receiver) = mpsc::sync_channel(QUEUE_CAPACITY);
         let (done_tx, done) = mpsc::sync_channel(1);
