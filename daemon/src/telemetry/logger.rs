@@ -323,6 +323,7 @@ impl Logger {
             };
             match message {
                 Message::Frame(record) => {
+                    self.shared.queued_frames.fetch_sub(1, Ordering::Relaxed);
                     self.log_frame(&record);
                     self.shared.logged.fetch_add(1, Ordering::Relaxed);
                     self.shared.give_back(record);

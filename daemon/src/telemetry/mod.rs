@@ -28,7 +28,7 @@ mod rrd_file;
 use std::fmt;
 use std::path::PathBuf;
 use std::str::FromStr;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
@@ -61,6 +61,10 @@ const WATCHED_FLUSH_MS: u64 = 8;
 const QUEUE_CAPACITY: usize = 4;
 /// Records in the pool: the queue, the one being logged, and a few being filled.
 const POOL_SIZE: usize = QUEUE_CAPACITY + 4;
+/// Frames waiting in the queue at which, under a CPU limit, the next frames are thinned (logged
+/// with only their disparity, which the logging thread gets through several times faster)
+/// until it catches up, rather than dropped once the queue is full.
+const THIN_WHEN_QUEUED: usize = QUEUE_CAPACITY / 2;
 
 /// How the input images are logged (`--rerun-image-codec`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -266,11 +270,13 @@ pub struct RerunArgs {
     /// in.rrd > out.rrd` adds one to the finished file).
     #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
     pub rerun_file_footer: bool,
-    /// The most CPU the logging threads may take, in percent of all cores (a token bucket that
-    /// holds one second of it), or `none`. Above it, frames are logged without their input
-    /// images, error map, depth and internals (the disparity, timings, residuals and state still
-    /// are) and counted in `/telemetry/thinned_frames`: on a machine the engine keeps busy, the
-    /// frames/s lost to logging is about this share. Not applied with `--rerun-lossless`.
+    /// The most CPU the logging threads (and the hand-off on the inference threads) may take
+    /// beyond the time the engine waits for frames, in percent of all cores (a token bucket
+    /// that holds one second of it), or `none`. Above it, and while the logging thread is two
+    /// frames behind, frames are logged without their input images, error map, depth and
+    /// internals (the disparity, timings, residuals and state still are) and counted in
+    /// `/telemetry/thinned_frames`: on a machine the engine keeps busy, the frames/s lost to
+    /// logging is about this share. Not applied with `--rerun-lossless`.
     #[arg(long, value_name = "PERCENT|none", default_value = "5", value_parser = parse_cpu_limit)]
     pub rerun_cpu_limit: CpuLimit,
 }
@@ -350,7 +356,8 @@ pub struct TelemetryStats {
     /// Frames dropped because the logging thread was behind.
     pub dropped: u64,
     /// Frames logged with only their disparity (no input images, other maps or internals)
-    /// because the logging threads were over `--rerun-cpu-limit`.
+    /// because the logging threads were over `--rerun-cpu-limit`, or behind by
+    /// [`THIN_WHEN_QUEUED`] frames under that limit.
     pub thinned: u64,
     /// Records fully logged.
     pub logged: u64,
@@ -362,8 +369,8 @@ impl fmt::Display for TelemetryStats {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "{} frames logged, {} of them without images over --rerun-cpu-limit; {} dropped \
-             (logging behind); {} Rerun errors",
+            "{} frames logged, {} of them without images (over --rerun-cpu-limit, or behind); \
+             {} dropped (logging behind); {} Rerun errors",
             self.logged, self.thinned, self.dropped, self.log_errors
         )
     }
@@ -397,6 +404,8 @@ struct Shared {
     submitted: AtomicU64,
     dropped: AtomicU64,
     thinned: AtomicU64,
+    /// Frames in the queue, not yet taken by the logging thread.
+    queued_frames: AtomicUsize,
     logged: AtomicU64,
     log_errors: AtomicU64,
     closing: AtomicBool,
@@ -436,6 +445,8 @@ struct Cadence {
     images_every: u32,
     /// Wait for the logging thread instead of dropping.
     lossless: bool,
+    /// Whether a CPU limit applies (`--rerun-cpu-limit` other than `none`, not lossless).
+    limited: bool,
 }
 
 /// A cheap, cloneable handle for inference threads (one per stream worker).
@@ -471,10 +482,13 @@ impl TelemetryHandle {
         sequence.is_multiple_of(u64::from(self.cadence.images_every))
     }
 
-    /// Whether the logging threads are over `--rerun-cpu-limit` now (never with
-    /// `--rerun-lossless`).
+    /// Whether frames are thinned now: under a CPU limit (never with `--rerun-lossless` or
+    /// `--rerun-cpu-limit none`), while the logging threads are over it or the logging thread
+    /// is [`THIN_WHEN_QUEUED`] frames behind.
     pub fn over_cpu_limit(&self) -> bool {
-        !self.cadence.lossless && self.shared.over_cpu_limit.load(Ordering::Relaxed)
+        self.cadence.limited
+            && (self.shared.over_cpu_limit.load(Ordering::Relaxed)
+                || self.shared.queued_frames.load(Ordering::Relaxed) >= THIN_WHEN_QUEUED)
     }
 
     /// A cleared record from the pool, or `None` (counted as a dropped frame)
@@ -507,6 +521,8 @@ impl TelemetryHandle {
             self.shared.give_back(record);
             return false;
         }
+        // Counted before it is sent, so the logging thread's decrement never comes first.
+        self.shared.queued_frames.fetch_add(1, Ordering::Relaxed);
         let sent = if self.cadence.lossless {
             self.sender
                 .send(Message::Frame(record))
@@ -521,6 +537,7 @@ impl TelemetryHandle {
             }
             Err(TrySendError::Full(Message::Frame(record)))
             | Err(TrySendError::Disconnected(Message::Frame(record))) => {
+                self.shared.queued_frames.fetch_sub(1, Ordering::Relaxed);
                 self.shared.dropped.fetch_add(1, Ordering::Relaxed);
                 self.shared.give_back(record);
                 false
@@ -656,6 +673,7 @@ impl Telemetry {
             submitted: AtomicU64::new(0),
             dropped: AtomicU64::new(0),
             thinned: AtomicU64::new(0),
+            queued_frames: AtomicUsize::new(0),
             logged: AtomicU64::new(0),
             log_errors: AtomicU64::new(0),
             closing: AtomicBool::new(false),
@@ -670,6 +688,7 @@ impl Telemetry {
             internals_every: args.rerun_internals_every,
             images_every: args.rerun_images_every.max(1),
             lossless: args.rerun_lossless,
+            limited: !args.rerun_lossless && args.rerun_cpu_limit.0.is_some(),
         };
         let options = logger::LoggerOptions {
             jpeg_quality: args.rerun_jpeg_quality,

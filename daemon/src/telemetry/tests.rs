@@ -2,6 +2,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use scv_kernels::{ImageRef, PixelFormat};
+
 use super::record::{ImageFormat, StageTimings};
 use super::*;
 
@@ -1258,33 +1260,124 @@ fn records_copy_strided_images_and_follow_size_changes() {
     assert!(planes.set(2, 2, 2, &[0.0; 7]).is_err());
 }
 
+/// The shipped `fast` engine on one thread, for tests that need real reports.
+fn test_engine() -> scv_kernels::Engine {
+    // The shipped model (this module is also compiled into the benches, one level below the
+    // workspace root like the daemon).
+    let model = scv_kernels::Model::load(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../models/fast.safetensors"
+    ))
+    .unwrap();
+    scv_kernels::Engine::new(
+        std::sync::Arc::new(model),
+        scv_kernels::EngineOptions {
+            threads: 1,
+            isa: None,
+            thread_name: "scv-kernel-test".to_owned(),
+            direct_convolutions: false,
+            input_scale: scv_kernels::InputScale::ONE,
+        },
+    )
+    .unwrap()
+}
+
+/// One real report of a 64x32 frame.
+fn test_report() -> scv_kernels::InferReport {
+    let pixels = vec![100u8; 64 * 32 * 3];
+    let image = ImageRef::new(&pixels, 64, 32, 3 * 64, PixelFormat::Rgb8).unwrap();
+    let request = scv_kernels::InferRequest {
+        iters: 1,
+        warm: scv_kernels::WarmStart::Cold,
+        capture_internals: false,
+    };
+    test_engine()
+        .infer(image, image, &request, &mut vec![0f32; 64 * 32])
+        .unwrap()
+}
+
+/// Submits `frames` 640x480 frames of `cam0` back to back, far faster than they can be logged;
+/// returns the stats and the recording's rows per entity.
+fn flood(
+    cpu_limit: CpuLimit,
+    name: &str,
+    frames: u64,
+) -> (TelemetryStats, BTreeMap<String, usize>) {
+    let file = temp_path(name);
+    let telemetry = Telemetry::start(
+        &RerunArgs {
+            rerun_cpu_limit: cpu_limit,
+            ..args(RerunMode::Save(file.0.clone()))
+        },
+        "scvd test",
+    )
+    .unwrap()
+    .unwrap();
+    let report = test_report();
+    let (w, h) = (640, 480);
+    let pixels: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
+    let image = ImageRef::new(&pixels, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let disparity = vec![12.5f32; w * h];
+    let handle = telemetry.handle();
+    for sequence in 0..frames {
+        handle.submit_frame(&FrameView {
+            stream: "cam0",
+            sequence,
+            capture_time_nanos: sequence * 1_000_000,
+            left: image,
+            right: image,
+            disparity: &disparity,
+            ground_truth: None,
+            report: &report,
+            internals: None,
+            levels: 5,
+            max_disparity_px: 64.0,
+            warm: false,
+            reset_reason: None,
+            transport: None,
+            total: None,
+            calibration: None,
+        });
+    }
+    let stats = telemetry.shutdown(Duration::from_secs(30));
+    let (rows, _) = read_rrd(&file.0);
+    (stats, rows)
+}
+
+/// Under a CPU limit the logging thread, once two frames behind, gets frames with only their
+/// disparity until it catches up, so a flood loses the images of some frames before it loses
+/// whole frames; with `none` the backlog only drops.
+#[test]
+fn a_logging_thread_behind_thins_frames_before_it_drops_them() {
+    // A limit the logging cannot reach: only the backlog thins.
+    let (stats, rows) = flood(CpuLimit(Some(100.0)), "flood-limited.rrd", 40);
+    assert!(stats.thinned >= 2, "{stats:?}");
+    assert_eq!(stats.logged + stats.dropped, 40, "{stats:?}");
+    let count = |entity: &str| rows.get(entity).copied().unwrap_or(0) as u64;
+    assert_eq!(count("/cam0/output/disparity"), stats.logged, "{rows:?}");
+    assert_eq!(
+        count("/cam0/input/left"),
+        stats.logged - stats.thinned,
+        "{stats:?} {rows:?}"
+    );
+    let (stats, rows) = flood(CpuLimit(None), "flood-unlimited.rrd", 40);
+    assert_eq!(stats.thinned, 0, "{stats:?}");
+    assert_eq!(stats.logged + stats.dropped, 40, "{stats:?}");
+    assert_eq!(
+        rows.get("/cam0/input/left").copied().unwrap_or(0) as u64,
+        stats.logged,
+        "{rows:?}"
+    );
+}
+
 /// A stream that waits for its frames leaves the engine's cores to the logging: under a limit
 /// that back to back thins every frame (`scvd infer --rerun-cpu-limit 0.0001`,
 /// tests/tests/rerun.rs), camera-paced frames keep their images once a reading has seen the
 /// waits.
 #[test]
 fn a_camera_paced_stream_keeps_its_images_under_a_tiny_cpu_limit() {
-    use scv_kernels::{
-        Engine, EngineOptions, ImageRef, InferRequest, InputScale, Model, PixelFormat, WarmStart,
-    };
-    // The shipped model (this module is also compiled into the benches, one level below the
-    // workspace root like the daemon).
-    let model = Model::load(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../models/fast.safetensors"
-    ))
-    .unwrap();
-    let mut engine = Engine::new(
-        std::sync::Arc::new(model),
-        EngineOptions {
-            threads: 1,
-            isa: None,
-            thread_name: "scv-kernel-test".to_owned(),
-            direct_convolutions: false,
-            input_scale: InputScale::ONE,
-        },
-    )
-    .unwrap();
+    use scv_kernels::{InferRequest, WarmStart};
+    let mut engine = test_engine();
     let file = temp_path("paced.rrd");
     let telemetry = Telemetry::start(
         &RerunArgs {
