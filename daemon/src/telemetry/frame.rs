@@ -178,7 +178,7 @@ impl TelemetryHandle {
         };
         let images = self.wants_images(frame.sequence);
         let mut frame = *frame;
-        let thinned = (images || frame.internals.is_some()) && self.over_cpu_limit();
+        let thinned = (images || frame.internals.is_some()) && self.thins_frames();
         let content = match (images, thinned) {
             (false, _) => FrameContent::ScalarsOnly,
             (true, false) => FrameContent::Everything,

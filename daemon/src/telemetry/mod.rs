@@ -473,7 +473,7 @@ impl TelemetryHandle {
     pub fn wants_internals(&self, sequence: u64) -> bool {
         self.cadence.internals_every > 0
             && sequence.is_multiple_of(u64::from(self.cadence.internals_every))
-            && !self.over_cpu_limit()
+            && !self.thins_frames()
     }
 
     /// Whether the frame with this sequence number logs images (copy them
@@ -485,7 +485,7 @@ impl TelemetryHandle {
     /// Whether frames are thinned now: under a CPU limit (never with `--rerun-lossless` or
     /// `--rerun-cpu-limit none`), while the logging threads are over it or the logging thread
     /// is [`THIN_WHEN_QUEUED`] frames behind.
-    pub fn over_cpu_limit(&self) -> bool {
+    pub fn thins_frames(&self) -> bool {
         self.cadence.limited
             && (self.shared.over_cpu_limit.load(Ordering::Relaxed)
                 || self.shared.queued_frames.load(Ordering::Relaxed) >= THIN_WHEN_QUEUED)
