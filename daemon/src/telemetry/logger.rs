@@ -71,6 +71,8 @@ struct CpuLimiter {
     last_sample: Option<Instant>,
     /// Whether the text entry saying the limit applies was logged.
     announced: bool,
+    /// Whether the text entry saying a backlog thins frames was logged.
+    announced_backlog: bool,
 }
 
 /// Why an input image could not be JPEG-encoded.
@@ -271,6 +273,7 @@ impl Logger {
                 engine_idle: Duration::ZERO,
                 last_sample: None,
                 announced: false,
+                announced_backlog: false,
             }
         });
         let logger = Self {
@@ -324,6 +327,9 @@ impl Logger {
             match message {
                 Message::Frame(record) => {
                     self.shared.queued_frames.fetch_sub(1, Ordering::Relaxed);
+                    if record.disparity_only {
+                        self.announce_backlog();
+                    }
                     self.log_frame(&record);
                     self.shared.logged.fetch_add(1, Ordering::Relaxed);
                     self.shared.give_back(record);
@@ -392,6 +398,27 @@ impl Logger {
                 &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::WARN),
             );
         }
+    }
+
+    /// Logs, once, that frames are being thinned because the logging is behind, when a thinned
+    /// frame arrives while the logging threads are within their CPU limit.
+    fn announce_backlog(&mut self) {
+        let Some(limiter) = &mut self.limiter else {
+            return;
+        };
+        if limiter.announced_backlog || self.shared.over_cpu_limit.load(Ordering::Relaxed) {
+            return;
+        }
+        limiter.announced_backlog = true;
+        self.log(
+            "/telemetry/log",
+            &rerun::TextLog::new(
+                "Rerun logging is behind (frames waiting for it): frames are logged with their \
+                 disparity but without input images, error map, depth and internals until it \
+                 catches up (/telemetry/thinned_frames counts them)",
+            )
+            .with_level(rerun::TextLogLevel::WARN),
+        );
     }
 
     /// How often every entity's rows are sent on ([`Logger::flush_when_due`]).

@@ -1179,6 +1179,26 @@ fn a_stream_without_ground_truth_stops_keeping_disparities_until_some_arrives() 
 }
 
 /// Component identifiers logged under `entity` (e.g. `Image:buffer`).
+/// Every text of the `TextLog` rows of `entity`.
+fn texts_of(path: &Path, entity: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    for chunk in recording_chunks(path) {
+        if chunk.entity_path().to_string() != entity {
+            continue;
+        }
+        let texts: Vec<_> = chunk
+            .components_identifiers()
+            .filter(|c| c.to_string().ends_with(":text"))
+            .collect();
+        for component in texts {
+            for row in chunk.iter_slices::<String>(component) {
+                out.extend(row.iter().map(|text| text.to_string()));
+            }
+        }
+    }
+    out
+}
+
 fn components_of(path: &Path, entity: &str) -> std::collections::BTreeSet<String> {
     let mut file = std::fs::File::open(path).unwrap();
     let stores =
@@ -1325,12 +1345,12 @@ fn cam0_frame<'a>(
 }
 
 /// Submits `frames` 640x480 frames of `cam0` back to back, far faster than they can be logged;
-/// returns the stats and the recording's rows per entity.
+/// returns the stats, the recording's rows per entity and its `/telemetry/log` texts.
 fn flood(
     cpu_limit: CpuLimit,
     name: &str,
     frames: u64,
-) -> (TelemetryStats, BTreeMap<String, usize>) {
+) -> (TelemetryStats, BTreeMap<String, usize>, Vec<String>) {
     let file = temp_path(name);
     let telemetry = Telemetry::start(
         &RerunArgs {
@@ -1352,7 +1372,8 @@ fn flood(
     }
     let stats = telemetry.shutdown(Duration::from_secs(30));
     let (rows, _) = read_rrd(&file.0);
-    (stats, rows)
+    let texts = texts_of(&file.0, "/telemetry/log");
+    (stats, rows, texts)
 }
 
 /// Under a CPU limit the logging thread, once two frames behind, gets frames with only their
@@ -1361,18 +1382,27 @@ fn flood(
 #[test]
 fn a_logging_thread_behind_thins_frames_before_it_drops_them() {
     // A limit the logging cannot reach: only the backlog thins.
-    let (stats, rows) = flood(CpuLimit(Some(100.0)), "flood-limited.rrd", 40);
+    let (stats, rows, texts) = flood(CpuLimit(Some(100.0)), "flood-limited.rrd", 40);
     assert!(stats.thinned >= 2, "{stats:?}");
     assert_eq!(stats.logged + stats.dropped, 40, "{stats:?}");
     let count = |entity: &str| rows.get(entity).copied().unwrap_or(0) as u64;
     assert_eq!(count("/cam0/output/disparity"), stats.logged, "{rows:?}");
+    // The recording says why, once (the limit here is out of reach: the backlog thinned).
+    let behind = |texts: &[String]| {
+        texts
+            .iter()
+            .filter(|t| t.contains("frames waiting for it"))
+            .count()
+    };
+    assert_eq!(behind(&texts), 1, "{texts:?}");
     assert_eq!(
         count("/cam0/input/left"),
         stats.logged - stats.thinned,
         "{stats:?} {rows:?}"
     );
-    let (stats, rows) = flood(CpuLimit(None), "flood-unlimited.rrd", 40);
+    let (stats, rows, texts) = flood(CpuLimit(None), "flood-unlimited.rrd", 40);
     assert_eq!(stats.thinned, 0, "{stats:?}");
+    assert_eq!(behind(&texts), 0, "{texts:?}");
     assert_eq!(stats.logged + stats.dropped, 40, "{stats:?}");
     assert_eq!(
         rows.get("/cam0/input/left").copied().unwrap_or(0) as u64,
