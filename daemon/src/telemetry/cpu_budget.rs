@@ -114,8 +114,8 @@ impl CpuBudget {
 ///
 /// A stream's idle time before a frame is the time from the end of its previous frame (as
 /// [`EngineIdle::frame_done`] was told it: after the hand-off to logging) to this frame's end,
-/// less the time this frame kept the stream's thread busy (the engine and the hand-off). It is counted when the frame ends, so it never runs ahead of
-/// what happened. With several streams, whose engines share the cores, the engine as a whole
+/// less the time this frame kept the stream's thread busy (the engine and the hand-off). It is
+/// counted when the frame ends, so it never runs ahead of what happened. With several streams, whose engines share the cores, the engine as a whole
 /// is idle for what their idle times leave after each covers the others' busy time: their sum
 /// less `streams - 1` times the wall time, at least zero.
 #[derive(Debug)]

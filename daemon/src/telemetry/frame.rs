@@ -155,8 +155,11 @@ impl TelemetryHandle {
     /// Call it once per frame of a stream, right after the engine's work on it: the time from
     /// one call's end to the next call's end, less the next frame's engine time and this
     /// hand-off, is what the limit takes as the engine's idle time; the hand-off itself counts
-    /// as logging CPU.
+    /// as logging CPU. Without a limit none of this is measured.
     pub fn submit_frame(&self, frame: &FrameView<'_>) -> bool {
+        if !self.cadence.limited {
+            return self.queue_frame(frame);
+        }
         let handoff_start = Instant::now();
         let queued = self.queue_frame(frame);
         let now = Instant::now();

@@ -389,8 +389,9 @@ impl Logger {
             limiter.announced = true;
             let text = format!(
                 "Rerun logging over its CPU limit ({}% of {} cores beyond the time the engine \
-                 waits for frames, --rerun-cpu-limit): while it is, frames are logged with their disparity but without input images, error \
-                 map, depth and internals (/telemetry/thinned_frames counts them)",
+                 waits for frames, --rerun-cpu-limit): while it is, frames are logged with \
+                 their disparity but without input images, error map, depth and internals \
+                 (/telemetry/thinned_frames counts them)",
                 limiter.percent, limiter.cores
             );
             self.log(

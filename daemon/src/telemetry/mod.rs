@@ -684,11 +684,13 @@ impl Telemetry {
         let (sender, receiver) = mpsc::sync_channel(QUEUE_CAPACITY);
         let (done_tx, done) = mpsc::sync_channel(1);
         let (opened_tx, opened) = mpsc::sync_channel(1);
+        // `--rerun-lossless` lifts the CPU limit.
+        let cpu_limit_percent = args.rerun_cpu_limit.0.filter(|_| !args.rerun_lossless);
         let cadence = Cadence {
             internals_every: args.rerun_internals_every,
             images_every: args.rerun_images_every.max(1),
             lossless: args.rerun_lossless,
-            limited: !args.rerun_lossless && args.rerun_cpu_limit.0.is_some(),
+            limited: cpu_limit_percent.is_some(),
         };
         let options = logger::LoggerOptions {
             jpeg_quality: args.rerun_jpeg_quality,
@@ -696,11 +698,7 @@ impl Telemetry {
             depth_stride: usize::try_from(args.rerun_depth_stride).unwrap_or(1).max(1),
             calibration: args.rerun_calibration,
             flush_every: flush_tick(&args.rerun, args.rerun_flush_ms),
-            cpu_limit_percent: if args.rerun_lossless {
-                None
-            } else {
-                args.rerun_cpu_limit.0
-            },
+            cpu_limit_percent,
         };
         let mode = args.rerun.clone();
         let compression = args.rerun_compression;

@@ -1200,18 +1200,11 @@ fn texts_of(path: &Path, entity: &str) -> Vec<String> {
 }
 
 fn components_of(path: &Path, entity: &str) -> std::collections::BTreeSet<String> {
-    let mut file = std::fs::File::open(path).unwrap();
-    let stores =
-        rerun::ChunkStore::from_rrd_reader(&rerun::ChunkStoreConfig::default(), &mut file).unwrap();
-    let mut out = std::collections::BTreeSet::new();
-    for store in stores.values() {
-        for chunk in store.iter_physical_chunks() {
-            if chunk.entity_path().to_string() == entity {
-                out.extend(chunk.components_identifiers().map(|c| c.to_string()));
-            }
-        }
-    }
-    out
+    recording_chunks(path)
+        .iter()
+        .filter(|chunk| chunk.entity_path().to_string() == entity)
+        .flat_map(|chunk| chunk.components_identifiers().map(|c| c.to_string()))
+        .collect()
 }
 
 #[test]
