@@ -7,7 +7,8 @@ use std::time::Duration;
 
 use anyhow::{Context as _, bail, ensure};
 use scv_kernels::{
-    Engine, EngineOptions, ImageRef, InferReport, InferRequest, Isa, Model, PixelFormat, WarmStart,
+    Capture, Engine, EngineOptions, ImageRef, InferReport, InferRequest, Isa, Model, PixelFormat,
+    WarmStart,
 };
 
 use crate::telemetry::{FrameView, Telemetry};
@@ -243,9 +244,9 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             } else {
                 WarmStart::Cold
             },
-            capture_internals: telemetry
+            capture: telemetry
                 .as_ref()
-                .is_some_and(|t| t.handle().wants_internals(i)),
+                .map_or(Capture::None, |t| t.handle().capture(i)),
         };
         let report = engine
             .infer(li, ri, &request, &mut disparity)

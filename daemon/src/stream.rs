@@ -37,7 +37,9 @@ use scv_client::protocol::{
     ResetReason, StartKind, StreamName, StreamStatus, validate_frame,
 };
 use scv_client::wait::{SpinPolicy, Waiter, Wake, port_fd};
-use scv_kernels::{Engine, EngineOptions, ImageRef, InferRequest, InputScale, Model, WarmStart};
+use scv_kernels::{
+    Capture, Engine, EngineOptions, ImageRef, InferRequest, InputScale, Model, WarmStart,
+};
 
 use crate::alloc_count::{large_transport_allocations, outside_transport, transport_section};
 
@@ -1033,11 +1035,11 @@ impl Worker {
                 .has_state_for(geometry.width as usize, geometry.height as usize);
         let started = monotonic_nanos();
         let (warm_iters, cold_iters) = (self.config.warm_iters, self.config.cold_iters);
-        let capture_internals = self
+        let capture = self
             .config
             .telemetry
             .as_ref()
-            .is_some_and(|t| t.wants_internals(facts.sequence));
+            .map_or(Capture::None, |t| t.capture(facts.sequence));
         let run = |engine: &mut Engine, warm: bool, out: &mut [f32]| {
             let request = InferRequest {
                 iters: if warm { warm_iters } else { cold_iters },
@@ -1046,7 +1048,7 @@ impl Worker {
                 } else {
                     WarmStart::Cold
                 },
-                capture_internals,
+                capture,
             };
             engine
                 .infer(left, right, &request, out)

@@ -120,8 +120,39 @@ pub struct InferRequest<'a> {
     pub iters: usize,
     /// Initial state.
     pub warm: WarmStart<'a>,
-    /// Whether to record [`Internals`] (costs extra copies).
-    pub capture_internals: bool,
+    /// Which [`Internals`] to record (each costs a copy on the inference path).
+    pub capture: Capture,
+}
+
+/// Which of the network's intermediates a frame records in [`Internals`].
+///
+/// Each captured tensor is a channels-first copy made during inference, so a frame that captures
+/// takes longer: at 640x480 (`fast`, input scale 1.25, a 200x150 quarter grid) [`Capture::All`]
+/// copies about 27 MB and [`Capture::Matching`] about 7.5 MB. Tensors a level leaves out are empty.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Capture {
+    /// Nothing: no copies.
+    #[default]
+    None,
+    /// What shows how the matching went: the top-K candidate disparities and their costs, the
+    /// encoded displacement features of the first iteration and the disparity after each
+    /// iteration.
+    Matching,
+    /// [`Capture::Matching`] plus the features, the context and the hidden states before and
+    /// after the iterations (every tensor of the reference trace).
+    All,
+}
+
+impl Capture {
+    /// Whether anything is captured.
+    pub fn any(self) -> bool {
+        self != Capture::None
+    }
+
+    /// Whether the features, context and hidden states are captured.
+    fn everything(self) -> bool {
+        self == Capture::All
+    }
 }
 
 /// The recurrent state after a frame, at the padded quarter size.
@@ -209,6 +240,15 @@ pub struct Internals {
     pub hidden_final: Vec<f32>,
     /// Buffers of `disp_iters` beyond the last frame's iteration count, kept for reuse.
     spare: Vec<Vec<f32>>,
+    /// What the last frame captured.
+    capture: Capture,
+}
+
+impl Internals {
+    /// What these internals hold (the [`Capture`] of the frame that filled them).
+    pub fn capture(&self) -> Capture {
+        self.capture
+    }
 }
 
 /// Wall time of each stage of one frame.
@@ -737,7 +777,7 @@ impl Engine {
             && self.state.height == s.scaled_len(height)
     }
 
-    /// Internals of the last frame run with `capture_internals`.
+    /// Internals of the last frame, when it was run with a [`Capture`] other than `None`.
     pub fn internals(&self) -> Option<&Internals> {
         if self.internals_valid {
             self.internals.as_ref()
@@ -953,8 +993,8 @@ impl Engine {
             timings: StageTimings::default(),
             isa: self.kernels.isa,
         };
-        let capture = request.capture_internals;
-        if capture && self.internals.is_none() {
+        let capture = request.capture;
+        if capture.any() && self.internals.is_none() {
             self.internals = Some(Internals::default());
         }
         let pool = &self.pool;
@@ -967,10 +1007,24 @@ impl Engine {
         };
         let scratch = &mut self.scratch;
         let state = &mut self.state;
-        let internals = if capture {
-            self.internals.as_mut()
-        } else {
-            None
+        let internals = match self.internals.as_mut() {
+            Some(int) if capture.any() => {
+                int.capture = capture;
+                if !capture.everything() {
+                    // Left empty rather than holding an earlier frame's tensors.
+                    for v in [
+                        &mut int.features_left,
+                        &mut int.features_right,
+                        &mut int.context,
+                        &mut int.hidden_init,
+                        &mut int.hidden_final,
+                    ] {
+                        v.clear();
+                    }
+                }
+                Some(int)
+            }
+            _ => None,
         };
         pool.install(|| {
             fwd.run(
@@ -986,7 +1040,7 @@ impl Engine {
             )
         });
         self.state_valid = true;
-        self.internals_valid = capture;
+        self.internals_valid = capture.any();
         report.timings.total = t_start.elapsed();
         Ok(report)
     }
@@ -1353,10 +1407,12 @@ impl Forward<'_> {
         if let Some(int) = internals.as_deref_mut() {
             int.quarter_height = h;
             int.quarter_width = w;
-            hwc_to_chw_into(&s.feat_l, np, c.feature_channels, &mut int.features_left);
-            hwc_to_chw_into(&s.feat_r, np, c.feature_channels, &mut int.features_right);
-            hwc_to_chw_into(&s.ctx, np, cc, &mut int.context);
-            hwc_to_chw_into(&state.hidden, np, hc, &mut int.hidden_init);
+            if int.capture.everything() {
+                hwc_to_chw_into(&s.feat_l, np, c.feature_channels, &mut int.features_left);
+                hwc_to_chw_into(&s.feat_r, np, c.feature_channels, &mut int.features_right);
+                hwc_to_chw_into(&s.ctx, np, cc, &mut int.context);
+                hwc_to_chw_into(&state.hidden, np, hc, &mut int.hidden_init);
+            }
             let Internals {
                 disp_iters, spare, ..
             } = int;
@@ -1665,7 +1721,9 @@ impl Forward<'_> {
                 }
             });
         report.timings.upsample = t.elapsed();
-        if let Some(int) = internals {
+        if let Some(int) = internals
+            && int.capture.everything()
+        {
             hwc_to_chw_into(&state.hidden, np, hc, &mut int.hidden_final);
         }
     }

@@ -21,7 +21,7 @@
 //! let left = ImageRef::new(&l, w, h, w * 3, PixelFormat::Rgb8)?;
 //! let right = ImageRef::new(&r, w, h, w * 3, PixelFormat::Rgb8)?;
 //! let mut disparity = vec![0f32; w * h];
-//! let request = InferRequest { iters: 8, warm: WarmStart::Cold, capture_internals: false };
+//! let request = InferRequest { iters: 8, warm: WarmStart::Cold, capture: Capture::None };
 //! let report = engine.infer(left, right, &request, &mut disparity)?;
 //! println!("{} iterations, residuals {:?}", report.iters_run, report.residuals());
 //! # Ok(()) }
@@ -44,7 +44,7 @@ pub mod testing;
 
 pub use config::ModelConfig;
 pub use engine::{
-    Engine, EngineOptions, InferReport, InferRequest, InputScale, Internals, StageTimings,
+    Capture, Engine, EngineOptions, InferReport, InferRequest, InputScale, Internals, StageTimings,
     WarmStart, WarmState, quarter_size,
 };
 pub use error::{EngineError, ImageError, InferError, InputScaleError, WeightsError};

@@ -55,7 +55,7 @@ fn internals_are_reused_across_frames() {
         let req = InferRequest {
             iters,
             warm,
-            capture_internals: true,
+            capture: Capture::All,
         };
         engine.infer(left, right, &req, &mut out).unwrap();
         buffers(engine.internals().unwrap())

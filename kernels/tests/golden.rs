@@ -310,6 +310,6 @@ fn req(iters: usize, warm: WarmStart<'_>) -> InferRequest<'_> {
     InferRequest {
         iters,
         warm,
-        capture_internals: true,
+        capture: Capture::All,
     }
 }

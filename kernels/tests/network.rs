@@ -36,7 +36,7 @@ fn req(iters: usize, warm: WarmStart<'_>) -> InferRequest<'_> {
     InferRequest {
         iters,
         warm,
-        capture_internals: true,
+        capture: Capture::All,
     }
 }
 
@@ -225,7 +225,7 @@ fn pixel_formats_and_strides_read_the_same_image() {
             &InferRequest {
                 iters: 2,
                 warm: WarmStart::Cold,
-                capture_internals: false,
+                capture: Capture::None,
             },
             &mut out,
         )
@@ -298,7 +298,7 @@ fn warm_previous_equals_explicit_state_over_a_sequence() {
             &InferRequest {
                 iters: 2,
                 warm,
-                capture_internals: false,
+                capture: Capture::None,
             },
             &mut a,
         )
@@ -319,7 +319,7 @@ fn warm_previous_equals_explicit_state_over_a_sequence() {
             &InferRequest {
                 iters: 2,
                 warm,
-                capture_internals: false,
+                capture: Capture::None,
             },
             &mut b,
         )
@@ -338,7 +338,7 @@ fn warm_previous_equals_explicit_state_over_a_sequence() {
         &InferRequest {
             iters: 2,
             warm: WarmStart::Cold,
-            capture_internals: false,
+            capture: Capture::None,
         },
         &mut c,
     )
@@ -383,6 +383,65 @@ fn output_is_deterministic_per_isa_and_thread_count() {
             outs.windows(2).all(|p| p[0] == p[1]),
             "{isa}: thread count changed the output"
         );
+    }
+}
+
+#[test]
+fn capture_levels_record_what_they_name_and_leave_the_output_alone() {
+    let model = model(&ModelConfig::FAST);
+    let (w, h) = (48, 32);
+    let (l, r) = synthetic_pair(w, h, 4, 3);
+    let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let mut e = engine(&model, Isa::best(), 2);
+    let mut run = |capture: Capture| {
+        let mut out = vec![0.0; w * h];
+        let request = InferRequest {
+            iters: 3,
+            warm: WarmStart::Cold,
+            capture,
+        };
+        e.infer(left, right, &request, &mut out).unwrap();
+        (out, e.internals().cloned())
+    };
+    let (out_all, all) = run(Capture::All);
+    let all = all.expect("Capture::All records internals");
+    // Matching after All: the tensors it leaves out must not keep All's.
+    let (out_matching, matching) = run(Capture::Matching);
+    let matching = matching.expect("Capture::Matching records internals");
+    let (out_none, none) = run(Capture::None);
+    assert!(none.is_none(), "Capture::None records nothing");
+    assert_eq!(out_all, out_matching);
+    assert_eq!(out_all, out_none);
+
+    let plane = all.quarter_height * all.quarter_width;
+    let k = ModelConfig::FAST.top_k;
+    assert_eq!(all.capture(), Capture::All);
+    assert_eq!(matching.capture(), Capture::Matching);
+    assert_eq!(
+        (matching.quarter_height, matching.quarter_width),
+        (all.quarter_height, all.quarter_width)
+    );
+    assert_eq!(matching.topk_cost.len(), k * plane);
+    assert_eq!(matching.topk_cost, all.topk_cost);
+    assert_eq!(matching.topk_disp, all.topk_disp);
+    assert!(!matching.corr_iter1.is_empty());
+    assert_eq!(matching.corr_iter1, all.corr_iter1);
+    assert_eq!(matching.disp_iters.len(), 3);
+    assert_eq!(matching.disp_iters, all.disp_iters);
+    for (name, full, lean) in [
+        ("features.left", &all.features_left, &matching.features_left),
+        (
+            "features.right",
+            &all.features_right,
+            &matching.features_right,
+        ),
+        ("context", &all.context, &matching.context),
+        ("hidden.init", &all.hidden_init, &matching.hidden_init),
+        ("hidden.final", &all.hidden_final, &matching.hidden_final),
+    ] {
+        assert!(!full.is_empty(), "Capture::All records {name}");
+        assert!(lean.is_empty(), "Capture::Matching leaves {name} out");
     }
 }
 

@@ -98,12 +98,12 @@ fn main() -> anyhow::Result<()> {
             let cold = InferRequest {
                 iters: 8,
                 warm: WarmStart::Cold,
-                capture_internals: false,
+                capture: Capture::None,
             };
             let warm = InferRequest {
                 iters: 2,
                 warm: WarmStart::Previous,
-                capture_internals: false,
+                capture: Capture::None,
             };
             e.infer(left, right, &cold, &mut out)?;
             let mut tc = Vec::new();

@@ -35,7 +35,8 @@ use clap::Parser;
 use scv_client::protocol::PixelFormat as WirePixelFormat;
 use scv_client::synthetic::SyntheticScene;
 use scv_kernels::{
-    Engine, EngineOptions, ImageRef, InferRequest, Model, ModelConfig, PixelFormat, WarmStart,
+    Capture, Engine, EngineOptions, ImageRef, InferRequest, Model, ModelConfig, PixelFormat,
+    WarmStart,
 };
 
 use telemetry::{Calibration, Compression, CpuLimit, FrameView, RerunArgs, RerunMode, Telemetry};
@@ -96,6 +97,11 @@ struct Args {
     /// Leave the calibration out: no depth image, no point cloud.
     #[arg(long)]
     no_calibration: bool,
+    /// What the engine captures on internals frames: `matching` (what the daemon logs) or `all`
+    /// (every tensor of the reference trace as well, about 3.6x the copies), to see what the
+    /// capture costs.
+    #[arg(long, default_value = "matching", value_parser = ["matching", "all"])]
+    capture: String,
     /// `--rerun-flush-ms` for every mode (default: the daemon's, 1000 ms for save and serve).
     #[arg(long)]
     flush_ms: Option<u64>,
@@ -473,7 +479,11 @@ fn main() -> anyhow::Result<()> {
                     };
                     let left = ImageRef::new(left, width, height, stride, PixelFormat::Rgb8)?;
                     let right = ImageRef::new(right, width, height, stride, PixelFormat::Rgb8)?;
-                    let internals = handle.as_ref().is_some_and(|h| h.wants_internals(seq));
+                    let capture = match handle.as_ref().map(|h| h.capture(seq)) {
+                        Some(Capture::Matching) if args.capture == "all" => Capture::All,
+                        Some(capture) => capture,
+                        None => Capture::None,
+                    };
                     let warm = !first;
                     first = false;
                     let report = engine.infer(
@@ -490,7 +500,7 @@ fn main() -> anyhow::Result<()> {
                             } else {
                                 WarmStart::Cold
                             },
-                            capture_internals: internals,
+                            capture,
                         },
                         &mut output,
                     )?;
@@ -506,7 +516,11 @@ fn main() -> anyhow::Result<()> {
                             disparity: &output,
                             ground_truth: (!args.no_ground_truth).then_some(gt),
                             report: &report,
-                            internals: if internals { engine.internals() } else { None },
+                            internals: if capture.any() {
+                                engine.internals()
+                            } else {
+                                None
+                            },
                             levels: config.levels,
                             max_disparity_px: config.max_disparity_px as f32,
                             warm,

@@ -25,6 +25,7 @@ mod logger;
 mod record;
 mod rrd_file;
 
+use scv_kernels::Capture;
 use std::fmt;
 use std::path::PathBuf;
 use std::str::FromStr;
@@ -474,6 +475,17 @@ impl TelemetryHandle {
         self.cadence.internals_every > 0
             && sequence.is_multiple_of(u64::from(self.cadence.internals_every))
             && !self.thins_frames()
+    }
+
+    /// What the engine should capture of the frame with this sequence number: the matching
+    /// internals (the top-K candidates, the encoded costs, the disparity of each iteration)
+    /// when [`Self::wants_internals`], else nothing.
+    pub fn capture(&self, sequence: u64) -> Capture {
+        if self.wants_internals(sequence) {
+            Capture::Matching
+        } else {
+            Capture::None
+        }
     }
 
     /// Whether the frame with this sequence number logs images (copy them

@@ -2,7 +2,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use scv_kernels::{ImageRef, PixelFormat};
+use scv_kernels::{Capture, ImageRef, PixelFormat};
 
 use super::record::{ImageFormat, StageTimings};
 use super::*;
@@ -1302,7 +1302,7 @@ fn test_report() -> scv_kernels::InferReport {
     let request = scv_kernels::InferRequest {
         iters: 1,
         warm: scv_kernels::WarmStart::Cold,
-        capture_internals: false,
+        capture: Capture::None,
     };
     test_engine()
         .infer(image, image, &request, &mut vec![0f32; 64 * 32])
@@ -1433,7 +1433,7 @@ fn a_camera_paced_stream_keeps_its_images_under_a_tiny_cpu_limit() {
         let request = InferRequest {
             iters: 2,
             warm: WarmStart::Cold,
-            capture_internals: false,
+            capture: Capture::None,
         };
         let report = engine
             .infer(image, image, &request, &mut disparity)
