@@ -46,10 +46,11 @@ struct Args {
     /// Image size.
     #[arg(long, default_value = "640x480", value_parser = scv_bench::parse_size)]
     size: (usize, usize),
-    /// Timed frames per round and mode. Rerun's batches leave once a second (`save`, `serve`),
-    /// so a window of a few seconds is needed for the logging threads' work in it to match the
-    /// frames in it.
-    #[arg(long, default_value_t = 60)]
+    /// Timed frames per round and mode. Rerun's batches leave every `--rerun-flush-ms` (250 ms
+    /// for `save` and `serve`) and the CPU limit's bucket holds a second's allowance, so a window
+    /// of several seconds is needed for the logging threads' work in it to match the frames in
+    /// it and for a limited mode to show its steady state.
+    #[arg(long, default_value_t = 150)]
     frames: u64,
     /// Untimed frames before each round: at least a batch interval's worth, so that the timed
     /// window starts with the logging pipeline in its steady state.
@@ -102,7 +103,7 @@ struct Args {
     /// capture costs.
     #[arg(long, default_value = "matching", value_parser = ["matching", "all"])]
     capture: String,
-    /// `--rerun-flush-ms` for every mode (default: the daemon's, 1000 ms for save and serve).
+    /// `--rerun-flush-ms` for every mode (default: the daemon's, 250 ms for save and serve).
     #[arg(long)]
     flush_ms: Option<u64>,
     /// `--rerun-cpu-limit` for every mode but those named `*-unlimited` (`save-unlimited`,
@@ -378,6 +379,10 @@ fn mode_args(
     })
 }
 
+/// Timed window from which a CPU-limited mode's figures are its steady state: the bucket's
+/// initial second of allowance is then at most a fifth of the window's.
+const LIMITED_STEADY_WINDOW: Duration = Duration::from_secs(5);
+
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let (width, height) = args.size;
@@ -442,6 +447,7 @@ fn main() -> anyhow::Result<()> {
     let mut results: Vec<Vec<RoundResult>> = args.modes.iter().map(|_| Vec::new()).collect();
     let mut sequence = 0u64;
     let mut warned_short_window = false;
+    let mut warned_short_limited = false;
     for round in 0..args.rounds {
         let n = args.modes.len();
         for m in (0..n).map(|i| (i + round) % n) {
@@ -552,6 +558,19 @@ fn main() -> anyhow::Result<()> {
                      --frames)",
                     elapsed.as_secs_f64(),
                     batch.unwrap_or_default().as_secs_f64()
+                );
+            }
+            // The limit's bucket starts each mode full with a second's allowance (the daemon's
+            // `CpuBudget::BURST`), which a short window spends on top of the limit.
+            let limited = batch.is_some() && rerun_args.rerun_cpu_limit.0.is_some();
+            if limited && elapsed < LIMITED_STEADY_WINDOW && !warned_short_limited {
+                warned_short_limited = true;
+                eprintln!(
+                    "note: a timed window of {:.1} s is short for a CPU limit, whose bucket starts \
+                     full with a second's allowance: the limited modes take more than their limit \
+                     in it (at least {} s for their steady state: more --frames)",
+                    elapsed.as_secs_f64(),
+                    LIMITED_STEADY_WINDOW.as_secs()
                 );
             }
             let cpu = process_cpu_seconds() - cpu_before;

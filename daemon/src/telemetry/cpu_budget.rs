@@ -53,10 +53,11 @@ pub struct CpuBudget {
 
 impl CpuBudget {
     /// Wall time whose allowance the bucket can hold: how much a burst may take beyond the
-    /// limit. One second: the logging's work comes in bursts of about that period (the
-    /// `.rrd` writer and the gRPC client take each batch, sent every `--rerun-flush-ms`, 1000 ms
-    /// for `save` and `serve`, in one go), and a shorter bucket would leave frames without
-    /// images after every batch even where the logging's average is well within the limit.
+    /// limit. One second: the logging's work comes in bursts (the `.rrd` writer and the gRPC
+    /// client take each batch, sent every `--rerun-flush-ms`, 250 ms for `save` and `serve` and
+    /// up to 10 s if asked, in one go), and a bucket shorter than a batch would leave frames
+    /// without images after every batch even where the logging's average is well within the
+    /// limit.
     pub const BURST: Duration = Duration::from_secs(1);
 
     /// A budget of `percent` of `cores` cores; starts full, at wall time 0 with no CPU used.

@@ -45,9 +45,13 @@ pub const DEFAULT_CONNECT_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
 /// Rerun's batching time where no viewer is known to watch (`save`, `serve`). Every entity's
 /// rows leave as one chunk per batch (or once they hold [`BATCH_MAX_BYTES`]; the logging thread
 /// flushes every entity at this interval itself, because Rerun skips its next tick after such
-/// a flush), and each chunk costs Rerun's encoder and writer a fixed amount, so longer batches
-/// cost less CPU. A viewer attached to `serve` sees a frame up to this late.
-const UNWATCHED_FLUSH_MS: u64 = 1000;
+/// a flush). Each chunk costs Rerun's encoder and writer a fixed amount, but each batch is also
+/// a burst of work for the writer (or the gRPC path) that delays frames whose inference it
+/// overlaps: at 640x480 and 25 frames/s, 250 ms took the same CPU as 1000 ms and cut the frame
+/// latency p99 from 41-44 to 37-38 ms (`save`) and 49-52 to 43 ms (`serve`), where 100 ms
+/// raised the p50 and the CPU (docs/rerun.md). A viewer attached to `serve` sees a frame up to
+/// this late.
+const UNWATCHED_FLUSH_MS: u64 = 250;
 /// Bytes of one entity's rows at which they are sent on before the batch time is up, by the
 /// logger's own map and JPEG batches and by Rerun's batcher (whose default is 2 MiB). At
 /// 640x480 a second of disparity maps is about 12 MB, one chunk a second with this limit
@@ -258,10 +262,11 @@ pub struct RerunArgs {
     #[arg(long, alias = "rerun-file-compression", value_enum, value_name = "CODEC", default_value_t = Compression::Off)]
     pub rerun_compression: Compression,
     /// How long Rerun gathers logged rows before sending them on, in ms (an entity's rows also
-    /// leave once they hold 2 MiB). Default: 1000 for `save` and `serve` (fewer chunks: about
-    /// 1.5 ms less CPU per 640x480 frame than 200 ms; a viewer attached to `serve` sees frames
-    /// up to a second late, and a killed daemon's file lacks up to the last second), 8 for
-    /// `connect` and `spawn`, where a viewer watches.
+    /// leave once they hold 16 MiB). Default: 250 for `save` and `serve` (a viewer attached to
+    /// `serve` sees frames up to a quarter second late, and a killed daemon's file lacks up to
+    /// the last quarter second; longer batches are larger bursts of work that delay the frames
+    /// they overlap, shorter ones cost more CPU per frame), 8 for `connect` and `spawn`, where
+    /// a viewer watches.
     #[arg(long, value_name = "MS", value_parser = clap::value_parser!(u64).range(1..=10_000))]
     pub rerun_flush_ms: Option<u64>,
     /// End a `save` file with Rerun's footer, the manifest of every chunk: Rerun's tools use it
