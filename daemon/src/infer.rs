@@ -247,6 +247,9 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             capture: telemetry
                 .as_ref()
                 .map_or(Capture::None, |t| t.handle().capture(i)),
+            encoded_cost_iteration: telemetry
+                .as_ref()
+                .map_or(1, |t| t.handle().encoded_cost_iteration()),
         };
         let report = engine
             .infer(li, ri, &request, &mut disparity)

@@ -1040,6 +1040,11 @@ impl Worker {
             .telemetry
             .as_ref()
             .map_or(Capture::None, |t| t.capture(facts.sequence));
+        let encoded_cost_iteration = self
+            .config
+            .telemetry
+            .as_ref()
+            .map_or(1, crate::telemetry::TelemetryHandle::encoded_cost_iteration);
         let run = |engine: &mut Engine, warm: bool, out: &mut [f32]| {
             let request = InferRequest {
                 iters: if warm { warm_iters } else { cold_iters },
@@ -1049,6 +1054,7 @@ impl Worker {
                     WarmStart::Cold
                 },
                 capture,
+                encoded_cost_iteration,
             };
             engine
                 .infer(left, right, &request, out)

@@ -122,6 +122,10 @@ pub struct InferRequest<'a> {
     pub warm: WarmStart<'a>,
     /// Which [`Internals`] to record (each costs a copy on the inference path).
     pub capture: Capture,
+    /// GRU iteration (1-based) whose encoded displacement features a capture records
+    /// ([`Internals::encoded_cost`]): 0 is taken as 1, and anything past the frame's last
+    /// iteration as its last (`usize::MAX`: always the last).
+    pub encoded_cost_iteration: usize,
 }
 
 /// Which of the network's intermediates a frame records in [`Internals`].
@@ -135,8 +139,8 @@ pub enum Capture {
     #[default]
     None,
     /// What shows how the matching went: the top-K candidate disparities and their costs, the
-    /// encoded displacement features of the first iteration and the disparity after each
-    /// iteration.
+    /// encoded displacement features of one iteration ([`InferRequest::encoded_cost_iteration`])
+    /// and the disparity after each iteration.
     Matching,
     /// [`Capture::Matching`] plus the features, the context and the hidden states before and
     /// after the iterations (every tensor of the reference trace).
@@ -232,8 +236,11 @@ pub struct Internals {
     pub topk_cost: Vec<f32>,
     /// `topk.disp` `[K, h, w]`.
     pub topk_disp: Vec<f32>,
-    /// `corr.iter1` `[L*(2*dmax+1), h, w]`.
-    pub corr_iter1: Vec<f32>,
+    /// `corr.iter{i}` `[L*(2*dmax+1), h, w]`: the encoded displacement features that iteration
+    /// `i` = [`Self::encoded_cost_iteration`] took in.
+    pub encoded_cost: Vec<f32>,
+    /// Which iteration (1-based) `encoded_cost` belongs to.
+    pub encoded_cost_iteration: usize,
     /// `disp.iter{i}` `[h, w]` for each iteration.
     pub disp_iters: Vec<Vec<f32>>,
     /// `hidden.final` `[Hc, h, w]`.
@@ -1010,6 +1017,7 @@ impl Engine {
         let internals = match self.internals.as_mut() {
             Some(int) if capture.any() => {
                 int.capture = capture;
+                int.encoded_cost_iteration = request.encoded_cost_iteration.clamp(1, request.iters);
                 if !capture.everything() {
                     // Left empty rather than holding an earlier frame's tensors.
                     for v in [
@@ -1515,10 +1523,10 @@ impl Forward<'_> {
                         }
                     });
             }
-            if it == 0
-                && let Some(int) = internals.as_deref_mut()
+            if let Some(int) = internals.as_deref_mut()
+                && it + 1 == int.encoded_cost_iteration
             {
-                rows_chw_to_chw_into(&s.corr, h, w, nc, &mut int.corr_iter1);
+                rows_chw_to_chw_into(&s.corr, h, w, nc, &mut int.encoded_cost);
             }
             let dseg = seg(&state.disparity, 1);
             if p.zr.k == 1 && p.q.k == 1 {

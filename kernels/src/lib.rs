@@ -21,7 +21,12 @@
 //! let left = ImageRef::new(&l, w, h, w * 3, PixelFormat::Rgb8)?;
 //! let right = ImageRef::new(&r, w, h, w * 3, PixelFormat::Rgb8)?;
 //! let mut disparity = vec![0f32; w * h];
-//! let request = InferRequest { iters: 8, warm: WarmStart::Cold, capture: Capture::None };
+//! let request = InferRequest {
+//!     iters: 8,
+//!     warm: WarmStart::Cold,
+//!     capture: Capture::None,
+//!     encoded_cost_iteration: 1,
+//! };
 //! let report = engine.infer(left, right, &request, &mut disparity)?;
 //! println!("{} iterations, residuals {:?}", report.iters_run, report.residuals());
 //! # Ok(()) }

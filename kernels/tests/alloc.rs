@@ -15,7 +15,7 @@ fn buffers(int: &Internals) -> Vec<(usize, usize)> {
         &int.hidden_init,
         &int.topk_cost,
         &int.topk_disp,
-        &int.corr_iter1,
+        &int.encoded_cost,
         &int.hidden_final,
     ];
     let mut iters: Vec<(usize, usize)> = int
@@ -56,6 +56,7 @@ fn internals_are_reused_across_frames() {
             iters,
             warm,
             capture: Capture::All,
+            encoded_cost_iteration: 1,
         };
         engine.infer(left, right, &req, &mut out).unwrap();
         buffers(engine.internals().unwrap())

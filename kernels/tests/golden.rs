@@ -151,7 +151,7 @@ fn check_frame(what: &str, fx: &Fixture, p: &str, int: &Internals, out: &[f32]) 
     }
     assert_close(
         &format!("{what} corr.iter1"),
-        &int.corr_iter1,
+        &int.encoded_cost,
         f("corr.iter1"),
         QUARTER,
     );
@@ -311,5 +311,6 @@ fn req(iters: usize, warm: WarmStart<'_>) -> InferRequest<'_> {
         iters,
         warm,
         capture: Capture::All,
+        encoded_cost_iteration: 1,
     }
 }

@@ -37,6 +37,7 @@ fn req(iters: usize, warm: WarmStart<'_>) -> InferRequest<'_> {
         iters,
         warm,
         capture: Capture::All,
+        encoded_cost_iteration: 1,
     }
 }
 
@@ -94,7 +95,7 @@ fn compare(what: &str, int: &Internals, out: Option<&[f32]>, t: &reference::Trac
     if mismatched == 0 {
         assert_close(
             &format!("{what} corr.iter1"),
-            &int.corr_iter1,
+            &int.encoded_cost,
             &t.corr_iter1.data,
             Tolerance::Layered,
         );
@@ -226,6 +227,7 @@ fn pixel_formats_and_strides_read_the_same_image() {
                 iters: 2,
                 warm: WarmStart::Cold,
                 capture: Capture::None,
+                encoded_cost_iteration: 1,
             },
             &mut out,
         )
@@ -299,6 +301,7 @@ fn warm_previous_equals_explicit_state_over_a_sequence() {
                 iters: 2,
                 warm,
                 capture: Capture::None,
+                encoded_cost_iteration: 1,
             },
             &mut a,
         )
@@ -320,6 +323,7 @@ fn warm_previous_equals_explicit_state_over_a_sequence() {
                 iters: 2,
                 warm,
                 capture: Capture::None,
+                encoded_cost_iteration: 1,
             },
             &mut b,
         )
@@ -339,6 +343,7 @@ fn warm_previous_equals_explicit_state_over_a_sequence() {
             iters: 2,
             warm: WarmStart::Cold,
             capture: Capture::None,
+            encoded_cost_iteration: 1,
         },
         &mut c,
     )
@@ -400,6 +405,7 @@ fn capture_levels_record_what_they_name_and_leave_the_output_alone() {
             iters: 3,
             warm: WarmStart::Cold,
             capture,
+            encoded_cost_iteration: 1,
         };
         e.infer(left, right, &request, &mut out).unwrap();
         (out, e.internals().cloned())
@@ -425,8 +431,8 @@ fn capture_levels_record_what_they_name_and_leave_the_output_alone() {
     assert_eq!(matching.topk_cost.len(), k * plane);
     assert_eq!(matching.topk_cost, all.topk_cost);
     assert_eq!(matching.topk_disp, all.topk_disp);
-    assert!(!matching.corr_iter1.is_empty());
-    assert_eq!(matching.corr_iter1, all.corr_iter1);
+    assert!(!matching.encoded_cost.is_empty());
+    assert_eq!(matching.encoded_cost, all.encoded_cost);
     assert_eq!(matching.disp_iters.len(), 3);
     assert_eq!(matching.disp_iters, all.disp_iters);
     for (name, full, lean) in [
@@ -700,5 +706,67 @@ fn input_scales_parse_in_quarter_steps() {
     for bad in ["0.5", "1.3", "4.25", "nan", "inf", "", "two", "-2"] {
         let err = bad.parse::<InputScale>().unwrap_err();
         assert!(err.to_string().contains(&format!("{bad:?}")), "{err}");
+    }
+}
+
+#[test]
+fn a_chosen_iterations_encoded_costs_are_what_that_iteration_took_in() {
+    let cfg = ModelConfig::FAST;
+    let model = model(&cfg);
+    let (w, h) = (48, 32);
+    let (l, r) = synthetic_pair(w, h, 4, 3);
+    let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let mut e = engine(&model, Isa::best(), 2);
+    let iters = 3;
+    let mut firsts = Vec::new();
+    // 0 is taken as the first iteration; past the last (`usize::MAX`: "last") as the last.
+    for (asked, expected) in [(0, 1), (1, 1), (2, 2), (3, 3), (4, 3), (usize::MAX, 3)] {
+        let mut out = vec![0.0; w * h];
+        let request = InferRequest {
+            iters,
+            warm: WarmStart::Cold,
+            capture: Capture::Matching,
+            encoded_cost_iteration: asked,
+        };
+        e.infer(left, right, &request, &mut out).unwrap();
+        let int = e.internals().unwrap();
+        assert_eq!(int.encoded_cost_iteration, expected, "asked for {asked}");
+        let (qh, qw) = (int.quarter_height, int.quarter_width);
+        let map = |c: usize, data: &[f32]| Map {
+            c,
+            h: qh,
+            w: qw,
+            data: data.to_vec(),
+        };
+        // Iteration i takes in the splat of the top-K candidates around the disparity that
+        // iteration i - 1 left (a cold start's first: zero).
+        let start = if expected == 1 {
+            Map::zeros(1, qh, qw)
+        } else {
+            map(1, &int.disp_iters[expected - 2])
+        };
+        let want = reference::splat(
+            &map(cfg.top_k, &int.topk_cost),
+            &map(cfg.top_k, &int.topk_disp),
+            &start,
+            cfg.radius,
+            cfg.levels,
+        );
+        assert_eq!(int.encoded_cost.len(), want.data.len());
+        assert_close(
+            &format!("encoded costs of iteration {expected} (asked for {asked})"),
+            &int.encoded_cost,
+            &want.data,
+            Tolerance::F32Accum,
+        );
+        if expected == 1 {
+            firsts.push(int.encoded_cost.clone());
+        } else {
+            assert!(
+                firsts.iter().all(|f| *f != int.encoded_cost),
+                "iteration {expected}'s encoded costs are not the first's"
+            );
+        }
     }
 }

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Summarise an .rrd file with the pinned rerun-sdk: rows per entity and timelines.
 
-Usage: check_rrd.py FILE.rrd
+Usage: check_rrd.py FILE.rrd [ENTITY ...]
 Prints one JSON object:
   {"recordings": N, "blueprints": N,
    "entities": {"/cam/input/left": rows, ...},      # temporal rows, recording stores only:
@@ -9,7 +9,10 @@ Prints one JSON object:
                                                     # component (an image's buffer and its
                                                     # small components come in separate chunks)
    "static_entities": ["/cam/scene/camera", ...],
-   "timelines": ["capture_time", "frame", "log_time"]}
+   "timelines": ["capture_time", "frame", "log_time"],
+   "scalars": {"/cam/net/encoded_cost_iteration": [[frame, value], ...]}}
+                                                    # the Scalars of each ENTITY named after
+                                                    # the file, by frame
 """
 import json
 import sys
@@ -18,7 +21,7 @@ from rerun.experimental import RrdReader
 
 
 def main() -> int:
-    path = sys.argv[1]
+    path, scalar_entities = sys.argv[1], set(sys.argv[2:])
     reader = RrdReader(path)
     recordings = reader.recordings()
     blueprints = reader.blueprints()
@@ -26,6 +29,7 @@ def main() -> int:
     components: dict[str, dict[str, int]] = {}
     static: set[str] = set()
     timelines: set[str] = set()
+    scalars: dict[str, list[list[float]]] = {entity: [] for entity in sorted(scalar_entities)}
     for chunk in (c for store in recordings for c in reader.stream(store=store)):
         names = list(chunk.timeline_names)
         if not names:
@@ -33,6 +37,12 @@ def main() -> int:
             continue
         counts = components.setdefault(chunk.entity_path, {})
         batch = chunk.to_record_batch()
+        if chunk.entity_path in scalar_entities:
+            frames = batch.column("frame").cast("int64").to_pylist()
+            values = batch.column("Scalars:scalars").to_pylist()
+            scalars[chunk.entity_path].extend(
+                [frame, value[0]] for frame, value in zip(frames, values) if value
+            )
         for field, column in zip(batch.schema, batch.columns):
             meta = field.metadata or {}
             if meta.get(b"rerun:kind") != b"data":
@@ -49,6 +59,7 @@ def main() -> int:
                 "entities": dict(sorted(entities.items())),
                 "static_entities": sorted(static),
                 "timelines": sorted(timelines),
+                "scalars": {entity: sorted(rows) for entity, rows in scalars.items()},
             }
         )
     )

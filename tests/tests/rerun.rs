@@ -208,6 +208,33 @@ fn infer_recording_has_the_entities_timelines_and_counts() {
     assert!(json.contains("\"/infer/scene/camera\""), "pinhole: {json}");
 }
 
+/// `--rerun-encoded-cost-iteration` picks which iteration's encoded costs an internals frame
+/// logs; a warm frame with fewer iterations logs its last, and the recording says which.
+#[test]
+fn encoded_costs_come_from_the_chosen_iteration() {
+    let dir = TempDir::new("encoded-cost-iteration");
+    let (rrd, _) = record_infer_with(
+        &dir.0,
+        &["--rerun-lossless", "--rerun-encoded-cost-iteration", "5"],
+    );
+    let mut check = Command::new(scv_e2e::python());
+    check
+        .arg(scv_e2e::workspace_root().join("tests/rerun/check_rrd.py"))
+        .arg(&rrd)
+        .arg("/infer/net/encoded_cost_iteration");
+    let json = ok(check);
+    // Frame 0 is cold (the model's 8 iterations), the others warm with 3.
+    let expected: Vec<String> = (0..FRAMES)
+        .step_by(INTERNALS_EVERY as usize)
+        .map(|frame| format!("[{frame}, {}]", if frame == 0 { "5.0" } else { "3.0" }))
+        .collect();
+    let expected = format!(
+        "\"/infer/net/encoded_cost_iteration\": [{}]",
+        expected.join(", ")
+    );
+    assert!(json.contains(&expected), "{expected} in {json}");
+}
+
 /// Over `--rerun-cpu-limit`, frames keep their disparity, timings and state but lose their
 /// input images, depth and internals, and the recording says so and counts them.
 #[test]

@@ -67,6 +67,7 @@ fn main() -> anyhow::Result<()> {
         iters: 8,
         warm: WarmStart::Cold,
         capture: Capture::None,
+        encoded_cost_iteration: 1,
     };
     engine.infer(left, right, &cold, &mut out)?;
     let mut times: Vec<Vec<Duration>> = LEVELS.iter().map(|_| Vec::new()).collect();
@@ -78,6 +79,7 @@ fn main() -> anyhow::Result<()> {
                 iters: args.iters,
                 warm: WarmStart::Previous,
                 capture,
+                encoded_cost_iteration: 1,
             };
             let report = engine.infer(left, right, &request, &mut out)?;
             if rep > 0 {
@@ -91,7 +93,7 @@ fn main() -> anyhow::Result<()> {
                     &int.hidden_init,
                     &int.topk_cost,
                     &int.topk_disp,
-                    &int.corr_iter1,
+                    &int.encoded_cost,
                     &int.hidden_final,
                 ]
                 .iter()

@@ -99,11 +99,13 @@ fn main() -> anyhow::Result<()> {
                 iters: 8,
                 warm: WarmStart::Cold,
                 capture: Capture::None,
+                encoded_cost_iteration: 1,
             };
             let warm = InferRequest {
                 iters: 2,
                 warm: WarmStart::Previous,
                 capture: Capture::None,
+                encoded_cost_iteration: 1,
             };
             e.infer(left, right, &cold, &mut out)?;
             let mut tc = Vec::new();

@@ -507,6 +507,9 @@ fn main() -> anyhow::Result<()> {
                                 WarmStart::Cold
                             },
                             capture,
+                            encoded_cost_iteration: handle
+                                .as_ref()
+                                .map_or(1, |h| h.encoded_cost_iteration()),
                         },
                         &mut output,
                     )?;

@@ -128,10 +128,11 @@ impl FrameRecord {
             let k = internals.topk_disp.len() / plane;
             out.topk_disparity.set(k, h, w, &internals.topk_disp)?;
         }
-        if !internals.corr_iter1.is_empty() {
-            let c = internals.corr_iter1.len() / plane;
-            out.encoded_cost.set(c, h, w, &internals.corr_iter1)?;
-            out.encoded_cost_iteration = 1;
+        if !internals.encoded_cost.is_empty() {
+            let c = internals.encoded_cost.len() / plane;
+            out.encoded_cost.set(c, h, w, &internals.encoded_cost)?;
+            out.encoded_cost_iteration =
+                u32::try_from(internals.encoded_cost_iteration).unwrap_or(0);
             out.encoded_cost_levels = u32::try_from(levels).unwrap_or(0);
         }
         if !internals.disp_iters.is_empty() {

@@ -226,6 +226,12 @@ pub struct RerunArgs {
     /// disparity, colour point cloud) every N frames; 0 never.
     #[arg(long, value_name = "N", default_value_t = 10)]
     pub rerun_internals_every: u32,
+    /// Which GRU iteration's 45-channel encoded displacement features an internals frame logs
+    /// (`/S/net/encoded_cost`): N counts from 1, `last` is each frame's last (a frame with fewer
+    /// iterations, such as a warm start's, logs its last); `/S/net/encoded_cost_iteration` says
+    /// which it was.
+    #[arg(long, value_name = "N|last", default_value = "1", value_parser = parse_iteration)]
+    pub rerun_encoded_cost_iteration: usize,
     /// Log the input images, disparity and maps every N frames (timings,
     /// residuals and state are logged every frame).
     #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
@@ -300,6 +306,20 @@ impl fmt::Display for CpuLimit {
     }
 }
 
+/// Parses an iteration number from 1 or `last` (`usize::MAX`, which the engine takes as each
+/// frame's last iteration).
+pub fn parse_iteration(s: &str) -> Result<usize, String> {
+    if s.eq_ignore_ascii_case("last") {
+        return Ok(usize::MAX);
+    }
+    match s.parse::<usize>() {
+        Ok(n) if n >= 1 => Ok(n),
+        _ => Err(format!(
+            "iteration {s:?} must be a number from 1 (the first GRU iteration) or `last`"
+        )),
+    }
+}
+
 /// Parses `none` or a percentage above 0 and at most 100.
 pub fn parse_cpu_limit(s: &str) -> Result<CpuLimit, String> {
     if s.eq_ignore_ascii_case("none") {
@@ -318,6 +338,7 @@ impl Default for RerunArgs {
         Self {
             rerun: RerunMode::Off,
             rerun_internals_every: 10,
+            rerun_encoded_cost_iteration: 1,
             rerun_images_every: 1,
             rerun_memory_limit: "512MiB".to_owned(),
             rerun_calibration: None,
@@ -448,6 +469,8 @@ impl Shared {
 #[derive(Debug, Clone, Copy)]
 struct Cadence {
     internals_every: u32,
+    /// `--rerun-encoded-cost-iteration`.
+    encoded_cost_iteration: usize,
     images_every: u32,
     /// Wait for the logging thread instead of dropping.
     lossless: bool,
@@ -491,6 +514,12 @@ impl TelemetryHandle {
         } else {
             Capture::None
         }
+    }
+
+    /// Which iteration's encoded displacement features a capture should record (the engine's
+    /// `InferRequest::encoded_cost_iteration`): `--rerun-encoded-cost-iteration`.
+    pub fn encoded_cost_iteration(&self) -> usize {
+        self.cadence.encoded_cost_iteration
     }
 
     /// Whether the frame with this sequence number logs images (copy them
@@ -705,6 +734,7 @@ impl Telemetry {
         let cpu_limit_percent = args.rerun_cpu_limit.0.filter(|_| !args.rerun_lossless);
         let cadence = Cadence {
             internals_every: args.rerun_internals_every,
+            encoded_cost_iteration: args.rerun_encoded_cost_iteration,
             images_every: args.rerun_images_every.max(1),
             lossless: args.rerun_lossless,
             limited: cpu_limit_percent.is_some(),

@@ -283,6 +283,22 @@ fn clap_flags_parse() {
     assert_eq!(defaults.rerun.rerun, RerunMode::Off);
     assert_eq!(defaults.rerun.rerun_internals_every, 10);
     assert_eq!(defaults.rerun.rerun_depth_stride, 2);
+    assert_eq!(defaults.rerun.rerun_encoded_cost_iteration, 1);
+    assert_eq!(
+        RerunArgs::default().rerun_encoded_cost_iteration,
+        defaults.rerun.rerun_encoded_cost_iteration
+    );
+    for (value, iteration) in [("3", 3), ("last", usize::MAX), ("LAST", usize::MAX)] {
+        let cli = Cli::try_parse_from(["scvd", "--rerun-encoded-cost-iteration", value]).unwrap();
+        assert_eq!(cli.rerun.rerun_encoded_cost_iteration, iteration, "{value}");
+    }
+    for bad in ["0", "-1", "first"] {
+        let flag = format!("--rerun-encoded-cost-iteration={bad}");
+        let err = Cli::try_parse_from(["scvd", flag.as_str()])
+            .expect_err(bad)
+            .to_string();
+        assert!(err.contains("must be a number from 1"), "{bad}: {err}");
+    }
     assert!(Cli::try_parse_from(["scvd", "--rerun-depth-stride", "0"]).is_err());
     assert!(Cli::try_parse_from(["scvd", "--rerun", "save"]).is_err());
     assert!(Cli::try_parse_from(["scvd", "--rerun-images-every", "0"]).is_err());
@@ -1303,6 +1319,7 @@ fn test_report() -> scv_kernels::InferReport {
         iters: 1,
         warm: scv_kernels::WarmStart::Cold,
         capture: Capture::None,
+        encoded_cost_iteration: 1,
     };
     test_engine()
         .infer(image, image, &request, &mut vec![0f32; 64 * 32])
@@ -1434,6 +1451,7 @@ fn a_camera_paced_stream_keeps_its_images_under_a_tiny_cpu_limit() {
             iters: 2,
             warm: WarmStart::Cold,
             capture: Capture::None,
+            encoded_cost_iteration: 1,
         };
         let report = engine
             .infer(image, image, &request, &mut disparity)
