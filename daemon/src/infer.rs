@@ -237,6 +237,10 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let mut last: Option<InferReport> = None;
     for i in 0..u64::from(args.repeat) {
         let warm = i > 0 && args.warm_iters > 0;
+        let (capture, encoded_cost_iteration) =
+            telemetry.as_ref().map_or((Capture::None, 1), |t| {
+                (t.handle().capture(i), t.handle().encoded_cost_iteration())
+            });
         let request = InferRequest {
             iters: if warm { args.warm_iters } else { iters },
             warm: if warm {
@@ -244,12 +248,8 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             } else {
                 WarmStart::Cold
             },
-            capture: telemetry
-                .as_ref()
-                .map_or(Capture::None, |t| t.handle().capture(i)),
-            encoded_cost_iteration: telemetry
-                .as_ref()
-                .map_or(1, |t| t.handle().encoded_cost_iteration()),
+            capture,
+            encoded_cost_iteration,
         };
         let report = engine
             .infer(li, ri, &request, &mut disparity)

@@ -1035,16 +1035,13 @@ impl Worker {
                 .has_state_for(geometry.width as usize, geometry.height as usize);
         let started = monotonic_nanos();
         let (warm_iters, cold_iters) = (self.config.warm_iters, self.config.cold_iters);
-        let capture = self
+        let (capture, encoded_cost_iteration) = self
             .config
             .telemetry
             .as_ref()
-            .map_or(Capture::None, |t| t.capture(facts.sequence));
-        let encoded_cost_iteration = self
-            .config
-            .telemetry
-            .as_ref()
-            .map_or(1, crate::telemetry::TelemetryHandle::encoded_cost_iteration);
+            .map_or((Capture::None, 1), |t| {
+                (t.capture(facts.sequence), t.encoded_cost_iteration())
+            });
         let run = |engine: &mut Engine, warm: bool, out: &mut [f32]| {
             let request = InferRequest {
                 iters: if warm { warm_iters } else { cold_iters },

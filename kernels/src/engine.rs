@@ -256,6 +256,22 @@ impl Internals {
     pub fn capture(&self) -> Capture {
         self.capture
     }
+
+    /// Every tensor but the per-iteration disparities ([`Self::disp_iters`]), named as in the
+    /// fixtures (`corr.iter` for [`Self::encoded_cost`]); those the frame's capture left out
+    /// are empty.
+    pub fn tensors(&self) -> [(&'static str, &Vec<f32>); 8] {
+        [
+            ("features.left", &self.features_left),
+            ("features.right", &self.features_right),
+            ("context", &self.context),
+            ("hidden.init", &self.hidden_init),
+            ("topk.cost", &self.topk_cost),
+            ("topk.disp", &self.topk_disp),
+            ("corr.iter", &self.encoded_cost),
+            ("hidden.final", &self.hidden_final),
+        ]
+    }
 }
 
 /// Wall time of each stage of one frame.

@@ -1,4 +1,4 @@
-//! With `capture_internals` on, the internals buffers are allocated on the first frames of a
+//! With `Capture::All`, the internals buffers are allocated on the first frames of a
 //! size and then reused: the same addresses and capacities frame after frame.
 
 use std::sync::Arc;
@@ -8,25 +8,15 @@ use scv_kernels::*;
 
 /// Address and capacity of every internals buffer (iteration buffers as a sorted set).
 fn buffers(int: &Internals) -> Vec<(usize, usize)> {
-    let fixed = [
-        &int.features_left,
-        &int.features_right,
-        &int.context,
-        &int.hidden_init,
-        &int.topk_cost,
-        &int.topk_disp,
-        &int.encoded_cost,
-        &int.hidden_final,
-    ];
     let mut iters: Vec<(usize, usize)> = int
         .disp_iters
         .iter()
         .map(|v| (v.as_ptr() as usize, v.capacity()))
         .collect();
     iters.sort_unstable();
-    fixed
+    int.tensors()
         .iter()
-        .map(|v| (v.as_ptr() as usize, v.capacity()))
+        .map(|(_, v)| (v.as_ptr() as usize, v.capacity()))
         .chain(iters)
         .collect()
 }

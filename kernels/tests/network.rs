@@ -429,25 +429,17 @@ fn capture_levels_record_what_they_name_and_leave_the_output_alone() {
         (all.quarter_height, all.quarter_width)
     );
     assert_eq!(matching.topk_cost.len(), k * plane);
-    assert_eq!(matching.topk_cost, all.topk_cost);
-    assert_eq!(matching.topk_disp, all.topk_disp);
-    assert!(!matching.encoded_cost.is_empty());
-    assert_eq!(matching.encoded_cost, all.encoded_cost);
     assert_eq!(matching.disp_iters.len(), 3);
     assert_eq!(matching.disp_iters, all.disp_iters);
-    for (name, full, lean) in [
-        ("features.left", &all.features_left, &matching.features_left),
-        (
-            "features.right",
-            &all.features_right,
-            &matching.features_right,
-        ),
-        ("context", &all.context, &matching.context),
-        ("hidden.init", &all.hidden_init, &matching.hidden_init),
-        ("hidden.final", &all.hidden_final, &matching.hidden_final),
-    ] {
+    // What the matching shows is recorded by both levels alike; the rest only by `All`.
+    let matching_tensors = ["topk.cost", "topk.disp", "corr.iter"];
+    for ((name, full), (_, lean)) in all.tensors().into_iter().zip(matching.tensors()) {
         assert!(!full.is_empty(), "Capture::All records {name}");
-        assert!(lean.is_empty(), "Capture::Matching leaves {name} out");
+        if matching_tensors.contains(&name) {
+            assert_eq!(lean, full, "Capture::Matching records {name} as All does");
+        } else {
+            assert!(lean.is_empty(), "Capture::Matching leaves {name} out");
+        }
     }
 }
 

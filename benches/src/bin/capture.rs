@@ -86,19 +86,7 @@ fn main() -> anyhow::Result<()> {
                 times[i].push(report.timings.total);
             }
             if let Some(int) = engine.internals() {
-                let floats = [
-                    &int.features_left,
-                    &int.features_right,
-                    &int.context,
-                    &int.hidden_init,
-                    &int.topk_cost,
-                    &int.topk_disp,
-                    &int.encoded_cost,
-                    &int.hidden_final,
-                ]
-                .iter()
-                .map(|v| v.len())
-                .sum::<usize>()
+                let floats = int.tensors().iter().map(|(_, v)| v.len()).sum::<usize>()
                     + int.disp_iters.iter().map(Vec::len).sum::<usize>();
                 #[expect(clippy::cast_precision_loss, reason = "tensor sizes are small")]
                 let mb = floats as f64 * 4.0 / 1e6;
