@@ -132,7 +132,7 @@ pub struct InferRequest<'a> {
 ///
 /// Each captured tensor is a channels-first copy made during inference, so a frame that captures
 /// takes longer: at 640x480 (`fast`, input scale 1.25, a 200x150 quarter grid) [`Capture::All`]
-/// copies about 27 MB and [`Capture::Matching`] about 7.5 MB. Tensors a level leaves out are empty.
+/// copies about 26.9 MB and [`Capture::Matching`] about 7.7 MB. Tensors a level leaves out are empty.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum Capture {
     /// Nothing: no copies.
