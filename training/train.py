@@ -112,6 +112,26 @@ class StepData(torch.utils.data.Dataset):
         use, k = rng.random(), rng.uniform(1.0, a.max_render_scale)
         return float(k) if use < a.render_scale_frac else 1.0
 
+    def is_3d(self, index):
+        """``--scenes3d-frac`` of the stills are 3D scenes (:mod:`scv.scenes3d`), drawn from
+        their own stream so every other sample keeps its seed's scene."""
+        if self.args.scenes3d_frac <= 0:
+            return False
+        rng = np.random.default_rng(sdata.train_seed(index) ^ 0x3D5CE)
+        return bool(rng.random() < self.args.scenes3d_frac)
+
+    def still(self, index, H, W, difficulty):
+        a = self.args
+        seed = sdata.train_seed(index)
+        if self.is_3d(index):
+            from scv import scenes3d
+            return scenes3d.make_sample3d(seed, H, W, max_disp=a.max_disp,
+                                          max_yjitter_px=a.scenes3d_yjitter_px)
+        return sdata.make_sample(seed, H, W, max_disp=a.max_disp,
+                                 difficulty=difficulty, large_disp_frac=a.large_disp_frac,
+                                 max_yjitter_px=a.max_yjitter_px, supersample=a.supersample,
+                                 render_scale=self.render_scale(index))
+
     def __getitem__(self, i):
         a = self.args
         B, H, W = stage(self.schedule, i)
@@ -125,11 +145,7 @@ class StepData(torch.utils.data.Dataset):
                     for b in range(max(1, B // 2))]
             frames = [sdata.stack([s[t] for s in seqs]) for t in range(T)]
             return {"kind": "seq", "frames": frames}
-        samples = [sdata.make_sample(sdata.train_seed(i * 64 + b), H, W, max_disp=a.max_disp,
-                                     difficulty=difficulty, large_disp_frac=a.large_disp_frac,
-                                     max_yjitter_px=a.max_yjitter_px, supersample=a.supersample,
-                                     render_scale=self.render_scale(i * 64 + b))
-                   for b in range(B)]
+        samples = [self.still(i * 64 + b, H, W, difficulty) for b in range(B)]
         return {"kind": "still", "frames": [sdata.stack(samples)]}
 
 
@@ -148,14 +164,22 @@ def validation_set(n: int, h: int, w: int, max_disp: float):
     return [sdata.make_sample(sdata.val_seed(i), h, w, max_disp=max_disp) for i in range(n)]
 
 
+def validation_set3d(n: int, h: int, w: int, max_disp: float):
+    from scv import scenes3d
+    return [scenes3d.make_sample3d(sdata.val_seed(i), h, w, max_disp=max_disp) for i in range(n)]
+
+
 @torch.no_grad()
-def validate(model, val, iters, real=None):
+def validate(model, val, iters, real=None, val3d=()):
     model.eval()
-    rows = []
-    for s in val:
-        out = model(torch.from_numpy(s["left"][None]), torch.from_numpy(s["right"][None]), iters=iters)
-        rows.append(disparity_metrics(out["disp_full"][-1][0].numpy(), s["disp"]))
-    res = {"val_" + k: v for k, v in accumulate(rows).items() if k != "n"}
+    res = {}
+    for prefix, samples in (("val_", val), ("val3d_", val3d)):
+        rows = []
+        for s in samples:
+            out = model(torch.from_numpy(s["left"][None]), torch.from_numpy(s["right"][None]), iters=iters)
+            rows.append(disparity_metrics(out["disp_full"][-1][0].numpy(), s["disp"]))
+        if rows:
+            res.update({prefix + k: v for k, v in accumulate(rows).items() if k != "n"})
     if real is not None:
         out = model(torch.from_numpy(real["left"][None]), torch.from_numpy(real["right"][None]), iters=iters)
         m = disparity_metrics(out["disp_full"][-1][0].numpy(), real["disp"])
@@ -219,6 +243,24 @@ def build_parser() -> argparse.ArgumentParser:
                          "crop (textures finer per pixel, as in real photographs); 0 keeps every seed's scene")
     ap.add_argument("--max-render-scale", type=float, default=2.0,
                     help="largest such render scale (uniform in [1, this])")
+    ap.add_argument("--scenes3d-frac", type=float, default=0.0,
+                    help="fraction of the stills that are 3D scenes with photographic textures and a "
+                         "camera model (scv.scenes3d; needs the texture library); 0 keeps every seed's scene")
+    ap.add_argument("--scenes3d-yjitter-px", type=float, default=0.5,
+                    help="largest vertical misalignment of the right view in the 3D scenes")
+    ap.add_argument("--val3d-size", type=int, default=0,
+                    help="held-out 3D scenes validated beside the layered ones (val3d_* in the log)")
+    ap.add_argument("--long-iters", type=int, default=16,
+                    help="iterations of a long-unroll still step (see --long-iters-frac)")
+    ap.add_argument("--long-iters-frac", type=float, default=0.0,
+                    help="fraction of still steps unrolled for --long-iters iterations instead of "
+                         "the config's (the sequence loss covers every iteration)")
+    ap.add_argument("--deep-frac", type=float, default=0.0,
+                    help="fraction of still steps that also train a late warm start: from the answer, "
+                         "8..--deep-max-iters iterations without gradient, then --warm-iters + 1 with "
+                         "gradient and a sequence loss (weight --deep-weight)")
+    ap.add_argument("--deep-max-iters", type=int, default=96)
+    ap.add_argument("--deep-weight", type=float, default=1.0)
     ap.add_argument("--max-disp", type=float, default=None, help="default: the config's")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (1 is fastest on the shared 2-core box: measured 0.6 s/step "
@@ -283,6 +325,7 @@ def main(argv=None):
         worker_init_fn=ignore_stop_signals,
         persistent_workers=False)
     val = validation_set(args.val_size, 128, 256, args.max_disp)
+    val3d = validation_set3d(args.val3d_size, 128, 256, args.max_disp) if args.val3d_size else ()
     real = sdata.motorcycle()
 
     def checkpoint():
@@ -295,7 +338,7 @@ def main(argv=None):
     def run_val():
         nonlocal best
         t0 = time.time()
-        res = validate(model, val, cfg.iters, real)
+        res = validate(model, val, cfg.iters, real, val3d)
         log({"type": "val", "step": step, "hours": hours, **res, "val_seconds": time.time() - t0})
         if res["val_epe"] < best["epe"]:
             best = {"epe": res["val_epe"], "step": step, "hours": hours,
@@ -344,8 +387,19 @@ def main(argv=None):
         loss_total = 0.0
         state = None
         parts = {}
+        cold_iters = cfg.iters
+        if batch["kind"] == "still" and args.long_iters_frac > 0:
+            # a fraction of the stills unrolls longer than inference does, so the update
+            # converges to the answer instead of wandering past it (drawn from its own stream)
+            if np.random.default_rng(sdata.train_seed(step) ^ 0x1075).random() < args.long_iters_frac:
+                cold_iters = args.long_iters
+        deep_free = 0
+        if batch["kind"] == "still" and args.deep_frac > 0:
+            rng_deep = np.random.default_rng(sdata.train_seed(step) ^ 0xDEE9)
+            if rng_deep.random() < args.deep_frac:
+                deep_free = int(rng_deep.integers(8, args.deep_max_iters + 1))
         for fi, fr in enumerate(frames):
-            n_it = cfg.iters if state is None else args.warm_iters
+            n_it = cold_iters if state is None else args.warm_iters
             kw = {} if state is None else {"init_disp": state[0], "init_hidden": state[1]}
             out = model(fr["left"], fr["right"], iters=n_it, return_volume=args.cv_weight > 0, **kw)
             l_seq = sequence_loss(out["disp_full"], fr["disp"], args.max_disp)
@@ -358,6 +412,18 @@ def main(argv=None):
             loss_total = loss_total + l / len(frames)
             if batch["kind"] == "seq":
                 state = (out["disp"].detach(), out["hidden"].detach())
+            elif deep_free:
+                # A camera on a tripod after a long history: run the update on from the answer
+                # without gradient, then warm-start iterations with it; their loss teaches the
+                # operator to stay at the answer instead of wandering off it.
+                with torch.no_grad():
+                    far = model(fr["left"], fr["right"], iters=deep_free, upsample_all=False,
+                                init_disp=out["disp"].detach(), init_hidden=out["hidden"].detach())
+                late = model(fr["left"], fr["right"], iters=args.warm_iters + 1,
+                             init_disp=far["disp"], init_hidden=far["hidden"])
+                l_deep = sequence_loss(late["disp_full"], fr["disp"], args.max_disp)
+                loss_total = loss_total + args.deep_weight * l_deep
+                parts["deep"] = parts.get("deep", 0.0) + float(l_deep.detach())
         opt.zero_grad(set_to_none=True)
         loss_total.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)

@@ -251,6 +251,9 @@ pub enum ResetReason {
     WarmDisabled = 7,
     /// The previous frame of the stream failed in the engine.
     PreviousFailed = 8,
+    /// A keyframe: the warm state reached its age limit, so the frame was computed warm and
+    /// cold and the cold result published (their difference sets the next keyframe interval).
+    Keyframe = 9,
 }
 
 impl ResetReason {
@@ -266,6 +269,7 @@ impl ResetReason {
             6 => Some(Self::Diverged),
             7 => Some(Self::WarmDisabled),
             8 => Some(Self::PreviousFailed),
+            9 => Some(Self::Keyframe),
             _ => None,
         }
     }
@@ -282,6 +286,7 @@ impl ResetReason {
             Self::Diverged => "diverged",
             Self::WarmDisabled => "warm-disabled",
             Self::PreviousFailed => "previous-failed",
+            Self::Keyframe => "keyframe",
         }
     }
 }
@@ -775,6 +780,15 @@ impl FrameError {
 
 /// Error code carried with [`AnswerStatus::EngineError`].
 pub const ENGINE_ERROR_CODE: u32 = 100;
+
+/// `error_code` of an `ok` answer whose matches say the left and right views are exchanged: most
+/// textured pixels match better at negative disparities, which the network never searches. The
+/// disparity is still published; it is not to be trusted.
+pub const WARNING_VIEWS_SWAPPED: u32 = 201;
+
+/// `error_code` of an `ok` answer whose matches are flat: nearly every pixel's candidates
+/// correlate alike (one view without texture: a covered lens, a dead camera).
+pub const WARNING_NO_TEXTURE: u32 = 202;
 
 /// Checks a frame header against its payload length and the daemon's
 /// limits. The sequence check needs the previous frame and is done by the

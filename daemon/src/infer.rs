@@ -12,6 +12,7 @@ use scv_kernels::{
 };
 
 use crate::telemetry::{FrameView, Telemetry};
+use crate::warm::{CameraWarm, FrameFacts, Outcome, Plan, WarmConfig, mean_abs_difference};
 
 /// Arguments of `scvd infer`.
 #[derive(Debug, clap::Args)]
@@ -56,6 +57,9 @@ pub struct InferArgs {
     /// many iterations (0: every run is cold).
     #[arg(long, default_value_t = 0)]
     pub warm_iters: usize,
+    /// With `--repeat` and `--warm-iters`: the warm-start keyframes, as `scvd serve` runs them.
+    #[command(flatten)]
+    pub keyframes: crate::warm::KeyframeArgs,
     #[command(flatten)]
     pub rerun: crate::telemetry::RerunArgs,
 }
@@ -235,13 +239,31 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let mut disparity = vec![0f32; width * height];
     let mut times = Vec::with_capacity(args.repeat as usize);
     let mut last: Option<InferReport> = None;
+    // The repeated pair is a camera on a tripod: the stream's warm-start policy, keyframes
+    // included, decides each run after the first.
+    let warm_config = WarmConfig {
+        enabled: args.warm_iters > 0,
+        ..args.keyframes.config()
+    };
+    let mut policy = CameraWarm::default();
+    let mut keyframe_warm = vec![0f32; width * height];
+    let (mut keyframes, mut drifts) = (0u64, Vec::new());
     for i in 0..u64::from(args.repeat) {
-        let warm = i > 0 && args.warm_iters > 0;
+        let facts = FrameFacts {
+            sequence: i,
+            max_sequence_step: 1,
+            width: width as u32,
+            height: height as u32,
+            capture_time_nanos: i * 33_000_000,
+            reset_flag: false,
+            new_camera: false,
+        };
+        let plan = policy.plan(&facts, &warm_config);
         let (capture, encoded_cost_iteration) =
             telemetry.as_ref().map_or((Capture::None, 1), |t| {
                 (t.handle().capture(i), t.handle().encoded_cost_iteration())
             });
-        let request = InferRequest {
+        let request = |warm: bool| InferRequest {
             iters: if warm { args.warm_iters } else { iters },
             warm: if warm {
                 WarmStart::Previous
@@ -251,10 +273,37 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             capture,
             encoded_cost_iteration,
         };
+        let mut drift = None;
+        if plan == Plan::Keyframe {
+            let warm = engine
+                .infer(li, ri, &request(true), &mut keyframe_warm)
+                .context("inference failed")?;
+            times.push(warm.timings.total);
+        }
+        let warm = plan == Plan::Warm;
         let report = engine
-            .infer(li, ri, &request, &mut disparity)
+            .infer(li, ri, &request(warm), &mut disparity)
             .context("inference failed")?;
-        times.push(report.timings.total);
+        if plan == Plan::Keyframe {
+            let d = mean_abs_difference(&keyframe_warm, &disparity);
+            drift = Some(d);
+            drifts.push(d);
+            keyframes += 1;
+            if let Some(t) = times.last_mut() {
+                *t += report.timings.total;
+            }
+        } else {
+            times.push(report.timings.total);
+        }
+        policy.computed(
+            &facts,
+            Outcome {
+                cold: !warm,
+                final_residual: report.residuals().last().copied().unwrap_or(0.0),
+                keyframe_drift_px: drift,
+            },
+            &warm_config,
+        );
         if let Some(t) = &telemetry {
             t.handle().submit_frame(&FrameView {
                 stream: "infer",
@@ -269,7 +318,11 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
                 levels: model.config().levels,
                 max_disparity_px: model.config().max_disparity_px as f32,
                 warm,
-                reset_reason: None,
+                reset_reason: (!warm).then_some(if plan == Plan::Keyframe {
+                    "keyframe"
+                } else {
+                    "first-frame"
+                }),
                 transport: None,
                 total: None,
                 calibration: None,
@@ -316,6 +369,16 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
                 String::new()
             }
         )?;
+        if keyframes > 0 {
+            writeln!(
+                err,
+                "  {keyframes} keyframes (warm and cold; the cold result kept): drift |warm - cold| \
+                 mean {:.4} px, last {:.4} px; interval now {} frames",
+                drifts.iter().sum::<f32>() / drifts.len() as f32,
+                drifts.last().copied().unwrap_or(0.0),
+                policy.keyframe_interval()
+            )?;
+        }
     }
     if let (Some(path), Some(kind)) = (&args.output, &kind) {
         let bytes = encode_output(kind, &disparity, width, height)?;

@@ -10,6 +10,7 @@ mod infer;
 mod serve;
 mod stream;
 mod telemetry;
+mod warm;
 
 use std::process::ExitCode;
 

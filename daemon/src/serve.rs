@@ -18,6 +18,7 @@ use scv_client::protocol::{FrameLimits, PixelFormat, StreamName};
 use scv_kernels::{InputScale, Model};
 
 use crate::stream::{Ipc, RunningStream, StreamConfig};
+use crate::warm::WarmConfig;
 
 /// Arguments of `scvd serve`.
 #[derive(Debug, clap::Args)]
@@ -82,6 +83,8 @@ pub struct DaemonArgs {
     /// times the stream's typical cold final residual.
     #[arg(long, default_value_t = 4.0)]
     pub divergence_factor: f32,
+    #[command(flatten)]
+    pub keyframes: crate::warm::KeyframeArgs,
     /// Largest accepted frame width; larger frames are answered with an error.
     #[arg(long, value_name = "PX", default_value_t = 4096)]
     pub max_width: u32,
@@ -317,10 +320,13 @@ impl Daemon {
                 name: name.clone(),
                 cold_iters,
                 warm_iters: args.warm_iters,
-                warm_start: !args.no_warm_start,
-                warm_max_sequence_gap: args.warm_max_gap.max(1),
-                warm_max_pause: Duration::from_millis(args.warm_max_pause_ms),
-                divergence_factor: args.divergence_factor,
+                warm: WarmConfig {
+                    enabled: !args.no_warm_start,
+                    max_sequence_gap: args.warm_max_gap.max(1),
+                    max_pause: Duration::from_millis(args.warm_max_pause_ms),
+                    divergence_factor: args.divergence_factor,
+                    ..args.keyframes.config()
+                },
                 limits: FrameLimits {
                     max_width: args.max_width,
                     max_height: args.max_height,

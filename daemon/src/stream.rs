@@ -41,6 +41,8 @@ use scv_kernels::{
     Capture, Engine, EngineOptions, ImageRef, InferRequest, InputScale, Model, WarmStart,
 };
 
+use crate::warm::{CameraWarm, FrameFacts, MatchWarning, Outcome, Plan, WarmConfig};
+
 use crate::alloc_count::{large_transport_allocations, outside_transport, transport_section};
 
 /// The iceoryx2 service variant of the daemon: ports and samples cross
@@ -56,16 +58,8 @@ pub struct StreamConfig {
     pub cold_iters: usize,
     /// Iterations of a warm start.
     pub warm_iters: usize,
-    /// Whether warm starts are used at all.
-    pub warm_start: bool,
-    /// Reset when the camera's sequence jumped by more than this between two frames the daemon
-    /// took since the state's frame (frames the daemon dropped itself, newest wins, do not count).
-    pub warm_max_sequence_gap: u64,
-    /// Reset when capture times are further apart than this.
-    pub warm_max_pause: Duration,
-    /// A warm frame whose final residual exceeds this factor times the
-    /// stream's typical cold final residual is recomputed cold.
-    pub divergence_factor: f32,
+    /// The warm-start policy ([`crate::warm`]): resets, divergence, keyframes.
+    pub warm: WarmConfig,
     /// Frame limits.
     pub limits: FrameLimits,
     /// QoS of the stream's services.
@@ -94,6 +88,10 @@ pub struct Counters {
     warm: AtomicU64,
     cold: AtomicU64,
     unseen: AtomicU64,
+    /// Keyframes computed (counted among the cold frames too).
+    pub keyframes: AtomicU64,
+    /// Ok answers that carried a match warning.
+    pub suspect: AtomicU64,
     last_sequence: AtomicU64,
     window: Mutex<Window>,
 }
@@ -246,6 +244,8 @@ struct Taken {
     max_sequence_step: u64,
     /// The frame comes from a camera the stream has not seen before.
     new_camera: bool,
+    /// The camera (publisher) that sent it.
+    camera: u128,
 }
 
 impl Taken {
@@ -440,8 +440,11 @@ impl RunningStream {
             outputs,
             counters: counters.clone(),
             slot,
-            warm: WarmTracker::default(),
-            cold_residual_reference: None,
+            cameras: HashMap::new(),
+            camera_order: Vec::new(),
+            engine_camera: None,
+            max_cameras: config.qos.max_cameras.max(1),
+            keyframe_warm: Vec::new(),
         };
         let spawn = |thread: String, f: Box<dyn FnOnce() + Send>| {
             std::thread::Builder::new()
@@ -736,6 +739,7 @@ impl Receiver {
             taken_sequence_delta: gap.taken_sequence_delta,
             max_sequence_step: u64::from(gap.taken_sequence_delta).max(carried_step),
             new_camera: previous.is_none() || carried_new_camera,
+            camera,
         };
         let replaced = match self.slot.state.lock() {
             Ok(mut state) => {
@@ -817,78 +821,35 @@ fn note_taken(highest_by_camera: &mut HashMap<u128, u64>, camera: u128, sequence
     }
 }
 
-/// What the warm-start policy remembers of the state's frame.
-#[derive(Debug, Clone, Copy, Default)]
-struct WarmTracker {
-    /// `(sequence, width, height, capture_time_nanos)` of the frame whose
-    /// state the engine holds.
-    last: Option<(u64, u32, u32, u64)>,
-    previous_failed: bool,
-}
-
-/// The facts about a frame the policy looks at.
-#[derive(Debug, Clone, Copy)]
-struct FrameFacts {
-    sequence: u64,
-    /// [`Taken::max_sequence_step`].
-    max_sequence_step: u64,
-    width: u32,
-    height: u32,
-    capture_time_nanos: u64,
-    reset_flag: bool,
-    new_camera: bool,
-}
-
-impl WarmTracker {
-    /// Warm start, or the reason for a cold one.
-    fn decide(&self, frame: &FrameFacts, config: &StreamConfig) -> Result<(), ResetReason> {
-        if !config.warm_start {
-            return Err(ResetReason::WarmDisabled);
-        }
-        let Some((_, width, height, capture)) = self.last else {
-            return Err(ResetReason::FirstFrame);
-        };
-        if frame.new_camera {
-            return Err(ResetReason::FirstFrame);
-        }
-        if frame.reset_flag {
-            return Err(ResetReason::ResetFlag);
-        }
-        if self.previous_failed {
-            return Err(ResetReason::PreviousFailed);
-        }
-        if (frame.width, frame.height) != (width, height) {
-            return Err(ResetReason::SizeChanged);
-        }
-        if frame.max_sequence_step > config.warm_max_sequence_gap {
-            return Err(ResetReason::SequenceGap);
-        }
-        let pause = frame.capture_time_nanos.abs_diff(capture);
-        if u128::from(pause) > config.warm_max_pause.as_nanos() {
-            return Err(ResetReason::LongPause);
-        }
-        Ok(())
-    }
-}
-
 struct Worker {
     config: StreamConfig,
     engine: Engine,
     outputs: Arc<Mutex<Outputs>>,
     counters: Arc<Counters>,
     slot: Arc<Slot>,
-    warm: WarmTracker,
-    /// Running mean of the final residual of cold frames.
-    cold_residual_reference: Option<f32>,
+    /// The warm-start policy's memory of each camera (at most `--max-cameras` plus the ones
+    /// it evicts least recently used).
+    cameras: HashMap<u128, CameraWarm>,
+    /// Use order of `cameras`, most recent last.
+    camera_order: Vec<u128>,
+    /// The camera whose state the engine holds.
+    engine_camera: Option<u128>,
+    /// Cameras remembered at most.
+    max_cameras: usize,
+    /// A keyframe's warm result (reused between keyframes).
+    keyframe_warm: Vec<f32>,
 }
 
 /// Outcome of the engine on one frame.
 struct Computed {
     start: StartKind,
     reset: ResetReason,
+    /// Iterations of the published result (a keyframe's or a recomputed divergence's cold run).
     iterations: usize,
     final_residual: f32,
     compute_nanos: u64,
+    /// The camera's current match verdict and its message.
+    warning: Option<(MatchWarning, String)>,
 }
 
 impl Worker {
@@ -949,22 +910,22 @@ impl Worker {
             Ok(computed) => computed,
             Err(message) => {
                 drop(sample);
-                self.warm.previous_failed = true;
+                self.camera(taken.camera).failed();
+                if self.engine_camera == Some(taken.camera) {
+                    self.engine_camera = None;
+                }
                 self.fail(taken, &message);
                 return;
             }
         };
-        self.warm.previous_failed = false;
-        self.warm.last = Some((
-            facts.sequence,
-            facts.width,
-            facts.height,
-            facts.capture_time_nanos,
-        ));
 
         let mut header = taken.base_answer();
         drop(taken); // releases the frame back to the camera
         header.status = AnswerStatus::Ok as u32;
+        if let Some((warning, message)) = &computed.warning {
+            header.error_code = warning.code();
+            header.set_message(message);
+        }
         header.start = computed.start as u32;
         header.reset_reason = computed.reset as u32;
         header.iterations = computed.iterations as u32;
@@ -1001,8 +962,25 @@ impl Worker {
         );
     }
 
-    /// Runs the engine: warm if the policy allows, recomputed cold if the
-    /// warm result looks diverged.
+    /// The policy's memory of `camera`, created (and the least recently used one evicted past
+    /// `max_cameras`) on first use.
+    fn camera(&mut self, camera: u128) -> &mut CameraWarm {
+        if let Some(i) = self.camera_order.iter().position(|c| *c == camera) {
+            self.camera_order.remove(i);
+        } else if self.camera_order.len() >= self.max_cameras {
+            let evicted = self.camera_order.remove(0);
+            self.cameras.remove(&evicted);
+            if self.engine_camera == Some(evicted) {
+                self.engine_camera = None;
+            }
+        }
+        self.camera_order.push(camera);
+        self.cameras.entry(camera).or_default()
+    }
+
+    /// Runs the engine as the camera's warm-start plan says ([`crate::warm`]): warm from the
+    /// camera's own state, cold, or a keyframe (both; the cold result is kept); a warm result
+    /// that looks diverged is recomputed cold. Cold results are checked for a set-up fault.
     fn compute(
         &mut self,
         taken: &Taken,
@@ -1028,11 +1006,38 @@ impl Worker {
             .map_err(|e| format!("the engine rejects the image: {e}"))
         };
         let (left, right) = (image(left_bytes)?, image(right_bytes)?);
-        let decision = self.warm.decide(facts, &self.config);
-        let warm_ok = decision.is_ok()
-            && self
-                .engine
-                .has_state_for(geometry.width as usize, geometry.height as usize);
+        let (width, height) = (geometry.width as usize, geometry.height as usize);
+        let warm_config = self.config.warm;
+        let camera = taken.camera;
+        // The engine holds another camera's state: keep it for that camera's next frame.
+        if let Some(other) = self.engine_camera.filter(|c| *c != camera) {
+            if let Some(cam) = self.cameras.get_mut(&other) {
+                let saved = cam.saved_state.get_or_insert_with(Default::default);
+                saved.clone_from(self.engine.state());
+            }
+            self.engine_camera = None;
+        }
+        let engine_has_state =
+            self.engine_camera == Some(camera) && self.engine.has_state_for(width, height);
+        let cam = self.camera(camera);
+        let mut plan = cam.plan(facts, &warm_config);
+        let saved = cam.saved_state.take();
+        let state_fits = engine_has_state
+            || saved.as_ref().is_some_and(|s| {
+                let scale = self.engine.input_scale();
+                s.width == scale.scaled_len(width) && s.height == scale.scaled_len(height)
+            });
+        if plan != Plan::Cold(ResetReason::WarmDisabled)
+            && !matches!(plan, Plan::Cold(_))
+            && !state_fits
+        {
+            plan = Plan::Cold(ResetReason::FirstFrame);
+        }
+        let warm_source = if engine_has_state {
+            None
+        } else {
+            saved.as_ref()
+        };
         let started = monotonic_nanos();
         let (warm_iters, cold_iters) = (self.config.warm_iters, self.config.cold_iters);
         let (capture, encoded_cost_iteration) = self
@@ -1045,10 +1050,10 @@ impl Worker {
         let run = |engine: &mut Engine, warm: bool, out: &mut [f32]| {
             let request = InferRequest {
                 iters: if warm { warm_iters } else { cold_iters },
-                warm: if warm {
-                    WarmStart::Previous
-                } else {
-                    WarmStart::Cold
+                warm: match (warm, warm_source) {
+                    (false, _) => WarmStart::Cold,
+                    (true, Some(state)) => WarmStart::Explicit(state),
+                    (true, None) => WarmStart::Previous,
                 },
                 capture,
                 encoded_cost_iteration,
@@ -1057,25 +1062,68 @@ impl Worker {
                 .infer(left, right, &request, out)
                 .map_err(|e| format!("engine failed: {e}"))
         };
-        let mut report = run(&mut self.engine, warm_ok, out)?;
         let final_of = |r: &scv_kernels::InferReport| r.residuals().last().copied().unwrap_or(0.0);
-        let (start, reset) = if warm_ok {
-            let warm_final = final_of(&report);
-            let diverged = !warm_final.is_finite()
-                || self.cold_residual_reference.is_some_and(|cold| {
-                    warm_final > self.config.divergence_factor * cold.max(1e-3)
-                });
-            if diverged {
-                report = run(&mut self.engine, false, out)?;
-                (StartKind::Cold, ResetReason::Diverged)
-            } else {
-                (StartKind::Warm, ResetReason::None)
+        let mut drift = None;
+        let (report, start, reset) = match plan {
+            Plan::Cold(reason) => (run(&mut self.engine, false, out)?, StartKind::Cold, reason),
+            Plan::Warm => {
+                let report = run(&mut self.engine, true, out)?;
+                let diverged = self
+                    .cameras
+                    .get(&camera)
+                    .is_some_and(|c| c.diverged(final_of(&report), &warm_config));
+                if diverged {
+                    let report = run(&mut self.engine, false, out)?;
+                    (report, StartKind::Cold, ResetReason::Diverged)
+                } else {
+                    (report, StartKind::Warm, ResetReason::None)
+                }
             }
-        } else {
-            let reason = decision.err().unwrap_or(ResetReason::FirstFrame);
-            (StartKind::Cold, reason)
+            Plan::Keyframe => {
+                let mut warm_out = std::mem::take(&mut self.keyframe_warm);
+                warm_out.resize(out.len(), 0.0);
+                let warm = run(&mut self.engine, true, &mut warm_out);
+                let report = warm.and_then(|_| run(&mut self.engine, false, out));
+                if report.is_ok() {
+                    drift = Some(crate::warm::mean_abs_difference(&warm_out, out));
+                }
+                self.keyframe_warm = warm_out;
+                (report?, StartKind::Cold, ResetReason::Keyframe)
+            }
         };
+        self.engine_camera = Some(camera);
         let final_residual = final_of(&report);
+        let check = (start == StartKind::Cold)
+            .then(|| crate::warm::check_views(&self.engine, left, right))
+            .flatten();
+        let name = self.config.name.clone();
+        let telemetry = self.config.telemetry.clone();
+        let cam = self.camera(camera);
+        if let Some(check) = check {
+            let verdict = MatchWarning::from_check(&check);
+            let changed = verdict != cam.match_warning.as_ref().map(|(w, _)| *w);
+            cam.match_warning = verdict.map(|w| (w, w.message(&check)));
+            if changed {
+                let line = match &cam.match_warning {
+                    Some((_, message)) => format!("frame {}: {message}", facts.sequence),
+                    None => format!("frame {}: the views match again", facts.sequence),
+                };
+                eprintln!("scvd: stream {name}: {line}");
+                if let Some(t) = &telemetry {
+                    t.log_text(Some(name.as_str()), "WARN", line);
+                }
+            }
+        }
+        cam.computed(
+            facts,
+            Outcome {
+                cold: start == StartKind::Cold,
+                final_residual,
+                keyframe_drift_px: drift,
+            },
+            &warm_config,
+        );
+        let warning = cam.match_warning.clone();
         if let Some(telemetry) = &self.config.telemetry {
             let model = self.engine.model().config();
             telemetry.submit_frame(&crate::telemetry::FrameView {
@@ -1097,11 +1145,11 @@ impl Worker {
                 calibration: None,
             });
         }
-        if start == StartKind::Cold && final_residual.is_finite() {
-            self.cold_residual_reference = Some(match self.cold_residual_reference {
-                Some(mean) => 0.8 * mean + 0.2 * final_residual,
-                None => final_residual,
-            });
+        if warning.is_some() {
+            self.counters.suspect.fetch_add(1, Ordering::Relaxed);
+        }
+        if reset == ResetReason::Keyframe {
+            self.counters.keyframes.fetch_add(1, Ordering::Relaxed);
         }
         Ok(Computed {
             start,
@@ -1109,6 +1157,7 @@ impl Worker {
             iterations: report.iters_run,
             final_residual,
             compute_nanos: monotonic_nanos().saturating_sub(started),
+            warning,
         })
     }
 
@@ -1140,37 +1189,6 @@ impl Worker {
 mod tests {
     use super::*;
 
-    fn config() -> StreamConfig {
-        StreamConfig {
-            name: StreamName::new("t").expect("valid"),
-            cold_iters: 8,
-            warm_iters: 2,
-            warm_start: true,
-            warm_max_sequence_gap: 4,
-            warm_max_pause: Duration::from_millis(500),
-            divergence_factor: 4.0,
-            limits: FrameLimits::default(),
-            qos: StreamQos::default(),
-            threads: 1,
-            input_scale: InputScale::ONE,
-            initial_pixels: 16,
-            telemetry: None,
-            spin: SpinPolicy::OFF,
-        }
-    }
-
-    fn facts(sequence: u64) -> FrameFacts {
-        FrameFacts {
-            sequence,
-            max_sequence_step: 1,
-            width: 64,
-            height: 32,
-            capture_time_nanos: sequence * 33_000_000,
-            reset_flag: false,
-            new_camera: false,
-        }
-    }
-
     #[test]
     fn taken_sequence_delta_counts_from_the_cameras_highest_frame_taken() {
         let mut highest = HashMap::new();
@@ -1194,66 +1212,6 @@ mod tests {
         assert_eq!(
             note_taken(&mut highest, 1, 15 + (1 << 40)),
             gap(u32::MAX, (1 << 40) - 1)
-        );
-    }
-
-    #[test]
-    fn warm_start_resets_for_each_reason() {
-        let cfg = config();
-        let mut tracker = WarmTracker::default();
-        assert_eq!(
-            tracker.decide(&facts(0), &cfg),
-            Err(ResetReason::FirstFrame)
-        );
-        tracker.last = Some((10, 64, 32, 10 * 33_000_000));
-        assert_eq!(tracker.decide(&facts(11), &cfg), Ok(()));
-        // Frames 11..=13 taken and dropped by the daemon itself (newest wins): still warm.
-        assert_eq!(tracker.decide(&facts(14), &cfg), Ok(()));
-        // The camera's sequence jumped by 4, then by 5, between frames the daemon took.
-        let step = |max_sequence_step| FrameFacts {
-            max_sequence_step,
-            ..facts(15)
-        };
-        assert_eq!(tracker.decide(&step(4), &cfg), Ok(()));
-        assert_eq!(
-            tracker.decide(&step(5), &cfg),
-            Err(ResetReason::SequenceGap)
-        );
-        let resized = FrameFacts {
-            width: 32,
-            ..facts(11)
-        };
-        assert_eq!(
-            tracker.decide(&resized, &cfg),
-            Err(ResetReason::SizeChanged)
-        );
-        let flagged = FrameFacts {
-            reset_flag: true,
-            ..facts(11)
-        };
-        assert_eq!(tracker.decide(&flagged, &cfg), Err(ResetReason::ResetFlag));
-        let paused = FrameFacts {
-            capture_time_nanos: 10 * 33_000_000 + 600_000_000,
-            ..facts(11)
-        };
-        assert_eq!(tracker.decide(&paused, &cfg), Err(ResetReason::LongPause));
-        let camera = FrameFacts {
-            new_camera: true,
-            ..facts(11)
-        };
-        assert_eq!(tracker.decide(&camera, &cfg), Err(ResetReason::FirstFrame));
-        tracker.previous_failed = true;
-        assert_eq!(
-            tracker.decide(&facts(11), &cfg),
-            Err(ResetReason::PreviousFailed)
-        );
-        let disabled = StreamConfig {
-            warm_start: false,
-            ..config()
-        };
-        assert_eq!(
-            tracker.decide(&facts(11), &disabled),
-            Err(ResetReason::WarmDisabled)
         );
     }
 }

@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use rayon::prelude::*;
 
+use crate::match_check::{MatchCheck, check_matches};
 use crate::simd::{self, Act, ConvJob, CostRow, Epi, Kernels, Seg, SplatJob, UpRow};
 use crate::{EngineError, ImageRef, InferError, Isa, MAX_ITERS, Model, ModelConfig};
 
@@ -800,6 +801,34 @@ impl Engine {
             && self.state.height == s.scaled_len(height)
     }
 
+    /// How the last frame's features match across the views ([`crate::match_check`]), on every
+    /// `step`-th quarter-grid row and column; `None` before the first frame. Costs about
+    /// `2 x candidates x feature channels` multiply-adds per sampled pixel, on the calling thread.
+    pub fn match_check(&self, step: usize) -> Option<MatchCheck> {
+        if !self.state_valid {
+            return None;
+        }
+        let st = &self.state;
+        let (h, w, f) = (
+            st.quarter_height,
+            st.quarter_width,
+            self.cfg.feature_channels,
+        );
+        let s = &self.scratch;
+        if s.feat_l.len() < h * w * f || s.feat_r.len() < h * w * f {
+            return None;
+        }
+        Some(check_matches(
+            &s.feat_l,
+            &s.feat_r,
+            h,
+            w,
+            f,
+            self.cfg.num_candidates(),
+            step,
+        ))
+    }
+
     /// Internals of the last frame, when it was run with a [`Capture`] other than `None`.
     pub fn internals(&self) -> Option<&Internals> {
         if self.internals_valid {
@@ -1008,6 +1037,14 @@ impl Engine {
             self.state.hidden.copy_from_slice(&s.hidden);
         }
         let cold = matches!(request.warm, WarmStart::Cold);
+        if !cold {
+            // A warm start begins inside the searched range `0 ..= candidates` (quarter pixels),
+            // whatever the previous frame or the caller's state ended at.
+            let max = self.cfg.num_candidates() as f32;
+            for d in &mut self.state.disparity {
+                *d = if d.is_nan() { 0.0 } else { d.clamp(0.0, max) };
+            }
+        }
         self.state_valid = false;
         self.internals_valid = false;
         let mut report = InferReport {

@@ -39,6 +39,7 @@ mod image;
 mod isa;
 pub mod jpeg;
 pub mod maps;
+pub mod match_check;
 mod simd;
 mod weights;
 

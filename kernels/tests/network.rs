@@ -762,3 +762,79 @@ fn a_chosen_iterations_encoded_costs_are_what_that_iteration_took_in() {
         }
     }
 }
+
+#[test]
+fn a_warm_start_begins_inside_the_searched_range() {
+    let cfg = ModelConfig::FAST;
+    let m = model(&cfg);
+    let (w, h) = (64, 32);
+    let (l, r) = synthetic_pair(w, h, 4, 11);
+    fn img(b: &[u8]) -> ImageRef<'_> {
+        ImageRef::new(b, 64, 32, 3 * 64, PixelFormat::Rgb8).unwrap()
+    }
+    for isa in isas() {
+        let mut e = engine(&m, isa, 1);
+        let mut out = vec![0.0; w * h];
+        e.infer(img(&l), img(&r), &req(2, WarmStart::Cold), &mut out)
+            .unwrap();
+        let state = e.state().clone();
+        let dq = cfg.num_candidates() as f32;
+        let run = |e: &mut Engine, fill: &dyn Fn(usize) -> f32| {
+            let mut s = state.clone();
+            for (i, d) in s.disparity.iter_mut().enumerate() {
+                *d = fill(i);
+            }
+            let mut out = vec![0.0; w * h];
+            e.infer(img(&l), img(&r), &req(2, WarmStart::Explicit(&s)), &mut out)
+                .unwrap();
+            out
+        };
+        // Beyond the range, below it and NaN start as the range's ends and 0.
+        let wild = run(&mut e, &|i| match i % 3 {
+            0 => 1e6,
+            1 => -50.0,
+            _ => f32::NAN,
+        });
+        let clamped = run(&mut e, &|i| match i % 3 {
+            0 => dq,
+            _ => 0.0,
+        });
+        assert_eq!(wild, clamped, "{isa}");
+        assert!(wild.iter().all(|d| d.is_finite()), "{isa}");
+    }
+}
+
+#[test]
+fn the_match_check_tells_exchanged_views_with_the_shipped_weights() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/fast.safetensors");
+    let m = Arc::new(Model::load(&path).unwrap());
+    let (w, h) = (256, 96);
+    let (l, r) = synthetic_pair(w, h, 12, 5);
+    fn img(b: &[u8]) -> ImageRef<'_> {
+        ImageRef::new(b, 256, 96, 3 * 256, PixelFormat::Rgb8).unwrap()
+    }
+    let mut e = Engine::new(
+        m,
+        EngineOptions {
+            threads: 1,
+            input_scale: InputScale::ONE,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert!(e.match_check(1).is_none(), "no frame yet");
+    let mut out = vec![0.0; w * h];
+    let mut check = |a: &[u8], b: &[u8]| {
+        let request = InferRequest {
+            capture: Capture::None,
+            ..req(4, WarmStart::Cold)
+        };
+        e.infer(img(a), img(b), &request, &mut out).unwrap();
+        e.match_check(1).unwrap()
+    };
+    let straight = check(&l, &r);
+    let swapped = check(&r, &l);
+    assert!(straight.sampled_pixels > 300, "{straight:?}");
+    assert!(straight.negative_fraction < 0.2, "{straight:?}");
+    assert!(swapped.negative_fraction > 0.5, "{swapped:?}");
+}

@@ -150,6 +150,26 @@ impl Client {
         self.camera.send(frame, capture).expect("send")
     }
 
+    /// Sends synthetic frame `sequence` with the left and right images exchanged.
+    fn send_swapped(&mut self, sequence: u64) -> u64 {
+        self.camera.set_next_sequence(sequence);
+        let mut frame = self.camera.loan(&self.spec).expect("loan");
+        {
+            let (left, right) = frame.images_mut();
+            self.scene.render(
+                sequence,
+                PixelFormat::Rgb8,
+                self.spec.row_stride_bytes as usize,
+                right,
+                left,
+            );
+        }
+        self.camera
+            .send(frame, monotonic_nanos())
+            .expect("send")
+            .sequence
+    }
+
     fn set_size(&mut self, width: u32, height: u32) {
         self.spec = FrameSpec::packed(width, height, PixelFormat::Rgb8);
         self.scene = SyntheticScene::new(width, height);
@@ -536,6 +556,111 @@ fn warm_start_resets_and_the_header_says_why() {
         StartKind::Cold,
         ResetReason::FirstFrame,
         2,
+    );
+}
+
+#[test]
+fn keyframes_bound_the_age_of_a_warm_state() {
+    let domain = Domain::new("keyframes");
+    let _daemon = daemon(
+        &domain,
+        &["s"],
+        &[
+            "--warm-keyframe-min",
+            "4",
+            "--warm-keyframe-max",
+            "4",
+            "--warm-max-pause-ms",
+            "60000",
+            "--divergence-factor",
+            "1e9",
+        ],
+    );
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 96, 64);
+    let answers: Vec<DisparityHeader> = (0..10).map(|i| client.round_trip(i, |_| {})).collect();
+    let reasons: Vec<_> = answers.iter().map(|h| h.reset()).collect();
+    use ResetReason::{FirstFrame, Keyframe, None as Warm};
+    assert_eq!(
+        reasons,
+        [
+            FirstFrame, Warm, Warm, Warm, Keyframe, Warm, Warm, Warm, Keyframe, Warm
+        ]
+        .map(Some)
+        .to_vec()
+    );
+    for h in answers.iter().filter(|h| h.reset() == Some(Keyframe)) {
+        // The cold result is the one published.
+        assert_eq!(h.start_kind(), Some(StartKind::Cold));
+        assert_eq!(h.iterations, 2);
+    }
+}
+
+#[test]
+fn each_camera_of_a_stream_keeps_its_own_warm_state() {
+    let domain = Domain::new("cameras");
+    let _daemon = daemon(
+        &domain,
+        &["s"],
+        &["--warm-max-pause-ms", "60000", "--no-keyframes"],
+    );
+    let node = domain.node("test");
+    // Two sizes: one shared state would be reset by every switch (size changed).
+    let mut a = Client::connect(&node, "s", 96, 64);
+    let mut b = Client::connect(&node, "s", 64, 48);
+    for i in 0..4 {
+        let (ha, hb) = (a.round_trip(i, |_| {}), b.round_trip(i, |_| {}));
+        let want = if i == 0 {
+            (StartKind::Cold, ResetReason::FirstFrame)
+        } else {
+            (StartKind::Warm, ResetReason::None)
+        };
+        for h in [ha, hb] {
+            assert_eq!(
+                (h.start_kind(), h.reset()),
+                (Some(want.0), Some(want.1)),
+                "frame {i} of the {}x{} camera: {}",
+                h.width,
+                h.height,
+                h.message_text()
+            );
+        }
+    }
+}
+
+#[test]
+fn exchanged_views_are_answered_with_a_warning_and_serving_goes_on() {
+    let domain = Domain::new("swapped");
+    let _daemon = daemon(&domain, &["s"], &["--cold-iters", "4"]);
+    let node = domain.node("test");
+    // Wide enough that the background's disparity (width / 80) lies outside the check's guard.
+    let mut client = Client::connect(&node, "s", 640, 160);
+    let ok = client.round_trip(0, |_| {});
+    assert_eq!(ok.answer_status(), Some(AnswerStatus::Ok));
+    assert_eq!(ok.error_code, 0, "{}", ok.message_text());
+    // The camera's cables swapped: a new camera (cold) sending right as left.
+    let mut swapped = Client::connect(&node, "s", 640, 160);
+    for i in 0..3 {
+        swapped.send_swapped(i);
+        let h = swapped.answer_of(i);
+        assert_eq!(h.answer_status(), Some(AnswerStatus::Ok));
+        assert_eq!(
+            h.error_code,
+            scv_client::protocol::WARNING_VIEWS_SWAPPED,
+            "frame {i}: {}",
+            h.message_text()
+        );
+        assert!(
+            h.message_text().contains("exchanged"),
+            "{}",
+            h.message_text()
+        );
+    }
+    // The other camera is unaffected (a sequence of its own: answers carry every camera's).
+    let h = client.round_trip(10, |_| {});
+    assert_eq!(
+        (h.answer_status(), h.error_code),
+        (Some(AnswerStatus::Ok), 0)
     );
 }
 

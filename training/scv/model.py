@@ -326,7 +326,8 @@ class ScvStereo(nn.Module):
             if tuple(init_hidden.shape) != (B, cfg.hidden_channels, h_q, w_q):
                 raise ValueError(f"init_hidden must be {(B, cfg.hidden_channels, h_q, w_q)}, "
                                  f"got {tuple(init_hidden.shape)}")
-            D = init_disp.to(dtype)
+            # a warm start begins inside the searched range 0..Dq (quarter px), as in the engine
+            D = torch.nan_to_num(init_disp.to(dtype), nan=0.0).clamp(0.0, float(Dq))
             hid = init_hidden.to(dtype)
         else:
             D = torch.zeros(B, 1, h_q, w_q, dtype=dtype, device=fl.device)
