@@ -94,14 +94,27 @@ pub struct Counters {
     pub suspect: AtomicU64,
     last_sequence: AtomicU64,
     window: Mutex<Window>,
+    /// The previous period's window, swapped in by [`Counters::snapshot`] so that neither
+    /// allocates after the first period.
+    spare: Mutex<Window>,
 }
 
-/// Latencies since the last status.
+/// Latencies since the last status, at most [`WINDOW_CAPACITY`] of each.
 #[derive(Debug, Default)]
 struct Window {
     latency_nanos: Vec<u64>,
     compute_nanos: Vec<u64>,
     handoff_nanos: Vec<u64>,
+}
+
+/// Appends `value` unless `samples` is full; reserves the whole capacity on first use.
+fn push_bounded(samples: &mut Vec<u64>, value: u64) {
+    if samples.capacity() < WINDOW_CAPACITY {
+        samples.reserve_exact(WINDOW_CAPACITY - samples.len());
+    }
+    if samples.len() < WINDOW_CAPACITY {
+        samples.push(value);
+    }
 }
 
 /// Latency samples kept per status period (more are not recorded).
@@ -112,35 +125,40 @@ const WINDOW_CAPACITY: usize = 4096;
 const RECEIVER_WAKE_PERIOD: Duration = Duration::from_secs(1);
 
 impl Counters {
-    fn record_latency(&self, latency: u64, compute: u64, handoff: u64) {
-        if let Ok(mut w) = self.window.lock()
-            && w.latency_nanos.len() < WINDOW_CAPACITY
-        {
-            w.latency_nanos.push(latency);
-            w.compute_nanos.push(compute);
-            w.handoff_nanos.push(handoff);
+    /// Records a published frame's take -> publish latency and compute time (its hand-off was
+    /// recorded when it was taken).
+    fn record_latency(&self, latency: u64, compute: u64) {
+        if let Ok(mut w) = self.window.lock() {
+            push_bounded(&mut w.latency_nanos, latency);
+            push_bounded(&mut w.compute_nanos, compute);
         }
     }
 
     fn record_handoff(&self, handoff: u64) {
-        if let Ok(mut w) = self.window.lock()
-            && w.handoff_nanos.len() < WINDOW_CAPACITY
-        {
-            w.handoff_nanos.push(handoff);
+        if let Ok(mut w) = self.window.lock() {
+            push_bounded(&mut w.handoff_nanos, handoff);
         }
     }
 
-    /// A status snapshot; empties the latency window.
+    /// A status snapshot; empties the latency window (latencies read 0 for a period without
+    /// frames).
     pub fn snapshot(&self, stream: &StreamName, uptime_nanos: u64) -> StreamStatus {
         use scv_client::stats::percentile;
-        let (mut latency, mut compute, mut handoff) = match self.window.lock() {
-            Ok(mut w) => (
-                std::mem::take(&mut w.latency_nanos),
-                std::mem::take(&mut w.compute_nanos),
-                std::mem::take(&mut w.handoff_nanos),
-            ),
-            Err(_) => Default::default(),
+        let mut spare = match self.spare.lock() {
+            Ok(spare) => spare,
+            Err(poisoned) => poisoned.into_inner(),
         };
+        spare.latency_nanos.clear();
+        spare.compute_nanos.clear();
+        spare.handoff_nanos.clear();
+        if let Ok(mut w) = self.window.lock() {
+            std::mem::swap(&mut *w, &mut *spare);
+        }
+        let Window {
+            latency_nanos: latency,
+            compute_nanos: compute,
+            handoff_nanos: handoff,
+        } = &mut *spare;
         let load = |c: &AtomicU64| c.load(Ordering::Relaxed);
         StreamStatus {
             protocol_version: scv_client::protocol::PROTOCOL_VERSION,
@@ -154,11 +172,11 @@ impl Counters {
             frames_cold: load(&self.cold),
             frames_overwritten: load(&self.unseen),
             last_sequence: load(&self.last_sequence),
-            latency_p50_nanos: percentile(&mut latency, 50.0).unwrap_or(0),
-            latency_p99_nanos: percentile(&mut latency, 99.0).unwrap_or(0),
-            compute_p50_nanos: percentile(&mut compute, 50.0).unwrap_or(0),
-            handoff_p50_nanos: percentile(&mut handoff, 50.0).unwrap_or(0),
-            handoff_p99_nanos: percentile(&mut handoff, 99.0).unwrap_or(0),
+            latency_p50_nanos: percentile(latency, 50.0).unwrap_or(0),
+            latency_p99_nanos: percentile(latency, 99.0).unwrap_or(0),
+            compute_p50_nanos: percentile(compute, 50.0).unwrap_or(0),
+            handoff_p50_nanos: percentile(handoff, 50.0).unwrap_or(0),
+            handoff_p99_nanos: percentile(handoff, 99.0).unwrap_or(0),
             transport_large_allocations: large_transport_allocations(),
             uptime_nanos,
             stream: stream.to_field(),
@@ -206,10 +224,13 @@ struct Outputs {
 }
 
 impl Outputs {
-    /// Publishes an answer without disparity (dropped, invalid, failed).
+    /// Publishes an answer on `answers` (and notifies); an `ok` answer keeps the
+    /// `publish_time_nanos` its disparity sample was stamped with, others are stamped now.
     fn answer(&self, mut header: DisparityHeader) {
         header.stream = self.stream.to_field();
-        header.publish_time_nanos = monotonic_nanos();
+        if header.publish_time_nanos == 0 {
+            header.publish_time_nanos = monotonic_nanos();
+        }
         if let Err(err) = self.answers.send_copy(header) {
             eprintln!(
                 "scvd: stream {}: cannot publish the answer to frame {}: {err:?}",
@@ -956,9 +977,6 @@ impl Worker {
         self.counters.record_latency(
             publish_time.saturating_sub(header.receive_time_nanos),
             computed.compute_nanos,
-            header
-                .receive_time_nanos
-                .saturating_sub(header.frame_send_time_nanos),
         );
     }
 

@@ -334,15 +334,19 @@ fn disparity_is_read_in_place_at_full_resolution() {
                     payload.len(),
                     payload_addr.abs_diff(header_addr) < 4096,
                     payload.iter().all(|v| v.is_finite()),
+                    *sample.user_header(),
                 ));
             }
         }
         found.is_some()
     }));
-    let (len, adjacent, finite) = found.expect("disparity");
+    let (len, adjacent, finite, map_header) = found.expect("disparity");
     assert_eq!(len, 96 * 64);
     assert!(adjacent, "payload is not next to its header in the sample");
     assert!(finite);
+    // The answers service carries the same header, publish time included.
+    let answer = client.answer_of(seq);
+    assert_eq!(answer, map_header);
 }
 
 #[test]
