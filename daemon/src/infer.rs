@@ -295,6 +295,12 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         } else {
             times.push(report.timings.total);
         }
+        if i == 0
+            && let Some(check) = crate::warm::check_views(&engine, li, ri)
+            && let Some(warning) = crate::warm::MatchWarning::from_check(&check)
+        {
+            writeln!(std::io::stderr(), "scvd infer: warning: {}", warning.message(&check))?;
+        }
         policy.computed(
             &facts,
             Outcome {
@@ -359,9 +365,10 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         let first = times[0];
         writeln!(
             err,
-            "  {} runs: median compute time {:.2} ms per frame (first {:.2} ms{})",
+            "  {} runs: median compute time {:.2} ms per frame, mean {:.2} ms (first {:.2} ms{})",
             args.repeat,
             ms(median(times.clone())),
+            ms(times.iter().sum::<Duration>() / times.len().max(1) as u32),
             ms(first),
             if args.warm_iters > 0 {
                 format!(", later runs warm with {} iterations", args.warm_iters)
