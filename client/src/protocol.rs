@@ -252,7 +252,9 @@ pub enum ResetReason {
     /// The previous frame of the stream failed in the engine.
     PreviousFailed = 8,
     /// A keyframe: the warm state reached its age limit, so the frame was computed warm and
-    /// cold and the cold result published (their difference sets the next keyframe interval).
+    /// cold and the result the frame's features support better published, with `start` saying
+    /// which (their difference sets the next keyframe interval). The only reason that may come
+    /// with a warm start.
     Keyframe = 9,
 }
 

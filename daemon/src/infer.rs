@@ -247,7 +247,10 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     };
     let mut policy = CameraWarm::default();
     let mut keyframe_warm = vec![0f32; width * height];
-    let (mut keyframes, mut drifts) = (0u64, Vec::new());
+    let mut keyframe_state = scv_kernels::WarmState::default();
+    // A keyframe that kept its warm result: the next run starts from that state.
+    let mut from_keyframe_state = false;
+    let (mut keyframes, mut kept_warm, mut drifts) = (0u64, 0u64, Vec::new());
     for i in 0..u64::from(args.repeat) {
         let facts = FrameFacts {
             sequence: i,
@@ -263,43 +266,57 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             telemetry.as_ref().map_or((Capture::None, 1), |t| {
                 (t.handle().capture(i), t.handle().encoded_cost_iteration())
             });
-        let request = |warm: bool| InferRequest {
-            iters: if warm { args.warm_iters } else { iters },
-            warm: if warm {
-                WarmStart::Previous
-            } else {
-                WarmStart::Cold
-            },
-            capture,
-            encoded_cost_iteration,
+        let explicit = std::mem::take(&mut from_keyframe_state);
+        let run = |engine: &mut Engine, warm: bool, out: &mut [f32]| {
+            let request = InferRequest {
+                iters: if warm { args.warm_iters } else { iters },
+                warm: match (warm, explicit) {
+                    (false, _) => WarmStart::Cold,
+                    (true, true) => WarmStart::Explicit(&keyframe_state),
+                    (true, false) => WarmStart::Previous,
+                },
+                capture,
+                encoded_cost_iteration,
+            };
+            engine
+                .infer(li, ri, &request, out)
+                .context("inference failed")
         };
-        let mut drift = None;
-        if plan == Plan::Keyframe {
-            let warm = engine
-                .infer(li, ri, &request(true), &mut keyframe_warm)
-                .context("inference failed")?;
-            times.push(warm.timings.total);
-        }
-        let warm = plan == Plan::Warm;
-        let report = engine
-            .infer(li, ri, &request(warm), &mut disparity)
-            .context("inference failed")?;
-        if plan == Plan::Keyframe {
+        let (report, warm, drift) = if plan == Plan::Keyframe {
+            let warm_report = run(&mut engine, true, &mut keyframe_warm)?;
+            let warm_support = engine.support(&keyframe_warm, width, height);
+            let warm_state = engine.state().clone();
+            let cold_report = run(&mut engine, false, &mut disparity)?;
+            let cold_support = engine.support(&disparity, width, height);
             let d = mean_abs_difference(&keyframe_warm, &disparity);
-            drift = Some(d);
             drifts.push(d);
             keyframes += 1;
-            if let Some(t) = times.last_mut() {
-                *t += report.timings.total;
+            times.push(warm_report.timings.total + cold_report.timings.total);
+            match (warm_support, cold_support) {
+                (Some(w), Some(c)) if w > c => {
+                    disparity.copy_from_slice(&keyframe_warm);
+                    keyframe_state = warm_state;
+                    from_keyframe_state = true;
+                    kept_warm += 1;
+                    (warm_report, true, Some(d))
+                }
+                _ => (cold_report, false, Some(d)),
             }
         } else {
+            let warm = plan == Plan::Warm;
+            let report = run(&mut engine, warm, &mut disparity)?;
             times.push(report.timings.total);
-        }
+            (report, warm, None)
+        };
         if i == 0
             && let Some(check) = crate::warm::check_views(&engine, li, ri)
             && let Some(warning) = crate::warm::MatchWarning::from_check(&check)
         {
-            writeln!(std::io::stderr(), "scvd infer: warning: {}", warning.message(&check))?;
+            writeln!(
+                std::io::stderr(),
+                "scvd infer: warning: {}",
+                warning.message(&check)
+            )?;
         }
         policy.computed(
             &facts,
@@ -379,8 +396,8 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         if keyframes > 0 {
             writeln!(
                 err,
-                "  {keyframes} keyframes (warm and cold; the cold result kept): drift |warm - cold| \
-                 mean {:.4} px, last {:.4} px; interval now {} frames",
+                "  {keyframes} keyframes (warm and cold, the better supported kept: warm {kept_warm} \
+                 times): drift |warm - cold| mean {:.4} px, last {:.4} px; interval now {} frames",
                 drifts.iter().sum::<f32>() / drifts.len() as f32,
                 drifts.last().copied().unwrap_or(0.0),
                 policy.keyframe_interval()

@@ -38,7 +38,7 @@ use scv_client::protocol::{
 };
 use scv_client::wait::{SpinPolicy, Waiter, Wake, port_fd};
 use scv_kernels::{
-    Capture, Engine, EngineOptions, ImageRef, InferRequest, InputScale, Model, WarmStart,
+    Capture, Engine, EngineOptions, ImageRef, InferRequest, InputScale, Model, WarmStart, WarmState,
 };
 
 use crate::warm::{CameraWarm, FrameFacts, MatchWarning, Outcome, Plan, WarmConfig};
@@ -466,6 +466,7 @@ impl RunningStream {
             engine_camera: None,
             max_cameras: config.qos.max_cameras.max(1),
             keyframe_warm: Vec::new(),
+            keyframe_state: WarmState::default(),
         };
         let spawn = |thread: String, f: Box<dyn FnOnce() + Send>| {
             std::thread::Builder::new()
@@ -857,8 +858,9 @@ struct Worker {
     engine_camera: Option<u128>,
     /// Cameras remembered at most.
     max_cameras: usize,
-    /// A keyframe's warm result (reused between keyframes).
+    /// A keyframe's warm result and the state after it (reused between keyframes).
     keyframe_warm: Vec<f32>,
+    keyframe_state: WarmState,
 }
 
 /// Outcome of the engine on one frame.
@@ -1082,6 +1084,7 @@ impl Worker {
         };
         let final_of = |r: &scv_kernels::InferReport| r.residuals().last().copied().unwrap_or(0.0);
         let mut drift = None;
+        let mut keep_warm_state = false;
         let (report, start, reset) = match plan {
             Plan::Cold(reason) => (run(&mut self.engine, false, out)?, StartKind::Cold, reason),
             Plan::Warm => {
@@ -1098,20 +1101,44 @@ impl Worker {
                 }
             }
             Plan::Keyframe => {
+                // Warm, then cold; the one the features support better is published and its
+                // state kept (a cold start can be the worse one: far disparities converge over
+                // frames).
                 let mut warm_out = std::mem::take(&mut self.keyframe_warm);
                 warm_out.resize(out.len(), 0.0);
-                let warm = run(&mut self.engine, true, &mut warm_out);
-                let report = warm.and_then(|_| run(&mut self.engine, false, out));
-                if report.is_ok() {
+                let result = (|| {
+                    let warm = run(&mut self.engine, true, &mut warm_out)?;
+                    let warm_support = self.engine.support(&warm_out, width, height);
+                    self.keyframe_state.clone_from(self.engine.state());
+                    let cold = run(&mut self.engine, false, out)?;
+                    let cold_support = self.engine.support(out, width, height);
                     drift = Some(crate::warm::mean_abs_difference(&warm_out, out));
-                }
+                    Ok::<_, String>(match (warm_support, cold_support) {
+                        (Some(w), Some(c)) if w > c => {
+                            out.copy_from_slice(&warm_out);
+                            keep_warm_state = true;
+                            (warm, StartKind::Warm, ResetReason::Keyframe)
+                        }
+                        _ => (cold, StartKind::Cold, ResetReason::Keyframe),
+                    })
+                })();
                 self.keyframe_warm = warm_out;
-                (report?, StartKind::Cold, ResetReason::Keyframe)
+                result?
             }
         };
         self.engine_camera = Some(camera);
+        if keep_warm_state {
+            // The engine holds the cold run's state: the camera's next frame starts from the
+            // warm one instead.
+            let kept = std::mem::take(&mut self.keyframe_state);
+            let cam = self.camera(camera);
+            let saved = cam.saved_state.get_or_insert_with(Default::default);
+            saved.clone_from(&kept);
+            self.keyframe_state = kept;
+            self.engine_camera = None;
+        }
         let final_residual = final_of(&report);
-        let check = (start == StartKind::Cold)
+        let check = (start == StartKind::Cold || plan == Plan::Keyframe)
             .then(|| crate::warm::check_views(&self.engine, left, right))
             .flatten();
         let name = self.config.name.clone();
@@ -1157,7 +1184,8 @@ impl Worker {
                 levels: model.levels,
                 max_disparity_px: model.max_disparity_px as f32,
                 warm: start == StartKind::Warm,
-                reset_reason: (start == StartKind::Cold).then(|| reset.name()),
+                reset_reason: (start == StartKind::Cold || reset == ResetReason::Keyframe)
+                    .then(|| reset.name()),
                 transport: None,
                 total: None,
                 calibration: None,
@@ -1166,7 +1194,7 @@ impl Worker {
         if warning.is_some() {
             self.counters.suspect.fetch_add(1, Ordering::Relaxed);
         }
-        if reset == ResetReason::Keyframe {
+        if plan == Plan::Keyframe {
             self.counters.keyframes.fetch_add(1, Ordering::Relaxed);
         }
         Ok(Computed {

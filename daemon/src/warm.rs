@@ -1,9 +1,9 @@
 //! The warm-start policy of a stream, per camera: whether a frame starts warm, cold (and why),
 //! or as a keyframe, and what the daemon learns from each computed frame.
 //!
-//! A keyframe bounds the age of a warm state: the frame is computed warm and cold, the cold
-//! result is published, and the mean difference between the two (full-resolution pixels) is the
-//! drift the warm start accumulated. The keyframe interval adapts to it: it halves (down to
+//! A keyframe bounds the age of a warm state: the frame is computed warm and cold, the result
+//! the frame's features support better is published (and its state kept), and the mean
+//! difference between the two (full-resolution pixels) is the drift the warm start accumulated. The keyframe interval adapts to it: it halves (down to
 //! [`WarmConfig::keyframe_min_frames`]) when the drift exceeds [`WarmConfig::drift_limit_px`]
 //! and doubles (up to [`WarmConfig::keyframe_max_frames`]) when it is at most half of it.
 //!
@@ -108,7 +108,8 @@ pub struct FrameFacts {
 pub enum Plan {
     /// From the camera's previous state.
     Warm,
-    /// Warm and cold both; the cold result is published ([`ResetReason::Keyframe`]).
+    /// Warm and cold both; the better supported result is published (the cold one with
+    /// [`ResetReason::Keyframe`]).
     Keyframe,
     /// Cold, for this reason.
     Cold(ResetReason),
@@ -195,12 +196,12 @@ pub struct CameraWarm {
 /// The outcome of a computed frame, for [`CameraWarm::computed`].
 #[derive(Debug, Clone, Copy)]
 pub struct Outcome {
-    /// Whether the published result was computed cold (a keyframe or a recomputed divergence
-    /// included).
+    /// Whether the published result was computed cold (a recomputed divergence, or a keyframe
+    /// whose cold run the features supported better).
     pub cold: bool,
     /// Final residual of the published result.
     pub final_residual: f32,
-    /// A keyframe's mean |warm - cold|, px.
+    /// A keyframe's mean |warm - cold|, px (`Some` for every keyframe: it restarts the age).
     pub keyframe_drift_px: Option<f32>,
 }
 
@@ -272,16 +273,16 @@ impl CameraWarm {
                 self.interval
             };
         }
-        if outcome.cold {
+        if outcome.cold || outcome.keyframe_drift_px.is_some() {
             self.warm_frames = 0;
-            if outcome.final_residual.is_finite() {
-                self.cold_residual_reference = Some(match self.cold_residual_reference {
-                    Some(mean) => 0.8 * mean + 0.2 * outcome.final_residual,
-                    None => outcome.final_residual,
-                });
-            }
         } else {
             self.warm_frames += 1;
+        }
+        if outcome.cold && outcome.final_residual.is_finite() {
+            self.cold_residual_reference = Some(match self.cold_residual_reference {
+                Some(mean) => 0.8 * mean + 0.2 * outcome.final_residual,
+                None => outcome.final_residual,
+            });
         }
     }
 

@@ -829,6 +829,37 @@ impl Engine {
         ))
     }
 
+    /// How well `disparity` (a full-resolution map of the last frame, input pixels, as
+    /// [`Engine::infer`] writes it) is supported by that frame's features
+    /// ([`crate::match_check::support`]); `None` before a frame or for a map of another size.
+    /// Of two estimates of the same frame, the higher one agrees better with the images.
+    pub fn support(&self, disparity: &[f32], width: usize, height: usize) -> Option<f32> {
+        if !self.state_valid || disparity.len() != width * height || width == 0 || height == 0 {
+            return None;
+        }
+        let st = &self.state;
+        let (h, w, f) = (
+            st.quarter_height,
+            st.quarter_width,
+            self.cfg.feature_channels,
+        );
+        let s = &self.scratch;
+        if s.feat_l.len() < h * w * f || s.feat_r.len() < h * w * f {
+            return None;
+        }
+        // Quarter pixel (y, x) sits on the network grid's pixel (4y, 4x); the map is on the input
+        // grid, `factor` times smaller, in input pixels.
+        let factor = st.width as f32 / width as f32;
+        let at = |y: usize, x: usize| {
+            let xi = ((4 * x) as f32 / factor).round() as usize;
+            let yi = ((4 * y) as f32 / factor).round() as usize;
+            disparity[yi.min(height - 1) * width + xi.min(width - 1)] * factor / 4.0
+        };
+        Some(crate::match_check::support(
+            &s.feat_l, &s.feat_r, h, w, f, at,
+        ))
+    }
+
     /// Internals of the last frame, when it was run with a [`Capture`] other than `None`.
     pub fn internals(&self) -> Option<&Internals> {
         if self.internals_valid {

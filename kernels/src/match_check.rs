@@ -85,9 +85,6 @@ pub fn check_matches(
     let step = step.max(1);
     assert!(left.len() >= h * w * f && right.len() >= h * w * f);
     let (mut sampled, mut flat, mut negative) = (0usize, 0usize, 0usize);
-    fn feat(map: &[f32], w: usize, f: usize, y: usize, x: usize) -> &[f32] {
-        &map[(y * w + x) * f..(y * w + x + 1) * f]
-    }
     for y in (step / 2..h).step_by(step) {
         for x in (step / 2..w).step_by(step) {
             let positive = candidates.min(x + 1);
@@ -130,6 +127,47 @@ pub fn check_matches(
         },
         texture_ratio: 1.0,
     }
+}
+
+/// How well a disparity map is supported by the features: the mean correlation of each
+/// quarter-grid pixel's left feature with the right feature at its disparity (linear between the
+/// two neighbouring columns; pixels whose match falls outside the image are left out).
+///
+/// `disparity_quarter(y, x)` gives the disparity of quarter pixel `(y, x)` in quarter pixels.
+/// Of two estimates of the same frame, the one with the higher support agrees better with the
+/// images. 0 when no pixel counts.
+pub fn support(
+    left: &[f32],
+    right: &[f32],
+    h: usize,
+    w: usize,
+    channels: usize,
+    disparity_quarter: impl Fn(usize, usize) -> f32,
+) -> f32 {
+    let f = channels;
+    assert!(left.len() >= h * w * f && right.len() >= h * w * f);
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for y in 0..h {
+        for x in 0..w {
+            let xr = x as f32 - disparity_quarter(y, x);
+            if !(xr >= 0.0 && xr <= (w - 1) as f32) {
+                continue;
+            }
+            let x0 = (xr.floor() as usize).min(w - 1);
+            let x1 = (x0 + 1).min(w - 1);
+            let a = xr - x0 as f32;
+            let l = feat(left, w, f, y, x);
+            let c =
+                (1.0 - a) * dot(l, feat(right, w, f, y, x0)) + a * dot(l, feat(right, w, f, y, x1));
+            sum += f64::from(c);
+            n += 1;
+        }
+    }
+    if n == 0 { 0.0 } else { (sum / n as f64) as f32 }
+}
+
+fn feat(map: &[f32], w: usize, f: usize, y: usize, x: usize) -> &[f32] {
+    &map[(y * w + x) * f..(y * w + x + 1) * f]
 }
 
 #[cfg(test)]
@@ -214,6 +252,22 @@ mod tests {
         let flat = vec![128u8; w * h];
         let img = crate::ImageRef::new(&flat, w, h, w, crate::PixelFormat::Gray8).expect("image");
         assert_eq!(texture_px(img, 1), 0.0);
+    }
+
+    #[test]
+    fn the_true_disparity_has_the_highest_support() {
+        let (l, r) = pair(16, 48, 32, 5);
+        let at = |d: f32| support(&l, &r, 16, 48, 32, |_, _| d);
+        assert!(
+            at(5.0) > at(4.0) && at(5.0) > at(6.0) && at(5.0) > at(0.0),
+            "{} {} {}",
+            at(4.0),
+            at(5.0),
+            at(6.0)
+        );
+        // Halfway between two candidates: the mean of their correlations.
+        assert!((at(4.5) - 0.5 * (at(4.0) + at(5.0))).abs() < 0.05 * at(5.0).abs());
+        assert_eq!(support(&l, &r, 16, 48, 32, |_, _| 1000.0), 0.0);
     }
 
     #[test]

@@ -594,9 +594,12 @@ fn keyframes_bound_the_age_of_a_warm_state() {
         .to_vec()
     );
     for h in answers.iter().filter(|h| h.reset() == Some(Keyframe)) {
-        // The cold result is the one published.
-        assert_eq!(h.start_kind(), Some(StartKind::Cold));
-        assert_eq!(h.iterations, 2);
+        // Either run's result may be published; `start` and `iterations` say which.
+        match h.start_kind() {
+            Some(StartKind::Cold) => assert_eq!(h.iterations, 2),
+            Some(StartKind::Warm) => assert_eq!(h.iterations, 1),
+            other => panic!("keyframe {} started {other:?}", h.sequence),
+        }
     }
 }
 
@@ -1119,6 +1122,7 @@ fn an_overloaded_stream_stays_warm_when_the_daemon_drops_frames_itself() {
             "60000",
             "--divergence-factor",
             "1e9",
+            "--no-keyframes",
         ],
     );
     let node = domain.node("test");
