@@ -71,13 +71,33 @@ struct Loaded {
     height: usize,
 }
 
+/// Largest image side `scvd infer` decodes, in pixels.
+pub const MAX_IMAGE_SIDE_PX: u32 = 8192;
+/// Most memory the decoder of one input image may allocate.
+pub const MAX_IMAGE_DECODE_BYTES: u64 = 512 << 20;
+
 fn load_image(path: &Path, side: &str) -> anyhow::Result<Loaded> {
-    let img = image::ImageReader::open(path)
+    let mut reader = image::ImageReader::open(path)
         .with_context(|| format!("cannot open the {side} image {}", path.display()))?
         .with_guessed_format()
-        .with_context(|| format!("cannot read the {side} image {}", path.display()))?
-        .decode()
-        .with_context(|| format!("cannot decode the {side} image {}", path.display()))?;
+        .with_context(|| format!("cannot read the {side} image {}", path.display()))?;
+    // Refused from the declared size, before anything is allocated for the pixels: a small
+    // file may declare a huge image (a decompression bomb).
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE_PX);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE_PX);
+    limits.max_alloc = Some(MAX_IMAGE_DECODE_BYTES);
+    reader.limits(limits);
+    let img = reader.decode().map_err(|e| match e {
+        image::ImageError::Limits(_) => anyhow::anyhow!(
+            "the {side} image {} is too large to decode: at most {MAX_IMAGE_SIDE_PX} px a side \
+             and {} MiB of pixels ({e})",
+            path.display(),
+            MAX_IMAGE_DECODE_BYTES >> 20
+        ),
+        other => anyhow::Error::new(other)
+            .context(format!("cannot decode the {side} image {}", path.display())),
+    })?;
     let rgb = img.to_rgb8();
     let (width, height) = (rgb.width() as usize, rgb.height() as usize);
     ensure!(
@@ -531,5 +551,68 @@ mod tests {
     fn unknown_output_extension_is_an_error() {
         assert!(output_kind(Path::new("x.tiff")).is_err());
         assert!(output_kind(Path::new("x.PFM")).is_ok());
+    }
+
+    fn crc32(bytes: &[u8]) -> u32 {
+        let mut crc = 0xffff_ffffu32;
+        for &b in bytes {
+            crc ^= u32::from(b);
+            for _ in 0..8 {
+                crc = if crc & 1 != 0 {
+                    (crc >> 1) ^ 0xedb8_8320
+                } else {
+                    crc >> 1
+                };
+            }
+        }
+        !crc
+    }
+
+    fn chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {
+        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+        let start = out.len();
+        out.extend_from_slice(kind);
+        out.extend_from_slice(data);
+        let crc = crc32(&out[start..]);
+        out.extend_from_slice(&crc.to_be_bytes());
+    }
+
+    /// A PNG of a few bytes that declares a `width x height` grey image.
+    fn bomb(width: u32, height: u32) -> Vec<u8> {
+        let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+        let mut ihdr = Vec::new();
+        ihdr.extend_from_slice(&width.to_be_bytes());
+        ihdr.extend_from_slice(&height.to_be_bytes());
+        ihdr.extend_from_slice(&[8, 0, 0, 0, 0]); // 8-bit grey, deflate, no filter, no interlace
+        chunk(&mut png, b"IHDR", &ihdr);
+        chunk(
+            &mut png,
+            b"IDAT",
+            &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01],
+        );
+        chunk(&mut png, b"IEND", &[]);
+        png
+    }
+
+    #[test]
+    fn a_decompression_bomb_is_refused_from_its_declared_size() {
+        let dir = std::env::temp_dir().join(format!("scvd-bomb-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        for (w, h) in [(20_000, 20_000), (MAX_IMAGE_SIDE_PX + 1, 16), (16, 100_000)] {
+            let path = dir.join(format!("bomb-{w}x{h}.png"));
+            std::fs::write(&path, bomb(w, h)).expect("write");
+            let started = std::time::Instant::now();
+            let err = load_image(&path, "left").err().expect("refused");
+            let text = format!("{err:#}");
+            assert!(text.contains("too large to decode"), "{w}x{h}: {text}");
+            assert!(text.contains("left image"), "{text}");
+            assert!(started.elapsed() < Duration::from_secs(1), "{w}x{h}");
+        }
+        // Within the limits the same kind of file is an ordinary decode error, not a refusal.
+        let path = dir.join("small.png");
+        std::fs::write(&path, bomb(64, 64)).expect("write");
+        let text = format!("{:#}", load_image(&path, "right").err().expect("bad data"));
+        assert!(!text.contains("too large"), "{text}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

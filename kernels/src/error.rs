@@ -14,6 +14,12 @@ pub enum WeightsError {
         /// The underlying error.
         source: std::io::Error,
     },
+    /// The path names a directory (or something else that is not a file).
+    #[error("cannot read weights file: {path} is not a file (a directory?)")]
+    NotAFile {
+        /// The path.
+        path: PathBuf,
+    },
     /// The file is shorter than its header says.
     #[error(
         "weights file is truncated: {what} needs {expected} bytes, found {found} (file: {path})"

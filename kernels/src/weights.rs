@@ -253,6 +253,11 @@ impl Model {
             source,
         };
         let file = std::fs::File::open(path).map_err(io)?;
+        if !file.metadata().map_err(io)?.is_file() {
+            return Err(WeightsError::NotAFile {
+                path: path.to_owned(),
+            });
+        }
         // SAFETY: the mapping is read-only and private to this process; the documented contract
         // of `Model::load` is that the model file is not modified or truncated while mapped.
         let map = unsafe { Mmap::map(&file) }.map_err(io)?;
@@ -272,6 +277,11 @@ impl Model {
     /// Reads `path` into memory (a copy) and validates it.
     pub fn read(path: impl AsRef<Path>) -> Result<Self, WeightsError> {
         let path = path.as_ref();
+        if path.is_dir() {
+            return Err(WeightsError::NotAFile {
+                path: path.to_owned(),
+            });
+        }
         let bytes = std::fs::read(path).map_err(|source| WeightsError::Io {
             path: path.to_owned(),
             source,

@@ -63,6 +63,18 @@ fn missing_file_is_an_io_error() {
 }
 
 #[test]
+fn a_directory_is_named_as_not_a_file() {
+    let dir = std::env::temp_dir();
+    for err in [
+        Model::load(&dir).unwrap_err(),
+        Model::read(&dir).unwrap_err(),
+    ] {
+        assert!(matches!(err, WeightsError::NotAFile { .. }), "{err}");
+        assert!(err.to_string().contains("is not a file"), "{err}");
+    }
+}
+
+#[test]
 fn wrong_format_version_is_rejected() {
     let mut meta = metadata(&cfg(), "fast");
     meta.insert("format_version".into(), "2".into());
