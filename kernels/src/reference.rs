@@ -395,7 +395,15 @@ pub fn forward(
     let scale = tensor(model, "cost.log_scale")[0].exp();
     let (tc, td) = cost_topk(&fl, &fr, c.num_candidates(), c.top_k, scale);
     let (mut d, mut h) = match warm {
-        Some((d, h)) => (d.clone(), h.clone()),
+        // A warm start begins inside the searched range [0, Dq] (NaN as 0), docs/model.md.
+        Some((d, h)) => {
+            let dq = c.num_candidates() as f32;
+            (
+                d.clone()
+                    .map(|v| if v.is_nan() { 0.0 } else { v.clamp(0.0, dq) }),
+                h.clone(),
+            )
+        }
         None => (Map::zeros(1, fl.h, fl.w), hidden_init_cold),
     };
     let hidden_init = h.clone();
