@@ -8,8 +8,9 @@ runs every frame
 * ``cold8``: cold with 8 iterations (the reference);
 * ``warmK``: warm from the previous frame's state with K iterations, never reset (K = 1, 2, 3);
 * ``warm3+kf``: the daemon's policy with ``scvd serve``'s defaults: warm 3, and a keyframe
-  (warm and cold; the cold result kept) every 16 frames at first, the interval doubling up to 128
-  while the keyframe's mean |warm - cold| stays within 0.05 px and halving when it exceeds 0.1.
+  (warm and cold; the result the features support better kept) every 16 frames at first, the
+  interval doubling up to 128 while the keyframe's mean |warm - cold| stays within 0.05 px and
+  halving when it exceeds 0.1.
 
 and writes ``docs/warm_start.md`` with the plot ``docs/accuracy/long_sequences.png``::
 
@@ -60,11 +61,35 @@ class Policy:
         self.warm_frames = 0 if cold else self.warm_frames + 1
 
 
-def run(model, f, iters, state=None):
+def run(model, f, iters, state=None, features=False):
     kw = {} if state is None else {"init_disp": state[0], "init_hidden": state[1]}
     with torch.no_grad():
-        o = model(torch.from_numpy(f["left"][None]), torch.from_numpy(f["right"][None]), iters=iters, **kw)
-    return o["disp_full"][-1][0].numpy(), (o["disp"], o["hidden"])
+        o = model(torch.from_numpy(f["left"][None]), torch.from_numpy(f["right"][None]), iters=iters,
+                  return_internals=features, **kw)
+    out = o["disp_full"][-1][0].numpy(), (o["disp"], o["hidden"])
+    if features:
+        i = o["internals"]
+        return out + ((i["features.left"][0].permute(1, 2, 0).numpy(), i["features.right"][0].permute(1, 2, 0).numpy()),)
+    return out
+
+
+def support(feats, disp):
+    """The engine's ``Engine::support``: mean correlation of each quarter pixel's left feature
+    with the right feature at its disparity (linear between columns), matches outside left out."""
+    fl, fr = feats
+    h, w, _ = fl.shape
+    H, W = disp.shape
+    ys, xs = np.mgrid[0:h, 0:w]
+    d = disp[np.minimum(4 * ys, H - 1), np.minimum(4 * xs, W - 1)] / 4.0
+    xr = xs - d
+    ok = (xr >= 0) & (xr <= w - 1)
+    x0 = np.clip(np.floor(xr).astype(int), 0, w - 1)
+    x1 = np.minimum(x0 + 1, w - 1)
+    a = xr - x0
+    c0 = (fl * fr[ys, x0]).sum(-1)
+    c1 = (fl * fr[ys, x1]).sum(-1)
+    c = (1 - a) * c0 + a * c1
+    return float(c[ok].mean()) if ok.any() else 0.0
 
 
 def evaluate(model, frames, warm_ks=(1, 2, 3)):
@@ -88,11 +113,13 @@ def evaluate(model, frames, warm_ks=(1, 2, 3)):
             d, kf_state, its = cold, cold_state, its + 8
             pol.record(True)
         elif pol.keyframe_due():
-            w, _ = run(model, f, 3, kf_state)
+            w, w_state, feats = run(model, f, 3, kf_state, features=True)
             drift = float(np.abs(w - cold).mean())
-            d, kf_state, its = cold, cold_state, its + 11
+            keep_warm = support(feats, w) > support(feats, cold)
+            d, kf_state = (w, w_state) if keep_warm else (cold, cold_state)
+            its += 11
             pol.record(True, drift)
-            keyframes.append((i, drift))
+            keyframes.append((i, drift, bool(keep_warm)))
         else:
             d, kf_state = run(model, f, 3, kf_state)
             its += 3
@@ -147,7 +174,8 @@ def write(a, results, H, W, seconds):
              f"{a.frames} frames each at {H}x{W}, one camera model per sequence with fresh sensor noise on every frame. "
              "`warmK` runs K iterations from the previous frame's state on every frame after the first, with no reset; "
              "`warm3+kf` is `scvd serve`'s policy with its defaults (warm 3, keyframes from every 16 frames, "
-             "adaptive up to 128, drift limit 0.1 px). EPE in px over all pixels with ground truth.", ""]
+             "adaptive up to 128, drift limit 0.1 px; a keyframe keeps the result the features support better). "
+             "EPE in px over all pixels with ground truth.", ""]
     summary = {}
     for name, kinds in results.items():
         lines += [f"## `{name}`", "",
@@ -163,7 +191,8 @@ def write(a, results, H, W, seconds):
                 tail = " / ".join(f"{r['warm_vs_cold_px'][f'warm{k}'][-50:].mean():.3f}" for k in (1, 2, 3))
                 lines.append(f"| {kind}{'' if len(runs) == 1 else f' #{r_i}'} | "
                              + " | ".join(f"{means[m]:.3f}" for m in modes)
-                             + f" | {100 * rel[worst]:+.1f}% (frame {worst}) | {tail} | {len(r['keyframes'])} | "
+                             + f" | {100 * rel[worst]:+.1f}% (frame {worst}) | {tail} | {len(r['keyframes'])} "
+                             f"({sum(k[2] for k in r['keyframes'])} kept warm) | "
                              f"{r['iterations_per_frame']['warm3+kf']:.2f} |")
                 summary.setdefault(name, {})[kind] = {m: float(means[m]) for m in modes}
                 x = np.arange(len(r["cold8"]))

@@ -615,8 +615,10 @@ fn each_camera_of_a_stream_keeps_its_own_warm_state() {
     // Two sizes: one shared state would be reset by every switch (size changed).
     let mut a = Client::connect(&node, "s", 96, 64);
     let mut b = Client::connect(&node, "s", 64, 48);
+    // Sequences of their own: `answers` carries every camera's answers.
     for i in 0..4 {
-        let (ha, hb) = (a.round_trip(i, |_| {}), b.round_trip(i, |_| {}));
+        let (ha, hb) = (a.round_trip(i, |_| {}), b.round_trip(1000 + i, |_| {}));
+        assert_eq!((ha.width, hb.width), (96, 64));
         let want = if i == 0 {
             (StartKind::Cold, ResetReason::FirstFrame)
         } else {
