@@ -601,9 +601,19 @@ struct Scratch {
     mask: Vec<f32>,
 }
 
+/// Makes `v` `n` zeros; gives memory back when it holds more than eight times that (a frame
+/// size change to a much smaller one: the arena follows the current size instead of the largest
+/// ever, while cameras alternating between sizes within 8x in pixels reuse it).
 fn resize(v: &mut Vec<f32>, n: usize) {
     v.clear();
     v.resize(n, 0.0);
+    shrink_if_oversized(v);
+}
+
+fn shrink_if_oversized<T>(v: &mut Vec<T>) {
+    if v.capacity() > 8 * v.len() + 1024 {
+        v.shrink_to_fit();
+    }
 }
 
 /// Geometry of one frame size.
@@ -954,6 +964,10 @@ impl Engine {
         up_out.resize(up_w * up_h, 0.0);
         let up_rows = &mut self.up_rows;
         up_rows.resize(l_stride.max(r_stride) * height, 0);
+        shrink_if_oversized(&mut up_left);
+        shrink_if_oversized(&mut up_right);
+        shrink_if_oversized(&mut up_out);
+        shrink_if_oversized(up_rows);
         let (src_band, band) = (
             band_rows(height, self.threads),
             band_rows(up_h, self.threads),

@@ -838,3 +838,37 @@ fn the_match_check_tells_exchanged_views_with_the_shipped_weights() {
     assert!(straight.negative_fraction < 0.2, "{straight:?}");
     assert!(swapped.negative_fraction > 0.5, "{swapped:?}");
 }
+
+#[test]
+fn a_large_frame_gives_its_memory_back_at_the_next_size() {
+    let model = model(&ModelConfig::FAST);
+    for scale in [InputScale::ONE, "1.25".parse().unwrap()] {
+        let options = || EngineOptions {
+            threads: 1,
+            input_scale: scale,
+            ..Default::default()
+        };
+        let run = |e: &mut Engine, w: usize, h: usize| {
+            let (l, r) = synthetic_pair(w, h, 2, 1);
+            let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+            let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+            let mut out = vec![0.0; w * h];
+            let request = InferRequest {
+                capture: Capture::None,
+                ..req(1, WarmStart::Cold)
+            };
+            e.infer(left, right, &request, &mut out).unwrap();
+            e.scratch_bytes()
+        };
+        let mut fresh = Engine::new(model.clone(), options()).unwrap();
+        let small = run(&mut fresh, 64, 48);
+        let mut e = Engine::new(model.clone(), options()).unwrap();
+        let large = run(&mut e, 640, 480);
+        let after = run(&mut e, 64, 48);
+        assert!(large > 20 * small, "x{scale}: {large} vs {small}");
+        assert!(
+            after <= 2 * small + 64 * 1024,
+            "x{scale}: {after} bytes kept after a large frame, {small} fresh"
+        );
+    }
+}
