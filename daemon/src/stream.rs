@@ -1106,6 +1106,9 @@ impl Worker {
                 // frames).
                 let mut warm_out = std::mem::take(&mut self.keyframe_warm);
                 warm_out.resize(out.len(), 0.0);
+                if warm_out.capacity() > 8 * warm_out.len() + 1024 {
+                    warm_out.shrink_to_fit(); // after a much larger frame
+                }
                 let result = (|| {
                     let warm = run(&mut self.engine, true, &mut warm_out)?;
                     let warm_support = self.engine.support(&warm_out, width, height);
