@@ -653,7 +653,10 @@ def main(argv=None):
     L.append(f"## Held-out sequences ({args.n_seqs} x {args.seq_len} frames, 128x256, ~1.5 px/frame motion, "
              "10% scene cuts)\n")
     L.append("Frames after a reset only (the first frame and frames right after a cut are cold in every "
-             "mode). Warm `k`: `k` iterations from the previous frame's `(D, hidden)`.\n")
+             "mode). Warm `k`: `k` iterations from the previous frame's `(D, hidden)`. These sequences are "
+             "short; the warm start over 300-frame 3D sequences (static, pans, moving objects, lighting), "
+             "with the daemon's keyframes, is in [warm_start.md](warm_start.md) "
+             "(`training/long_sequences.py`).\n")
     L.append("| method | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) | D1 (%) | EPE vs cold 8 |")
     L.append("|---|---|---|---|---|---|---|")
     L.append(fmt_row("StereoSGBM", seq_res["sgbm"]["sgbm"], ("",)))

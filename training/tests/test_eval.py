@@ -77,3 +77,24 @@ def test_serving_scale_rule_takes_the_best_motorcycle_epe_within_budget_and_synt
                               {("accurate", sc): t for (_, sc), t in times.items()})
     assert pick == 1.5
     assert ev.preset_of(ev.PRESETS["fast"]) == "fast"
+
+
+def test_long_sequence_policy_keyframes_as_the_daemon_does():
+    # daemon/src/warm.rs keyframes_bound_the_age_and_their_interval_follows_the_drift
+    import long_sequences as ls
+    pol = ls.Policy(kmin=4, kmax=16, limit=0.1)
+    pol.record(True)   # the first (cold) frame
+    keyframes = []
+    for i in range(1, 60):
+        if pol.keyframe_due():
+            keyframes.append(i)
+            pol.record(True, 0.01)
+        else:
+            pol.record(False)
+    assert keyframes == [4, 12, 28, 44]
+    for _ in range(40):
+        if pol.keyframe_due():
+            pol.record(True, 0.5)
+        else:
+            pol.record(False)
+    assert pol.interval == 4
