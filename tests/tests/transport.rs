@@ -674,6 +674,64 @@ fn exchanged_views_are_answered_with_a_warning_and_serving_goes_on() {
 }
 
 #[test]
+fn an_invalid_frame_echoes_its_size_counts_as_invalid_and_leaves_the_warm_start_alone() {
+    let domain = Domain::new("invalid-echo");
+    let _daemon = daemon(
+        &domain,
+        &["s"],
+        &["--warm-max-pause-ms", "60000", "--divergence-factor", "1e9"],
+    );
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 96, 64);
+    assert_eq!(
+        client.round_trip(0, |_| {}).start_kind(),
+        Some(StartKind::Cold)
+    );
+    // An unknown flag bit (code 8): answered invalid with the frame's own width and height.
+    let bad = client.round_trip(1, |h| h.flags |= 1 << 7);
+    assert_eq!(bad.answer_status(), Some(AnswerStatus::InvalidFrame));
+    assert_eq!((bad.error_code, bad.width, bad.height), (8, 96, 64));
+    // It never reached the engine: the next frame is warm, not "previous failed".
+    let next = client.round_trip(2, |_| {});
+    assert_eq!(
+        (next.start_kind(), next.reset()),
+        (Some(StartKind::Warm), Some(ResetReason::None))
+    );
+    let status = status_until(&node, "s", |s| s.frames_taken >= 3);
+    assert_eq!(
+        (
+            status.frames_invalid,
+            status.frames_failed,
+            status.frames_ok
+        ),
+        (1, 0, 2)
+    );
+    assert_eq!(status.last_sequence, 2);
+    // Latencies cover one status period: with no frames they read 0.
+    let idle = status_until(&node, "s", |s| s.latency_p50_nanos == 0);
+    assert_eq!((idle.compute_p50_nanos, idle.handoff_p50_nanos), (0, 0));
+}
+
+#[test]
+fn a_camera_needs_a_slice_length_for_its_pairs() {
+    // docs/protocol.md, "Sending a frame": iceoryx2's default maximum slice length is one
+    // element, so a publisher that sets neither it nor a growing strategy cannot loan a pair.
+    let domain = Domain::new("slice-len");
+    let _daemon = daemon(&domain, &["s"], &[]);
+    let node = domain.node("test");
+    let _client = Client::connect(&node, "s", 96, 64);
+    let service =
+        scv_client::ipc::frames_service(&node, &stream("s"), scv_client::ipc::Open::Existing)
+            .expect("frames service");
+    let publisher = service.publisher_builder().create().expect("publisher");
+    let err = publisher
+        .loan_slice_uninit(2 * 96 * 64 * 3)
+        .err()
+        .expect("a default publisher cannot loan a pair");
+    assert!(format!("{err:?}").contains("ExceedsMaxLoanSize"), "{err:?}");
+}
+
+#[test]
 fn a_diverged_warm_start_is_recomputed_cold() {
     let domain = Domain::new("diverge");
     // Factor 0: every warm result counts as diverged.
