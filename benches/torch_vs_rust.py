@@ -30,15 +30,16 @@ from scv.model import area_downsample_disparity, resize_u8, scaled_len  # noqa: 
 
 
 def synthetic_pair(width: int, height: int, shift: int, seed: int = 0):
-    """A smooth random texture; the right view is the left shifted by `shift` px."""
+    """A smooth random texture; true disparity `shift` px everywhere (the right view's pixel
+    `x - shift` shows what the left view's pixel `x` shows)."""
     rng = np.random.default_rng(seed)
     tex = rng.random((height, width + shift + 16, 3)).astype(np.float32)
     k = np.ones(5, np.float32) / 5
     for axis in (0, 1):
         tex = np.apply_along_axis(lambda v: np.convolve(v, k, mode="same"), axis, tex)
     tex = (255 * (tex - tex.min()) / (tex.max() - tex.min())).astype(np.uint8)
-    left = np.ascontiguousarray(tex[:, shift + 8:shift + 8 + width])
-    right = np.ascontiguousarray(tex[:, 8:8 + width])
+    left = np.ascontiguousarray(tex[:, 8:8 + width])
+    right = np.ascontiguousarray(tex[:, shift + 8:shift + 8 + width])
     return left, right
 
 
