@@ -453,7 +453,7 @@ impl RunningStream {
             highest_sequence_by_camera: HashMap::new(),
             telemetry: config.telemetry.clone(),
             waiter: Waiter::new(config.spin),
-            carried: None,
+            carried: HashMap::new(),
         };
         let worker = Worker {
             config: config.clone(),
@@ -590,10 +590,11 @@ struct Receiver {
     telemetry: Option<crate::telemetry::TelemetryHandle>,
     /// Sleeps on the frames event, spinning around predicted arrivals.
     waiter: Waiter,
-    /// What a waiting frame released before a newer one was received (its
-    /// `max_sequence_step` and `new_camera`): the next valid frame taken
-    /// inherits it, as it would have by replacing that frame in the slot.
-    carried: Option<(u64, bool)>,
+    /// What waiting frames released before newer ones were received knew (their
+    /// `max_sequence_step` and `new_camera`), per camera: the camera's next valid frame taken
+    /// inherits it, as it would have by replacing that frame in the slot. Another camera's
+    /// frames never do (each camera has its own warm state).
+    carried: HashMap<u128, (u64, bool)>,
 }
 
 impl Receiver {
@@ -752,7 +753,7 @@ impl Receiver {
             }
         };
         self.last_sequence_by_camera.insert(camera, header.sequence);
-        let (carried_step, carried_new_camera) = self.carried.take().unwrap_or((0, false));
+        let (carried_step, carried_new_camera) = self.carried.remove(&camera).unwrap_or((0, false));
         let taken = Taken {
             sample,
             geometry,
@@ -766,7 +767,7 @@ impl Receiver {
         let replaced = match self.slot.state.lock() {
             Ok(mut state) => {
                 let mut taken = taken;
-                if let Some(old) = &state.pending {
+                if let Some(old) = state.pending.as_ref().filter(|old| old.camera == camera) {
                     taken.max_sequence_step = taken.max_sequence_step.max(old.max_sequence_step);
                     taken.new_camera |= old.new_camera;
                 }
@@ -776,18 +777,28 @@ impl Receiver {
         };
         self.slot.ready.notify_one();
         if let Some(old) = replaced {
+            if old.camera != camera {
+                self.carry(&old);
+            }
             self.answer_dropped(old, "replaced by a newer frame (newest wins)");
         }
     }
 
-    /// Remembers what a waiting frame dropped without a successor in the slot
-    /// knew of the stream's sequence, for the next frame taken.
+    /// Remembers what a waiting frame dropped without a successor of its own camera in the
+    /// slot knew of that camera's sequence, for the camera's next frame taken.
     fn carry(&mut self, taken: &Taken) {
-        let (step, new_camera) = self.carried.unwrap_or((0, false));
-        self.carried = Some((
-            step.max(taken.max_sequence_step),
-            new_camera || taken.new_camera,
-        ));
+        let (step, new_camera) = self
+            .carried
+            .get(&taken.camera)
+            .copied()
+            .unwrap_or((0, false));
+        self.carried.insert(
+            taken.camera,
+            (
+                step.max(taken.max_sequence_step),
+                new_camera || taken.new_camera,
+            ),
+        );
     }
 
     fn answer_dropped(&self, taken: Taken, why: &str) {
@@ -1047,10 +1058,7 @@ impl Worker {
                 let scale = self.engine.input_scale();
                 s.width == scale.scaled_len(width) && s.height == scale.scaled_len(height)
             });
-        if plan != Plan::Cold(ResetReason::WarmDisabled)
-            && !matches!(plan, Plan::Cold(_))
-            && !state_fits
-        {
+        if !matches!(plan, Plan::Cold(_)) && !state_fits {
             plan = Plan::Cold(ResetReason::FirstFrame);
         }
         let warm_source = if engine_has_state {
