@@ -195,6 +195,16 @@ pub enum StreamError {
         /// The failure.
         source: IpcError,
     },
+    /// Another live daemon serves the stream.
+    #[error(
+        "stream {stream} is already served by scvd pid {pid} (one daemon per stream and domain)"
+    )]
+    AlreadyServed {
+        /// The stream.
+        stream: String,
+        /// The serving daemon's process id (from its status).
+        pid: u32,
+    },
     /// The engine could not be built.
     #[error("stream {stream}: cannot build the engine: {source}")]
     Engine {
@@ -559,6 +569,13 @@ fn create_frame_subscriber(
     loop {
         match frames.subscriber_builder().create() {
             Ok(subscriber) => return Ok(subscriber),
+            Err(_) if attempts == 0 && serving_daemon(node, name).is_some() => {
+                let pid = serving_daemon(node, name).unwrap_or(0);
+                return Err(StreamError::AlreadyServed {
+                    stream: name.to_string(),
+                    pid,
+                });
+            }
             Err(err) if attempts < 50 => {
                 attempts += 1;
                 let _ = err;
@@ -571,6 +588,14 @@ fn create_frame_subscriber(
             }
         }
     }
+}
+
+/// The pid of another live daemon whose status the stream's status service holds, if any.
+fn serving_daemon(node: &Node<Ipc>, name: &StreamName) -> Option<u32> {
+    let status = ipc::read_status(node, name, Duration::from_millis(300)).ok()??;
+    let pid = status.daemon_pid;
+    let alive = std::path::Path::new(&format!("/proc/{pid}")).exists();
+    (pid != 0 && pid != std::process::id() && alive).then_some(pid)
 }
 
 struct Receiver {

@@ -732,6 +732,35 @@ fn a_camera_needs_a_slice_length_for_its_pairs() {
 }
 
 #[test]
+fn a_second_daemon_on_a_served_stream_names_the_first() {
+    let domain = Domain::new("second");
+    let first = daemon(&domain, &["s"], &[]);
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 96, 64);
+    assert_eq!(
+        client.round_trip(0, |_| {}).answer_status(),
+        Some(AnswerStatus::Ok)
+    );
+    status_until(&node, "s", |s| s.daemon_pid == first.pid());
+    let mut second = daemon(&domain, &["s"], &[]);
+    let exit = second.wait_exit(LONG).expect("the second daemon exits");
+    assert!(!exit.success());
+    let err = second.stderr();
+    assert!(
+        err.contains(&format!(
+            "stream s is already served by scvd pid {}",
+            first.pid()
+        )),
+        "{err}"
+    );
+    // The first one serves on.
+    assert_eq!(
+        client.round_trip(1, |_| {}).answer_status(),
+        Some(AnswerStatus::Ok)
+    );
+}
+
+#[test]
 fn a_diverged_warm_start_is_recomputed_cold() {
     let domain = Domain::new("diverge");
     // Factor 0: every warm result counts as diverged.
