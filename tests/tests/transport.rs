@@ -860,6 +860,43 @@ fn daemon_killed_and_restarted_clients_resume_by_themselves() {
 }
 
 #[test]
+fn a_signal_during_start_up_stops_the_daemon_cleanly() {
+    // Mid start-up (the first line printed: the model is loaded, no stream yet) and right
+    // after the "serving" line (before the daemon's first wait).
+    for (delay_ms, after) in [(0, "network input scale"), (0, "serving"), (2, "serving")] {
+        let domain = Domain::new("early");
+        let mut daemon = daemon(&domain, &["s"], &[]);
+        assert!(
+            wait_for(LONG, || daemon.stderr().contains(after)),
+            "no {after:?} line: {}",
+            daemon.stderr()
+        );
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        daemon.signal("TERM");
+        let exit = daemon.wait_exit(LONG).expect("daemon did not exit");
+        // Killed by the signal before its handler existed, it would have no exit code.
+        assert!(
+            exit.success(),
+            "after {after:?}: {exit:?}: {}",
+            daemon.stderr()
+        );
+        let left: Vec<String> = std::fs::read_dir("/dev/shm")
+            .map(|d| {
+                d.flatten()
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    // (the domain's global management segment outlives every node)
+                    .filter(|n| n.contains(&domain.name) && !n.ends_with("global_mgmt"))
+                    .collect()
+            })
+            .unwrap_or_default();
+        assert!(
+            left.is_empty(),
+            "after {after:?}: left in /dev/shm: {left:?}"
+        );
+    }
+}
+
+#[test]
 fn sigterm_finishes_the_frame_in_flight_and_exits_zero() {
     for signal in ["TERM", "INT"] {
         let domain = Domain::new("sigterm");
