@@ -558,9 +558,15 @@ pub struct Camera<S: Service> {
     publisher: Publisher<S, [u8], FrameHeader>,
     notifier: Notifier<S>,
     next_sequence: u64,
+    /// When dead nodes of the frames service were last looked for.
+    last_dead_node_check: Instant,
     _frames: PubSubService<S, [u8], FrameHeader>,
     _event: EventService<S>,
 }
+
+/// How often [`Camera::send`] looks for dead nodes on the frames service: the port a killed
+/// daemon left is removed within this time, so `send` reports 0 receivers for it.
+pub const DEAD_NODE_CHECK_PERIOD: Duration = Duration::from_millis(50);
 
 impl<S: Service> Debug for Camera<S> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -576,7 +582,8 @@ impl<S: Service> Debug for Camera<S> {
 pub struct Sent {
     /// The frame's sequence number.
     pub sequence: u64,
-    /// Subscribers (daemons) the sample reached; 0 while no daemon runs.
+    /// Subscribers (daemons) the sample reached; 0 while no daemon runs, and at the latest
+    /// [`DEAD_NODE_CHECK_PERIOD`] after a daemon was killed.
     pub receivers: usize,
     /// When it was sent (`CLOCK_MONOTONIC` ns).
     pub send_time_nanos: u64,
@@ -695,6 +702,7 @@ impl<S: Service> Camera<S> {
             publisher,
             notifier,
             next_sequence: 0,
+            last_dead_node_check: Instant::now(),
             _frames: frames,
             _event: event,
         })
@@ -788,6 +796,13 @@ impl<S: Service> Camera<S> {
         header.capture_time_nanos = capture_time_nanos;
         header.send_time_nanos = send_time_nanos;
         let sequence = header.sequence;
+        if self.last_dead_node_check.elapsed() >= DEAD_NODE_CHECK_PERIOD {
+            // A SIGKILLed daemon's subscriber port stays until someone removes it; until then
+            // `send` would count it as a receiver of frames nobody will answer.
+            use iceoryx2::service::port_factory::PortFactory as _;
+            self._frames.try_cleanup_dead_nodes();
+            self.last_dead_node_check = Instant::now();
+        }
         let receivers = frame.sample.send().map_err(|e| IpcError::Send {
             service: self.service_name.clone(),
             details: format!("{e:?}"),

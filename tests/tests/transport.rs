@@ -860,6 +860,44 @@ fn daemon_killed_and_restarted_clients_resume_by_themselves() {
 }
 
 #[test]
+fn frames_sent_to_a_killed_daemon_reach_nobody() {
+    let domain = Domain::new("deadport");
+    let mut first = daemon(&domain, &["s"], &[]);
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 96, 64);
+    assert_eq!(
+        client.round_trip(0, |_| {}).answer_status(),
+        Some(AnswerStatus::Ok)
+    );
+    first.kill9();
+    first.wait_exit(LONG);
+    // Within the camera's dead-node check period (50 ms) sends report no receiver.
+    let killed = std::time::Instant::now();
+    let mut seq = 1;
+    let zero_after = loop {
+        let sent = client.send_tracked(seq, |_| {});
+        seq += 1;
+        if sent.receivers == 0 {
+            break killed.elapsed();
+        }
+        assert!(
+            killed.elapsed() < Duration::from_secs(2),
+            "still {} receivers",
+            sent.receivers
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    assert!(zero_after < Duration::from_millis(500), "{zero_after:?}");
+    // A new daemon receives and answers them again.
+    let _second = daemon(&domain, &["s"], &[]);
+    assert!(client.camera.wait_for_daemon(LONG));
+    assert_eq!(
+        client.round_trip(1000, |_| {}).answer_status(),
+        Some(AnswerStatus::Ok)
+    );
+}
+
+#[test]
 fn a_signal_during_start_up_stops_the_daemon_cleanly() {
     // Mid start-up (the first line printed: the model is loaded, no stream yet) and right
     // after the "serving" line (before the daemon's first wait).
