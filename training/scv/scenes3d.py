@@ -646,8 +646,8 @@ def render_long_sequence(seed: int, kind: str, n_frames: int, height: int = 128,
     """Yields ``n_frames`` frames of one held-out camera sequence of ``kind``:
 
     * ``static``: a camera on a tripod (only the sensor noise changes);
-    * ``slow-pan`` / ``fast-pan``: the camera turns about its vertical axis at about 0.3 / 2 px
-      of image motion per frame, back and forth, and drifts sideways slowly;
+    * ``slow-pan`` / ``fast-pan``: the camera turns about its vertical axis, back and forth,
+      at up to about 0.3 / 2 px of image motion per frame;
     * ``moving-objects``: a static camera, a third of the objects moving 0.3-1.5 px per frame;
     * ``lighting``: a static camera under a light that moves and an exposure that swings by up
       to 2x over the sequence.
@@ -677,14 +677,12 @@ def render_long_sequence(seed: int, kind: str, n_frames: int, height: int = 128,
         # pan: angle oscillates with amplitude so that the speed at the centre is pan_px px/frame
         amp = pan_px * period / (2 * math.pi) / f
         angle = amp * math.sin(2 * math.pi * i / period)
-        shift = np.array([0.02 * pan_px * i * 0.0, 0.0, 0.0])
-        R, t = _ry(angle), shift
+        R, t = _ry(angle), np.zeros(3)
         s_i = _moved(sc, R, t, movers, i)
         exposure = 1.0
         if kind == "lighting":
             ph = 2 * math.pi * i / period
             s_i.light = light0 + np.array([math.cos(ph), 0.5 * math.sin(ph), 0.0]) * np.linalg.norm(light0)
             exposure = 2.0 ** math.sin(ph)
-        # keep everything within the range: a frame whose nearest vertex passes it is clipped
         yield render_scene(s_i, rng, supersample=supersample, camera=cam, max_disp=max_disp,
                            exposure_scale=exposure, background=bg)
