@@ -145,6 +145,11 @@ pub struct Summary {
     pub epe_px: Vec<f64>,
     /// Warm ok frames.
     pub warm: u64,
+    /// Ok frames whose answer carried a warning (`error_code` 201, 202: the views look
+    /// exchanged, one view shows no texture), and the last warning's message.
+    pub warned: u64,
+    /// The last warning's message.
+    pub last_warning: Option<String>,
 }
 
 impl Summary {
@@ -181,10 +186,17 @@ impl Summary {
                 self.epe_px.len()
             )
         };
+        let warnings = match &self.last_warning {
+            Some(message) => format!(
+                "\n{} ok answers carried a warning, the last: {message}",
+                self.warned
+            ),
+            None => String::new(),
+        };
         format!(
             "frames sent {} (to no daemon: {}), answered ok {} (warm {}), dropped {}, invalid {}, failed {}, overwritten in the queue {}, unanswered {}\n\
              latency capture->disparity p50 {} p99 {}; compute p50 {}; latency minus compute p50 {} p99 {}\n\
-             EPE {}",
+             EPE {}{}",
             self.sent,
             self.sent_unreceived,
             self.ok,
@@ -199,7 +211,8 @@ impl Summary {
             p(&self.compute_nanos, 50.0),
             pu(&self.overhead_nanos, 50.0),
             pu(&self.overhead_nanos, 99.0),
-            epe
+            epe,
+            warnings
         )
     }
 }
@@ -314,6 +327,10 @@ pub fn run_session<S: Service>(
                     if header.start == crate::protocol::StartKind::Warm as u32 {
                         summary.warm += 1;
                     }
+                    if header.error_code != 0 {
+                        summary.warned += 1;
+                        summary.last_warning = Some(header.message_text());
+                    }
                 }
                 Some(AnswerStatus::Dropped) => summary.dropped += 1,
                 Some(AnswerStatus::InvalidFrame) => summary.invalid += 1,
@@ -402,6 +419,23 @@ fn camera_first_sequence<S: Service>(camera: &Camera<S>, sent: u64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_summary_counts_and_shows_warnings() {
+        let quiet = Summary::default().render();
+        assert!(!quiet.contains("warning"), "{quiet}");
+        let s = Summary {
+            ok: 3,
+            warned: 2,
+            last_warning: Some("no consistent match: left and right look exchanged".into()),
+            ..Summary::default()
+        };
+        let text = s.render();
+        assert!(
+            text.contains("2 ok answers carried a warning, the last: no consistent match"),
+            "{text}"
+        );
+    }
 
     fn sent(sequence: u64) -> Sent {
         Sent {
