@@ -56,7 +56,8 @@ impl Default for WarmConfig {
 #[derive(Debug, Clone, clap::Args)]
 pub struct KeyframeArgs {
     /// Frames between two keyframes at first and at least: a keyframe is computed warm and
-    /// cold, publishes the cold result and measures the warm start's drift (mean |warm - cold|).
+    /// cold, publishes the result the frame's features support better and measures the warm
+    /// start's drift (mean |warm - cold|).
     #[arg(long, value_name = "FRAMES", default_value_t = 16)]
     pub warm_keyframe_min: u32,
     /// Frames between two keyframes at most: the interval doubles while the drift stays
