@@ -88,10 +88,6 @@ pub struct Counters {
     warm: AtomicU64,
     cold: AtomicU64,
     unseen: AtomicU64,
-    /// Keyframes computed (counted among the cold frames too).
-    pub keyframes: AtomicU64,
-    /// Ok answers that carried a match warning.
-    pub suspect: AtomicU64,
     last_sequence: AtomicU64,
     window: Mutex<Window>,
     /// The previous period's window, swapped in by [`Counters::snapshot`] so that neither
@@ -569,14 +565,15 @@ fn create_frame_subscriber(
     loop {
         match frames.subscriber_builder().create() {
             Ok(subscriber) => return Ok(subscriber),
-            Err(_) if attempts == 0 && serving_daemon(node, name).is_some() => {
-                let pid = serving_daemon(node, name).unwrap_or(0);
-                return Err(StreamError::AlreadyServed {
-                    stream: name.to_string(),
-                    pid,
-                });
-            }
             Err(err) if attempts < 50 => {
+                if attempts == 0
+                    && let Some(pid) = serving_daemon(node, name)
+                {
+                    return Err(StreamError::AlreadyServed {
+                        stream: name.to_string(),
+                        pid,
+                    });
+                }
                 attempts += 1;
                 let _ = err;
                 node.blocking_cleanup_dead_nodes(Duration::from_millis(100));
@@ -1226,12 +1223,6 @@ impl Worker {
                 total: None,
                 calibration: None,
             });
-        }
-        if warning.is_some() {
-            self.counters.suspect.fetch_add(1, Ordering::Relaxed);
-        }
-        if plan == Plan::Keyframe {
-            self.counters.keyframes.fetch_add(1, Ordering::Relaxed);
         }
         Ok(Computed {
             start,

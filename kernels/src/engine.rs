@@ -647,6 +647,9 @@ impl Geom {
     }
 }
 
+/// Left and right features of the last frame, `h`, `w`, channels.
+type LastFeatures<'a> = (&'a [f32], &'a [f32], usize, usize, usize);
+
 /// One inference engine (one per stream): owns the packed weights, scratch, state and pool.
 pub struct Engine {
     model: Arc<Model>,
@@ -815,6 +818,21 @@ impl Engine {
     /// `step`-th quarter-grid row and column; `None` before the first frame. Costs about
     /// `2 x candidates x feature channels` multiply-adds per sampled pixel, on the calling thread.
     pub fn match_check(&self, step: usize) -> Option<MatchCheck> {
+        let (left, right, h, w, f) = self.last_features()?;
+        Some(check_matches(
+            left,
+            right,
+            h,
+            w,
+            f,
+            self.cfg.num_candidates(),
+            step,
+        ))
+    }
+
+    /// The last frame's left and right features (`[h, w, channels]`) with `h`, `w`, `channels`;
+    /// `None` before a frame.
+    fn last_features(&self) -> Option<LastFeatures<'_>> {
         if !self.state_valid {
             return None;
         }
@@ -825,17 +843,12 @@ impl Engine {
             self.cfg.feature_channels,
         );
         let s = &self.scratch;
-        if s.feat_l.len() < h * w * f || s.feat_r.len() < h * w * f {
-            return None;
-        }
-        Some(check_matches(
-            &s.feat_l,
-            &s.feat_r,
+        (s.feat_l.len() >= h * w * f && s.feat_r.len() >= h * w * f).then_some((
+            &s.feat_l[..],
+            &s.feat_r[..],
             h,
             w,
             f,
-            self.cfg.num_candidates(),
-            step,
         ))
     }
 
@@ -844,19 +857,11 @@ impl Engine {
     /// ([`crate::match_check::support`]); `None` before a frame or for a map of another size.
     /// Of two estimates of the same frame, the higher one agrees better with the images.
     pub fn support(&self, disparity: &[f32], width: usize, height: usize) -> Option<f32> {
-        if !self.state_valid || disparity.len() != width * height || width == 0 || height == 0 {
+        if disparity.len() != width * height || width == 0 || height == 0 {
             return None;
         }
+        let (left, right, h, w, f) = self.last_features()?;
         let st = &self.state;
-        let (h, w, f) = (
-            st.quarter_height,
-            st.quarter_width,
-            self.cfg.feature_channels,
-        );
-        let s = &self.scratch;
-        if s.feat_l.len() < h * w * f || s.feat_r.len() < h * w * f {
-            return None;
-        }
         // Quarter pixel (y, x) sits on the network grid's pixel (4y, 4x); the map is on the input
         // grid, `factor` times smaller, in input pixels.
         let factor = st.width as f32 / width as f32;
@@ -865,9 +870,7 @@ impl Engine {
             let yi = ((4 * y) as f32 / factor).round() as usize;
             disparity[yi.min(height - 1) * width + xi.min(width - 1)] * factor / 4.0
         };
-        Some(crate::match_check::support(
-            &s.feat_l, &s.feat_r, h, w, f, at,
-        ))
+        Some(crate::match_check::support(left, right, h, w, f, at))
     }
 
     /// Internals of the last frame, when it was run with a [`Capture`] other than `None`.
