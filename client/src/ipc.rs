@@ -298,10 +298,6 @@ macro_rules! open_pubsub {
     }};
 }
 
-fn alignment_64() -> Alignment {
-    Alignment::ALIGN_64
-}
-
 fn open_event<S: Service>(
     node: &Node<S>,
     name: &str,
@@ -337,6 +333,11 @@ fn open_event<S: Service>(
 }
 
 /// `scv/<stream>/frames` (publish-subscribe `[u8]` + [`FrameHeader`]).
+///
+/// Frame and disparity payloads keep their element's own alignment (1 for `u8`, 4 for `f32`):
+/// iceoryx2 0.10 pads every element of a slice to the payload alignment, so asking for 64 would
+/// make each segment 64 (or 16) times the size of its pixels. A client must not ask for more
+/// than the element's own alignment, or the open fails with `IncompatibleTypes`.
 pub fn frames_service<S: Service>(
     node: &Node<S>,
     stream: &StreamName,
@@ -360,7 +361,6 @@ pub fn frames_service<S: Service>(
                 .subscriber_max_borrowed_samples(FRAME_BORROWS)
                 .history_size(0)
                 .enable_safe_overflow(true)
-                .payload_alignment(alignment_64())
         }
     )
 }
@@ -403,7 +403,6 @@ pub fn disparity_service<S: Service>(
                 .subscriber_max_borrowed_samples(DISPARITY_BORROWS)
                 .history_size(0)
                 .enable_safe_overflow(true)
-                .payload_alignment(alignment_64())
         }
     )
 }

@@ -10,6 +10,8 @@
 //! - [`ipc`]: iceoryx2 domains, the services of a stream with their QoS, a
 //!   [`ipc::Camera`] that writes pixels straight into loaned shared memory,
 //!   and a [`ipc::StreamSubscriber`] that reads disparity in place.
+//! - [`mapped`]: where the memory mapped after an address ends (the bound a received
+//!   sample's claimed length is checked against).
 //! - [`synthetic`]: a deterministic moving stereo scene with exact ground truth.
 //! - [`pfm`], [`images`]: file formats for `scv send` and `scv stream`.
 //! - [`clock`]: the protocol clock (`CLOCK_MONOTONIC` nanoseconds).
@@ -19,6 +21,7 @@
 pub mod clock;
 pub mod images;
 pub mod ipc;
+pub mod mapped;
 pub mod pfm;
 pub mod protocol;
 pub mod session;

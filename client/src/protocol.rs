@@ -750,6 +750,17 @@ pub enum FrameError {
         /// The service's stream.
         expected: String,
     },
+    /// The sample's claimed length runs past the shared memory mapped for it: the length field
+    /// the sender wrote into its segment does not match the memory it loaned.
+    #[error(
+        "the sample claims {claimed_bytes} payload bytes but only {mapped_bytes} bytes of shared memory are mapped from its start (a forged or corrupt sample length)"
+    )]
+    OutsideMapping {
+        /// Payload bytes the sample's length field claims.
+        claimed_bytes: u64,
+        /// Bytes mapped from the payload's start to the end of its mapping.
+        mapped_bytes: u64,
+    },
     /// The sequence number did not increase.
     #[error(
         "sequence {sequence} does not follow the previous frame's {previous} (sequence went backwards)"
@@ -776,6 +787,7 @@ impl FrameError {
             Self::UnknownFlags { .. } => 8,
             Self::WrongStream { .. } => 9,
             Self::SequenceBackwards { .. } => 10,
+            Self::OutsideMapping { .. } => 11,
         }
     }
 }

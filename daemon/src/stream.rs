@@ -31,6 +31,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use scv_client::clock::monotonic_nanos;
 use scv_client::ipc::{self, IpcError, Open, StreamQos};
+use scv_client::mapped::Mappings;
 use scv_client::protocol::{
     AnswerStatus, DisparityHeader, ENGINE_ERROR_CODE, EVENT_ANSWER_READY, EVENT_SHUTDOWN,
     FLAG_RESET_WARM_START, FrameError, FrameGeometry, FrameHeader, FrameLimits, PixelFormat,
@@ -208,6 +209,14 @@ pub enum StreamError {
         stream: String,
         /// The failure.
         source: scv_kernels::EngineError,
+    },
+    /// The mapping table every frame is checked against cannot be read.
+    #[error("stream {stream}: {source}")]
+    Mappings {
+        /// The stream.
+        stream: String,
+        /// The failure.
+        source: scv_client::mapped::MappingsError,
     },
     /// A thread could not be started.
     #[error("stream {stream}: cannot start thread {thread}: {source}")]
@@ -460,6 +469,10 @@ impl RunningStream {
             telemetry: config.telemetry.clone(),
             waiter: Waiter::new(config.spin),
             carried: HashMap::new(),
+            mappings: Mappings::open().map_err(|source| StreamError::Mappings {
+                stream: name.to_string(),
+                source,
+            })?,
         };
         let worker = Worker {
             config: config.clone(),
@@ -617,6 +630,8 @@ struct Receiver {
     /// inherits it, as it would have by replacing that frame in the slot. Another camera's
     /// frames never do (each camera has its own warm state).
     carried: HashMap<u128, (u64, bool)>,
+    /// The process's mapping table: the bound every frame is checked against.
+    mappings: Mappings,
 }
 
 impl Receiver {
@@ -710,8 +725,58 @@ impl Receiver {
         }
     }
 
+    /// Checks the sample against the memory really mapped for it, before anything of it is
+    /// read: its user header must lie inside one mapping, and its claimed payload length (the
+    /// sender's word) must end inside the same mapping. `None`: even the header is outside
+    /// mapped memory, so the frame cannot be read, let alone answered.
+    fn check_mapped(
+        &mut self,
+        sample: &Sample<Ipc, [u8], FrameHeader>,
+    ) -> Option<Result<(), FrameError>> {
+        let header_address = std::ptr::from_ref(sample.user_header()) as usize;
+        // `payload()` only builds the slice from iceoryx2's pointer and the claimed length; no
+        // byte of it is read before the length is checked here.
+        let payload = sample.payload();
+        let (payload_address, claimed_bytes) = (payload.as_ptr() as usize, payload.len());
+        let mapping = match self.mappings.containing(header_address) {
+            Ok(mapping) => mapping,
+            Err(err) => {
+                eprintln!("scvd: stream {}: {err}", self.name);
+                None
+            }
+        };
+        let mapping = mapping.filter(|m| {
+            header_address
+                .checked_add(std::mem::size_of::<FrameHeader>())
+                .is_some_and(|end| end <= m.end)
+        })?;
+        let mapped_bytes = if payload_address >= mapping.start {
+            mapping.end.saturating_sub(payload_address)
+        } else {
+            0
+        };
+        Some(if claimed_bytes <= mapped_bytes {
+            Ok(())
+        } else {
+            Err(FrameError::OutsideMapping {
+                claimed_bytes: claimed_bytes as u64,
+                mapped_bytes: mapped_bytes as u64,
+            })
+        })
+    }
+
     fn take(&mut self, sample: Sample<Ipc, [u8], FrameHeader>) {
         let receive_time_nanos = monotonic_nanos();
+        let Some(mapped) = self.check_mapped(&sample) else {
+            drop(sample);
+            self.counters.taken.fetch_add(1, Ordering::Relaxed);
+            self.counters.invalid.fetch_add(1, Ordering::Relaxed);
+            eprintln!(
+                "scvd: stream {}: a frame whose header lies outside the memory mapped for it was dropped unanswered (its sequence cannot be read)",
+                self.name
+            );
+            return;
+        };
         let header = *sample.user_header();
         let sent = header.send_time_nanos;
         self.waiter.observe(
@@ -740,7 +805,10 @@ impl Receiver {
                 .unseen
                 .fetch_add(gap.overwritten_frames, Ordering::Relaxed);
         }
-        let result = validate_frame(&header, sample.payload().len(), &self.name, &self.limits)
+        let result = mapped
+            .and_then(|()| {
+                validate_frame(&header, sample.payload().len(), &self.name, &self.limits)
+            })
             .and_then(|geometry| match previous {
                 Some(previous) if header.sequence <= previous => {
                     Err(FrameError::SequenceBackwards {

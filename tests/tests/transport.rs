@@ -731,6 +731,130 @@ fn a_camera_needs_a_slice_length_for_its_pairs() {
     assert!(format!("{err:?}").contains("ExceedsMaxLoanSize"), "{err:?}");
 }
 
+/// Sends, from a raw publisher of its own, a 64x48 RGB frame whose header claims
+/// `row_stride_bytes` per row, in a loan of the real 64x48 pair, with iceoryx2's element count
+/// (the sample length a receiver sees) overwritten to match the claimed stride, as a hostile
+/// camera can.
+fn send_forged_length(
+    publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, [u8], FrameHeader>,
+    notifier: &iceoryx2::port::notifier::Notifier<ipc::Service>,
+    sequence: u64,
+    row_stride_bytes: u32,
+) {
+    let (width, height) = (64u32, 48u32);
+    let loaned = 2 * (width * height * 3) as usize;
+    let mut sample = publisher
+        .loan_slice_uninit(loaned)
+        .expect("loan")
+        .write_from_fn(|i| (i % 251) as u8);
+    *sample.user_header_mut() = FrameHeader {
+        protocol_version: scv_client::protocol::PROTOCOL_VERSION,
+        sequence,
+        width,
+        height,
+        pixel_format: PixelFormat::Rgb8.to_wire(),
+        row_stride_bytes,
+        right_offset_bytes: u64::from(height) * u64::from(row_stride_bytes),
+        send_time_nanos: monotonic_nanos(),
+        ..FrameHeader::default()
+    };
+    let claimed = 2 * u64::from(height) * u64::from(row_stride_bytes);
+    let header = std::ptr::from_ref(sample.header()).cast::<u64>().cast_mut();
+    let words = std::mem::size_of_val(sample.header()) / 8;
+    #[expect(
+        unsafe_code,
+        reason = "the test plays a hostile camera forging iceoryx2's header"
+    )]
+    // SAFETY: `header` points to the sample's iceoryx2 header, `words` whole u64 words long and
+    // 8-byte aligned, in shared memory this publisher owns and nobody reads before `send` (the
+    // pixels were written before, within the loan). The
+    // element count is the one word equal to the loaned length (the node and port ids are
+    // random 128-bit values, never that small).
+    let forged = unsafe {
+        let count = (0..words).find(|&i| header.add(i).read() == loaned as u64);
+        count.map(|i| header.add(i).write(claimed)).is_some()
+    };
+    assert!(forged, "no element count of {loaned} in iceoryx2's header");
+    assert_eq!(sample.payload().len() as u64, claimed);
+    sample.send().expect("send");
+    notifier
+        .notify_with_custom_event_id(iceoryx2::prelude::EventId::new(
+            scv_client::protocol::EVENT_FRAME_READY,
+        ))
+        .expect("notify");
+}
+
+#[test]
+fn a_forged_sample_length_is_refused_not_read() {
+    // docs/protocol.md, validation code 11: a sample's length is the sender's word; the daemon
+    // checks it against the memory mapped for the sample before reading any of it.
+    let domain = Domain::new("forged");
+    let _daemon = daemon(&domain, &["s"], &[]);
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 64, 48);
+    let s = stream("s");
+    let service = scv_client::ipc::frames_service(&node, &s, scv_client::ipc::Open::Existing)
+        .expect("frames service");
+    let publisher = service
+        .publisher_builder()
+        .initial_max_slice_len(2 * 64 * 48 * 3)
+        .max_loaned_samples(1)
+        .create()
+        .expect("publisher");
+    let event = scv_client::ipc::frames_event(&node, &s, scv_client::ipc::Open::Existing)
+        .expect("frames event");
+    let notifier = event.notifier_builder().create().expect("notifier");
+    // 1 MiB rows: 96 MiB claimed in an 18 KiB loan; 2 GiB rows: 192 GiB, far past any mapping.
+    for (sequence, stride) in [(100, 1u32 << 20), (101, 1u32 << 31)] {
+        send_forged_length(&publisher, &notifier, sequence, stride);
+        let answer = client.answer_of(sequence);
+        assert_eq!(answer.answer_status(), Some(AnswerStatus::InvalidFrame));
+        assert_eq!(answer.error_code, 11, "{}", answer.message_text());
+        assert!(
+            answer.message_text().contains("mapped"),
+            "{}",
+            answer.message_text()
+        );
+    }
+    // The daemon lives and serves on.
+    assert_eq!(
+        client.round_trip(0, |_| {}).answer_status(),
+        Some(AnswerStatus::Ok)
+    );
+    let status = status_until(&node, "s", |s| s.frames_ok >= 1);
+    assert_eq!(status.frames_invalid, 2);
+}
+
+#[test]
+fn shared_memory_matches_the_documented_footprint() {
+    // docs/protocol.md, the footprint table: a 640x480 RGB stream with one camera maps a
+    // frames segment of 8.8 MiB, a disparity segment of 10.5 MiB, 19.3 MiB in all.
+    let domain = Domain::new("footprint");
+    let _daemon = daemon(&domain, &["s"], &["--initial-size", "640x480"]);
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 640, 480);
+    assert_eq!(
+        client.round_trip(0, |_| {}).answer_status(),
+        Some(AnswerStatus::Ok)
+    );
+    let prefix = format!("{}_", domain.name);
+    let mut sizes: Vec<u64> = std::fs::read_dir("/dev/shm")
+        .expect("/dev/shm")
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .filter_map(|e| e.metadata().ok().map(|m| m.len()))
+        .collect();
+    sizes.sort_unstable();
+    let mib = |bytes: u64| bytes as f64 / (1024.0 * 1024.0);
+    let total = mib(sizes.iter().sum());
+    let largest: Vec<f64> = sizes.iter().rev().take(2).map(|&b| mib(b)).collect();
+    let near = |found: f64, documented: f64| (found - documented).abs() <= 0.05 * documented;
+    assert!(
+        near(largest[0], 10.5) && near(largest[1], 8.8) && near(total, 19.3),
+        "segments {largest:?} MiB, {total:.1} MiB in all; docs/protocol.md says 10.5, 8.8, 19.3"
+    );
+}
+
 #[test]
 fn a_second_daemon_on_a_served_stream_names_the_first() {
     let domain = Domain::new("second");
