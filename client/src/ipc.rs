@@ -46,6 +46,31 @@ pub enum IpcError {
         /// The rejected domain.
         domain: String,
     },
+    /// The domain's management segment belongs to another user (or is not a plain file):
+    /// using it would let that user break the domain.
+    #[error(
+        "domain {domain:?} belongs to another user: its management file {path} is owned by uid {owner_uid} (mode {mode:04o}); the processes of a domain must run as one user (run as uid {owner_uid} or use another --domain; a stray file is removed by its owner or root)"
+    )]
+    ForeignDomainFile {
+        /// The domain.
+        domain: String,
+        /// The file.
+        path: std::path::PathBuf,
+        /// Its owner.
+        owner_uid: u32,
+        /// Its permission bits.
+        mode: u32,
+    },
+    /// The domain's management segment could not be made owner-only.
+    #[error("domain {domain:?}: cannot make {path} owner-only: {source}")]
+    DomainPermissions {
+        /// The domain.
+        domain: String,
+        /// The file.
+        path: std::path::PathBuf,
+        /// What the OS said.
+        source: std::io::Error,
+    },
     /// An iceoryx2 node could not be created.
     #[error("cannot create the iceoryx2 node in domain {domain:?}: {details}")]
     Node {
@@ -168,15 +193,22 @@ pub fn create_node<S: Service>(domain: &str, node_name: &str) -> Result<Node<S>,
         domain: domain.to_owned(),
         details: format!("node name {node_name:?}: {e:?}"),
     })?;
-    NodeBuilder::new()
+    crate::domain::secure(domain)?;
+    let node = NodeBuilder::new()
         .name(&name)
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<S>()
         .map_err(|e| IpcError::Node {
             domain: domain.to_owned(),
-            details: format!("{e:?}"),
-        })
+            details: match crate::domain::diagnose(domain) {
+                Some(cause) => format!("{cause} (iceoryx2: {e:?})"),
+                None => format!("{e:?}"),
+            },
+        })?;
+    // iceoryx2 creates the management file world-writable: make it owner-only at once.
+    crate::domain::secure(domain)?;
+    Ok(node)
 }
 
 fn service_name(name: &str) -> Result<ServiceName, IpcError> {

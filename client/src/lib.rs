@@ -10,6 +10,7 @@
 //! - [`ipc`]: iceoryx2 domains, the services of a stream with their QoS, a
 //!   [`ipc::Camera`] that writes pixels straight into loaned shared memory,
 //!   and a [`ipc::StreamSubscriber`] that reads disparity in place.
+//! - [`domain`]: who may touch a domain's files (owner-only, checked at every node).
 //! - [`mapped`]: where the memory mapped after an address ends (the bound a received
 //!   sample's claimed length is checked against).
 //! - [`synthetic`]: a deterministic moving stereo scene with exact ground truth.
@@ -19,6 +20,7 @@
 //!   arrival of a periodic stream.
 
 pub mod clock;
+pub mod domain;
 pub mod images;
 pub mod ipc;
 pub mod mapped;

@@ -855,6 +855,104 @@ fn shared_memory_matches_the_documented_footprint() {
     );
 }
 
+/// Runs `program args` as user `nobody` (uid 65534) with `setpriv`; `None` when this test
+/// process cannot switch users (not root, or no setpriv), and the caller skips.
+fn as_nobody(
+    domain: &Domain,
+    program: &std::path::Path,
+    args: &[&str],
+) -> Option<std::process::Output> {
+    let root =
+        std::fs::metadata("/proc/self").map(|m| std::os::unix::fs::MetadataExt::uid(&m) == 0);
+    if !root.unwrap_or(false) {
+        return None;
+    }
+    std::process::Command::new("setpriv")
+        .args(["--reuid=65534", "--regid=65534", "--clear-groups", "--"])
+        .arg(program)
+        .args(args)
+        .env("SCV_DOMAIN", &domain.name)
+        .stdin(std::process::Stdio::null())
+        .output()
+        .ok()
+}
+
+fn management_file_of(domain: &Domain) -> std::path::PathBuf {
+    let files = scv_client::domain::management_files(&domain.name);
+    assert_eq!(
+        files.len(),
+        1,
+        "management files of {}: {files:?}",
+        domain.name
+    );
+    files[0].clone()
+}
+
+#[test]
+fn another_user_can_neither_break_nor_use_a_domain() {
+    use std::os::unix::fs::PermissionsExt;
+    let domain = Domain::new("perm");
+    let _daemon = daemon(&domain, &["s"], &[]);
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 96, 64);
+    let file = management_file_of(&domain);
+    let mode = std::fs::metadata(&file).expect("stat").permissions().mode() & 0o777;
+    assert_eq!(mode, 0o600, "{}", file.display());
+    // Another user can write nothing into the domain ...
+    let script = format!("printf 0123456789abcdef > {}", file.display());
+    let Some(write) = as_nobody(&domain, std::path::Path::new("sh"), &["-c", &script]) else {
+        eprintln!("SKIPPED: switching to uid 65534 needs root and setpriv");
+        return;
+    };
+    assert!(
+        !write.status.success(),
+        "uid 65534 wrote {}",
+        file.display()
+    );
+    // ... and a client of theirs is told why it cannot join.
+    let status = as_nobody(
+        &domain,
+        &scv_e2e::binary("scv"),
+        &["status", "--stream", "s", "--timeout", "1"],
+    )
+    .expect("setpriv");
+    let err = String::from_utf8_lossy(&status.stderr);
+    assert!(!status.status.success());
+    assert!(
+        err.contains("belongs to another user") && err.contains("owned by uid 0"),
+        "{err}"
+    );
+    // The owner's processes serve on, and a new node of theirs joins.
+    assert_eq!(
+        client.round_trip(0, |_| {}).answer_status(),
+        Some(AnswerStatus::Ok)
+    );
+    let _late = domain.node("late");
+}
+
+#[test]
+fn a_management_file_planted_by_another_user_is_refused_by_name() {
+    let domain = Domain::new("planted");
+    // Before any process of the domain runs, another user plants the file iceoryx2 would open.
+    let path = format!(
+        "{}/{}_9204dd183d1c4d8e1ff592a30766ffa6765aa8b5_node.0_10_0.global_mgmt",
+        scv_client::domain::SHM_DIR,
+        domain.name
+    );
+    let script = format!("umask 0; printf 0123456789abcdef > {path}");
+    let Some(plant) = as_nobody(&domain, std::path::Path::new("sh"), &["-c", &script]) else {
+        eprintln!("SKIPPED: switching to uid 65534 needs root and setpriv");
+        return;
+    };
+    assert!(plant.status.success(), "{plant:?}");
+    assert_eq!(management_file_of(&domain).display().to_string(), path);
+    let mut daemon = daemon(&domain, &["s"], &[]);
+    let exit = daemon.wait_exit(LONG).expect("the daemon exits");
+    assert!(!exit.success());
+    let err = daemon.stderr();
+    assert!(err.contains(&path) && err.contains("uid 65534"), "{err}");
+}
+
 #[test]
 fn a_second_daemon_on_a_served_stream_names_the_first() {
     let domain = Domain::new("second");
