@@ -618,6 +618,11 @@ pub fn stream_of_service(service_name: &str, kind: &str) -> Option<StreamName> {
     StreamName::new(stream).ok()
 }
 
+/// The daemon's default largest frame side in pixels (`--max-width`, `--max-height`): a 2048 x
+/// 2048 frame needs about 1.2 GB of daemon memory and grows the stream's segments to about
+/// 0.3 GB, what a small robot computer can afford (docs/protocol.md, "Validation").
+pub const DEFAULT_MAX_SIDE_PX: u32 = 2048;
+
 /// Limits a daemon applies to incoming frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FrameLimits {
@@ -630,8 +635,8 @@ pub struct FrameLimits {
 impl Default for FrameLimits {
     fn default() -> Self {
         Self {
-            max_width: 4096,
-            max_height: 4096,
+            max_width: DEFAULT_MAX_SIDE_PX,
+            max_height: DEFAULT_MAX_SIDE_PX,
         }
     }
 }

@@ -85,11 +85,12 @@ pub struct DaemonArgs {
     pub divergence_factor: f32,
     #[command(flatten)]
     pub keyframes: crate::warm::KeyframeArgs,
-    /// Largest accepted frame width; larger frames are answered with an error.
-    #[arg(long, value_name = "PX", default_value_t = 4096)]
+    /// Largest accepted frame width; larger frames are answered with an error. Memory grows
+    /// with the frame: 0.6 GB for 1920x1080, about 1.2 GB for 2048x2048, 4.7 GB for 4096x4096.
+    #[arg(long, value_name = "PX", default_value_t = scv_client::protocol::DEFAULT_MAX_SIDE_PX)]
     pub max_width: u32,
     /// Largest accepted frame height.
-    #[arg(long, value_name = "PX", default_value_t = 4096)]
+    #[arg(long, value_name = "PX", default_value_t = scv_client::protocol::DEFAULT_MAX_SIDE_PX)]
     pub max_height: u32,
     /// Disparity subscribers per stream (each costs shared memory, see docs/protocol.md).
     #[arg(long, default_value_t = 4)]
