@@ -8,6 +8,7 @@ mod alloc_count;
 mod demo;
 mod infer;
 mod serve;
+mod signals;
 mod stream;
 mod telemetry;
 mod warm;
@@ -38,10 +39,7 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     if matches!(cli.command, Command::Serve(_) | Command::Demo(_)) {
-        // iceoryx2's signal handler from the first moment on, not only from the first wait:
-        // a SIGINT/SIGTERM during start-up is latched and the daemon stops cleanly (every
-        // service and node file removed) once it is up, instead of dying by the signal.
-        let _ = iceoryx2_bb_posix::signal::SignalHandler::last_signal();
+        signals::install();
     }
     let result = match cli.command {
         Command::Infer(args) => infer::run(args),

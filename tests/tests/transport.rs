@@ -1186,6 +1186,29 @@ fn sigterm_finishes_the_frame_in_flight_and_exits_zero() {
 }
 
 #[test]
+fn sigterm_then_sigcont_as_systemd_sends_them_stops_the_daemon() {
+    // `systemctl stop` and GNU `timeout` follow SIGTERM with SIGCONT (for a stopped process).
+    let domain = Domain::new("termcont");
+    let mut daemon = daemon(&domain, &["s"], &[]);
+    let node = domain.node("test");
+    let mut client = Client::connect(&node, "s", 96, 64);
+    assert_eq!(
+        client.round_trip(0, |_| {}).answer_status(),
+        Some(AnswerStatus::Ok)
+    );
+    let pid = daemon.pid().to_string();
+    let sent = std::process::Command::new("sh")
+        .args(["-c", "kill -TERM $0 && kill -CONT $0", &pid])
+        .status()
+        .expect("kill(1)");
+    assert!(sent.success());
+    let exit = daemon
+        .wait_exit(Duration::from_secs(20))
+        .expect("the daemon serves on after SIGTERM + SIGCONT");
+    assert!(exit.success(), "exit {exit:?}: {}", daemon.stderr());
+}
+
+#[test]
 fn one_daemon_serves_several_streams_independently() {
     let domain = Domain::new("multi");
     let _daemon = daemon(&domain, &["a", "b"], &[]);
