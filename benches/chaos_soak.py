@@ -8,7 +8,8 @@ One `scvd serve` with streams a and b; four cameras (`scv stream --synthetic`, t
 mixed sizes and rates); six subscribers (`scv watch`, three per stream) that come and go; one
 garbage camera on stream a (this script with `--garbage`: random headers and lengths, through
 the Python iceoryx2 binding); every `--kill-every` seconds one peer chosen at random (the daemon,
-a camera, a subscriber or the garbage camera) is SIGKILLed and restarted two seconds later.
+a camera, a subscriber or the garbage camera; the daemon a quarter of the time) is SIGKILLed and
+restarted two seconds later.
 Every 5 s it samples the daemon's RSS and the domain's /dev/shm files.
 
 At the end: per camera the frames sent and how each was accounted for (answered by status,
@@ -220,8 +221,10 @@ def main():
                     continue
                 peer.start()
         if now >= next_kill:
-            victims = [p for p in [daemon, garbage_peer] + cameras + subscribers if p.alive()]
-            victim = rng.choice(victims)
+            # The daemon a quarter of the time (it is the peer whose death tests the most), else
+            # any other live peer.
+            others = [p for p in [garbage_peer] + cameras + subscribers if p.alive()]
+            victim = daemon if daemon.alive() and (rng.random() < 0.25 or not others) else rng.choice(others)
             victim.kill9()
             kills.append((now - start, victim.label))
             restarts.append((now + 2, victim))
