@@ -822,7 +822,7 @@ def main(argv=None):
              "a rule fixed before any evaluation, since the best-validation pick on the 12-pair "
              "validation set is mostly noise once the lr is low.\n")
     L.append("## Fine-tunes and how the shipped weights were chosen\n")
-    L.append("Each fine-tune restarts the lr at 1.2e-4 x the schedule and decays it by cosine again; its "
+    L.append("Each fine-tune restarts the lr at 1.2e-4 x the schedule (fast-3d: 2.4e-4) and decays it by cosine again; its "
              "rule was written before it was evaluated (`training/runs/RULE-*.txt`) and uses only "
              "validation data: held-out synthetic renders and the Motorcycle pair. Cones and Aloe decide "
              "nothing. A fine-tune that fails its rule is kept as an ablation run.\n")
@@ -848,6 +848,12 @@ def main(argv=None):
          "Motorcycle (x1.25) 1.489 -> 1.471, synthetic 2.51 -> 2.48", "shipped"),
         ("fast", "`--render-scale-frac 0.9`, from step 30,222 over 2,600 (to step 32,975)", "the same",
          "Motorcycle (x1.25) 1.471 -> 1.456, synthetic 2.48 -> 2.42", "shipped"),
+        ("fast", "`--scenes3d-frac 0.6 --long-iters-frac 0.1 --long-iters 16 --deep-frac 0.25 "
+         "--deep-max-iters 96` (3D mesh scenes, photo textures, long unrolls, late warm starts), from step "
+         "32,975 over 5,000", "at scale 1: Motorcycle EPE and bad-1 improve, synthetic at most 5% worse, "
+         "Motorcycle at 32 iterations not worse than at 8",
+         "Motorcycle 1.57 -> 1.62 (32 it: 1.69 -> 1.66), synthetic 2.42 -> 2.76; drift over 80 warm frames "
+         "-0.74 -> -0.11 px", "not shipped (`fast-3d`)"),
     ):
         L.append("| " + " | ".join(row) + " |")
     L.append("")
