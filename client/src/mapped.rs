@@ -63,17 +63,6 @@ impl Mappings {
             .map_err(|source| MappingsError::Read { source })?;
         Ok(find_containing(&self.text, address))
     }
-
-    /// Whether the `len` bytes from `address` lie inside one readable mapping. A range of length
-    /// 0 is always inside.
-    pub fn covers(&mut self, address: usize, len: usize) -> Result<bool, MappingsError> {
-        if len == 0 {
-            return Ok(true);
-        }
-        Ok(self
-            .containing(address)?
-            .is_some_and(|m| address.checked_add(len).is_some_and(|end| end <= m.end)))
-    }
 }
 
 /// Finds the readable mapping containing `address` in a `/proc/<pid>/maps` text: lines of
@@ -135,19 +124,12 @@ ffffffffff600000-ffffffffff601000 --xp 00000000 00:00 0 [vsyscall]
     }
 
     #[test]
-    fn this_process_maps_its_own_heap_and_not_past_it() {
+    fn this_process_maps_its_own_heap_and_nothing_at_zero() {
         let mut maps = Mappings::open().expect("/proc/self/maps");
         let data = vec![7u8; 1 << 20];
-        let address = data.as_ptr() as usize;
-        assert!(maps.covers(address, data.len()).expect("read"));
-        let mapping = maps.containing(address).expect("read").expect("mapped");
-        assert!(
-            !maps
-                .covers(address, mapping.end - address + 1)
-                .expect("read")
-        );
-        assert!(!maps.covers(address, usize::MAX).expect("read"));
-        assert!(maps.covers(0, 0).expect("read"));
-        assert!(!maps.covers(0, 1).expect("read"));
+        let (start, end) = (data.as_ptr() as usize, data.as_ptr() as usize + data.len());
+        let mapping = maps.containing(start).expect("read").expect("mapped");
+        assert!(mapping.start <= start && end <= mapping.end, "{mapping:?}");
+        assert_eq!(maps.containing(0).expect("read"), None);
     }
 }

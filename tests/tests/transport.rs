@@ -221,6 +221,18 @@ impl Client {
         self.answer_of(sequence)
     }
 
+    /// Round trip of frame `sequence` that must be answered `ok`.
+    fn round_trip_ok(&mut self, sequence: u64) -> DisparityHeader {
+        let answer = self.round_trip(sequence, |_| {});
+        assert_eq!(
+            answer.answer_status(),
+            Some(AnswerStatus::Ok),
+            "frame {sequence}: {}",
+            answer.message_text()
+        );
+        answer
+    }
+
     fn answer_of(&self, sequence: u64) -> DisparityHeader {
         let mut answers = BTreeMap::new();
         self.answers_until(&mut answers, |a| a.contains_key(&sequence));
@@ -448,19 +460,13 @@ fn malformed_frames_are_answered_with_the_problem_and_serving_continues() {
         );
     }
     // A good frame, then one whose sequence goes backwards.
-    assert_eq!(
-        client.round_trip(20, |_| {}).answer_status(),
-        Some(AnswerStatus::Ok)
-    );
+    client.round_trip_ok(20);
     let backwards = client.round_trip(15, |_| {});
     assert_eq!(backwards.answer_status(), Some(AnswerStatus::InvalidFrame));
     assert_eq!(backwards.error_code, 10, "{}", backwards.message_text());
     assert!(backwards.message_text().contains("backwards"));
     // Still serving.
-    assert_eq!(
-        client.round_trip(21, |_| {}).answer_status(),
-        Some(AnswerStatus::Ok)
-    );
+    client.round_trip_ok(21);
 }
 
 #[test]
@@ -817,10 +823,7 @@ fn a_forged_sample_length_is_refused_not_read() {
         );
     }
     // The daemon lives and serves on.
-    assert_eq!(
-        client.round_trip(0, |_| {}).answer_status(),
-        Some(AnswerStatus::Ok)
-    );
+    client.round_trip_ok(0);
     let status = status_until(&node, "s", |s| s.frames_ok >= 1);
     assert_eq!(status.frames_invalid, 2);
 }
@@ -833,10 +836,7 @@ fn shared_memory_matches_the_documented_footprint() {
     let _daemon = daemon(&domain, &["s"], &["--initial-size", "640x480"]);
     let node = domain.node("test");
     let mut client = Client::connect(&node, "s", 640, 480);
-    assert_eq!(
-        client.round_trip(0, |_| {}).answer_status(),
-        Some(AnswerStatus::Ok)
-    );
+    client.round_trip_ok(0);
     let prefix = format!("{}_", domain.name);
     let mut sizes: Vec<u64> = std::fs::read_dir("/dev/shm")
         .expect("/dev/shm")
@@ -923,10 +923,7 @@ fn another_user_can_neither_break_nor_use_a_domain() {
         "{err}"
     );
     // The owner's processes serve on, and a new node of theirs joins.
-    assert_eq!(
-        client.round_trip(0, |_| {}).answer_status(),
-        Some(AnswerStatus::Ok)
-    );
+    client.round_trip_ok(0);
     let _late = domain.node("late");
 }
 
@@ -959,10 +956,7 @@ fn a_second_daemon_on_a_served_stream_names_the_first() {
     let first = daemon(&domain, &["s"], &[]);
     let node = domain.node("test");
     let mut client = Client::connect(&node, "s", 96, 64);
-    assert_eq!(
-        client.round_trip(0, |_| {}).answer_status(),
-        Some(AnswerStatus::Ok)
-    );
+    client.round_trip_ok(0);
     status_until(&node, "s", |s| s.daemon_pid == first.pid());
     let mut second = daemon(&domain, &["s"], &[]);
     let exit = second.wait_exit(LONG).expect("the second daemon exits");
@@ -976,10 +970,7 @@ fn a_second_daemon_on_a_served_stream_names_the_first() {
         "{err}"
     );
     // The first one serves on.
-    assert_eq!(
-        client.round_trip(1, |_| {}).answer_status(),
-        Some(AnswerStatus::Ok)
-    );
+    client.round_trip_ok(1);
 }
 
 #[test]
@@ -1036,10 +1027,7 @@ fn daemon_killed_and_restarted_clients_resume_by_themselves() {
     let mut first = daemon(&domain, &["s"], &[]);
     let node = domain.node("test");
     let mut client = Client::connect(&node, "s", 96, 64);
-    assert_eq!(
-        client.round_trip(0, |_| {}).answer_status(),
-        Some(AnswerStatus::Ok)
-    );
+    client.round_trip_ok(0);
     let first_pid = first.pid();
     first.kill9();
     let _second = daemon(&domain, &["s"], &[]);
@@ -1087,10 +1075,7 @@ fn frames_sent_to_a_killed_daemon_reach_nobody() {
     let mut first = daemon(&domain, &["s"], &[]);
     let node = domain.node("test");
     let mut client = Client::connect(&node, "s", 96, 64);
-    assert_eq!(
-        client.round_trip(0, |_| {}).answer_status(),
-        Some(AnswerStatus::Ok)
-    );
+    client.round_trip_ok(0);
     first.kill9();
     first.wait_exit(LONG);
     // Within the camera's dead-node check period (50 ms) sends report no receiver.
@@ -1113,10 +1098,7 @@ fn frames_sent_to_a_killed_daemon_reach_nobody() {
     // A new daemon receives and answers them again.
     let _second = daemon(&domain, &["s"], &[]);
     assert!(client.camera.wait_for_daemon(LONG));
-    assert_eq!(
-        client.round_trip(1000, |_| {}).answer_status(),
-        Some(AnswerStatus::Ok)
-    );
+    client.round_trip_ok(1000);
 }
 
 #[test]
@@ -1192,10 +1174,7 @@ fn sigterm_then_sigcont_as_systemd_sends_them_stops_the_daemon() {
     let mut daemon = daemon(&domain, &["s"], &[]);
     let node = domain.node("test");
     let mut client = Client::connect(&node, "s", 96, 64);
-    assert_eq!(
-        client.round_trip(0, |_| {}).answer_status(),
-        Some(AnswerStatus::Ok)
-    );
+    client.round_trip_ok(0);
     let pid = daemon.pid().to_string();
     let sent = std::process::Command::new("sh")
         .args(["-c", "kill -TERM $0 && kill -CONT $0", &pid])
