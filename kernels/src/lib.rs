@@ -40,6 +40,8 @@ mod isa;
 pub mod jpeg;
 pub mod maps;
 pub mod match_check;
+pub mod rectify;
+pub mod reproject;
 mod simd;
 mod weights;
 

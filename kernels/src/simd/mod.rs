@@ -10,8 +10,11 @@
     reason = "SIMD intrinsics, unaligned vector loads/stores and target-feature entry points"
 )]
 
+mod remap;
 #[cfg(target_arch = "x86_64")]
 mod x86;
+
+pub(crate) use remap::{RemapJob, remap};
 
 use crate::Isa;
 
@@ -2142,6 +2145,15 @@ pub(crate) fn map_job(isa: Isa, job: &mut crate::maps::MapJob<'_>) {
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2Fma | Isa::Avx512 if isa.is_available() => x86::map_job(isa, job),
         _ => crate::maps::run_job(job),
+    }
+}
+
+/// One reprojection (`crate::reproject`) with the given ISA's compilation of its loops.
+pub(crate) fn reproject_job(isa: Isa, job: &mut crate::reproject::ReprojectJob<'_>) {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma | Isa::Avx512 if isa.is_available() => x86::reproject_job(isa, job),
+        _ => crate::reproject::run_job(job),
     }
 }
 

@@ -647,6 +647,27 @@ pub(super) fn map_job(isa: Isa, job: &mut crate::maps::MapJob<'_>) {
 }
 
 #[target_feature(enable = "avx2,fma")]
+fn reproject_job_avx2_tf(job: &mut crate::reproject::ReprojectJob<'_>) {
+    crate::reproject::run_job(job);
+}
+
+#[target_feature(enable = "avx512f")]
+fn reproject_job_avx512_tf(job: &mut crate::reproject::ReprojectJob<'_>) {
+    crate::reproject::run_job(job);
+}
+
+/// One reprojection compiled for `isa` (which the caller checked is available).
+pub(super) fn reproject_job(isa: Isa, job: &mut crate::reproject::ReprojectJob<'_>) {
+    match isa {
+        // SAFETY: the caller checked `isa.is_available()`.
+        Isa::Avx512 => unsafe { reproject_job_avx512_tf(job) },
+        // SAFETY: the caller checked `isa.is_available()`.
+        Isa::Avx2Fma => unsafe { reproject_job_avx2_tf(job) },
+        Isa::Scalar => crate::reproject::run_job(job),
+    }
+}
+
+#[target_feature(enable = "avx2,fma")]
 fn fma_avx2_tf(rounds: usize) -> f32 {
     super::fma_chains(Avx2(()), rounds)
 }
