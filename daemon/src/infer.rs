@@ -61,14 +61,30 @@ pub struct InferArgs {
     #[command(flatten)]
     pub keyframes: crate::warm::KeyframeArgs,
     #[command(flatten)]
+    pub calibration: crate::rectify::CalibrationArgs,
+    /// The images are raw, not rectified: undistort and rectify them with --calibration
+    /// before the network (the disparity is of the rectified left image).
+    #[arg(long, requires = "calibration")]
+    pub raw: bool,
+    /// Where to write depth (needs --calibration): `.npy` (f32, `[H, W]`, in the unit of the
+    /// calibration's baseline; NaN where invalid) or `.png` (16-bit millimetres from metres,
+    /// 0 = invalid: ROS's 16UC1).
+    #[arg(long, value_name = "FILE", requires = "calibration")]
+    pub depth: Option<PathBuf>,
+    /// Where to write the organised point cloud in the left rectified camera's frame (needs
+    /// --calibration): `.npy` (f32, `[H, W, 3]`, NaN where invalid) or `.ply` (binary, the valid
+    /// points with the left image's colours).
+    #[arg(long, value_name = "FILE", requires = "calibration")]
+    pub points: Option<PathBuf>,
+    #[command(flatten)]
     pub rerun: crate::telemetry::RerunArgs,
 }
 
 /// An 8-bit RGB image read from a file.
-struct Loaded {
-    rgb: Vec<u8>,
-    width: usize,
-    height: usize,
+pub struct Loaded {
+    pub rgb: Vec<u8>,
+    pub width: usize,
+    pub height: usize,
 }
 
 /// Largest image side `scvd infer` decodes, in pixels.
@@ -76,7 +92,7 @@ pub const MAX_IMAGE_SIDE_PX: u32 = 8192;
 /// Most memory the decoder of one input image may allocate.
 pub const MAX_IMAGE_DECODE_BYTES: u64 = 512 << 20;
 
-fn load_image(path: &Path, side: &str) -> anyhow::Result<Loaded> {
+pub fn load_image(path: &Path, side: &str) -> anyhow::Result<Loaded> {
     let mut reader = image::ImageReader::open(path)
         .with_context(|| format!("cannot open the {side} image {}", path.display()))?
         .with_guessed_format()
@@ -152,24 +168,7 @@ fn encode_output(
             }
             out
         }
-        OutputKind::Npy => {
-            let dict = format!(
-                "{{'descr': '<f4', 'fortran_order': False, 'shape': ({height}, {width}), }}"
-            );
-            // Magic (6) + version (2) + length (2) + dict, padded with spaces to 64, then '\n'.
-            let mut header = dict.into_bytes();
-            while (10 + header.len() + 1) % 64 != 0 {
-                header.push(b' ');
-            }
-            header.push(b'\n');
-            let mut out = b"\x93NUMPY\x01\x00".to_vec();
-            out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-            out.extend_from_slice(&header);
-            for v in disp {
-                out.extend_from_slice(&v.to_le_bytes());
-            }
-            out
-        }
+        OutputKind::Npy => npy_f32(disp, &[height, width]),
         OutputKind::Png => {
             let values: Vec<u16> = disp
                 .iter()
@@ -181,18 +180,102 @@ fn encode_output(
                     }
                 })
                 .collect();
-            let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(
-                width as u32,
-                height as u32,
-                values,
-            )
-            .context("disparity buffer size")?;
-            let mut out = std::io::Cursor::new(Vec::new());
-            img.write_to(&mut out, image::ImageFormat::Png)
-                .context("cannot encode the 16-bit PNG")?;
-            out.into_inner()
+            png_u16(values, width, height)?
         }
     })
+}
+
+enum DepthKind {
+    Npy,
+    PngMillimetres,
+}
+
+fn depth_kind(path: &Path) -> anyhow::Result<DepthKind> {
+    match output_kind(path) {
+        Ok(OutputKind::Npy) => Ok(DepthKind::Npy),
+        Ok(OutputKind::Png) => Ok(DepthKind::PngMillimetres),
+        _ => bail!(
+            "cannot tell the depth format of {}: use a .npy (f32) or .png (16-bit mm) name",
+            path.display()
+        ),
+    }
+}
+
+enum PointsKind {
+    Npy,
+    Ply,
+}
+
+fn points_kind(path: &Path) -> anyhow::Result<PointsKind> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    match ext.as_deref() {
+        Some("npy") => Ok(PointsKind::Npy),
+        Some("ply") => Ok(PointsKind::Ply),
+        _ => bail!(
+            "cannot tell the point cloud format of {}: use a .npy or .ply name",
+            path.display()
+        ),
+    }
+}
+
+/// A little-endian f32 `.npy` of `shape`.
+fn npy_f32(values: &[f32], shape: &[usize]) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let dict = format!(
+        "{{'descr': '<f4', 'fortran_order': False, 'shape': ({},), }}",
+        dims.join(", ")
+    );
+    // Magic (6) + version (2) + length (2) + dict, padded with spaces to 64, then '\n'.
+    let mut header = dict.into_bytes();
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(b' ');
+    }
+    header.push(b'\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(&header);
+    for v in values {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out
+}
+
+fn png_u16(values: Vec<u16>, width: usize, height: usize) -> anyhow::Result<Vec<u8>> {
+    let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(
+        width as u32,
+        height as u32,
+        values,
+    )
+    .context("16-bit image buffer size")?;
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png)
+        .context("cannot encode the 16-bit PNG")?;
+    Ok(out.into_inner())
+}
+
+/// A binary little-endian PLY of the finite points of `points` (x y z per pixel) with the
+/// colours of `rgb`.
+fn ply(points: &[f32], rgb: &[u8]) -> Vec<u8> {
+    let valid: Vec<usize> = (0..points.len() / 3)
+        .filter(|&i| points[3 * i + 2].is_finite())
+        .collect();
+    let mut out = format!(
+        "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\n\
+         property float y\nproperty float z\nproperty uchar red\nproperty uchar green\n\
+         property uchar blue\nend_header\n",
+        valid.len()
+    )
+    .into_bytes();
+    for i in valid {
+        for v in &points[3 * i..3 * i + 3] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(&rgb[3 * i..3 * i + 3]);
+    }
+    out
 }
 
 fn median(mut v: Vec<Duration>) -> Duration {
@@ -207,8 +290,11 @@ fn ms(d: Duration) -> f64 {
 /// Runs `scvd infer`.
 pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let kind = args.output.as_deref().map(output_kind).transpose()?;
-    let left = load_image(&args.left, "left")?;
-    let right = load_image(&args.right, "right")?;
+    let depth_kind = args.depth.as_deref().map(depth_kind).transpose()?;
+    let points_kind = args.points.as_deref().map(points_kind).transpose()?;
+    let calibration = args.calibration.load()?;
+    let mut left = load_image(&args.left, "left")?;
+    let mut right = load_image(&args.right, "right")?;
     ensure!(
         left.width == right.width && left.height == right.height,
         "the left image {} is {}x{} but the right image {} is {}x{}; a rectified pair has one size",
@@ -219,6 +305,27 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         right.width,
         right.height
     );
+    if let Some(calibration) = &calibration {
+        calibration.check_size(left.width, left.height)?;
+        if args.raw {
+            let (w, h) = (left.width, left.height);
+            let isa = match args.isa {
+                Some(isa) => isa,
+                None => Isa::from_env_or_best()?,
+            };
+            let rectifier =
+                crate::rectify::Rectifier::new(calibration, w, h, PixelFormat::Rgb8, 3 * w, isa)?;
+            let (mut lo, mut ro) = (vec![0u8; 3 * w * h], vec![0u8; 3 * w * h]);
+            rectifier.run(
+                &ImageRef::new(&left.rgb, w, h, 3 * w, PixelFormat::Rgb8)?,
+                &ImageRef::new(&right.rgb, w, h, 3 * w, PixelFormat::Rgb8)?,
+                &mut lo,
+                &mut ro,
+            )?;
+            left.rgb = lo;
+            right.rgb = ro;
+        }
+    }
     let model_path = crate::serve::model_path(args.model.as_deref());
     let model = Arc::new(Model::load(&model_path).with_context(|| {
         format!(
@@ -368,7 +475,14 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
                 }),
                 transport: None,
                 total: None,
-                calibration: None,
+                calibration: calibration.as_ref().map(|c| {
+                    let rig = c.rig();
+                    crate::telemetry::Calibration {
+                        focal_length_px: rig.fx_px as f32,
+                        principal_point_px: [rig.cx_px as f32, rig.cy_px as f32],
+                        baseline_meters: rig.baseline_m as f32,
+                    }
+                }),
             });
         }
         last = Some(report);
@@ -429,6 +543,37 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         std::fs::write(path, bytes)
             .with_context(|| format!("cannot write the disparity to {}", path.display()))?;
         writeln!(err, "  wrote {}", path.display())?;
+    }
+    if let Some(calibration) = &calibration {
+        let reprojection = calibration.reprojection()?.with_isa(engine.isa());
+        if let (Some(path), Some(kind)) = (&args.depth, &depth_kind) {
+            let bytes = match kind {
+                DepthKind::Npy => {
+                    let mut depth = vec![0f32; width * height];
+                    reprojection.depth(&disparity, width, 0, &mut depth)?;
+                    npy_f32(&depth, &[height, width])
+                }
+                DepthKind::PngMillimetres => {
+                    let mut depth = vec![0u16; width * height];
+                    reprojection.depth_u16(&disparity, width, 0, 1000.0, &mut depth)?;
+                    png_u16(depth, width, height)?
+                }
+            };
+            std::fs::write(path, bytes)
+                .with_context(|| format!("cannot write the depth to {}", path.display()))?;
+            writeln!(err, "  wrote {}", path.display())?;
+        }
+        if let (Some(path), Some(kind)) = (&args.points, &points_kind) {
+            let mut points = vec![0f32; 3 * width * height];
+            reprojection.points(&disparity, width, 0, &mut points)?;
+            let bytes = match kind {
+                PointsKind::Npy => npy_f32(&points, &[height, width, 3]),
+                PointsKind::Ply => ply(&points, &left.rgb),
+            };
+            std::fs::write(path, bytes)
+                .with_context(|| format!("cannot write the point cloud to {}", path.display()))?;
+            writeln!(err, "  wrote {}", path.display())?;
+        }
     }
     if let Some(t) = telemetry {
         let stats = t.shutdown(Duration::from_secs(10));

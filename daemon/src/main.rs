@@ -5,8 +5,10 @@
 //! camera), and `telemetry` (Rerun logging shared by all three).
 
 mod alloc_count;
+mod calibration;
 mod demo;
 mod infer;
+mod rectify;
 mod serve;
 mod signals;
 mod stream;
@@ -29,6 +31,8 @@ struct Cli {
 enum Command {
     /// Compute the disparity of one rectified stereo pair from image files.
     Infer(infer::InferArgs),
+    /// Undistort and rectify one raw stereo pair with a calibration, into image files.
+    Rectify(rectify::RectifyArgs),
     /// Serve stereo streams over iceoryx2 shared memory.
     Serve(serve::ServeArgs),
     /// Start the daemon with the shipped model and a synthetic moving stereo
@@ -43,6 +47,7 @@ fn main() -> ExitCode {
     }
     let result = match cli.command {
         Command::Infer(args) => infer::run(args),
+        Command::Rectify(args) => rectify::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Demo(args) => demo::run(args),
     };

@@ -120,3 +120,26 @@ pub fn chromium() -> PathBuf {
         Err(err) => panic!("no Chromium for the viewer test: {err}"),
     }
 }
+
+/// The directory of OpenCV's sample images (Debian's `opencv-doc`), installed once with
+/// `.ci/opencv-samples.sh` when missing.
+pub fn opencv_samples() -> PathBuf {
+    static FOUND: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    let found = FOUND.get_or_init(|| {
+        let out = Command::new(workspace_root().join(".ci/opencv-samples.sh"))
+            .output()
+            .map_err(|e| format!(".ci/opencv-samples.sh could not be started: {e}"))?;
+        if out.status.success() {
+            Ok(PathBuf::from(String::from_utf8_lossy(&out.stdout).trim()))
+        } else {
+            Err(format!(
+                ".ci/opencv-samples.sh failed: {}",
+                String::from_utf8_lossy(&out.stderr)
+            ))
+        }
+    });
+    match found {
+        Ok(path) => path.clone(),
+        Err(err) => panic!("{err}"),
+    }
+}

@@ -1,0 +1,167 @@
+//! `scvd rectify`: a raw stereo pair undistorted and rectified with a calibration, written as
+//! images; and the calibration flags `infer` shares.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context as _, ensure};
+use scv_kernels::rectify::RemapPlan;
+use scv_kernels::{ImageRef, Isa, PixelFormat};
+
+use crate::calibration::StereoCalibration;
+
+/// Where a stereo calibration comes from.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CalibrationArgs {
+    /// Stereo calibration: an OpenCV FileStorage file (.yml, .yaml or .xml with M1 D1 M2 D2 R1
+    /// R2 P1 P2), or the left camera's ROS camera_info YAML together with
+    /// --calibration-right (docs/calibration.md).
+    #[arg(long, value_name = "FILE")]
+    pub calibration: Option<PathBuf>,
+    /// The right camera's ROS camera_info YAML (with --calibration as the left's).
+    #[arg(long, value_name = "FILE", requires = "calibration")]
+    pub calibration_right: Option<PathBuf>,
+}
+
+impl CalibrationArgs {
+    /// The calibration the flags name, read and checked; `None` without --calibration.
+    pub fn load(&self) -> anyhow::Result<Option<StereoCalibration>> {
+        let Some(path) = &self.calibration else {
+            return Ok(None);
+        };
+        let calibration = match &self.calibration_right {
+            Some(right) => StereoCalibration::load_ros(path, right)?,
+            None => StereoCalibration::load_opencv(path)?,
+        };
+        Ok(Some(calibration))
+    }
+}
+
+/// Arguments of `scvd rectify`.
+#[derive(Debug, clap::Args)]
+pub struct RectifyArgs {
+    #[command(flatten)]
+    pub calibration: CalibrationArgs,
+    /// The raw left image (PNG or JPEG).
+    #[arg(long, value_name = "FILE")]
+    pub left: PathBuf,
+    /// The raw right image, same size as the left.
+    #[arg(long, value_name = "FILE")]
+    pub right: PathBuf,
+    /// Where to write the rectified left image (PNG).
+    #[arg(long, value_name = "FILE")]
+    pub left_out: PathBuf,
+    /// Where to write the rectified right image (PNG).
+    #[arg(long, value_name = "FILE")]
+    pub right_out: PathBuf,
+    /// Instruction set: scalar | avx2 | avx512 (default: `$SCV_ISA`, else the best available).
+    #[arg(long)]
+    pub isa: Option<Isa>,
+}
+
+/// The two rectifiers of a calibration for raw frames of one size and layout.
+pub struct Rectifier {
+    plans: [RemapPlan; 2],
+    isa: Isa,
+}
+
+impl Rectifier {
+    /// The rectifiers of `calibration` for `width x height` frames of `format` with rows
+    /// `row_stride_bytes` apart.
+    pub fn new(
+        calibration: &StereoCalibration,
+        width: usize,
+        height: usize,
+        format: PixelFormat,
+        row_stride_bytes: usize,
+        isa: Isa,
+    ) -> anyhow::Result<Self> {
+        let [l, r] = calibration.maps(width, height)?;
+        let plan = |m| {
+            RemapPlan::new(m, format, row_stride_bytes).with_context(|| {
+                format!(
+                    "cannot plan the rectification of {}",
+                    calibration.path.display()
+                )
+            })
+        };
+        Ok(Self {
+            plans: [plan(&l)?, plan(&r)?],
+            isa,
+        })
+    }
+
+    /// Rectifies `left` and `right` into the two tightly packed outputs.
+    pub fn run(
+        &self,
+        left: &ImageRef<'_>,
+        right: &ImageRef<'_>,
+        left_out: &mut [u8],
+        right_out: &mut [u8],
+    ) -> anyhow::Result<()> {
+        self.plans[0]
+            .remap(self.isa, left, left_out)
+            .context("cannot rectify the left image")?;
+        self.plans[1]
+            .remap(self.isa, right, right_out)
+            .context("cannot rectify the right image")?;
+        Ok(())
+    }
+}
+
+fn save_rgb(path: &Path, rgb: Vec<u8>, width: usize, height: usize) -> anyhow::Result<()> {
+    let img = image::RgbImage::from_raw(width as u32, height as u32, rgb)
+        .context("rectified image buffer size")?;
+    img.save(path)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Runs `scvd rectify`.
+pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
+    let calibration = args
+        .calibration
+        .load()?
+        .context("scvd rectify needs --calibration")?;
+    let left = crate::infer::load_image(&args.left, "left")?;
+    let right = crate::infer::load_image(&args.right, "right")?;
+    ensure!(
+        (left.width, left.height) == (right.width, right.height),
+        "the left image {} is {}x{} but the right image {} is {}x{}",
+        args.left.display(),
+        left.width,
+        left.height,
+        args.right.display(),
+        right.width,
+        right.height
+    );
+    let (w, h) = (left.width, left.height);
+    let isa = match args.isa {
+        Some(isa) => isa,
+        None => Isa::from_env_or_best()?,
+    };
+    let started = Instant::now();
+    let rectifier = Rectifier::new(&calibration, w, h, PixelFormat::Rgb8, 3 * w, isa)?;
+    let planned = started.elapsed();
+    let li = ImageRef::new(&left.rgb, w, h, 3 * w, PixelFormat::Rgb8)?;
+    let ri = ImageRef::new(&right.rgb, w, h, 3 * w, PixelFormat::Rgb8)?;
+    let (mut lo, mut ro) = (vec![0u8; 3 * w * h], vec![0u8; 3 * w * h]);
+    let started = Instant::now();
+    rectifier.run(&li, &ri, &mut lo, &mut ro)?;
+    let remapped = started.elapsed();
+    save_rgb(&args.left_out, lo, w, h)?;
+    save_rgb(&args.right_out, ro, w, h)?;
+    let rig = calibration.rig();
+    println!(
+        "rectified {w}x{h} with {} ({isa}): maps {:.1} ms, remap of both {:.2} ms; rectified \
+         f = {:.3} px, c = ({:.3}, {:.3}), right cx = {:.3}, baseline = {:.6}",
+        calibration.path.display(),
+        planned.as_secs_f64() * 1e3,
+        remapped.as_secs_f64() * 1e3,
+        rig.fx_px,
+        rig.cx_px,
+        rig.cy_px,
+        rig.right_cx_px,
+        rig.baseline_m
+    );
+    Ok(())
+}

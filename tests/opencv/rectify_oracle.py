@@ -1,0 +1,229 @@
+"""OpenCV as the oracle of scvd's calibration reading, rectification and reprojection.
+
+Calibrates a real stereo camera from OpenCV's sample chessboard pairs (Debian's opencv-doc:
+samples/data/left01..right14.jpg) with cv2.stereoCalibrate and cv2.stereoRectify, writes the
+calibration in every format scvd reads (OpenCV FileStorage YAML and XML, a ROS camera_info
+pair, plus an equidistant-fisheye variant), runs `scvd rectify` and `scvd infer` on raw pairs,
+and checks:
+
+- the rectified images equal cv2.remap(INTER_LINEAR) of cv2.initUndistortRectifyMap's maps to
+  within 1 grey level (and reports how many pixels are exactly equal);
+- the chessboard corners of each rectified pair lie on the same rows (mean |dy| well under
+  0.5 px; the raw pairs' |dy| is printed beside);
+- the organised point cloud `scvd infer --points` writes equals cv2.reprojectImageTo3D with the
+  calibration's Q, and its depth output equals f*B/d.
+
+Usage: rectify_oracle.py --scvd PATH --work DIR [--data DIR]. Prints one JSON summary line;
+exits 1 on a failed check, 2 if the sample images are missing.
+"""
+
+import argparse
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+
+BOARD = (9, 6)
+SQUARE_M = 0.025  # the printed square's side is not recorded; depth is in this unit
+DEFAULT_DATA = "/usr/share/doc/opencv-doc/examples/data"
+
+
+def find_corners(gray):
+    ok, corners = cv2.findChessboardCorners(gray, BOARD, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not ok:
+        return None
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
+    return cv2.cornerSubPix(gray, corners, (11, 11), (-1, -1), crit)
+
+
+def calibrate(data):
+    pairs = []
+    for left in sorted(glob.glob(os.path.join(data, "left[0-9][0-9].jpg"))):
+        right = left.replace("left", "right")
+        if not os.path.exists(right):
+            continue
+        gl, gr = cv2.imread(left, cv2.IMREAD_GRAYSCALE), cv2.imread(right, cv2.IMREAD_GRAYSCALE)
+        cl, cr = find_corners(gl), find_corners(gr)
+        if cl is not None and cr is not None:
+            pairs.append((left, right, cl, cr))
+    size = (gl.shape[1], gl.shape[0])
+    obj = np.zeros((BOARD[0] * BOARD[1], 3), np.float32)
+    obj[:, :2] = np.mgrid[0 : BOARD[0], 0 : BOARD[1]].T.reshape(-1, 2) * SQUARE_M
+    objs = [obj] * len(pairs)
+    _, m1, d1, _, _ = cv2.calibrateCamera(objs, [p[2] for p in pairs], size, None, None)
+    _, m2, d2, _, _ = cv2.calibrateCamera(objs, [p[3] for p in pairs], size, None, None)
+    rms, m1, d1, m2, d2, r, t, _, _ = cv2.stereoCalibrate(
+        objs, [p[2] for p in pairs], [p[3] for p in pairs], m1, d1, m2, d2, size, flags=cv2.CALIB_FIX_INTRINSIC
+    )
+    r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(m1, d1, m2, d2, size, r, t, flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    cal = dict(M1=m1, D1=d1, M2=m2, D2=d2, R=r, T=t, R1=r1, R2=r2, P1=p1, P2=p2, Q=q)
+    return pairs, size, rms, cal
+
+
+def write_opencv(path, cal, size=None, model=None):
+    fs = cv2.FileStorage(path, cv2.FILE_STORAGE_WRITE)
+    if size is not None:
+        fs.write("image_width", size[0])
+        fs.write("image_height", size[1])
+    if model is not None:
+        fs.write("distortion_model", model)
+    for k, v in cal.items():
+        fs.write(k, np.asarray(v, np.float64))
+    fs.release()
+
+
+def write_ros(path, name, size, k, d, r, p, model="plumb_bob"):
+    def mat(key, m):
+        m = np.asarray(m, np.float64)
+        rows, cols = (1, m.size) if key == "distortion_coefficients" else m.shape
+        data = ", ".join(repr(float(v)) for v in m.ravel())
+        return f"{key}:\n  rows: {rows}\n  cols: {cols}\n  data: [{data}]\n"
+
+    with open(path, "w") as f:
+        f.write(f"image_width: {size[0]}\nimage_height: {size[1]}\ncamera_name: {name}\n")
+        f.write(mat("camera_matrix", k))
+        f.write(f"distortion_model: {model}\n")
+        f.write(mat("distortion_coefficients", d))
+        f.write(mat("rectification_matrix", r))
+        f.write(mat("projection_matrix", p))
+
+
+def scvd(binary, *args):
+    out = subprocess.run([binary, *args], capture_output=True, text=True)
+    if out.returncode != 0:
+        raise SystemExit(f"scvd {' '.join(args)} failed ({out.returncode}):\n{out.stdout}\n{out.stderr}")
+    return out.stdout
+
+
+def compare(ours_path, want):
+    ours = cv2.imread(ours_path, cv2.IMREAD_GRAYSCALE)
+    diff = np.abs(ours.astype(np.int32) - want.astype(np.int32))
+    return int(diff.max()), float((diff == 0).mean())
+
+
+def row_error(gl, gr):
+    cl, cr = find_corners(gl), find_corners(gr)
+    if cl is None or cr is None:
+        return None
+    return float(np.abs(cl[:, 0, 1] - cr[:, 0, 1]).mean())
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scvd", required=True)
+    ap.add_argument("--work", required=True)
+    ap.add_argument("--data", default=DEFAULT_DATA)
+    ap.add_argument("--pairs", type=int, default=4, help="raw pairs to rectify through scvd")
+    args = ap.parse_args()
+    if not glob.glob(os.path.join(args.data, "left01.jpg")):
+        print(f"the OpenCV sample chessboards are not in {args.data} (install Debian's opencv-doc)", file=sys.stderr)
+        return 2
+    os.makedirs(args.work, exist_ok=True)
+    w = lambda name: os.path.join(args.work, name)
+    pairs, size, rms, cal = calibrate(args.data)
+    files = {"yaml": w("stereo.yml"), "xml": w("stereo.xml")}
+    write_opencv(files["yaml"], cal)
+    write_opencv(files["xml"], cal, size)
+    write_ros(w("left.yaml"), "left", size, cal["M1"], cal["D1"], cal["R1"], cal["P1"])
+    write_ros(w("right.yaml"), "right", size, cal["M2"], cal["D2"], cal["R2"], cal["P2"])
+    # Read back what the files hold, so the oracle uses exactly the numbers scvd reads.
+    fs = cv2.FileStorage(files["yaml"], cv2.FILE_STORAGE_READ)
+    cal = {k: fs.getNode(k).mat() for k in cal}
+    fs.release()
+    summary = dict(calibration_pairs=len(pairs), stereo_rms_px=rms, size=size, checks={})
+    failures = []
+
+    def maps(m, d, r, p, fisheye=False):
+        if fisheye:
+            return cv2.fisheye.initUndistortRectifyMap(m, d, r, p, size, cv2.CV_32FC1)
+        return cv2.initUndistortRectifyMap(m, d, r, p, size, cv2.CV_32FC1)
+
+    lmap = maps(cal["M1"], cal["D1"], cal["R1"], cal["P1"])
+    rmap = maps(cal["M2"], cal["D2"], cal["R2"], cal["P2"])
+    # An equidistant (fisheye) rig: the same cameras with a fisheye lens model.
+    kf = np.array([0.05, -0.01, 0.002, -0.0003])
+    write_ros(w("fe_left.yaml"), "left", size, cal["M1"], kf, cal["R1"], cal["P1"], "equidistant")
+    write_ros(w("fe_right.yaml"), "right", size, cal["M2"], kf * 0.9, cal["R2"], cal["P2"], "equidistant")
+    fe_lmap = maps(cal["M1"], kf, cal["R1"], cal["P1"], True)
+    fe_rmap = maps(cal["M2"], kf * 0.9, cal["R2"], cal["P2"], True)
+    flags = {
+        "yaml": ["--calibration", files["yaml"]],
+        "xml": ["--calibration", files["xml"]],
+        "ros": ["--calibration", w("left.yaml"), "--calibration-right", w("right.yaml")],
+    }
+    dy_raw, dy_rect = [], []
+    for i, (left, right, cl, cr) in enumerate(pairs[: args.pairs]):
+        gl, gr = cv2.imread(left, cv2.IMREAD_GRAYSCALE), cv2.imread(right, cv2.IMREAD_GRAYSCALE)
+        # PNG inputs: scvd and OpenCV read the same pixels (JPEG decoders may differ).
+        cv2.imwrite(w(f"raw_l{i}.png"), gl)
+        cv2.imwrite(w(f"raw_r{i}.png"), gr)
+        want_l = cv2.remap(gl, *lmap, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        want_r = cv2.remap(gr, *rmap, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        for fmt, fl in flags.items():
+            out_l, out_r = w(f"rect_{fmt}_l{i}.png"), w(f"rect_{fmt}_r{i}.png")
+            scvd(args.scvd, "rectify", *fl, "--left", w(f"raw_l{i}.png"), "--right", w(f"raw_r{i}.png"),
+                 "--left-out", out_l, "--right-out", out_r)
+            for side, ours, want in (("left", out_l, want_l), ("right", out_r, want_r)):
+                max_diff, exact = compare(ours, want)
+                summary["checks"][f"remap {fmt} pair {i} {side}"] = dict(max_diff=max_diff, exact=round(exact, 6))
+                if max_diff > 1:
+                    failures.append(f"{fmt} pair {i} {side}: rectified image differs from cv2.remap by {max_diff} grey levels")
+        dy_raw.append(float(np.abs(cl[:, 0, 1] - cr[:, 0, 1]).mean()))
+        dy = row_error(cv2.imread(w(f"rect_ros_l{i}.png"), 0), cv2.imread(w(f"rect_ros_r{i}.png"), 0))
+        if dy is None:
+            failures.append(f"pair {i}: no chessboard found in the rectified pair")
+        else:
+            dy_rect.append(dy)
+        # Fisheye model.
+        out_l, out_r = w(f"rect_fe_l{i}.png"), w(f"rect_fe_r{i}.png")
+        scvd(args.scvd, "rectify", "--calibration", w("fe_left.yaml"), "--calibration-right", w("fe_right.yaml"),
+             "--left", w(f"raw_l{i}.png"), "--right", w(f"raw_r{i}.png"), "--left-out", out_l, "--right-out", out_r)
+        for side, ours, (gray, m) in (("left", out_l, (gl, fe_lmap)), ("right", out_r, (gr, fe_rmap))):
+            want = cv2.remap(gray, *m, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            max_diff, exact = compare(ours, want)
+            summary["checks"][f"remap equidistant pair {i} {side}"] = dict(max_diff=max_diff, exact=round(exact, 6))
+            if max_diff > 1:
+                failures.append(f"equidistant pair {i} {side}: differs from cv2.remap by {max_diff} grey levels")
+    summary["mean_abs_dy_raw_px"] = float(np.mean(dy_raw))
+    summary["mean_abs_dy_rectified_px"] = float(np.mean(dy_rect)) if dy_rect else None
+    if dy_rect and max(dy_rect) >= 0.25:
+        failures.append(f"rectified corners are {max(dy_rect):.3f} px apart in rows (must be under 0.25)")
+
+    # Reprojection: scvd infer on the raw pair 0 with the calibration writes disparity, depth
+    # and points; OpenCV's reprojectImageTo3D with the file's Q is the oracle.
+    scvd(args.scvd, "infer", *flags["yaml"], "--raw", "--left", w("raw_l0.png"), "--right", w("raw_r0.png"),
+         "-o", w("disp.npy"), "--depth", w("depth.npy"), "--points", w("points.npy"), "--iters", "2")
+    disp = np.load(w("disp.npy"))
+    depth = np.load(w("depth.npy"))
+    points = np.load(w("points.npy"))
+    want = cv2.reprojectImageTo3D(disp, cal["Q"])
+    valid = np.isfinite(points[..., 2])
+    wv = want[valid]
+    rel = np.abs(points[valid] - wv) / np.maximum(np.abs(wv), 1e-3)
+    f, b = cal["P1"][0, 0], -cal["P2"][0, 3] / cal["P2"][0, 0]
+    doffs = cal["P1"][0, 2] - cal["P2"][0, 2]
+    expect_valid = np.isfinite(disp) & (disp - doffs > 0)
+    depth_rel = np.abs(depth[valid] - f * b / (disp[valid] - doffs)) / (f * b / (disp[valid] - doffs))
+    summary["checks"]["reprojection"] = dict(
+        valid_fraction=float(valid.mean()),
+        max_rel_error=float(rel.max()) if rel.size else None,
+        depth_max_rel_error=float(depth_rel.max()) if depth_rel.size else None,
+        mask_matches=bool((valid == expect_valid).all()),
+    )
+    if not rel.size or rel.max() > 1e-4:
+        failures.append(f"points differ from cv2.reprojectImageTo3D (max relative error {rel.max() if rel.size else 'n/a'})")
+    if not (valid == expect_valid).all():
+        failures.append("the valid-point mask is not finite disparity with d - doffs > 0")
+    if not depth_rel.size or depth_rel.max() > 1e-5 or not np.isnan(depth[~valid]).all():
+        failures.append("depth is not f*B/d where valid and NaN elsewhere")
+    summary["failures"] = failures
+    print(json.dumps(summary))
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,33 @@
+//! OpenCV as the oracle of calibration, rectification and reprojection: a real stereo camera
+//! calibrated from OpenCV's sample chessboards (tests/opencv/rectify_oracle.py), its raw pairs
+//! rectified by `scvd rectify` from OpenCV YAML, XML and ROS camera_info files and compared with
+//! `cv2.remap`, the chessboard rows checked, and `scvd infer --raw --points` compared with
+//! `cv2.reprojectImageTo3D`.
+
+use std::process::Command;
+
+#[test]
+fn scvd_rectifies_and_reprojects_a_real_calibration_as_opencv_does() {
+    let root = scv_e2e::workspace_root();
+    let work = std::env::temp_dir().join(format!("scv-rectify-oracle-{}", std::process::id()));
+    let out = Command::new(scv_e2e::python())
+        .current_dir(&root)
+        .arg("tests/opencv/rectify_oracle.py")
+        .arg("--scvd")
+        .arg(scv_e2e::binary("scvd"))
+        .arg("--work")
+        .arg(&work)
+        .arg("--data")
+        .arg(scv_e2e::opencv_samples())
+        .output()
+        .expect("the venv's python could not be started");
+    let _ = std::fs::remove_dir_all(&work);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    eprintln!("{stdout}");
+    assert!(
+        out.status.success(),
+        "the OpenCV oracle failed ({}):\n{stdout}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
