@@ -1,6 +1,9 @@
 """Publish one stereo pair to scvd over shared memory (zero copy into the sample).
 
-    python publish_pair.py --stream cam0 [--left l.png --right r.png] [--count N]
+    python publish_pair.py --stream cam0 [--left l.png --right r.png] [--raw] [--count N]
+
+--raw marks the pair as raw (as the camera took it): a stream served with a calibration
+rectifies it before the network.
 
 Without images it sends a synthetic pair (a random texture and the same
 texture shifted by 8 pixels, i.e. disparity 8 everywhere it is defined).
@@ -38,6 +41,7 @@ def main():
     parser.add_argument("--width", type=int, default=128)
     parser.add_argument("--height", type=int, default=96)
     parser.add_argument("--count", type=int, default=1)
+    parser.add_argument("--raw", action="store_true", help="the images are raw: the daemon rectifies them")
     parser.add_argument("--first-sequence", type=int, default=0)
     parser.add_argument("--interval", type=float, default=0.2, help="seconds between frames")
     parser.add_argument("--wait", type=float, default=10.0,
@@ -75,7 +79,7 @@ def main():
         header.width = width
         header.height = height
         header.row_stride_bytes = width * 3
-        header.flags = 0
+        header.flags = scv.FLAG_RAW if args.raw else 0
         header.sequence = args.first_sequence + i
         now = time.monotonic_ns()
         header.capture_time_nanos = now

@@ -1,4 +1,4 @@
-"""scv-stereo wire protocol v1 for Python (iceoryx2 0.10.0 from PyPI).
+"""scv-stereo wire protocol v2 for Python (iceoryx2 0.10.0 from PyPI).
 
 Mirrors client/src/protocol.rs; docs/protocol.md is the normative text.
 The type names must match the Rust side byte for byte, or iceoryx2 refuses
@@ -11,11 +11,21 @@ import time
 
 import iceoryx2 as iox2
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 PIXEL_FORMATS = {"rgb8": 1, "bgr8": 2, "gray8": 3}
 STATUS_NAMES = {0: "ok", 1: "dropped", 2: "invalid-frame", 3: "engine-error"}
 START_NAMES = {0: "none", 1: "cold", 2: "warm"}
 FLAG_RESET_WARM_START = 1
+FLAG_RAW = 2
+# The image outputs of a calibrated stream: service suffix, element ctype, elements per pixel
+# (rectified_left: bytes per pixel of the frame's format), DisparityHeader.outputs bit.
+OUTPUTS = {
+    "depth": (ctypes.c_float, 1, 2),
+    "depth_mm": (ctypes.c_uint16, 1, 4),
+    "points": (ctypes.c_float, 4, 8),
+    "rectified_left": (ctypes.c_uint8, None, 16),
+}
+OUTPUT_DISPARITY = 1
 EVENT_FRAME_READY = 1
 
 
@@ -42,7 +52,7 @@ class FrameHeader(ctypes.Structure):
 
 
 class DisparityHeader(ctypes.Structure):
-    """User header of scv/<stream>/disparity (ScvDisparityHeaderV1, 248 bytes)."""
+    """User header of scv/<stream>/disparity and the image outputs (ScvDisparityHeaderV2, 312 bytes)."""
 
     _fields_ = [
         ("protocol_version", ctypes.c_uint32),
@@ -63,11 +73,27 @@ class DisparityHeader(ctypes.Structure):
         ("taken_sequence_delta", ctypes.c_uint32),
         ("stream", ctypes.c_uint8 * 32),
         ("message", ctypes.c_uint8 * 128),
+        ("fx_px", ctypes.c_float),
+        ("fy_px", ctypes.c_float),
+        ("cx_px", ctypes.c_float),
+        ("cy_px", ctypes.c_float),
+        ("right_cx_px", ctypes.c_float),
+        ("baseline", ctypes.c_float),
+        ("min_disparity_px", ctypes.c_float),
+        ("max_disparity_px", ctypes.c_float),
+        ("delta_disparity_px", ctypes.c_float),
+        ("valid_x", ctypes.c_uint32),
+        ("valid_y", ctypes.c_uint32),
+        ("valid_width", ctypes.c_uint32),
+        ("valid_height", ctypes.c_uint32),
+        ("frame_flags", ctypes.c_uint32),
+        ("outputs", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
     ]
 
     @staticmethod
     def type_name() -> str:
-        return "ScvDisparityHeaderV1"
+        return "ScvDisparityHeaderV2"
 
     def message_text(self) -> str:
         return bytes(self.message).split(b"\0", 1)[0].decode("utf-8", "replace")
@@ -84,7 +110,7 @@ class DisparityHeader(ctypes.Structure):
 
 
 assert ctypes.sizeof(FrameHeader) == 88
-assert ctypes.sizeof(DisparityHeader) == 248
+assert ctypes.sizeof(DisparityHeader) == 312
 
 
 def domain_config(domain=None):

@@ -1,13 +1,18 @@
-"""Subscribe to a stream's disparity from scvd and print one line per map.
+"""Subscribe to a stream's disparity (or another output) from scvd and print one line per image.
 
-    python subscribe_disparity.py --stream cam0 [--count N] [--timeout S]
+    python subscribe_disparity.py --stream cam0 [--output disparity|depth|depth_mm|points|rectified_left]
+                                  [--count N] [--timeout S] [--save LAST.npy]
 
-Reads the f32 disparity in place from shared memory with numpy (no copy),
-sleeping on the stream's event between maps.
+Reads the image in place from shared memory with numpy (no copy), sleeping on the stream's
+event between images. The outputs other than disparity exist for streams served with a
+calibration and are computed only while someone subscribes (docs/protocol.md). --save writes
+the last image received as .npy (points: [H, W, 4] f32, x y z and the packed colour) and its
+header's camera fields as a .json beside it.
 """
 
 import argparse
 import ctypes
+import json
 import time
 
 import iceoryx2 as iox2
@@ -22,18 +27,23 @@ def main():
     parser.add_argument("--domain", default=None)
     parser.add_argument("--count", type=int, default=1)
     parser.add_argument("--timeout", type=float, default=60.0)
+    parser.add_argument("--output", default="disparity", choices=["disparity", *scv.OUTPUTS])
+    parser.add_argument("--save", help="write the last image as .npy and its header as .json")
     args = parser.parse_args()
 
-    node = scv.create_node("py-subscribe-disparity", args.domain)
-    name = iox2.ServiceName.new(f"scv/{args.stream}/disparity")
+    element = ctypes.c_float if args.output == "disparity" else scv.OUTPUTS[args.output][0]
+    node = scv.create_node("py-subscribe-" + args.output.replace("_", "-"), args.domain)
+    name = iox2.ServiceName.new(f"scv/{args.stream}/{args.output}")
     service = scv.open_with_retry(
         lambda: node.service_builder(name)
-        .publish_subscribe(iox2.Slice[ctypes.c_float])
+        .publish_subscribe(iox2.Slice[element])
         .user_header(scv.DisparityHeader)
         .open(),
         args.timeout,
     )
-    event = scv.open_with_retry(lambda: node.service_builder(name).event().open(), args.timeout)
+    # Every answer is announced on the disparity event, outputs included.
+    event_name = iox2.ServiceName.new(f"scv/{args.stream}/disparity")
+    event = scv.open_with_retry(lambda: node.service_builder(event_name).event().open(), args.timeout)
     subscriber = service.subscriber_builder().create()
     listener = event.listener_builder().create()
     print("subscribed", flush=True)
@@ -47,25 +57,38 @@ def main():
             if sample is None:
                 break
             header = sample.user_header().contents
-            # Slice.len() counts bytes for f32 in iceoryx2 0.10 (issue #1533):
+            # Slice.len() counts bytes for non-byte elements in iceoryx2 0.10 (issue #1533):
             # take the element count from the iceoryx2 header instead.
             n = sample.header.number_of_elements
-            disparity = np.ctypeslib.as_array((ctypes.c_float * n).from_address(sample.payload_ptr))
-            disparity = disparity.reshape(header.height, header.width)
+            image = np.ctypeslib.as_array((element * n).from_address(sample.payload_ptr))
+            channels = n // max(header.height * header.width, 1)
+            shape = (header.height, header.width) + ((channels,) if channels > 1 else ())
+            image = image.reshape(shape)
             latency_ms = (time.monotonic_ns() - header.capture_time_nanos) / 1e6
+            values = image[..., 2] if args.output == "points" else image
+            finite = values[np.isfinite(values)] if values.dtype.kind == "f" else values[values > 0]
+            median = float(np.median(finite)) if finite.size else float("nan")
+            if args.save:
+                np.save(args.save, np.array(image))
+                fields = ["sequence", "width", "height", "fx_px", "fy_px", "cx_px", "cy_px", "right_cx_px",
+                          "baseline", "min_disparity_px", "max_disparity_px", "delta_disparity_px", "valid_x",
+                          "valid_y", "valid_width", "valid_height", "frame_flags", "outputs"]
+                with open(args.save.rsplit(".", 1)[0] + ".json", "w") as f:
+                    json.dump({k: getattr(header, k) for k in fields}, f)
             print(
                 f"sequence {header.sequence} {scv.STATUS_NAMES.get(header.status, '?')} "
                 f"{header.width}x{header.height} {scv.START_NAMES.get(header.start, '?')} "
-                f"iters {header.iterations} median {float(np.median(disparity)):.3f} px "
+                f"iters {header.iterations} {args.output} median {median:.3f} "
                 f"latency {latency_ms:.1f} ms "
-                f"overwritten before it {len(header.overwritten_sequences())}",
+                f"overwritten before it {len(header.overwritten_sequences())} "
+                f"f {header.fx_px:.2f} baseline {header.baseline:.4f} outputs {header.outputs}",
                 flush=True,
             )
-            del disparity
+            del image, values, finite
             sample.delete()
             seen += 1
     if seen < args.count:
-        raise SystemExit(f"received {seen} of {args.count} disparity maps before the timeout")
+        raise SystemExit(f"received {seen} of {args.count} {args.output} images before the timeout")
 
 
 if __name__ == "__main__":

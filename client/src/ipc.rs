@@ -24,8 +24,8 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubSer
 
 use crate::clock::monotonic_nanos;
 use crate::protocol::{
-    DisparityHeader, EVENT_FRAME_READY, EVENT_ID_MAX, FrameHeader, PROTOCOL_VERSION, PixelFormat,
-    StreamName, StreamStatus,
+    DisparityHeader, EVENT_FRAME_READY, EVENT_ID_MAX, FrameHeader, ImageOutput, PROTOCOL_VERSION,
+    PixelFormat, StreamName, StreamStatus,
 };
 use crate::shm::bytes_sample;
 use crate::wait::{SpinPolicy, SpinStats, Waiter, Wake, port_fd};
@@ -426,6 +426,37 @@ pub fn disparity_service<S: Service>(
         stream.disparity_service(),
         mode,
         [f32],
+        DisparityHeader,
+        |b| {
+            b.max_publishers(DAEMON_PUBLISHERS)
+                .max_subscribers(q.max_subscribers)
+                .max_nodes(MAX_NODES)
+                .subscriber_max_buffer_size(1)
+                .subscriber_max_borrowed_samples(DISPARITY_BORROWS)
+                .history_size(0)
+                .enable_safe_overflow(true)
+        }
+    )
+}
+
+/// `scv/<stream>/<output>` (publish-subscribe `[T]` with a [`DisparityHeader`]): one of a
+/// calibrated stream's image outputs, with the disparity service's QoS. `T` is the output's
+/// element: `f32` for depth and points, `u16` for depth_mm, `u8` for rectified_left.
+pub fn output_service<S: Service, T: ZeroCopySend + std::fmt::Debug + 'static>(
+    node: &Node<S>,
+    stream: &StreamName,
+    output: ImageOutput,
+    mode: Open<'_>,
+) -> Result<PubSubService<S, [T], DisparityHeader>, IpcError> {
+    let q = match mode {
+        Open::CreateWith(q) => *q,
+        Open::Existing => StreamQos::default(),
+    };
+    open_pubsub!(
+        node,
+        stream.output_service(output),
+        mode,
+        [T],
         DisparityHeader,
         |b| {
             b.max_publishers(DAEMON_PUBLISHERS)
@@ -1113,6 +1144,23 @@ pub fn loan_disparity<S: Service>(
             details: format!("{e:?}"),
         })?;
     Ok(crate::shm::f32_sample(sample))
+}
+
+/// Loans a sample of `elements` values of one of a calibrated stream's image outputs.
+pub fn loan_output<S: Service, T: crate::shm::Plain>(
+    publisher: &Publisher<S, [T], DisparityHeader>,
+    stream: &StreamName,
+    output: ImageOutput,
+    elements: usize,
+) -> Result<SampleMut<S, [T], DisparityHeader>, IpcError> {
+    let sample = publisher
+        .loan_slice_uninit(elements)
+        .map_err(|e| IpcError::Loan {
+            service: stream.output_service(output),
+            elements,
+            details: format!("{e:?}"),
+        })?;
+    Ok(crate::shm::plain_sample(sample))
 }
 
 /// `$SCV_DOMAIN`, else [`DEFAULT_DOMAIN`]: the default of every `--domain` flag.

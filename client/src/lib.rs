@@ -27,7 +27,7 @@ pub mod mapped;
 pub mod pfm;
 pub mod protocol;
 pub mod session;
-mod shm;
+pub mod shm;
 pub mod stats;
 pub mod synthetic;
 pub mod wait;

@@ -1,4 +1,4 @@
-//! Wire protocol v1: service names, `#[repr(C)]` headers and frame validation.
+//! Wire protocol v2: service names, `#[repr(C)]` headers and frame validation.
 //!
 //! The normative description is `docs/protocol.md`; this module is its Rust
 //! form. Every struct here has a fixed layout without padding (checked by the
@@ -11,9 +11,13 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-/// The protocol version carried in every header. A daemon answers frames
-/// with another version with [`FrameError::UnsupportedVersion`].
-pub const PROTOCOL_VERSION: u32 = 1;
+/// The protocol version carried in every header. A daemon answers frames with a version other
+/// than this one or [`PROTOCOL_VERSION_FRAMES_V1`] with [`FrameError::UnsupportedVersion`].
+pub const PROTOCOL_VERSION: u32 = 2;
+
+/// Version 1 frames are still accepted: the frame header is unchanged since then (version 1
+/// had no [`FLAG_RAW`]).
+pub const PROTOCOL_VERSION_FRAMES_V1: u32 = 1;
 
 /// Bytes reserved for a stream name in headers (NUL padded, UTF-8).
 pub const STREAM_NAME_CAPACITY: usize = 32;
@@ -33,8 +37,22 @@ pub const EVENT_ID_MAX: usize = 7;
 
 /// Frame flag: discard the warm-start state and start this frame cold.
 pub const FLAG_RESET_WARM_START: u32 = 1;
+/// Frame flag: the images are raw (as the camera took them); the daemon undistorts and
+/// rectifies them with the stream's calibration before the network.
+pub const FLAG_RAW: u32 = 2;
 /// All flags this protocol version defines; other bits are rejected.
-pub const KNOWN_FLAGS: u32 = FLAG_RESET_WARM_START;
+pub const KNOWN_FLAGS: u32 = FLAG_RESET_WARM_START | FLAG_RAW;
+
+/// [`DisparityHeader::outputs`] bit: the disparity was published on `scv/<stream>/disparity`.
+pub const OUTPUT_DISPARITY: u32 = 1;
+/// [`DisparityHeader::outputs`] bit: depth (f32) on `scv/<stream>/depth`.
+pub const OUTPUT_DEPTH: u32 = 2;
+/// [`DisparityHeader::outputs`] bit: depth in millimetres (u16) on `scv/<stream>/depth_mm`.
+pub const OUTPUT_DEPTH_MM: u32 = 4;
+/// [`DisparityHeader::outputs`] bit: the point cloud on `scv/<stream>/points`.
+pub const OUTPUT_POINTS: u32 = 8;
+/// [`DisparityHeader::outputs`] bit: the rectified left image on `scv/<stream>/rectified_left`.
+pub const OUTPUT_RECTIFIED_LEFT: u32 = 16;
 
 /// Pixel formats of the images in a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -293,13 +311,15 @@ impl ResetReason {
     }
 }
 
-/// User header of a `scv/<stream>/disparity` sample and payload of a
-/// `scv/<stream>/answers` sample (type name `ScvDisparityHeaderV1`).
+/// User header of a `scv/<stream>/disparity` sample (and of the depth, depth_mm, points and
+/// rectified_left samples of a calibrated stream) and payload of a `scv/<stream>/answers`
+/// sample (type name `ScvDisparityHeaderV2`).
 ///
 /// With `status == Ok` the disparity sample's payload (`[f32]`) holds
 /// `width * height` disparities in full-resolution pixels, row-major, no
 /// padding. Other answers carry no payload and are published on `answers`
-/// only.
+/// only. The rectified camera fields (`fx_px` to `valid_height`) describe the stream's
+/// calibration and are 0 for a stream without one.
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[repr(C)]
 pub struct DisparityHeader {
@@ -346,6 +366,41 @@ pub struct DisparityHeader {
     pub stream: [u8; STREAM_NAME_CAPACITY],
     /// Human-readable status message, NUL padded UTF-8 (empty for `Ok`).
     pub message: [u8; MESSAGE_CAPACITY],
+    /// Focal length of the rectified left camera, pixels (P1\[0\]\[0\]); 0 without a
+    /// calibration.
+    pub fx_px: f32,
+    /// P1\[1\]\[1\], pixels.
+    pub fy_px: f32,
+    /// Principal point x of the rectified left camera, pixels.
+    pub cx_px: f32,
+    /// Principal point y of the rectified left camera, pixels.
+    pub cy_px: f32,
+    /// Principal point x of the rectified right camera, pixels: depth is
+    /// `fx_px * baseline / (d - (cx_px - right_cx_px))`.
+    pub right_cx_px: f32,
+    /// Distance between the rectified cameras' centres in the calibration's unit (metres for
+    /// ROS files).
+    pub baseline: f32,
+    /// Smallest disparity searched, full-resolution pixels.
+    pub min_disparity_px: f32,
+    /// Largest disparity searched at this frame's size and input scale, full-resolution pixels.
+    pub max_disparity_px: f32,
+    /// The disparity's step; 0: continuous.
+    pub delta_disparity_px: f32,
+    /// Left column of the valid window (rectified pixels whose source lies in both raw images).
+    pub valid_x: u32,
+    /// Top row of the valid window.
+    pub valid_y: u32,
+    /// Width of the valid window.
+    pub valid_width: u32,
+    /// Height of the valid window.
+    pub valid_height: u32,
+    /// The frame's flags, echoed.
+    pub frame_flags: u32,
+    /// The services that published this frame ([`OUTPUT_DISPARITY`] ...); 0 unless `Ok`.
+    pub outputs: u32,
+    /// 0.
+    pub reserved: u32,
 }
 
 impl Default for DisparityHeader {
@@ -369,6 +424,22 @@ impl Default for DisparityHeader {
             taken_sequence_delta: 0,
             stream: [0; STREAM_NAME_CAPACITY],
             message: [0; MESSAGE_CAPACITY],
+            fx_px: 0.0,
+            fy_px: 0.0,
+            cx_px: 0.0,
+            cy_px: 0.0,
+            right_cx_px: 0.0,
+            baseline: 0.0,
+            min_disparity_px: 0.0,
+            max_disparity_px: 0.0,
+            delta_disparity_px: 0.0,
+            valid_x: 0,
+            valid_y: 0,
+            valid_width: 0,
+            valid_height: 0,
+            frame_flags: 0,
+            outputs: 0,
+            reserved: 0,
         }
     }
 }
@@ -432,12 +503,12 @@ impl DisparityHeader {
     }
 }
 
-// SAFETY: DisparityHeader is #[repr(C)], holds only integers, one f32 and
+// SAFETY: DisparityHeader is #[repr(C)], holds only integers, f32s and
 // byte arrays (every bit pattern valid, no pointers, no padding: checked
 // below); the type name is fixed by the protocol.
 unsafe impl ZeroCopySend for DisparityHeader {
     unsafe fn type_name() -> &'static str {
-        "ScvDisparityHeaderV1"
+        "ScvDisparityHeaderV2"
     }
 }
 
@@ -512,7 +583,7 @@ impl StreamStatus {
 const _: () = {
     assert!(std::mem::size_of::<FrameHeader>() == 88);
     assert!(std::mem::align_of::<FrameHeader>() == 8);
-    assert!(std::mem::size_of::<DisparityHeader>() == 248);
+    assert!(std::mem::size_of::<DisparityHeader>() == 312);
     assert!(std::mem::align_of::<DisparityHeader>() == 8);
     assert!(std::mem::size_of::<StreamStatus>() == 8 + 16 * 8 + STREAM_NAME_CAPACITY);
 };
@@ -595,6 +666,70 @@ impl StreamName {
     pub fn status_service(&self) -> String {
         format!("scv/{}/status", self.0)
     }
+
+    /// `scv/<stream>/<output>`: the service of one of a calibrated stream's image outputs.
+    pub fn output_service(&self, output: ImageOutput) -> String {
+        format!("scv/{}/{}", self.0, output.name())
+    }
+}
+
+/// The image outputs a calibrated stream publishes besides disparity, each on its own service
+/// (`scv/<stream>/<name>`) and computed only while it has a subscriber.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ImageOutput {
+    /// `[f32]`, `width * height`: depth in the calibration's unit, NaN where invalid.
+    Depth,
+    /// `[u16]`, `width * height`: depth in millimetres, 0 where invalid.
+    DepthMm,
+    /// `[f32]`, `4 * width * height`: x, y, z (NaN where invalid) and the colour packed
+    /// `0x00RRGGBB` in an f32's bits.
+    Points,
+    /// `[u8]`, `height * width * bytes_per_pixel`: the rectified left image in the frame's
+    /// pixel format.
+    RectifiedLeft,
+}
+
+impl ImageOutput {
+    /// Every output, in the order of their [`DisparityHeader::outputs`] bits.
+    pub const ALL: [Self; 4] = [
+        Self::Depth,
+        Self::DepthMm,
+        Self::Points,
+        Self::RectifiedLeft,
+    ];
+
+    /// The last part of the service name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Depth => "depth",
+            Self::DepthMm => "depth_mm",
+            Self::Points => "points",
+            Self::RectifiedLeft => "rectified_left",
+        }
+    }
+
+    /// The [`DisparityHeader::outputs`] bit of this output.
+    pub fn bit(self) -> u32 {
+        match self {
+            Self::Depth => OUTPUT_DEPTH,
+            Self::DepthMm => OUTPUT_DEPTH_MM,
+            Self::Points => OUTPUT_POINTS,
+            Self::RectifiedLeft => OUTPUT_RECTIFIED_LEFT,
+        }
+    }
+}
+
+impl std::str::FromStr for ImageOutput {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|o| o.name() == s)
+            .ok_or_else(|| {
+                format!("{s:?} is not an output: depth, depth_mm, points or rectified_left")
+            })
+    }
 }
 
 impl std::fmt::Display for StreamName {
@@ -672,7 +807,10 @@ impl FrameGeometry {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum FrameError {
     /// The header's protocol version is not [`PROTOCOL_VERSION`].
-    #[error("protocol version {found} is not supported (this daemon speaks {PROTOCOL_VERSION})")]
+    #[error(
+        "protocol version {found} is not supported (this daemon speaks {PROTOCOL_VERSION} and \
+         accepts frames of {PROTOCOL_VERSION_FRAMES_V1})"
+    )]
     UnsupportedVersion {
         /// The version in the header.
         found: u32,
@@ -766,6 +904,34 @@ pub enum FrameError {
         /// Bytes mapped from the payload's start to the end of its mapping.
         mapped_bytes: u64,
     },
+    /// A raw frame (flag bit 1) on a stream served without a calibration.
+    #[error(
+        "the frame is raw (flag bit 1) but stream {stream:?} is served without a calibration: \
+         send rectified frames or start scvd serve with --calibration {stream}=FILE"
+    )]
+    RawWithoutCalibration {
+        /// The stream.
+        stream: String,
+    },
+    /// The frame's size is not the one the stream's calibration is for.
+    #[error(
+        "the frame is {width}x{height} but stream {stream:?}'s calibration {calibration} is for \
+         {calibrated_width}x{calibrated_height} images"
+    )]
+    CalibrationSize {
+        /// The stream.
+        stream: String,
+        /// The calibration file(s).
+        calibration: String,
+        /// Width in the header.
+        width: u32,
+        /// Height in the header.
+        height: u32,
+        /// The calibration's width.
+        calibrated_width: u32,
+        /// The calibration's height.
+        calibrated_height: u32,
+    },
     /// The sequence number did not increase.
     #[error(
         "sequence {sequence} does not follow the previous frame's {previous} (sequence went backwards)"
@@ -793,6 +959,8 @@ impl FrameError {
             Self::WrongStream { .. } => 9,
             Self::SequenceBackwards { .. } => 10,
             Self::OutsideMapping { .. } => 11,
+            Self::RawWithoutCalibration { .. } => 12,
+            Self::CalibrationSize { .. } => 13,
         }
     }
 }
@@ -818,7 +986,9 @@ pub fn validate_frame(
     stream: &StreamName,
     limits: &FrameLimits,
 ) -> Result<FrameGeometry, FrameError> {
-    if header.protocol_version != PROTOCOL_VERSION {
+    if header.protocol_version != PROTOCOL_VERSION
+        && header.protocol_version != PROTOCOL_VERSION_FRAMES_V1
+    {
         return Err(FrameError::UnsupportedVersion {
             found: header.protocol_version,
         });

@@ -12,7 +12,7 @@ use std::time::Duration;
 use anyhow::Context as _;
 use iceoryx2::prelude::ipc;
 use scv_client::ipc::create_node;
-use scv_client::protocol::{AnswerStatus, PixelFormat, ResetReason, StartKind};
+use scv_client::protocol::{AnswerStatus, PixelFormat, ResetReason, StartKind, StreamName};
 use scv_client::session::{FrameReport, FrameSource, SessionOptions, run_session};
 use scv_client::synthetic::SyntheticScene;
 
@@ -51,6 +51,9 @@ pub struct DemoArgs {
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut daemon_args = args.daemon.clone();
     daemon_args.status_period_ms = daemon_args.status_period_ms.min(200);
+    if daemon_args.streams.is_empty() {
+        daemon_args.streams.push(StreamName::new("cam0")?);
+    }
     let stream = daemon_args
         .streams
         .first()

@@ -8,6 +8,7 @@ mod alloc_count;
 mod calibration;
 mod demo;
 mod infer;
+mod outputs;
 mod rectify;
 mod serve;
 mod signals;

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context as _, ensure};
-use scv_kernels::rectify::RemapPlan;
+use scv_kernels::rectify::{RectifyMap, RemapPlan};
 use scv_kernels::{ImageRef, Isa, PixelFormat};
 
 use crate::calibration::StereoCalibration;
@@ -63,6 +63,52 @@ pub struct RectifyArgs {
 pub struct Rectifier {
     plans: [RemapPlan; 2],
     isa: Isa,
+    valid_window: (u32, u32, u32, u32),
+}
+
+/// The valid window of a rectified pair: a rectangle `(x, y, width, height)` of rectified
+/// pixels whose sources lie inside both raw images (ROS's `valid_window`). Starts from the
+/// bounding box of the valid pixels and drops, while any border line holds an invalid pixel,
+/// the border line with the most of them; `(0, 0, 0, 0)` where no pixel is valid.
+pub fn valid_window(maps: &[RectifyMap; 2]) -> (u32, u32, u32, u32) {
+    let (w, h) = maps[0].size();
+    let valid: Vec<bool> = (0..w * h)
+        .map(|i| {
+            maps.iter().all(|m| {
+                let (sw, sh) = m.source_size();
+                let (x, y) = (m.map_x()[i], m.map_y()[i]);
+                x >= 0.0 && y >= 0.0 && x <= (sw - 1) as f32 && y <= (sh - 1) as f32
+            })
+        })
+        .collect();
+    let (mut x0, mut y0, mut x1, mut y1) = (w, h, 0, 0);
+    for (i, _) in valid.iter().enumerate().filter(|(_, v)| **v) {
+        let (u, v) = (i % w, i / w);
+        (x0, y0, x1, y1) = (x0.min(u), y0.min(v), x1.max(u + 1), y1.max(v + 1));
+    }
+    while x0 < x1 && y0 < y1 {
+        let bad_row = |v: usize| (x0..x1).filter(|&u| !valid[v * w + u]).count();
+        let bad_col = |u: usize| (y0..y1).filter(|&v| !valid[v * w + u]).count();
+        let sides = [bad_row(y0), bad_row(y1 - 1), bad_col(x0), bad_col(x1 - 1)];
+        let (worst, &count) = sides
+            .iter()
+            .enumerate()
+            .max_by_key(|(_, c)| **c)
+            .unwrap_or((0, &0));
+        if count == 0 {
+            break;
+        }
+        match worst {
+            0 => y0 += 1,
+            1 => y1 -= 1,
+            2 => x0 += 1,
+            _ => x1 -= 1,
+        }
+    }
+    if x0 >= x1 || y0 >= y1 {
+        return (0, 0, 0, 0);
+    }
+    (x0 as u32, y0 as u32, (x1 - x0) as u32, (y1 - y0) as u32)
 }
 
 impl Rectifier {
@@ -85,10 +131,17 @@ impl Rectifier {
                 )
             })
         };
+        let maps = [l, r];
         Ok(Self {
-            plans: [plan(&l)?, plan(&r)?],
+            plans: [plan(&maps[0])?, plan(&maps[1])?],
             isa,
+            valid_window: valid_window(&maps),
         })
+    }
+
+    /// The valid window of the rectified pair ([`valid_window`]).
+    pub fn valid_window(&self) -> (u32, u32, u32, u32) {
+        self.valid_window
     }
 
     /// Rectifies `left` and `right` into the two tightly packed outputs.
@@ -151,9 +204,11 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
     save_rgb(&args.left_out, lo, w, h)?;
     save_rgb(&args.right_out, ro, w, h)?;
     let rig = calibration.rig();
+    let (vx, vy, vw, vh) = rectifier.valid_window();
     println!(
         "rectified {w}x{h} with {} ({isa}): maps {:.1} ms, remap of both {:.2} ms; rectified \
-         f = {:.3} px, c = ({:.3}, {:.3}), right cx = {:.3}, baseline = {:.6}",
+         f = {:.3} px, c = ({:.3}, {:.3}), right cx = {:.3}, baseline = {:.6}, valid window \
+         x {vx} y {vy} {vw}x{vh}",
         calibration.path.display(),
         planned.as_secs_f64() * 1e3,
         remapped.as_secs_f64() * 1e3,

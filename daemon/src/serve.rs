@@ -17,6 +17,7 @@ use scv_client::ipc::{self, StreamQos};
 use scv_client::protocol::{FrameLimits, PixelFormat, StreamName};
 use scv_kernels::{InputScale, Model};
 
+use crate::calibration::StereoCalibration;
 use crate::stream::{Ipc, RunningStream, StreamConfig};
 use crate::warm::WarmConfig;
 
@@ -42,9 +43,21 @@ pub struct ServeArgs {
 /// Options shared by `scvd serve` and `scvd demo`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct DaemonArgs {
-    /// Stream to serve (repeat for several); each has its own engine and warm state.
-    #[arg(long = "stream", value_name = "NAME", default_value = "cam0")]
+    /// Stream to serve (repeat for several); each has its own engine and warm state. Default:
+    /// the streams of --streams-file, else `cam0`.
+    #[arg(long = "stream", value_name = "NAME")]
     pub streams: Vec<StreamName>,
+    /// A stream's stereo calibration, `STREAM=FILE` (an OpenCV FileStorage file) or
+    /// `STREAM=LEFT.yaml,RIGHT.yaml` (a ROS camera_info pair); repeat for several streams (the
+    /// stream is served). The stream then takes raw frames (flag bit 1) and publishes depth,
+    /// depth_mm, points and rectified_left (docs/calibration.md).
+    #[arg(long = "calibration", value_name = "STREAM=FILE[,RIGHT]", value_parser = parse_stream_calibration)]
+    pub calibrations: Vec<StreamCalibrationArg>,
+    /// A YAML file of streams and their calibrations, for many streams:
+    /// `streams: [{name: cam0, calibration: rig.yml}, {name: cam1, calibration: l.yaml,
+    /// calibration_right: r.yaml}]` (relative paths are relative to the file).
+    #[arg(long, value_name = "FILE")]
+    pub streams_file: Option<PathBuf>,
     /// iceoryx2 domain: processes only meet within one domain ($SCV_DOMAIN).
     #[arg(long, default_value_t = ipc::default_domain())]
     pub domain: String,
@@ -113,6 +126,103 @@ pub struct DaemonArgs {
     /// never spun for.
     #[arg(long, value_name = "US", default_value_t = 250)]
     pub spin_us: u64,
+}
+
+/// `--calibration STREAM=FILE[,RIGHT]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StreamCalibrationArg {
+    pub stream: StreamName,
+    pub file: PathBuf,
+    pub right_file: Option<PathBuf>,
+}
+
+impl StreamCalibrationArg {
+    /// The calibration, read and checked.
+    pub fn load(&self) -> anyhow::Result<crate::outputs::StreamCalibration> {
+        let calibration = match &self.right_file {
+            Some(right) => StereoCalibration::load_ros(&self.file, right)?,
+            None => StereoCalibration::load_opencv(&self.file)?,
+        };
+        Ok(crate::outputs::StreamCalibration::new(calibration)?)
+    }
+}
+
+pub fn parse_stream_calibration(value: &str) -> Result<StreamCalibrationArg, String> {
+    let (stream, files) = value
+        .split_once('=')
+        .ok_or_else(|| format!("{value:?} is not STREAM=FILE or STREAM=LEFT.yaml,RIGHT.yaml"))?;
+    let stream = StreamName::new(stream).map_err(|e| e.to_string())?;
+    let (file, right_file) = match files.split_once(',') {
+        Some((l, r)) => (PathBuf::from(l), Some(PathBuf::from(r))),
+        None => (PathBuf::from(files), None),
+    };
+    if file.as_os_str().is_empty()
+        || right_file
+            .as_ref()
+            .is_some_and(|r| r.as_os_str().is_empty())
+    {
+        return Err(format!("{value:?} names an empty file"));
+    }
+    Ok(StreamCalibrationArg {
+        stream,
+        file,
+        right_file,
+    })
+}
+
+/// The streams of a `--streams-file`: their names and calibrations.
+pub fn read_streams_file(
+    path: &Path,
+) -> anyhow::Result<Vec<(StreamName, Option<StreamCalibrationArg>)>> {
+    use yaml_rust2::{Yaml, YamlLoader};
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the streams file {}", path.display()))?;
+    let docs = YamlLoader::load_from_str(&text).map_err(|e| {
+        anyhow::anyhow!("the streams file {} is not valid YAML: {e}", path.display())
+    })?;
+    let base = path.parent().unwrap_or(Path::new("."));
+    let Some(Yaml::Array(entries)) = docs.first().map(|d| &d["streams"]) else {
+        anyhow::bail!(
+            "the streams file {} has no `streams:` list (streams: [{{name: cam0, calibration: rig.yml}}])",
+            path.display()
+        );
+    };
+    let mut streams = Vec::new();
+    for (i, entry) in entries.iter().enumerate() {
+        let field = |key: &str| -> anyhow::Result<Option<String>> {
+            match &entry[key] {
+                Yaml::BadValue | Yaml::Null => Ok(None),
+                Yaml::String(s) => Ok(Some(s.clone())),
+                other => anyhow::bail!(
+                    "entry {i} of the streams file {}: `{key}` is {other:?}, not text",
+                    path.display()
+                ),
+            }
+        };
+        let name = field("name")?.with_context(|| {
+            format!(
+                "entry {i} of the streams file {} has no `name`",
+                path.display()
+            )
+        })?;
+        let name = StreamName::new(&name).map_err(|e| {
+            anyhow::anyhow!("entry {i} of the streams file {}: {e}", path.display())
+        })?;
+        let calibration = field("calibration")?.map(|f| base.join(f));
+        let right = field("calibration_right")?.map(|f| base.join(f));
+        anyhow::ensure!(
+            right.is_none() || calibration.is_some(),
+            "entry {i} ({name}) of the streams file {} has calibration_right without calibration",
+            path.display()
+        );
+        let calibration = calibration.map(|file| StreamCalibrationArg {
+            stream: name.clone(),
+            file,
+            right_file: right,
+        });
+        streams.push((name, calibration));
+    }
+    Ok(streams)
 }
 
 /// `--input-scale`: the model's own serving scale or a given factor.
@@ -296,8 +406,41 @@ impl Daemon {
         check_scaled_limits(input_scale, args.max_width, args.max_height)?;
         eprintln!("scvd: network input scale {input_scale}");
         let mut names = args.streams.clone();
+        let mut calibration_args = args.calibrations.clone();
+        if let Some(file) = &args.streams_file {
+            for (name, calibration) in read_streams_file(file)? {
+                names.push(name);
+                calibration_args.extend(calibration);
+            }
+        }
+        names.extend(calibration_args.iter().map(|c| c.stream.clone()));
+        if names.is_empty() {
+            names.push(StreamName::new("cam0")?);
+        }
         names.sort_by(|a, b| a.as_str().cmp(b.as_str()));
         names.dedup();
+        let mut calibrations = std::collections::HashMap::new();
+        for arg in &calibration_args {
+            anyhow::ensure!(
+                !calibrations.contains_key(&arg.stream),
+                "stream {} has two calibrations",
+                arg.stream
+            );
+            let calibration = arg.load()?;
+            let rig = calibration.rig;
+            eprintln!(
+                "scvd: stream {}: calibration {}: rectified f {:.2} px, baseline {:.4}{}",
+                arg.stream,
+                calibration.calibration.path.display(),
+                rig.fx_px,
+                rig.baseline_m,
+                calibration
+                    .calibration
+                    .image_size
+                    .map_or(String::new(), |(w, h)| format!(", {w}x{h} frames"))
+            );
+            calibrations.insert(arg.stream.clone(), Arc::new(calibration));
+        }
         let cores = std::thread::available_parallelism().map_or(1, usize::from);
         let threads = if args.threads == 0 {
             (cores / names.len().max(1)).max(1)
@@ -338,6 +481,7 @@ impl Daemon {
                 initial_pixels: initial_width as usize * initial_height as usize,
                 telemetry: telemetry.clone(),
                 spin: scv_client::wait::SpinPolicy::from_micros(args.spin_us),
+                calibration: calibrations.get(&name).cloned(),
             };
             let footprint =
                 qos.footprint_bytes(initial_width, initial_height, PixelFormat::Rgb8, 1);

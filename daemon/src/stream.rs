@@ -34,14 +34,15 @@ use scv_client::ipc::{self, IpcError, Open, StreamQos};
 use scv_client::mapped::Mappings;
 use scv_client::protocol::{
     AnswerStatus, DisparityHeader, ENGINE_ERROR_CODE, EVENT_ANSWER_READY, EVENT_SHUTDOWN,
-    FLAG_RESET_WARM_START, FrameError, FrameGeometry, FrameHeader, FrameLimits, PixelFormat,
-    ResetReason, StartKind, StreamName, StreamStatus, validate_frame,
+    FLAG_RESET_WARM_START, FrameError, FrameGeometry, FrameHeader, FrameLimits, OUTPUT_DISPARITY,
+    PixelFormat, ResetReason, StartKind, StreamName, StreamStatus, validate_frame,
 };
 use scv_client::wait::{SpinPolicy, Waiter, Wake, port_fd};
 use scv_kernels::{
     Capture, Engine, EngineOptions, ImageRef, InferRequest, InputScale, Model, WarmStart, WarmState,
 };
 
+use crate::outputs::{CalibratedOutputs, StreamCalibration};
 use crate::warm::{CameraWarm, FrameFacts, MatchWarning, Outcome, Plan, WarmConfig};
 
 use crate::alloc_count::{large_transport_allocations, outside_transport, transport_section};
@@ -76,6 +77,9 @@ pub struct StreamConfig {
     /// How long the receiver may spin around a steady camera's predicted
     /// next frame while the engine is idle ([`scv_client::wait`]).
     pub spin: SpinPolicy,
+    /// The stream's stereo calibration: raw frames are rectified with it and depth, the point
+    /// cloud and the rectified left image are published ([`crate::outputs`]).
+    pub calibration: Option<Arc<StreamCalibration>>,
 }
 
 /// Counters shared by the stream's threads and the status publisher.
@@ -473,7 +477,14 @@ impl RunningStream {
                 stream: name.to_string(),
                 source,
             })?,
+            calibration: config.calibration.clone(),
         };
+        let calibrated = config
+            .calibration
+            .clone()
+            .map(|c| CalibratedOutputs::create(node, &name, c, &config.qos, config.initial_pixels))
+            .transpose()
+            .map_err(&err)?;
         let worker = Worker {
             config: config.clone(),
             engine,
@@ -486,6 +497,7 @@ impl RunningStream {
             max_cameras: config.qos.max_cameras.max(1),
             keyframe_warm: Vec::new(),
             keyframe_state: WarmState::default(),
+            calibrated,
         };
         let spawn = |thread: String, f: Box<dyn FnOnce() + Send>| {
             std::thread::Builder::new()
@@ -632,6 +644,8 @@ struct Receiver {
     carried: HashMap<u128, (u64, bool)>,
     /// The process's mapping table: the bound every frame is checked against.
     mappings: Mappings,
+    /// The stream's calibration (raw frames need one; it may fix the frame size).
+    calibration: Option<Arc<StreamCalibration>>,
 }
 
 impl Receiver {
@@ -817,6 +831,10 @@ impl Receiver {
                     })
                 }
                 _ => Ok(geometry),
+            })
+            .and_then(|geometry| {
+                StreamCalibration::check_frame(self.calibration.as_deref(), &self.name, &header)
+                    .map(|()| geometry)
             });
         let geometry = match result {
             Ok(geometry) => geometry,
@@ -962,6 +980,31 @@ struct Worker {
     /// A keyframe's warm result and the state after it (reused between keyframes).
     keyframe_warm: Vec<f32>,
     keyframe_state: WarmState,
+    /// The outputs of a calibrated stream besides disparity.
+    calibrated: Option<CalibratedOutputs>,
+}
+
+/// The left and right images of a taken frame, as the frame lays them out.
+fn frame_images(taken: &Taken) -> Result<(ImageRef<'_>, ImageRef<'_>), String> {
+    let geometry = taken.geometry;
+    let payload = taken.sample.payload();
+    let (left_bytes, right_bytes) = payload.split_at(geometry.right_offset_bytes);
+    let format = match geometry.pixel_format {
+        PixelFormat::Rgb8 => scv_kernels::PixelFormat::Rgb8,
+        PixelFormat::Bgr8 => scv_kernels::PixelFormat::Bgr8,
+        PixelFormat::Gray8 => scv_kernels::PixelFormat::Gray8,
+    };
+    let image = |bytes| {
+        ImageRef::new(
+            bytes,
+            geometry.width as usize,
+            geometry.height as usize,
+            geometry.row_stride_bytes as usize,
+            format,
+        )
+        .map_err(|e| format!("the engine rejects the image: {e}"))
+    };
+    Ok((image(left_bytes)?, image(right_bytes)?))
 }
 
 /// Outcome of the engine on one frame.
@@ -1027,7 +1070,8 @@ impl Worker {
             reset_flag: taken.header.flags & FLAG_RESET_WARM_START != 0,
             new_camera: taken.new_camera,
         };
-        let computed = outside_transport(|| self.compute(&taken, &facts, sample.payload_mut()));
+        let computed =
+            outside_transport(|| self.compute_frame(&taken, &facts, sample.payload_mut()));
         drop(section);
         let _section = transport_section();
         let computed = match computed {
@@ -1043,8 +1087,8 @@ impl Worker {
             }
         };
 
+        let (computed, prepared) = computed;
         let mut header = taken.base_answer();
-        drop(taken); // releases the frame back to the camera
         header.status = AnswerStatus::Ok as u32;
         if let Some((warning, message)) = &computed.warning {
             header.error_code = warning.code();
@@ -1056,8 +1100,47 @@ impl Worker {
         header.final_residual = computed.final_residual;
         header.compute_nanos = computed.compute_nanos;
         header.stream = self.config.name.to_field();
+        header.frame_flags = taken.header.flags;
+        header.min_disparity_px = 0.0;
+        header.max_disparity_px = self.engine.model().config().max_disparity_px as f32
+            / self.engine.input_scale().factor() as f32;
+        (
+            header.valid_x,
+            header.valid_y,
+            header.valid_width,
+            header.valid_height,
+        ) = prepared.valid_window;
+        header.outputs = OUTPUT_DISPARITY;
         let publish_time = monotonic_nanos();
         header.publish_time_nanos = publish_time;
+        if let Some(calibrated) = &mut self.calibrated {
+            calibrated.describe(&mut header);
+            let wanted = calibrated.ports.wanted();
+            if wanted != 0 {
+                header.outputs |= wanted;
+                let published = outside_transport(|| {
+                    let (left, _) = match frame_images(&taken) {
+                        Ok(images) => images,
+                        Err(_) => return 0,
+                    };
+                    let packed =
+                        crate::outputs::packed_left(&mut calibrated.left, &prepared, &left);
+                    let name = &self.config.name;
+                    let sequence = header.sequence;
+                    calibrated.ports.publish(
+                        &self.engine,
+                        wanted,
+                        &header,
+                        sample.payload(),
+                        packed,
+                        left.format(),
+                        |e| eprintln!("scvd: stream {name}: frame {sequence}: {e}"),
+                    )
+                });
+                header.outputs = OUTPUT_DISPARITY | published;
+            }
+        }
+        drop(taken); // releases the frame back to the camera
         *sample.user_header_mut() = header;
         let Ok(outputs) = self.outputs.lock() else {
             return;
@@ -1081,6 +1164,50 @@ impl Worker {
             publish_time.saturating_sub(header.receive_time_nanos),
             computed.compute_nanos,
         );
+    }
+
+    /// Rectifies a raw frame of a calibrated stream, then runs the engine on the pair
+    /// ([`Self::compute`]).
+    fn compute_frame(
+        &mut self,
+        taken: &Taken,
+        facts: &FrameFacts,
+        out: &mut [f32],
+    ) -> Result<(Computed, crate::outputs::Prepared), String> {
+        let (left, right) = frame_images(taken)?;
+        let geometry = taken.geometry;
+        let Some(mut calibrated) = self.calibrated.take() else {
+            let computed = self.compute(taken, facts, out, left, right)?;
+            let window = (0, 0, geometry.width, geometry.height);
+            return Ok((
+                computed,
+                crate::outputs::Prepared {
+                    rectified: false,
+                    valid_window: window,
+                },
+            ));
+        };
+        let result = (|| {
+            let prepared = calibrated
+                .prepare(&self.engine, &taken.header, &geometry, &left, &right)
+                .map_err(|e| e.to_string())?;
+            let computed = if prepared.rectified {
+                let (w, h) = (geometry.width as usize, geometry.height as usize);
+                let format = left.format();
+                let stride = w * format.bytes_per_pixel();
+                let image = |bytes| {
+                    ImageRef::new(bytes, w, h, stride, format)
+                        .map_err(|e| format!("the engine rejects the rectified image: {e}"))
+                };
+                let (l, r) = (image(&calibrated.left)?, image(&calibrated.right)?);
+                self.compute(taken, facts, out, l, r)?
+            } else {
+                self.compute(taken, facts, out, left, right)?
+            };
+            Ok((computed, prepared))
+        })();
+        self.calibrated = Some(calibrated);
+        result
     }
 
     /// The policy's memory of `camera`, created (and the least recently used one evicted past
@@ -1107,26 +1234,10 @@ impl Worker {
         taken: &Taken,
         facts: &FrameFacts,
         out: &mut [f32],
+        left: ImageRef<'_>,
+        right: ImageRef<'_>,
     ) -> Result<Computed, String> {
         let geometry = taken.geometry;
-        let payload = taken.sample.payload();
-        let (left_bytes, right_bytes) = payload.split_at(geometry.right_offset_bytes);
-        let format = match geometry.pixel_format {
-            PixelFormat::Rgb8 => scv_kernels::PixelFormat::Rgb8,
-            PixelFormat::Bgr8 => scv_kernels::PixelFormat::Bgr8,
-            PixelFormat::Gray8 => scv_kernels::PixelFormat::Gray8,
-        };
-        let image = |bytes| {
-            ImageRef::new(
-                bytes,
-                geometry.width as usize,
-                geometry.height as usize,
-                geometry.row_stride_bytes as usize,
-                format,
-            )
-            .map_err(|e| format!("the engine rejects the image: {e}"))
-        };
-        let (left, right) = (image(left_bytes)?, image(right_bytes)?);
         let (width, height) = (geometry.width as usize, geometry.height as usize);
         let warm_config = self.config.warm;
         let camera = taken.camera;
@@ -1289,7 +1400,13 @@ impl Worker {
                     .then(|| reset.name()),
                 transport: None,
                 total: None,
-                calibration: None,
+                calibration: self.config.calibration.as_ref().map(|c| {
+                    crate::telemetry::Calibration {
+                        focal_length_px: c.rig.fx_px as f32,
+                        principal_point_px: [c.rig.cx_px as f32, c.rig.cy_px as f32],
+                        baseline_meters: c.rig.baseline_m as f32,
+                    }
+                }),
             });
         }
         Ok(Computed {

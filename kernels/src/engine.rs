@@ -760,6 +760,12 @@ impl Engine {
         self.kernels.isa
     }
 
+    /// Runs `f` on the engine's pool (rayon calls inside it use the engine's threads): for the
+    /// per-frame work around the network, such as rectification and reprojection.
+    pub fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        self.pool.install(f)
+    }
+
     /// Worker threads of the pool.
     pub fn threads(&self) -> usize {
         self.threads

@@ -7,7 +7,7 @@
 //! rig); invalid pixels give NaN in f32 outputs and 0 in u16 ones (ROS's conventions for
 //! 32FC1 and 16UC1 depth). The loops are compiled per ISA like [`crate::maps`].
 
-use crate::Isa;
+use crate::{Isa, PixelFormat};
 
 /// Why a reprojection could not be made or run.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -57,6 +57,15 @@ pub(crate) enum ReprojectJob<'a> {
         disparity: &'a [f32],
         width: usize,
         first_row: usize,
+        out: &'a mut [f32],
+    },
+    PointsRgb {
+        q: &'a [[f32; 4]; 4],
+        disparity: &'a [f32],
+        width: usize,
+        first_row: usize,
+        image: &'a [u8],
+        format: PixelFormat,
         out: &'a mut [f32],
     },
 }
@@ -216,6 +225,56 @@ impl Reprojection {
     }
 }
 
+impl Reprojection {
+    /// The organised point cloud with colours, 4 values per pixel: `X/W, Y/W, Z/W` (NaN in all
+    /// three where invalid) and the pixel's colour of `image` (the left rectified image of the
+    /// same rows, tightly packed in `format`) packed `0x00RRGGBB` into the f32's bits: ROS's
+    /// PointCloud2 `x y z rgb` layout with a point step of 16 bytes (PCL's `PointXYZRGB`).
+    pub fn points_rgb(
+        &self,
+        disparity: &[f32],
+        width: usize,
+        first_row: usize,
+        image: &[u8],
+        format: PixelFormat,
+        out: &mut [f32],
+    ) -> Result<(), ReprojectError> {
+        Self::rows(width, disparity.len())?;
+        Self::check_out("point cloud", disparity.len() * 4, out.len())?;
+        Self::check_out(
+            "colour image",
+            disparity.len() * format.bytes_per_pixel(),
+            image.len(),
+        )?;
+        let q = self.q32();
+        crate::simd::reproject_job(
+            self.isa,
+            &mut ReprojectJob::PointsRgb {
+                q: &q,
+                disparity,
+                width,
+                first_row,
+                image,
+                format,
+                out,
+            },
+        );
+        Ok(())
+    }
+}
+
+/// The colour of pixel `i` of a tightly packed `format` image, as ROS packs it: `0x00RRGGBB`
+/// reinterpreted as an f32.
+#[inline(always)]
+fn packed_rgb(image: &[u8], format: PixelFormat, i: usize) -> f32 {
+    let (r, g, b) = match format {
+        PixelFormat::Rgb8 => (image[3 * i], image[3 * i + 1], image[3 * i + 2]),
+        PixelFormat::Bgr8 => (image[3 * i + 2], image[3 * i + 1], image[3 * i]),
+        PixelFormat::Gray8 => (image[i], image[i], image[i]),
+    };
+    f32::from_bits(u32::from(r) << 16 | u32::from(g) << 8 | u32::from(b))
+}
+
 /// `(X, Y, Z, W)` of pixel `(x, y)` with disparity `d`.
 #[inline(always)]
 fn homogeneous(q: &[[f32; 4]; 4], x: f32, y: f32, d: f32) -> [f32; 4] {
@@ -297,6 +356,30 @@ pub(crate) fn run_job(job: &mut ReprojectJob<'_>) {
                     o[0] = px * inv;
                     o[1] = py * inv;
                     o[2] = pz * inv;
+                }
+            }
+        }
+        ReprojectJob::PointsRgb {
+            q,
+            disparity,
+            width,
+            first_row,
+            image,
+            format,
+            out,
+        } => {
+            for (r, ((y, row), o)) in rows_of(disparity, *width, *first_row)
+                .zip(out.chunks_exact_mut(*width * 4))
+                .enumerate()
+            {
+                for (x, (&d, o)) in row.iter().zip(o.chunks_exact_mut(4)).enumerate() {
+                    let [px, py, pz, w] = homogeneous(q, x as f32, y, d);
+                    let valid = w > 0.0 && d.is_finite();
+                    let inv = if valid { 1.0 / w } else { f32::NAN };
+                    o[0] = px * inv;
+                    o[1] = py * inv;
+                    o[2] = pz * inv;
+                    o[3] = packed_rgb(image, *format, r * *width + x);
                 }
             }
         }

@@ -306,6 +306,46 @@ fn reprojection_matches_q_in_f64_on_every_isa() {
         r.depth_u16(&disparity, w, first_row, 1000.0, &mut depth_mm)
             .unwrap();
         r.points(&disparity, w, first_row, &mut points).unwrap();
+        let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let mut points_rgb = vec![0f32; w * h * 4];
+        r.points_rgb(
+            &disparity,
+            w,
+            first_row,
+            &rgb,
+            PixelFormat::Rgb8,
+            &mut points_rgb,
+        )
+        .unwrap();
+        let mut points_bgr = vec![0f32; w * h * 4];
+        let bgr: Vec<u8> = rgb.chunks(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
+        r.points_rgb(
+            &disparity,
+            w,
+            first_row,
+            &bgr,
+            PixelFormat::Bgr8,
+            &mut points_bgr,
+        )
+        .unwrap();
+        for i in 0..w * h {
+            let bits = u32::from(rgb[3 * i]) << 16
+                | u32::from(rgb[3 * i + 1]) << 8
+                | u32::from(rgb[3 * i + 2]);
+            assert_eq!(points_rgb[4 * i + 3].to_bits(), bits, "{isa} colour of {i}");
+            assert_eq!(
+                points_bgr[4 * i + 3].to_bits(),
+                bits,
+                "{isa} BGR colour of {i}"
+            );
+            for k in 0..3 {
+                let (a, b) = (points_rgb[4 * i + k], points[3 * i + k]);
+                assert!(
+                    a == b || (a.is_nan() && b.is_nan()),
+                    "{isa} {i}.{k}: {a} vs {b}"
+                );
+            }
+        }
         for (i, &d) in disparity.iter().enumerate() {
             let (x, y) = ((i % w) as f64, (i / w + first_row) as f64);
             let v = q.map(|row| row[0] * x + row[1] * y + row[2] * f64::from(d) + row[3]);

@@ -11,9 +11,15 @@ and checks:
 - the chessboard corners of each rectified pair lie on the same rows (mean |dy| well under
   0.5 px; the raw pairs' |dy| is printed beside);
 - the organised point cloud `scvd infer --points` writes equals cv2.reprojectImageTo3D with the
-  calibration's Q, and its depth output equals f*B/d.
+  calibration's Q, and its depth output equals f*B/d;
+- with --serve: `scvd serve --calibration` takes the raw pair over shared memory from the Python
+  client (client/python/publish_pair.py --raw), and its depth, depth_mm, points and
+  rectified_left services, read by Python subscribers, agree with OpenCV run on the disparity the
+  disparity service published; the answer header carries the rectified camera; a rectified frame
+  after a raw one, a frame of another size, a raw frame on a stream without calibration and a bad
+  calibration file are each answered or refused as docs/protocol.md says.
 
-Usage: rectify_oracle.py --scvd PATH --work DIR [--data DIR]. Prints one JSON summary line;
+Usage: rectify_oracle.py --scvd PATH --work DIR [--data DIR] [--serve]. Prints one JSON summary line;
 exits 1 on a failed check, 2 if the sample images are missing.
 """
 
@@ -23,6 +29,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import cv2
 import numpy as np
@@ -37,7 +44,7 @@ def find_corners(gray):
     if not ok:
         return None
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
-    return cv2.cornerSubPix(gray, corners, (11, 11), (-1, -1), crit)
+    return cv2.cornerSubPix(gray, corners, (11, 11), (-1, -1), crit).reshape(-1, 1, 2)
 
 
 def calibrate(data):
@@ -112,12 +119,144 @@ def row_error(gl, gr):
     return float(np.abs(cl[:, 0, 1] - cr[:, 0, 1]).mean())
 
 
+def wait_for_line(proc, text, timeout_s):
+    """Reads proc's stdout until a line contains text; returns the lines read."""
+    import selectors
+
+    lines, deadline = [], time.monotonic() + timeout_s
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    while time.monotonic() < deadline:
+        if sel.select(timeout=0.2):
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if text in line:
+                return lines
+    raise SystemExit(f"timed out waiting for {text!r}; read {lines}")
+
+
+def serve_checks(args, w, cal, lmap, summary, failures):
+    """scvd serve with a calibration: raw frames over shared memory, the image outputs in Python."""
+    python = sys.executable
+    examples = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "client", "python")
+    domain = f"scvcal{os.getpid()}"
+    env = dict(os.environ, SCV_DOMAIN=domain)
+    # A bad calibration is refused by name before anything is served.
+    with open(w("bad.yml"), "w") as f:
+        f.write(open(w("stereo.yml")).read().replace("P2: !!opencv-matrix", "P3: !!opencv-matrix"))
+    bad = subprocess.run([args.scvd, "serve", "--calibration", f"rig={w('bad.yml')}"], capture_output=True,
+                         text=True, env=env, timeout=60)
+    summary["checks"]["bad calibration refused"] = bad.returncode != 0 and "P2" in bad.stderr
+    if not summary["checks"]["bad calibration refused"]:
+        failures.append(f"scvd serve with a calibration lacking P2 did not refuse it by name: {bad.stderr[-500:]}")
+    daemon = subprocess.Popen(
+        [args.scvd, "serve", "--stream", "plain", "--calibration", f"rig={w('stereo.xml')}", "--threads", "2",
+         "--initial-size", "640x480", "--cold-iters", "2", "--warm-iters", "1"],
+        stdout=subprocess.DEVNULL, stderr=open(w("daemon.log"), "w"), env=env)
+    subs = []
+    try:
+        outputs = ["disparity", "depth", "depth_mm", "points", "rectified_left"]
+        for out in outputs:
+            p = subprocess.Popen([python, os.path.join(examples, "subscribe_disparity.py"), "--stream", "rig",
+                                  "--output", out, "--count", "2", "--timeout", "240", "--save", w(f"srv_{out}.npy")],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+            subs.append(p)
+            wait_for_line(p, "subscribed", 120)
+        rgb = cv2.cvtColor(cv2.imread(w("raw_l0.png")), cv2.COLOR_BGR2RGB)
+        send = lambda *extra: subprocess.run(
+            [python, os.path.join(examples, "publish_pair.py"), "--stream", "rig", "--left", w("raw_l0.png"),
+             "--right", w("raw_r0.png"), *extra], capture_output=True, text=True, env=env, timeout=120, check=True)
+        send("--raw", "--first-sequence", "0")
+        # Wait for the first image on every output, then read the saved files.
+        for p in subs:
+            wait_for_line(p, "sequence 0 ok", 240)
+        got = {out: np.load(w(f"srv_{out}.npy")) for out in outputs}
+        head = json.load(open(w("srv_depth.json")))
+        disp = got["disparity"]
+        q = cal["Q"]
+        want = cv2.reprojectImageTo3D(disp, q)
+        points = got["points"]
+        valid = np.isfinite(points[..., 2])
+        rel = np.abs(points[..., :3][valid] - want[valid]) / np.maximum(np.abs(want[valid]), 1e-3)
+        f, b = cal["P1"][0, 0], -cal["P2"][0, 3] / cal["P2"][0, 0]
+        doffs = cal["P1"][0, 2] - cal["P2"][0, 2]
+        z = f * b / (disp - doffs)
+        depth_ok = np.isfinite(got["depth"]) == valid
+        depth_rel = np.abs(got["depth"][valid] - z[valid]) / z[valid]
+        mm = np.where(valid, np.round(z * 1000.0), 0)
+        mm = np.where((mm >= 1) & (mm <= 65535), mm, 0)
+        mm_diff = np.abs(got["depth_mm"].astype(np.int64) - mm.astype(np.int64)).max()
+        colours = points[..., 3].copy().view(np.uint32)
+        packed = (rgb[..., 0].astype(np.uint32) << 16) | (rgb[..., 1].astype(np.uint32) << 8) | rgb[..., 2]
+        want_left = np.stack([cv2.remap(rgb[..., c], *lmap, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                        borderValue=0) for c in range(3)], -1)
+        left_diff = int(np.abs(got["rectified_left"].astype(np.int32) - want_left.astype(np.int32)).max())
+        want_packed = (want_left[..., 0].astype(np.uint32) << 16) | (want_left[..., 1].astype(np.uint32) << 8) | want_left[..., 2]
+        colour_diff = int(np.abs((colours & 0xFF).astype(np.int32) - (want_packed & 0xFF).astype(np.int32)).max())
+        header_ok = (abs(head["fx_px"] - f) < 1e-3 * f and abs(head["baseline"] - b) < 1e-4 * abs(b)
+                     and abs(head["cx_px"] - cal["P1"][0, 2]) < 1e-3 and abs(head["right_cx_px"] - cal["P2"][0, 2]) < 1e-3
+                     and head["frame_flags"] == 2 and head["outputs"] == 31 and head["valid_width"] > 0
+                     and head["valid_x"] + head["valid_width"] <= disp.shape[1] and head["max_disparity_px"] > 0)
+        summary["checks"]["serve"] = dict(
+            points_max_rel_error=float(rel.max()) if rel.size else None, valid_fraction=float(valid.mean()),
+            depth_max_rel_error=float(depth_rel.max()) if depth_rel.size else None, depth_mm_max_diff=int(mm_diff),
+            rectified_left_max_diff=left_diff, colour_max_diff=colour_diff, header=head)
+        if not rel.size or rel.max() > 1e-4:
+            failures.append("serve: points differ from cv2.reprojectImageTo3D of the published disparity")
+        if not depth_ok.all() or not depth_rel.size or depth_rel.max() > 1e-5:
+            failures.append("serve: depth is not f*B/d where valid and NaN elsewhere")
+        if mm_diff > 1:
+            failures.append(f"serve: depth_mm differs from round(1000 z) by {mm_diff}")
+        if left_diff > 1 or colour_diff > 1:
+            failures.append(f"serve: rectified_left / point colours differ from cv2.remap by {left_diff} / {colour_diff}")
+        if not header_ok:
+            failures.append(f"serve: the answer header does not carry the rectified camera: {head}")
+        # A rectified frame after the raw one (the camera switches): answered ok, not rectified again.
+        cv2.imwrite(w("rect_l0_rgb.png"), cv2.cvtColor(want_left, cv2.COLOR_RGB2BGR))
+        send("--first-sequence", "1")
+        for p in subs:
+            wait_for_line(p, "sequence 1 ok", 240)
+        head1 = json.load(open(w("srv_depth.json")))
+        summary["checks"]["switch raw to rectified"] = head1["frame_flags"] == 0 and head1["sequence"] == 1
+        if not summary["checks"]["switch raw to rectified"]:
+            failures.append(f"serve: the rectified frame after a raw one was not answered as rectified: {head1}")
+        # A frame of another size on the calibrated stream, and a raw frame on one without calibration.
+        subprocess.run([python, os.path.join(examples, "publish_pair.py"), "--stream", "rig", "--raw", "--width", "128",
+                        "--height", "96", "--first-sequence", "2"], env=env, check=True, capture_output=True, timeout=120)
+        subprocess.run([python, os.path.join(examples, "publish_pair.py"), "--stream", "plain", "--raw"],
+                       env=env, check=True, capture_output=True, timeout=120)
+        deadline = time.monotonic() + 60
+        log = ""
+        while time.monotonic() < deadline:
+            log = open(w("daemon.log")).read()
+            if "is for 640x480 images" in log and "served without a calibration" in log:
+                break
+            time.sleep(0.2)
+        summary["checks"]["wrong size refused"] = "is for 640x480 images" in log
+        summary["checks"]["raw without calibration refused"] = "served without a calibration" in log
+        if not (summary["checks"]["wrong size refused"] and summary["checks"]["raw without calibration refused"]):
+            failures.append(f"serve: a wrong-size or uncalibrated raw frame was not refused by name: {log[-800:]}")
+        if daemon.poll() is not None:
+            failures.append(f"serve: the daemon exited ({daemon.returncode}): {log[-800:]}")
+    finally:
+        for p in subs:
+            p.kill()
+        daemon.send_signal(2)
+        try:
+            daemon.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            daemon.kill()
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scvd", required=True)
     ap.add_argument("--work", required=True)
     ap.add_argument("--data", default=DEFAULT_DATA)
     ap.add_argument("--pairs", type=int, default=4, help="raw pairs to rectify through scvd")
+    ap.add_argument("--serve", action="store_true", help="also check scvd serve's calibrated outputs")
     args = ap.parse_args()
     if not glob.glob(os.path.join(args.data, "left01.jpg")):
         print(f"the OpenCV sample chessboards are not in {args.data} (install Debian's opencv-doc)", file=sys.stderr)
@@ -220,6 +359,8 @@ def main():
         failures.append("the valid-point mask is not finite disparity with d - doffs > 0")
     if not depth_rel.size or depth_rel.max() > 1e-5 or not np.isnan(depth[~valid]).all():
         failures.append("depth is not f*B/d where valid and NaN elsewhere")
+    if args.serve:
+        serve_checks(args, w, cal, lmap, summary, failures)
     summary["failures"] = failures
     print(json.dumps(summary))
     return 1 if failures else 0

@@ -2,7 +2,10 @@
 //! calibrated from OpenCV's sample chessboards (tests/opencv/rectify_oracle.py), its raw pairs
 //! rectified by `scvd rectify` from OpenCV YAML, XML and ROS camera_info files and compared with
 //! `cv2.remap`, the chessboard rows checked, and `scvd infer --raw --points` compared with
-//! `cv2.reprojectImageTo3D`.
+//! `cv2.reprojectImageTo3D`; then `scvd serve --calibration` fed the raw pair over shared memory
+//! by the Python client, its depth, depth_mm, points and rectified_left services read by Python
+//! subscribers and checked the same way, with the raw/rectified switch, a wrong size, a raw frame
+//! without calibration and a bad calibration file.
 
 use std::process::Command;
 
@@ -19,6 +22,7 @@ fn scvd_rectifies_and_reprojects_a_real_calibration_as_opencv_does() {
         .arg(&work)
         .arg("--data")
         .arg(scv_e2e::opencv_samples())
+        .arg("--serve")
         .output()
         .expect("the venv's python could not be started");
     let _ = std::fs::remove_dir_all(&work);

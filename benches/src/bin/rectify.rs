@@ -39,7 +39,11 @@ struct Args {
 }
 
 fn rot_y(a: f64) -> [[f64; 3]; 3] {
-    [[a.cos(), 0.0, a.sin()], [0.0, 1.0, 0.0], [-a.sin(), 0.0, a.cos()]]
+    [
+        [a.cos(), 0.0, a.sin()],
+        [0.0, 1.0, 0.0],
+        [-a.sin(), 0.0, a.cos()],
+    ]
 }
 
 fn npy(path: &std::path::Path, values: &[f32], shape: &[usize]) -> anyhow::Result<()> {
@@ -82,17 +86,39 @@ fn main() -> anyhow::Result<()> {
         cy_px: h as f64 / 2.0 + 3.0,
         distortion: Distortion::RadialTangential([k1, 0.2, 0.001, -0.0007, -0.05, 0.0, 0.0, 0.0]),
     };
-    let p = [[f, 0.0, w as f64 / 2.0], [0.0, f, h as f64 / 2.0], [0.0, 0.0, 1.0]];
+    let p = [
+        [f, 0.0, w as f64 / 2.0],
+        [0.0, f, h as f64 / 2.0],
+        [0.0, 0.0, 1.0],
+    ];
     let maps = [
-        RectifyMap::new(&camera(740.0, w as f64 / 2.0 + 7.0, -0.37), &rot_y(0.004), &p, (w, h), (w, h))?,
-        RectifyMap::new(&camera(738.0, w as f64 / 2.0 - 5.0, -0.36), &rot_y(-0.004), &p, (w, h), (w, h))?,
+        RectifyMap::new(
+            &camera(740.0, w as f64 / 2.0 + 7.0, -0.37),
+            &rot_y(0.004),
+            &p,
+            (w, h),
+            (w, h),
+        )?,
+        RectifyMap::new(
+            &camera(738.0, w as f64 / 2.0 - 5.0, -0.36),
+            &rot_y(-0.004),
+            &p,
+            (w, h),
+            (w, h),
+        )?,
     ];
     let reprojection = Reprojection::from_rig(f, p[0][2], p[1][2], p[0][2], b)?;
     let (left, right) = synthetic_pair(w, h, 40, 5);
     // A disparity to reproject: 40 px with noise, some invalid values.
     let mut rng = Rng::new(5);
     let truth: Vec<f32> = (0..w * h)
-        .map(|i| if i % 97 == 0 { f32::NAN } else { 40.0 + rng.uniform(-30.0, 30.0) })
+        .map(|i| {
+            if i % 97 == 0 {
+                f32::NAN
+            } else {
+                40.0 + rng.uniform(-30.0, 30.0)
+            }
+        })
         .collect();
     let li = ImageRef::new(&left, w, h, 3 * w, PixelFormat::Rgb8)?;
     let ri = ImageRef::new(&right, w, h, 3 * w, PixelFormat::Rgb8)?;
@@ -153,7 +179,9 @@ fn main() -> anyhow::Result<()> {
                 .zip(disparity.par_chunks(w * band))
                 .enumerate()
                 .for_each(|(i, (o, d))| {
-                    reprojection.depth_u16(d, w, i * band, 1000.0, o).expect("depth")
+                    reprojection
+                        .depth_u16(d, w, i * band, 1000.0, o)
+                        .expect("depth")
                 })
         })
     });
@@ -186,7 +214,11 @@ fn main() -> anyhow::Result<()> {
         let mut run = |iters: usize, warm: bool| {
             let request = InferRequest {
                 iters,
-                warm: if warm { WarmStart::Previous } else { WarmStart::Cold },
+                warm: if warm {
+                    WarmStart::Previous
+                } else {
+                    WarmStart::Cold
+                },
                 capture: Capture::None,
                 encoded_cost_iteration: 1,
             };
@@ -205,7 +237,12 @@ fn main() -> anyhow::Result<()> {
             npy(&dir.join(format!("{side}_map_x.npy")), m.map_x(), &[h, w])?;
             npy(&dir.join(format!("{side}_map_y.npy")), m.map_y(), &[h, w])?;
         }
-        let q: Vec<f32> = reprojection.q().iter().flatten().map(|&v| v as f32).collect();
+        let q: Vec<f32> = reprojection
+            .q()
+            .iter()
+            .flatten()
+            .map(|&v| v as f32)
+            .collect();
         npy(&dir.join("q.npy"), &q, &[4, 4])?;
         npy(&dir.join("disparity.npy"), &disparity, &[h, w])?;
         npy(&dir.join("points.npy"), &points, &[h, w, 3])?;

@@ -48,7 +48,9 @@ fn yaml_number(y: &Yaml) -> Option<f64> {
 
 fn yaml_node(y: &Yaml) -> Node {
     match y {
-        Yaml::Real(_) | Yaml::Integer(_) => yaml_number(y).map_or(Node::Other("a number"), Node::Number),
+        Yaml::Real(_) | Yaml::Integer(_) => {
+            yaml_number(y).map_or(Node::Other("a number"), Node::Number)
+        }
         Yaml::String(s) => Node::Text(s.clone()),
         Yaml::Boolean(b) => Node::Text(b.to_string()),
         Yaml::Array(items) => match items.iter().map(yaml_number).collect::<Option<Vec<_>>>() {
@@ -57,7 +59,8 @@ fn yaml_node(y: &Yaml) -> Node {
         },
         Yaml::Hash(h) => {
             let get = |k: &str| h.get(&Yaml::String(k.to_owned()));
-            let (Some(rows), Some(cols), Some(data)) = (get("rows"), get("cols"), get("data")) else {
+            let (Some(rows), Some(cols), Some(data)) = (get("rows"), get("cols"), get("data"))
+            else {
                 return Node::Other("a map without rows, cols and data");
             };
             let (Some(rows), Some(cols)) = (rows.as_i64(), cols.as_i64()) else {
@@ -177,7 +180,11 @@ mod tests {
     fn broken_documents_say_why() {
         assert!(parse_yaml("M1: [1, 2\n").is_err());
         assert!(parse_yaml("- 1\n- 2\n").unwrap_err().contains("not a map"));
-        assert!(parse_xml("<root><a>1</a></root>").unwrap_err().contains("<root>"));
+        assert!(
+            parse_xml("<root><a>1</a></root>")
+                .unwrap_err()
+                .contains("<root>")
+        );
         assert!(parse_xml("<opencv_storage><a>1</opencv_storage>").is_err());
         let nodes = parse_yaml("M1:\n  rows: 3\n  cols: x\n  data: [1]\n").unwrap();
         assert!(matches!(nodes["M1"], Node::Other(_)), "{:?}", nodes["M1"]);

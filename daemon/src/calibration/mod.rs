@@ -61,10 +61,7 @@ pub enum CalibrationError {
         height: usize,
     },
     #[error("the calibration {path} cannot rectify: {source}")]
-    Rectify {
-        path: PathBuf,
-        source: RectifyError,
-    },
+    Rectify { path: PathBuf, source: RectifyError },
     #[error("the calibration {path} cannot reproject: {source}")]
     Reproject {
         path: PathBuf,
@@ -197,7 +194,11 @@ impl Fields<'_> {
         if data.len() != r * c {
             return Err(self.invalid(
                 name,
-                format!("declares {r}x{c} = {} values but holds {}", r * c, data.len()),
+                format!(
+                    "declares {r}x{c} = {} values but holds {}",
+                    r * c,
+                    data.len()
+                ),
             ));
         }
         if let Some(i) = data.iter().position(|v| !v.is_finite()) {
@@ -243,15 +244,15 @@ impl Fields<'_> {
         match self.nodes.get(name) {
             None => Ok(None),
             Some(Node::Text(t)) => Ok(Some(t.clone())),
-            Some(other) => Err(self.invalid(
-                name,
-                format!("expected text, found {}", other.describe()),
-            )),
+            Some(other) => {
+                Err(self.invalid(name, format!("expected text, found {}", other.describe())))
+            }
         }
     }
 
     fn size_value(&self, name: &str, v: f64) -> Result<usize, CalibrationError> {
-        if v.fract() == 0.0 && (2.0..=scv_kernels::rectify::MAX_RECTIFY_SIDE_PX as f64).contains(&v) {
+        if v.fract() == 0.0 && (2.0..=scv_kernels::rectify::MAX_RECTIFY_SIDE_PX as f64).contains(&v)
+        {
             Ok(v as usize)
         } else {
             Err(self.invalid(
@@ -284,9 +285,15 @@ impl Fields<'_> {
         for name in ["image_size", "imageSize"] {
             if let Some(v) = self.vector(name)? {
                 if v.len() != 2 {
-                    return Err(self.invalid(name, format!("holds {} values, not [width, height]", v.len())));
+                    return Err(self.invalid(
+                        name,
+                        format!("holds {} values, not [width, height]", v.len()),
+                    ));
                 }
-                return Ok(Some((self.size_value(name, v[0])?, self.size_value(name, v[1])?)));
+                return Ok(Some((
+                    self.size_value(name, v[0])?,
+                    self.size_value(name, v[1])?,
+                )));
             }
         }
         if required {
@@ -297,7 +304,11 @@ impl Fields<'_> {
     }
 
     /// A camera matrix: fx, fy positive, no skew, last row (0, 0, 1).
-    fn camera_matrix(&self, names: &[&str], hint: &'static str) -> Result<[f64; 4], CalibrationError> {
+    fn camera_matrix(
+        &self,
+        names: &[&str],
+        hint: &'static str,
+    ) -> Result<[f64; 4], CalibrationError> {
         let k = self.matrix(names, 3, 3, hint)?;
         let name = self.first(names).map_or(names[0], |(n, _)| n);
         let (fx, fy) = (k[0], k[4]);
@@ -310,7 +321,10 @@ impl Fields<'_> {
         if k[1] != 0.0 {
             return Err(self.invalid(
                 name,
-                format!("the skew K[0][1] is {}; only cameras without skew are modelled", k[1]),
+                format!(
+                    "the skew K[0][1] is {}; only cameras without skew are modelled",
+                    k[1]
+                ),
             ));
         }
         if k[3] != 0.0 || k[6] != 0.0 || k[7] != 0.0 || (k[8] - 1.0).abs() > 1e-12 {
@@ -327,7 +341,12 @@ impl Fields<'_> {
     }
 
     /// The distortion under `name` for `model` (None: radial-tangential, by its length).
-    fn distortion(&self, name: &str, model: Option<&str>, model_field: &str) -> Result<Distortion, CalibrationError> {
+    fn distortion(
+        &self,
+        name: &str,
+        model: Option<&str>,
+        model_field: &str,
+    ) -> Result<Distortion, CalibrationError> {
         let d = self.vector(name)?.unwrap_or_default();
         let model = model.unwrap_or(match d.len() {
             4 | 5 => "plumb_bob",
@@ -343,7 +362,10 @@ impl Fields<'_> {
                 if !matches!(d.len(), 4 | 5 | 8 | 12 | 14) {
                     return Err(self.invalid(
                         name,
-                        format!("holds {} coefficients; OpenCV's model has 4, 5, 8, 12 or 14", d.len()),
+                        format!(
+                            "holds {} coefficients; OpenCV's model has 4, 5, 8, 12 or 14",
+                            d.len()
+                        ),
                     ));
                 }
                 if let Some(i) = d.iter().skip(8).position(|&v| v != 0.0) {
@@ -366,7 +388,10 @@ impl Fields<'_> {
                 if d.len() != 4 {
                     return Err(self.invalid(
                         name,
-                        format!("holds {} coefficients; the equidistant model has 4 (k1-k4)", d.len()),
+                        format!(
+                            "holds {} coefficients; the equidistant model has 4 (k1-k4)",
+                            d.len()
+                        ),
                     ));
                 }
                 Ok(Distortion::Equidistant([d[0], d[1], d[2], d[3]]))
@@ -405,7 +430,11 @@ impl Fields<'_> {
         Ok(m)
     }
 
-    fn projection(&self, names: &[&str], hint: &'static str) -> Result<[[f64; 4]; 3], CalibrationError> {
+    fn projection(
+        &self,
+        names: &[&str],
+        hint: &'static str,
+    ) -> Result<[[f64; 4]; 3], CalibrationError> {
         let p = self.matrix(names, 3, 4, hint)?;
         let name = self.first(names).map_or(names[0], |(n, _)| n);
         let m = [
@@ -416,7 +445,10 @@ impl Fields<'_> {
         if m[0][0] <= 0.0 || m[1][1] <= 0.0 {
             return Err(self.invalid(
                 name,
-                format!("the focal lengths are {} and {}; both must be positive", m[0][0], m[1][1]),
+                format!(
+                    "the focal lengths are {} and {}; both must be positive",
+                    m[0][0], m[1][1]
+                ),
             ));
         }
         if m[0][1] != 0.0 || m[1][0] != 0.0 || m[2] != [0.0, 0.0, 1.0, 0.0] {
@@ -541,33 +573,34 @@ impl StereoCalibration {
 
     /// A pair of ROS camera_info YAML files.
     pub fn load_ros(left_path: &Path, right_path: &Path) -> Result<Self, CalibrationError> {
-        let camera = |f: &Fields<'_>| -> Result<(CameraCalibration, (usize, usize)), CalibrationError> {
-            let [fx, fy, cx, cy] = f.camera_matrix(&["camera_matrix"], "")?;
-            let model = f.text("distortion_model")?;
-            let rectification = if f.nodes.contains_key("rectification_matrix") {
-                f.rotation(&["rectification_matrix"], "")?
-            } else {
-                return Err(f.missing(&["rectification_matrix"], ""));
-            };
-            Ok((
-                CameraCalibration {
-                    camera: CameraModel {
-                        fx_px: fx,
-                        fy_px: fy,
-                        cx_px: cx,
-                        cy_px: cy,
-                        distortion: f.distortion(
-                            "distortion_coefficients",
-                            model.as_deref(),
-                            "distortion_model",
-                        )?,
+        let camera =
+            |f: &Fields<'_>| -> Result<(CameraCalibration, (usize, usize)), CalibrationError> {
+                let [fx, fy, cx, cy] = f.camera_matrix(&["camera_matrix"], "")?;
+                let model = f.text("distortion_model")?;
+                let rectification = if f.nodes.contains_key("rectification_matrix") {
+                    f.rotation(&["rectification_matrix"], "")?
+                } else {
+                    return Err(f.missing(&["rectification_matrix"], ""));
+                };
+                Ok((
+                    CameraCalibration {
+                        camera: CameraModel {
+                            fx_px: fx,
+                            fy_px: fy,
+                            cx_px: cx,
+                            cy_px: cy,
+                            distortion: f.distortion(
+                                "distortion_coefficients",
+                                model.as_deref(),
+                                "distortion_model",
+                            )?,
+                        },
+                        rectification,
+                        projection: f.projection(&["projection_matrix"], "")?,
                     },
-                    rectification,
-                    projection: f.projection(&["projection_matrix"], "")?,
-                },
-                f.image_size(true)?.unwrap_or((0, 0)),
-            ))
-        };
+                    f.image_size(true)?.unwrap_or((0, 0)),
+                ))
+            };
         let lf = parse_file(left_path)?;
         let rf = parse_file(right_path)?;
         let (left, left_size) = camera(&lf)?;
@@ -595,7 +628,11 @@ impl StereoCalibration {
             ));
         }
         Self {
-            path: PathBuf::from(format!("{} + {}", left_path.display(), right_path.display())),
+            path: PathBuf::from(format!(
+                "{} + {}",
+                left_path.display(),
+                right_path.display()
+            )),
             image_size: Some(left_size),
             left,
             right,

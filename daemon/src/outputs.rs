@@ -1,0 +1,427 @@
+//! What a calibrated stream publishes besides disparity: the rectification of raw frames, and
+//! depth, depth in millimetres, the point cloud and the rectified left image, each on its own
+//! service and computed only while that service has a subscriber (docs/protocol.md).
+//!
+//! A [`CalibratedOutputs`] belongs to one stream's worker. It keeps the rectification plans of
+//! the last two frame layouts it met (a camera may change size or switch between raw and
+//! rectified frames) and the buffers of the rectified pair, so a frame allocates nothing once
+//! its layout has been seen.
+
+use std::sync::Arc;
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubService;
+use rayon::prelude::*;
+use scv_client::ipc::{self, IpcError, Open, StreamQos};
+use scv_client::protocol::{
+    DisparityHeader, FLAG_RAW, FrameError, FrameGeometry, FrameHeader, ImageOutput, StreamName,
+};
+use scv_kernels::reproject::Reprojection;
+use scv_kernels::{Engine, ImageRef, PixelFormat};
+
+use crate::calibration::{CalibrationError, Rig, StereoCalibration};
+use crate::rectify::Rectifier;
+use crate::stream::Ipc;
+
+/// Rows per band when depth and points are split over the engine's pool.
+const BAND_ROWS: usize = 32;
+
+/// Frame layouts whose rectification plans are kept.
+const KEPT_LAYOUTS: usize = 2;
+
+/// A stream's calibration, checked, with its reprojection.
+#[derive(Debug, Clone)]
+pub struct StreamCalibration {
+    pub calibration: StereoCalibration,
+    pub rig: Rig,
+    pub reprojection: Reprojection,
+}
+
+impl StreamCalibration {
+    pub fn new(calibration: StereoCalibration) -> Result<Self, CalibrationError> {
+        let reprojection = calibration.reprojection()?;
+        Ok(Self {
+            rig: calibration.rig(),
+            reprojection,
+            calibration,
+        })
+    }
+
+    /// The frame-level checks of a calibrated (or not) stream: a raw frame needs a
+    /// calibration, and a calibration that names an image size takes only frames of it.
+    pub fn check_frame(
+        calibration: Option<&Self>,
+        stream: &StreamName,
+        header: &FrameHeader,
+    ) -> Result<(), FrameError> {
+        match calibration {
+            None if header.flags & FLAG_RAW != 0 => Err(FrameError::RawWithoutCalibration {
+                stream: stream.to_string(),
+            }),
+            None => Ok(()),
+            Some(c) => match c.calibration.image_size {
+                Some((w, h)) if (w, h) != (header.width as usize, header.height as usize) => {
+                    Err(FrameError::CalibrationSize {
+                        stream: stream.to_string(),
+                        calibration: c.calibration.path.display().to_string(),
+                        width: header.width,
+                        height: header.height,
+                        calibrated_width: w as u32,
+                        calibrated_height: h as u32,
+                    })
+                }
+                _ => Ok(()),
+            },
+        }
+    }
+}
+
+/// Why a calibrated output could not be made (the frame's disparity is still published).
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    #[error("cannot rectify the frame: {0}")]
+    Rectify(String),
+    #[error("cannot compute {output}: {reason}")]
+    Compute {
+        output: &'static str,
+        reason: String,
+    },
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+}
+
+/// One output's service and publisher.
+struct Port<T: scv_client::shm::Plain> {
+    output: ImageOutput,
+    service: PubSubService<Ipc, [T], DisparityHeader>,
+    publisher: Publisher<Ipc, [T], DisparityHeader>,
+}
+
+impl<T: scv_client::shm::Plain> Port<T> {
+    fn create(
+        node: &Node<Ipc>,
+        stream: &StreamName,
+        output: ImageOutput,
+        qos: &StreamQos,
+        initial_elements: usize,
+    ) -> Result<Self, IpcError> {
+        let service = ipc::output_service::<Ipc, T>(node, stream, output, Open::CreateWith(qos))?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(initial_elements.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| IpcError::Port {
+                port: "publisher",
+                service: stream.output_service(output),
+                details: format!("{e:?}"),
+            })?;
+        Ok(Self {
+            output,
+            service,
+            publisher,
+        })
+    }
+
+    fn wanted(&self) -> bool {
+        self.service.dynamic_config().number_of_subscribers() > 0
+    }
+
+    /// Loans `elements` values, lets `fill` write them, and sends the sample with `header`.
+    fn publish(
+        &self,
+        stream: &StreamName,
+        elements: usize,
+        header: &DisparityHeader,
+        fill: impl FnOnce(&mut [T]) -> Result<(), String>,
+    ) -> Result<(), OutputError> {
+        let mut sample = ipc::loan_output(&self.publisher, stream, self.output, elements)?;
+        fill(sample.payload_mut()).map_err(|reason| OutputError::Compute {
+            output: self.output.name(),
+            reason,
+        })?;
+        *sample.user_header_mut() = *header;
+        sample.send().map_err(|e| {
+            OutputError::Ipc(IpcError::Port {
+                port: "publisher",
+                service: stream.output_service(self.output),
+                details: format!("{e:?}"),
+            })
+        })?;
+        Ok(())
+    }
+}
+
+/// The key of a rectification plan: the raw frame's layout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Layout {
+    width: usize,
+    height: usize,
+    format: PixelFormat,
+    row_stride_bytes: usize,
+}
+
+/// The rectified pair of the frame in hand and what the answer header says about it.
+pub struct Prepared {
+    /// The frame was raw and `left` / `right` of [`CalibratedOutputs`] hold its rectification.
+    pub rectified: bool,
+    /// The valid window: x, y, width, height.
+    pub valid_window: (u32, u32, u32, u32),
+}
+
+/// The four output services of a calibrated stream.
+pub struct OutputPorts {
+    stream: StreamName,
+    reprojection: Reprojection,
+    depth: Port<f32>,
+    depth_mm: Port<u16>,
+    points: Port<f32>,
+    rectified_left: Port<u8>,
+}
+
+/// A calibrated stream's outputs (see the module documentation).
+pub struct CalibratedOutputs {
+    calibration: Arc<StreamCalibration>,
+    pub ports: OutputPorts,
+    plans: Vec<(Layout, Rectifier, (u32, u32, u32, u32))>,
+    /// The rectified left and right images of a raw frame, tightly packed (the left also holds
+    /// a packed copy of a rectified frame's left image whose rows are padded).
+    pub left: Vec<u8>,
+    pub right: Vec<u8>,
+}
+
+/// The left image of the frame in hand, tightly packed: the rectified one of a raw frame (in
+/// `buffer`, from [`CalibratedOutputs::prepare`]), a rectified frame's own bytes where its rows
+/// are packed, else a copy in `buffer`.
+pub fn packed_left<'a>(
+    buffer: &'a mut Vec<u8>,
+    prepared: &Prepared,
+    left: &ImageRef<'a>,
+) -> &'a [u8] {
+    if prepared.rectified {
+        return buffer;
+    }
+    let row_bytes = left.width() * left.format().bytes_per_pixel();
+    if left.row_stride_bytes() == row_bytes {
+        return &left.bytes()[..row_bytes * left.height()];
+    }
+    buffer.clear();
+    for row in left
+        .bytes()
+        .chunks(left.row_stride_bytes())
+        .take(left.height())
+    {
+        buffer.extend_from_slice(&row[..row_bytes]);
+    }
+    buffer
+}
+
+fn kernel_format(format: scv_client::protocol::PixelFormat) -> PixelFormat {
+    match format {
+        scv_client::protocol::PixelFormat::Rgb8 => PixelFormat::Rgb8,
+        scv_client::protocol::PixelFormat::Bgr8 => PixelFormat::Bgr8,
+        scv_client::protocol::PixelFormat::Gray8 => PixelFormat::Gray8,
+    }
+}
+
+impl CalibratedOutputs {
+    /// Creates the four output services of `stream`.
+    pub fn create(
+        node: &Node<Ipc>,
+        stream: &StreamName,
+        calibration: Arc<StreamCalibration>,
+        qos: &StreamQos,
+        initial_pixels: usize,
+    ) -> Result<Self, IpcError> {
+        Ok(Self {
+            ports: OutputPorts {
+                stream: stream.clone(),
+                reprojection: calibration.reprojection,
+                depth: Port::create(node, stream, ImageOutput::Depth, qos, initial_pixels)?,
+                depth_mm: Port::create(node, stream, ImageOutput::DepthMm, qos, initial_pixels)?,
+                points: Port::create(node, stream, ImageOutput::Points, qos, 4 * initial_pixels)?,
+                rectified_left: Port::create(
+                    node,
+                    stream,
+                    ImageOutput::RectifiedLeft,
+                    qos,
+                    3 * initial_pixels,
+                )?,
+            },
+            calibration,
+            plans: Vec::new(),
+            left: Vec::new(),
+            right: Vec::new(),
+        })
+    }
+
+    /// Fills the calibration fields of an answer header.
+    pub fn describe(&self, header: &mut DisparityHeader) {
+        let rig = &self.calibration.rig;
+        header.fx_px = rig.fx_px as f32;
+        header.fy_px = rig.fy_px as f32;
+        header.cx_px = rig.cx_px as f32;
+        header.cy_px = rig.cy_px as f32;
+        header.right_cx_px = rig.right_cx_px as f32;
+        header.baseline = rig.baseline_m as f32;
+    }
+
+    /// Rectifies a raw frame into [`Self::left`] and [`Self::right`] on the engine's pool (the
+    /// maps of a layout not met before are built first); a rectified frame is left as it is.
+    pub fn prepare(
+        &mut self,
+        engine: &Engine,
+        header: &FrameHeader,
+        geometry: &FrameGeometry,
+        left: &ImageRef<'_>,
+        right: &ImageRef<'_>,
+    ) -> Result<Prepared, OutputError> {
+        let (width, height) = (geometry.width as usize, geometry.height as usize);
+        if header.flags & FLAG_RAW == 0 {
+            return Ok(Prepared {
+                rectified: false,
+                valid_window: (0, 0, width as u32, height as u32),
+            });
+        }
+        let layout = Layout {
+            width,
+            height,
+            format: kernel_format(geometry.pixel_format),
+            row_stride_bytes: geometry.row_stride_bytes as usize,
+        };
+        let index = match self.plans.iter().position(|(l, _, _)| *l == layout) {
+            Some(i) => i,
+            None => {
+                let calibration = &self.calibration.calibration;
+                let rectifier = Rectifier::new(
+                    calibration,
+                    width,
+                    height,
+                    layout.format,
+                    layout.row_stride_bytes,
+                    engine.isa(),
+                )
+                .map_err(|e| OutputError::Rectify(format!("{e:#}")))?;
+                let window = rectifier.valid_window();
+                if self.plans.len() >= KEPT_LAYOUTS {
+                    self.plans.remove(0);
+                }
+                self.plans.push((layout, rectifier, window));
+                self.plans.len() - 1
+            }
+        };
+        let bytes = width * height * layout.format.bytes_per_pixel();
+        self.left.resize(bytes, 0);
+        self.right.resize(bytes, 0);
+        let (rectifier, window) = (&self.plans[index].1, self.plans[index].2);
+        let (lo, ro) = (&mut self.left, &mut self.right);
+        engine
+            .install(|| rectifier.run(left, right, lo, ro))
+            .map_err(|e| OutputError::Rectify(format!("{e:#}")))?;
+        Ok(Prepared {
+            rectified: true,
+            valid_window: window,
+        })
+    }
+}
+
+impl OutputPorts {
+    /// The outputs that have a subscriber now, as [`DisparityHeader::outputs`] bits.
+    pub fn wanted(&self) -> u32 {
+        [
+            (self.depth.wanted(), ImageOutput::Depth),
+            (self.depth_mm.wanted(), ImageOutput::DepthMm),
+            (self.points.wanted(), ImageOutput::Points),
+            (self.rectified_left.wanted(), ImageOutput::RectifiedLeft),
+        ]
+        .into_iter()
+        .filter(|(w, _)| *w)
+        .fold(0, |bits, (_, o)| bits | o.bit())
+    }
+
+    /// Computes and publishes the outputs of `wanted` for a frame whose disparity is
+    /// `disparity` and whose left (rectified) image is `left`, tightly packed in `format`
+    /// ([`packed_left`]; unused, and may be empty, unless points or the rectified left
+    /// image are wanted). Returns the bits of the outputs published; an output that fails is
+    /// reported to `on_error` and the others are still published.
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "one frame's parts, each used once"
+    )]
+    pub fn publish(
+        &self,
+        engine: &Engine,
+        wanted: u32,
+        header: &DisparityHeader,
+        disparity: &[f32],
+        left: &[u8],
+        format: PixelFormat,
+        mut on_error: impl FnMut(&OutputError),
+    ) -> u32 {
+        let width = header.width as usize;
+        let pixels = disparity.len();
+        let reprojection = self.reprojection.with_isa(engine.isa());
+        let stream = &self.stream;
+        let mut published = 0;
+        let mut note = |bit: u32, result: Result<(), OutputError>| match result {
+            Ok(()) => published |= bit,
+            Err(e) => on_error(&e),
+        };
+        if wanted & ImageOutput::Depth.bit() != 0 {
+            let result = self.depth.publish(stream, pixels, header, |out| {
+                engine.install(|| {
+                    out.par_chunks_mut(width * BAND_ROWS)
+                        .zip(disparity.par_chunks(width * BAND_ROWS))
+                        .enumerate()
+                        .try_for_each(|(band, (o, d))| {
+                            reprojection.depth(d, width, band * BAND_ROWS, o)
+                        })
+                        .map_err(|e| e.to_string())
+                })
+            });
+            note(ImageOutput::Depth.bit(), result);
+        }
+        if wanted & ImageOutput::DepthMm.bit() != 0 {
+            let result = self.depth_mm.publish(stream, pixels, header, |out| {
+                engine.install(|| {
+                    out.par_chunks_mut(width * BAND_ROWS)
+                        .zip(disparity.par_chunks(width * BAND_ROWS))
+                        .enumerate()
+                        .try_for_each(|(band, (o, d))| {
+                            reprojection.depth_u16(d, width, band * BAND_ROWS, 1000.0, o)
+                        })
+                        .map_err(|e| e.to_string())
+                })
+            });
+            note(ImageOutput::DepthMm.bit(), result);
+        }
+        let row_bytes = width * format.bytes_per_pixel();
+        if wanted & ImageOutput::Points.bit() != 0 {
+            let result = self.points.publish(stream, 4 * pixels, header, |out| {
+                engine.install(|| {
+                    out.par_chunks_mut(4 * width * BAND_ROWS)
+                        .zip(disparity.par_chunks(width * BAND_ROWS))
+                        .zip(left.par_chunks(row_bytes * BAND_ROWS))
+                        .enumerate()
+                        .try_for_each(|(band, ((o, d), colours))| {
+                            reprojection.points_rgb(d, width, band * BAND_ROWS, colours, format, o)
+                        })
+                        .map_err(|e| e.to_string())
+                })
+            });
+            note(ImageOutput::Points.bit(), result);
+        }
+        if wanted & ImageOutput::RectifiedLeft.bit() != 0 {
+            let result = self
+                .rectified_left
+                .publish(stream, left.len(), header, |out| {
+                    out.copy_from_slice(left);
+                    Ok(())
+                });
+            note(ImageOutput::RectifiedLeft.bit(), result);
+        }
+        published
+    }
+}
