@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context as _, ensure};
-use scv_kernels::rectify::{RectifyMap, RemapPlan};
+use scv_kernels::rectify::{RectifyMap, RemapPlan, RemapPrecision};
 use scv_kernels::{ImageRef, Isa, PixelFormat};
 
 use crate::calibration::StereoCalibration;
@@ -57,6 +57,26 @@ pub struct RectifyArgs {
     /// Instruction set: scalar | avx2 | avx512 (default: `$SCV_ISA`, else the best available).
     #[arg(long)]
     pub isa: Option<Isa>,
+    /// `fine`: within 1 grey level of a float bilinear remap; `opencv-fixed-point`: bit-exact
+    /// with OpenCV's `remap` of CV_16SC2 maps (ROS image_geometry's rectification).
+    #[arg(long, value_enum, default_value_t = PrecisionArg::Fine)]
+    pub remap_precision: PrecisionArg,
+}
+
+/// `--remap-precision` ([`RemapPrecision`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PrecisionArg {
+    Fine,
+    OpencvFixedPoint,
+}
+
+impl From<PrecisionArg> for RemapPrecision {
+    fn from(p: PrecisionArg) -> Self {
+        match p {
+            PrecisionArg::Fine => RemapPrecision::Fine,
+            PrecisionArg::OpencvFixedPoint => RemapPrecision::OpenCvFixedPoint,
+        }
+    }
 }
 
 /// The two rectifiers of a calibration for raw frames of one size and layout.
@@ -113,7 +133,7 @@ pub fn valid_window(maps: &[RectifyMap; 2]) -> (u32, u32, u32, u32) {
 
 impl Rectifier {
     /// The rectifiers of `calibration` for `width x height` frames of `format` with rows
-    /// `row_stride_bytes` apart.
+    /// `row_stride_bytes` apart, in [`RemapPrecision::Fine`].
     pub fn new(
         calibration: &StereoCalibration,
         width: usize,
@@ -122,9 +142,30 @@ impl Rectifier {
         row_stride_bytes: usize,
         isa: Isa,
     ) -> anyhow::Result<Self> {
+        Self::with_precision(
+            calibration,
+            width,
+            height,
+            format,
+            row_stride_bytes,
+            isa,
+            RemapPrecision::Fine,
+        )
+    }
+
+    /// [`Self::new`] in `precision`.
+    pub fn with_precision(
+        calibration: &StereoCalibration,
+        width: usize,
+        height: usize,
+        format: PixelFormat,
+        row_stride_bytes: usize,
+        isa: Isa,
+        precision: RemapPrecision,
+    ) -> anyhow::Result<Self> {
         let [l, r] = calibration.maps(width, height)?;
         let plan = |m| {
-            RemapPlan::new(m, format, row_stride_bytes).with_context(|| {
+            RemapPlan::with_precision(m, format, row_stride_bytes, precision).with_context(|| {
                 format!(
                     "cannot plan the rectification of {}",
                     calibration.path.display()
@@ -193,7 +234,15 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
         None => Isa::from_env_or_best()?,
     };
     let started = Instant::now();
-    let rectifier = Rectifier::new(&calibration, w, h, PixelFormat::Rgb8, 3 * w, isa)?;
+    let rectifier = Rectifier::with_precision(
+        &calibration,
+        w,
+        h,
+        PixelFormat::Rgb8,
+        3 * w,
+        isa,
+        args.remap_precision.into(),
+    )?;
     let planned = started.elapsed();
     let li = ImageRef::new(&left.rgb, w, h, 3 * w, PixelFormat::Rgb8)?;
     let ri = ImageRef::new(&right.rgb, w, h, 3 * w, PixelFormat::Rgb8)?;

@@ -354,9 +354,39 @@ impl RectifyMap {
     }
 }
 
+/// How finely a [`RemapPlan`] resolves the map's source positions. The remap kernel is the
+/// same for both; only the per-pixel weights differ.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RemapPrecision {
+    /// Positions rounded to 1/1024 pixel and the four bilinear weights rounded to 2^-15 of
+    /// their exact values (summing to 2^15): within 1 grey level of a floating-point bilinear
+    /// remap, such as OpenCV's `remap` of float maps where it runs Intel IPP.
+    #[default]
+    Fine,
+    /// OpenCV's own fixed point: positions rounded to 1/32 pixel and its `BilinearTab_i`
+    /// weights: bit-exact with `cv::remap` of `CV_16SC2` maps (`convertMaps`), the maps ROS's
+    /// `image_geometry` rectifies with. Off by up to about 4 grey levels from a float bilinear
+    /// remap at the sharpest edges.
+    OpenCvFixedPoint,
+}
+
+impl RemapPrecision {
+    /// Fraction bits of a source position.
+    pub fn fraction_bits(self) -> u32 {
+        match self {
+            Self::Fine => FINE_FRACTION_BITS,
+            Self::OpenCvFixedPoint => REMAP_FRACTION_BITS,
+        }
+    }
+}
+
+/// Fraction bits of a source position in [`RemapPrecision::Fine`].
+pub const FINE_FRACTION_BITS: u32 = 10;
+
 /// A [`RectifyMap`] in fixed point for one source layout: pixel format and row stride.
 #[derive(Debug, Clone)]
 pub struct RemapPlan {
+    precision: RemapPrecision,
     source_width: usize,
     source_height: usize,
     width: usize,
@@ -373,41 +403,63 @@ pub struct RemapPlan {
     bottom_weights: Vec<u32>,
 }
 
-/// The four weights of a tap at fraction `(fx, fy)` in 1/32 pixel (top-left, top-right,
-/// bottom-left, bottom-right): OpenCV's `BilinearTab_i` (each an exact product, summing to 2^15).
-pub(crate) fn bilinear_weights(fx: i32, fy: i32) -> [i32; 4] {
-    let n = 1 << REMAP_FRACTION_BITS;
-    let scale = (1 << REMAP_WEIGHT_BITS) / (n * n);
-    [
-        (n - fx) * (n - fy) * scale,
-        fx * (n - fy) * scale,
-        (n - fx) * fy * scale,
-        fx * fy * scale,
-    ]
+/// The four weights of a tap at fraction `(fx, fy)` in `1 / 2^bits` pixel (top-left,
+/// top-right, bottom-left, bottom-right), summing to 2^15. With 5 bits they are OpenCV's
+/// `BilinearTab_i` (exact products); with more, each exact product rounded to 2^-15 and the
+/// rounding's remainder given to the largest.
+pub(crate) fn bilinear_weights(fx: i32, fy: i32, bits: u32) -> [i32; 4] {
+    let n = 1i64 << bits;
+    let (fx, fy) = (i64::from(fx), i64::from(fy));
+    let products = [(n - fx) * (n - fy), fx * (n - fy), (n - fx) * fy, fx * fy];
+    let shift = 2 * bits as i64 - i64::from(REMAP_WEIGHT_BITS);
+    let mut w = products.map(|p| {
+        if shift <= 0 {
+            (p << -shift) as i32
+        } else {
+            ((p + (1 << (shift - 1))) >> shift) as i32
+        }
+    });
+    let sum: i32 = w.iter().sum();
+    if let Some(k) = (0..4).max_by_key(|&k| w[k]) {
+        w[k] += (1 << REMAP_WEIGHT_BITS) - sum;
+    }
+    w
 }
 
-/// The fixed-point source position of a map entry: OpenCV's `saturate_cast<int>(v · 32)`
-/// (rounding half to even), split into the integer pixel (saturated to i16) and the fraction.
-pub(crate) fn fixed_position(v: f32) -> (i32, i32) {
-    let scaled = (v * (1 << REMAP_FRACTION_BITS) as f32).round_ties_even();
+/// The fixed-point source position of a map entry with `bits` fraction bits: OpenCV's
+/// `saturate_cast<int>(v · 2^bits)` (rounding half to even), split into the integer pixel
+/// (saturated to i16) and the fraction.
+pub(crate) fn fixed_position(v: f32, bits: u32) -> (i32, i32) {
+    let scaled = (f64::from(v) * f64::from(1u32 << bits)).round_ties_even();
     let fixed = if scaled.is_nan() {
         0
     } else {
-        scaled.clamp(i32::MIN as f32, i32::MAX as f32) as i32
+        scaled.clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32
     };
-    let whole = (fixed >> REMAP_FRACTION_BITS).clamp(i16::MIN as i32, i16::MAX as i32);
-    (whole, fixed & ((1 << REMAP_FRACTION_BITS) - 1))
+    let whole = (fixed >> bits).clamp(i16::MIN as i32, i16::MAX as i32);
+    (whole, fixed & ((1 << bits) - 1))
 }
 
 impl RemapPlan {
     /// The plan of `map` for source frames of `format` whose rows start `row_stride_bytes`
-    /// apart.
+    /// apart, in [`RemapPrecision::Fine`].
     pub fn new(
         map: &RectifyMap,
         format: PixelFormat,
         row_stride_bytes: usize,
     ) -> Result<Self, RectifyError> {
+        Self::with_precision(map, format, row_stride_bytes, RemapPrecision::Fine)
+    }
+
+    /// The plan of `map` in `precision`.
+    pub fn with_precision(
+        map: &RectifyMap,
+        format: PixelFormat,
+        row_stride_bytes: usize,
+        precision: RemapPrecision,
+    ) -> Result<Self, RectifyError> {
         let mut plan = Self {
+            precision,
             source_width: map.source_width,
             source_height: map.source_height,
             width: map.width,
@@ -462,10 +514,11 @@ impl RemapPlan {
             v.clear();
             v.reserve(map.map_x.len());
         }
+        let bits = self.precision.fraction_bits();
         for (&mx, &my) in map.map_x.iter().zip(&map.map_y) {
-            let (sx, fx) = fixed_position(mx);
-            let (sy, fy) = fixed_position(my);
-            let weights = bilinear_weights(fx, fy);
+            let (sx, fx) = fixed_position(mx, bits);
+            let (sy, fy) = fixed_position(my, bits);
+            let weights = bilinear_weights(fx, fy, bits);
             // The block: the 2x2 of source pixels nearest (sx, sy) that lies inside the image.
             let (bx, by) = (sx.clamp(0, sw - 2), sy.clamp(0, sh - 2));
             let mut block = [0i32; 4];

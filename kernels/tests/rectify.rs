@@ -2,7 +2,7 @@
 //! `remap` (INTER_LINEAR, constant zero border) rules, the map builder against closed forms,
 //! and the reprojection loops against `Q · (x, y, d, 1)` in f64.
 
-use scv_kernels::rectify::{CameraModel, Distortion, RectifyMap, RemapPlan};
+use scv_kernels::rectify::{CameraModel, Distortion, RectifyMap, RemapPlan, RemapPrecision};
 use scv_kernels::reproject::Reprojection;
 use scv_kernels::testing::Rng;
 use scv_kernels::{ImageRef, Isa, PixelFormat};
@@ -106,7 +106,9 @@ fn remap_matches_the_reference_on_every_isa_format_and_stride() {
             positions(&mut rng, w * h, sh),
         )
         .unwrap();
-        let plan = RemapPlan::new(&map, format, stride).unwrap();
+        let plan =
+            RemapPlan::with_precision(&map, format, stride, RemapPrecision::OpenCvFixedPoint)
+                .unwrap();
         let bpp = format.bytes_per_pixel();
         let want: Vec<u8> = (0..w * h)
             .flat_map(|i| {
@@ -135,6 +137,61 @@ fn remap_matches_the_reference_on_every_isa_format_and_stride() {
             assert_eq!(
                 &band[..(4.min(h) - 1) * w * bpp],
                 &out[w * bpp..4.min(h) * w * bpp]
+            );
+        }
+    }
+}
+
+/// A floating-point bilinear remap of one pixel (taps outside the image read 0).
+fn float_reference(src: &ImageRef<'_>, mx: f32, my: f32, c: usize) -> f64 {
+    let (mx, my) = (f64::from(mx), f64::from(my));
+    let (x0, y0) = (mx.floor(), my.floor());
+    let (fx, fy) = (mx - x0, my - y0);
+    let bpp = src.format().bytes_per_pixel();
+    let tap = |tx: f64, ty: f64| -> f64 {
+        if tx < 0.0 || ty < 0.0 || tx >= src.width() as f64 || ty >= src.height() as f64 {
+            0.0
+        } else {
+            f64::from(src.bytes()[ty as usize * src.row_stride_bytes() + tx as usize * bpp + c])
+        }
+    };
+    (1.0 - fx) * (1.0 - fy) * tap(x0, y0)
+        + fx * (1.0 - fy) * tap(x0 + 1.0, y0)
+        + (1.0 - fx) * fy * tap(x0, y0 + 1.0)
+        + fx * fy * tap(x0 + 1.0, y0 + 1.0)
+}
+
+#[test]
+fn the_fine_remap_is_within_a_grey_level_of_float_bilinear_on_every_isa() {
+    let mut rng = Rng::new(9);
+    let (sw, sh, w, h) = (40, 30, 45, 33);
+    for format in [PixelFormat::Rgb8, PixelFormat::Gray8] {
+        let stride = sw * format.bytes_per_pixel() + 3;
+        let bytes = random_image(&mut rng, sw, sh, stride);
+        let src = ImageRef::new(&bytes, sw, sh, stride, format).unwrap();
+        let xs: Vec<f32> = (0..w * h)
+            .map(|_| rng.uniform(-1.5, sw as f32 + 0.5))
+            .collect();
+        let ys: Vec<f32> = (0..w * h)
+            .map(|_| rng.uniform(-1.5, sh as f32 + 0.5))
+            .collect();
+        let map = RectifyMap::from_maps((sw, sh), (w, h), xs, ys).unwrap();
+        let plan = RemapPlan::new(&map, format, stride).unwrap();
+        let bpp = format.bytes_per_pixel();
+        for isa in isas() {
+            let mut out = vec![0u8; w * h * bpp];
+            plan.remap(isa, &src, &mut out).unwrap();
+            let mut worst = 0.0f64;
+            for (i, &o) in out.iter().enumerate() {
+                let (p, c) = (i / bpp, i % bpp);
+                let want = float_reference(&src, map.map_x()[p], map.map_y()[p], c);
+                worst = worst.max((f64::from(o) - want).abs());
+            }
+            // Rounding (0.5) plus 1/2048 px of position and 2^-16 of weight error at a
+            // gradient of at most 255 per pixel.
+            assert!(
+                worst < 0.8,
+                "{isa} {format:?}: {worst} grey levels from float bilinear"
             );
         }
     }

@@ -6,8 +6,10 @@ calibration in every format scvd reads (OpenCV FileStorage YAML and XML, a ROS c
 pair, plus an equidistant-fisheye variant), runs `scvd rectify` and `scvd infer` on raw pairs,
 and checks:
 
-- the rectified images equal cv2.remap(INTER_LINEAR) of cv2.initUndistortRectifyMap's maps to
-  within 1 grey level (and reports how many pixels are exactly equal);
+- the rectified images equal cv2.remap(INTER_LINEAR) of cv2.initUndistortRectifyMap's float maps
+  to within 1 grey level (scvd's default, fine precision; reports how many pixels are exactly
+  equal), and with --remap-precision opencv-fixed-point they equal, bit for bit, cv2.remap of the
+  CV_16SC2 maps cv2.convertMaps makes (OpenCV's fixed-point path, ROS image_geometry's);
 - the chessboard corners of each rectified pair lie on the same rows (mean |dy| well under
   0.5 px; the raw pairs' |dy| is printed beside);
 - the organised point cloud `scvd infer --points` writes equals cv2.reprojectImageTo3D with the
@@ -302,6 +304,17 @@ def main():
         cv2.imwrite(w(f"raw_r{i}.png"), gr)
         want_l = cv2.remap(gl, *lmap, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         want_r = cv2.remap(gr, *rmap, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        # OpenCV's fixed-point path: bit-exact.
+        out_l, out_r = w(f"rect_fixed_l{i}.png"), w(f"rect_fixed_r{i}.png")
+        scvd(args.scvd, "rectify", *flags["yaml"], "--remap-precision", "opencv-fixed-point", "--left",
+             w(f"raw_l{i}.png"), "--right", w(f"raw_r{i}.png"), "--left-out", out_l, "--right-out", out_r)
+        for side, ours, gray, m in (("left", out_l, gl, lmap), ("right", out_r, gr, rmap)):
+            fixed = cv2.remap(gray, *cv2.convertMaps(*m, cv2.CV_16SC2), cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            max_diff, exact = compare(ours, fixed)
+            summary["checks"][f"remap opencv-fixed-point pair {i} {side}"] = dict(max_diff=max_diff, exact=round(exact, 6))
+            if max_diff != 0:
+                failures.append(f"opencv-fixed-point pair {i} {side}: differs from cv2.remap of CV_16SC2 maps by {max_diff}")
         for fmt, fl in flags.items():
             out_l, out_r = w(f"rect_{fmt}_l{i}.png"), w(f"rect_{fmt}_r{i}.png")
             scvd(args.scvd, "rectify", *fl, "--left", w(f"raw_l{i}.png"), "--right", w(f"raw_r{i}.png"),
