@@ -224,10 +224,12 @@ fn points_kind(path: &Path) -> anyhow::Result<PointsKind> {
 /// A little-endian f32 `.npy` of `shape`.
 fn npy_f32(values: &[f32], shape: &[usize]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let dict = format!(
-        "{{'descr': '<f4', 'fortran_order': False, 'shape': ({},), }}",
-        dims.join(", ")
-    );
+    // A Python tuple: `(n,)` for one dimension, `(a, b)` for more.
+    let tuple = match dims.as_slice() {
+        [one] => format!("({one},)"),
+        more => format!("({})", more.join(", ")),
+    };
+    let dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {tuple}, }}");
     // Magic (6) + version (2) + length (2) + dict, padded with spaces to 64, then '\n'.
     let mut header = dict.into_bytes();
     while (10 + header.len() + 1) % 64 != 0 {

@@ -91,11 +91,13 @@ pub enum OutputError {
     Ipc(#[from] IpcError),
 }
 
-/// One output's service and publisher.
+/// One output's service and publisher. The publisher, and with it the shared memory its
+/// samples live in, is made when the service first has a subscriber (sized for that frame), so
+/// an output nobody reads costs no memory either.
 struct Port<T: scv_client::shm::Plain> {
     output: ImageOutput,
     service: PubSubService<Ipc, [T], DisparityHeader>,
-    publisher: Publisher<Ipc, [T], DisparityHeader>,
+    publisher: std::cell::OnceCell<Publisher<Ipc, [T], DisparityHeader>>,
 }
 
 impl<T: scv_client::shm::Plain> Port<T> {
@@ -104,25 +106,36 @@ impl<T: scv_client::shm::Plain> Port<T> {
         stream: &StreamName,
         output: ImageOutput,
         qos: &StreamQos,
-        initial_elements: usize,
     ) -> Result<Self, IpcError> {
         let service = ipc::output_service::<Ipc, T>(node, stream, output, Open::CreateWith(qos))?;
-        let publisher = service
+        Ok(Self {
+            output,
+            service,
+            publisher: std::cell::OnceCell::new(),
+        })
+    }
+
+    fn publisher(
+        &self,
+        stream: &StreamName,
+        elements: usize,
+    ) -> Result<&Publisher<Ipc, [T], DisparityHeader>, IpcError> {
+        if let Some(p) = self.publisher.get() {
+            return Ok(p);
+        }
+        let publisher = self
+            .service
             .publisher_builder()
-            .initial_max_slice_len(initial_elements.max(1))
+            .initial_max_slice_len(elements.max(1))
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .max_loaned_samples(1)
             .create()
             .map_err(|e| IpcError::Port {
                 port: "publisher",
-                service: stream.output_service(output),
+                service: stream.output_service(self.output),
                 details: format!("{e:?}"),
             })?;
-        Ok(Self {
-            output,
-            service,
-            publisher,
-        })
+        Ok(self.publisher.get_or_init(|| publisher))
     }
 
     fn wanted(&self) -> bool {
@@ -137,7 +150,8 @@ impl<T: scv_client::shm::Plain> Port<T> {
         header: &DisparityHeader,
         fill: impl FnOnce(&mut [T]) -> Result<(), String>,
     ) -> Result<(), OutputError> {
-        let mut sample = ipc::loan_output(&self.publisher, stream, self.output, elements)?;
+        let publisher = self.publisher(stream, elements)?;
+        let mut sample = ipc::loan_output(publisher, stream, self.output, elements)?;
         fill(sample.payload_mut()).map_err(|reason| OutputError::Compute {
             output: self.output.name(),
             reason,
@@ -233,22 +247,15 @@ impl CalibratedOutputs {
         stream: &StreamName,
         calibration: Arc<StreamCalibration>,
         qos: &StreamQos,
-        initial_pixels: usize,
     ) -> Result<Self, IpcError> {
         Ok(Self {
             ports: OutputPorts {
                 stream: stream.clone(),
                 reprojection: calibration.reprojection,
-                depth: Port::create(node, stream, ImageOutput::Depth, qos, initial_pixels)?,
-                depth_mm: Port::create(node, stream, ImageOutput::DepthMm, qos, initial_pixels)?,
-                points: Port::create(node, stream, ImageOutput::Points, qos, 4 * initial_pixels)?,
-                rectified_left: Port::create(
-                    node,
-                    stream,
-                    ImageOutput::RectifiedLeft,
-                    qos,
-                    3 * initial_pixels,
-                )?,
+                depth: Port::create(node, stream, ImageOutput::Depth, qos)?,
+                depth_mm: Port::create(node, stream, ImageOutput::DepthMm, qos)?,
+                points: Port::create(node, stream, ImageOutput::Points, qos)?,
+                rectified_left: Port::create(node, stream, ImageOutput::RectifiedLeft, qos)?,
             },
             calibration,
             plans: Vec::new(),

@@ -482,7 +482,7 @@ impl RunningStream {
         let calibrated = config
             .calibration
             .clone()
-            .map(|c| CalibratedOutputs::create(node, &name, c, &config.qos, config.initial_pixels))
+            .map(|c| CalibratedOutputs::create(node, &name, c, &config.qos))
             .transpose()
             .map_err(&err)?;
         let worker = Worker {

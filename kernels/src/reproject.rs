@@ -330,12 +330,11 @@ pub(crate) fn run_job(job: &mut ReprojectJob<'_>) {
             {
                 for (x, (&d, o)) in row.iter().zip(o).enumerate() {
                     let [_, _, z, w] = homogeneous(q, x as f32, y, d);
-                    let steps = (z / w * *steps_per_unit).round();
-                    *o = if w > 0.0 && d.is_finite() && (1.0..=65535.0).contains(&steps) {
-                        steps as u16
-                    } else {
-                        0
-                    };
+                    // round() for the positive values kept, in a form the compiler
+                    // vectorises (no libm call): floor(v + 0.5) by truncation.
+                    let steps = (z / w * *steps_per_unit + 0.5).clamp(0.0, 65536.0) as i32;
+                    let keep = w > 0.0 && d.is_finite() && (1..65536).contains(&steps);
+                    *o = if keep { steps as u16 } else { 0 };
                 }
             }
         }

@@ -121,22 +121,26 @@ def row_error(gl, gr):
     return float(np.abs(cl[:, 0, 1] - cr[:, 0, 1]).mean())
 
 
-def wait_for_line(proc, text, timeout_s):
-    """Reads proc's stdout until a line contains text; returns the lines read."""
-    import selectors
+_READ = {}
 
-    lines, deadline = [], time.monotonic() + timeout_s
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
+
+def wait_for_line(proc, text, timeout_s):
+    """Reads proc's stdout (unbuffered) until what it printed contains text."""
+    import select
+
+    deadline = time.monotonic() + timeout_s
+    fd = proc.stdout.fileno()
     while time.monotonic() < deadline:
-        if sel.select(timeout=0.2):
-            line = proc.stdout.readline()
-            if not line:
+        if text in _READ.get(fd, ""):
+            return
+        ready, _, _ = select.select([fd], [], [], 0.2)
+        if ready:
+            chunk = os.read(fd, 65536)
+            if not chunk:
                 break
-            lines.append(line)
-            if text in line:
-                return lines
-    raise SystemExit(f"timed out waiting for {text!r}; read {lines}")
+            _READ[fd] = _READ.get(fd, "") + chunk.decode(errors="replace")
+    raise SystemExit(f"timed out waiting for {text!r}; read {_READ.get(fd, '')!r}; exit {proc.poll()}; "
+                     f"stderr {open(proc.stderr_path).read()[-800:] if hasattr(proc, 'stderr_path') else ''}")
 
 
 def serve_checks(args, w, cal, lmap, summary, failures):
@@ -163,7 +167,8 @@ def serve_checks(args, w, cal, lmap, summary, failures):
         for out in outputs:
             p = subprocess.Popen([python, os.path.join(examples, "subscribe_disparity.py"), "--stream", "rig",
                                   "--output", out, "--count", "2", "--timeout", "240", "--save", w(f"srv_{out}.npy")],
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                                 stdout=subprocess.PIPE, stderr=open(w(f"sub_{out}.log"), "w"), env=env)
+            p.stderr_path = w(f"sub_{out}.log")
             subs.append(p)
             wait_for_line(p, "subscribed", 120)
         rgb = cv2.cvtColor(cv2.imread(w("raw_l0.png")), cv2.COLOR_BGR2RGB)
