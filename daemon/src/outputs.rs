@@ -199,7 +199,7 @@ pub struct OutputPorts {
 pub struct CalibratedOutputs {
     calibration: Arc<StreamCalibration>,
     pub ports: OutputPorts,
-    plans: Vec<(Layout, Rectifier, (u32, u32, u32, u32))>,
+    plans: Vec<(Layout, Rectifier)>,
     /// The rectified left and right images of a raw frame, tightly packed (the left also holds
     /// a packed copy of a rectified frame's left image whose rows are padded).
     pub left: Vec<u8>,
@@ -298,7 +298,7 @@ impl CalibratedOutputs {
             format: kernel_format(geometry.pixel_format),
             row_stride_bytes: geometry.row_stride_bytes as usize,
         };
-        let index = match self.plans.iter().position(|(l, _, _)| *l == layout) {
+        let index = match self.plans.iter().position(|(l, _)| *l == layout) {
             Some(i) => i,
             None => {
                 let calibration = &self.calibration.calibration;
@@ -311,18 +311,18 @@ impl CalibratedOutputs {
                     engine.isa(),
                 )
                 .map_err(|e| OutputError::Rectify(format!("{e:#}")))?;
-                let window = rectifier.valid_window();
                 if self.plans.len() >= KEPT_LAYOUTS {
                     self.plans.remove(0);
                 }
-                self.plans.push((layout, rectifier, window));
+                self.plans.push((layout, rectifier));
                 self.plans.len() - 1
             }
         };
         let bytes = width * height * layout.format.bytes_per_pixel();
         self.left.resize(bytes, 0);
         self.right.resize(bytes, 0);
-        let (rectifier, window) = (&self.plans[index].1, self.plans[index].2);
+        let rectifier = &self.plans[index].1;
+        let window = rectifier.valid_window();
         let (lo, ro) = (&mut self.left, &mut self.right);
         engine
             .install(|| rectifier.run(left, right, lo, ro))

@@ -25,13 +25,15 @@ fn scvd_rectifies_and_reprojects_a_real_calibration_as_opencv_does() {
         .arg("--serve")
         .output()
         .expect("the venv's python could not be started");
-    let _ = std::fs::remove_dir_all(&work);
     let stdout = String::from_utf8_lossy(&out.stdout);
     eprintln!("{stdout}");
+    let daemon_log = std::fs::read_to_string(work.join("daemon.log")).unwrap_or_default();
     assert!(
         out.status.success(),
-        "the OpenCV oracle failed ({}):\n{stdout}\n{}",
+        "the OpenCV oracle failed ({}):\n{stdout}\n{}\nthe daemon's log ({}):\n{daemon_log}",
         out.status,
-        String::from_utf8_lossy(&out.stderr)
+        String::from_utf8_lossy(&out.stderr),
+        work.display()
     );
+    let _ = std::fs::remove_dir_all(&work);
 }

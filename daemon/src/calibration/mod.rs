@@ -663,7 +663,7 @@ impl StereoCalibration {
             ));
         }
         let baseline = -p2[0][3] / p2[0][0];
-        if !(baseline > 0.0) {
+        if baseline.is_nan() || baseline <= 0.0 {
             return Err(right_file.invalid(
                 field,
                 if baseline == 0.0 {
