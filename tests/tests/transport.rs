@@ -435,7 +435,7 @@ fn malformed_frames_are_answered_with_the_problem_and_serving_continues() {
         (
             "version",
             FrameHeader {
-                protocol_version: 2,
+                protocol_version: 3,
                 ..good
             },
             2 * image,
@@ -697,22 +697,33 @@ fn an_invalid_frame_echoes_its_size_counts_as_invalid_and_leaves_the_warm_start_
     let bad = client.round_trip(1, |h| h.flags |= 1 << 7);
     assert_eq!(bad.answer_status(), Some(AnswerStatus::InvalidFrame));
     assert_eq!((bad.error_code, bad.width, bad.height), (8, 96, 64));
-    // It never reached the engine: the next frame is warm, not "previous failed".
-    let next = client.round_trip(2, |_| {});
+    // A raw frame on a stream served without a calibration (code 12), named as such.
+    let raw = client.round_trip(2, |h| h.flags |= scv_client::protocol::FLAG_RAW);
+    assert_eq!(
+        (raw.answer_status(), raw.error_code),
+        (Some(AnswerStatus::InvalidFrame), 12)
+    );
+    assert!(
+        raw.message_text().contains("without a calibration"),
+        "{}",
+        raw.message_text()
+    );
+    // Neither reached the engine: the next frame is warm, not "previous failed".
+    let next = client.round_trip(3, |_| {});
     assert_eq!(
         (next.start_kind(), next.reset()),
         (Some(StartKind::Warm), Some(ResetReason::None))
     );
-    let status = status_until(&node, "s", |s| s.frames_taken >= 3);
+    let status = status_until(&node, "s", |s| s.frames_taken >= 4);
     assert_eq!(
         (
             status.frames_invalid,
             status.frames_failed,
             status.frames_ok
         ),
-        (1, 0, 2)
+        (2, 0, 2)
     );
-    assert_eq!(status.last_sequence, 2);
+    assert_eq!(status.last_sequence, 3);
     // Latencies cover one status period: with no frames they read 0.
     let idle = status_until(&node, "s", |s| s.latency_p50_nanos == 0);
     assert_eq!((idle.compute_p50_nanos, idle.handoff_p50_nanos), (0, 0));
