@@ -42,8 +42,12 @@ def main():
     parser.add_argument("--height", type=int, default=96)
     parser.add_argument("--count", type=int, default=1)
     parser.add_argument("--raw", action="store_true", help="the images are raw: the daemon rectifies them")
+    parser.add_argument("--rectified-from", type=int, default=None,
+                        help="with --raw: frames from this index on are sent as rectified (the camera switches)")
     parser.add_argument("--first-sequence", type=int, default=0)
     parser.add_argument("--interval", type=float, default=0.2, help="seconds between frames")
+    parser.add_argument("--wait-answer", action="store_true",
+                        help="before each frame after the first, wait for a line on stdin")
     parser.add_argument("--wait", type=float, default=10.0,
                         help="seconds to wait for a daemon to subscribe before sending (frames sent "
                              "before that reach nobody)")
@@ -79,7 +83,8 @@ def main():
         header.width = width
         header.height = height
         header.row_stride_bytes = width * 3
-        header.flags = scv.FLAG_RAW if args.raw else 0
+        raw = args.raw and (args.rectified_from is None or i < args.rectified_from)
+        header.flags = scv.FLAG_RAW if raw else 0
         header.sequence = args.first_sequence + i
         now = time.monotonic_ns()
         header.capture_time_nanos = now
@@ -90,6 +95,8 @@ def main():
         print(f"sent sequence {args.first_sequence + i} {width}x{height} to {receivers} daemon(s)", flush=True)
         if i + 1 < args.count:
             time.sleep(args.interval)
+            if args.wait_answer:
+                input()  # the caller says when to send the next frame
 
 
 if __name__ == "__main__":

@@ -432,3 +432,80 @@ impl OutputPorts {
         published
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calibration::CameraCalibration;
+    use scv_kernels::rectify::{CameraModel, Distortion};
+
+    fn calibration(image_size: Option<(usize, usize)>) -> StreamCalibration {
+        let camera = CameraModel {
+            fx_px: 500.0,
+            fy_px: 500.0,
+            cx_px: 320.0,
+            cy_px: 240.0,
+            distortion: Distortion::None,
+        };
+        let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let projection = |tx: f64| {
+            [
+                [500.0, 0.0, 320.0, tx],
+                [0.0, 500.0, 240.0, 0.0],
+                [0.0, 0.0, 1.0, 0.0],
+            ]
+        };
+        StreamCalibration::new(StereoCalibration {
+            path: "rig.yml".into(),
+            image_size,
+            left: CameraCalibration {
+                camera,
+                rectification: identity,
+                projection: projection(0.0),
+            },
+            right: CameraCalibration {
+                camera,
+                rectification: identity,
+                projection: projection(-50.0),
+            },
+        })
+        .expect("a valid rig")
+    }
+
+    #[test]
+    fn raw_frames_need_a_calibration_and_a_calibration_its_size() {
+        let stream = StreamName::new("rig").expect("name");
+        let frame = |flags: u32, width: u32, height: u32| FrameHeader {
+            flags,
+            width,
+            height,
+            ..FrameHeader::default()
+        };
+        let sized = calibration(Some((640, 480)));
+        let any = calibration(None);
+        assert!(
+            StreamCalibration::check_frame(Some(&sized), &stream, &frame(FLAG_RAW, 640, 480))
+                .is_ok()
+        );
+        assert!(StreamCalibration::check_frame(Some(&sized), &stream, &frame(0, 640, 480)).is_ok());
+        assert!(
+            StreamCalibration::check_frame(Some(&any), &stream, &frame(FLAG_RAW, 320, 200)).is_ok()
+        );
+        assert!(StreamCalibration::check_frame(None, &stream, &frame(0, 320, 200)).is_ok());
+        for header in [frame(FLAG_RAW, 320, 240), frame(0, 320, 240)] {
+            let e = StreamCalibration::check_frame(Some(&sized), &stream, &header)
+                .expect_err("wrong size");
+            assert_eq!(e.code(), 13);
+            assert!(
+                e.to_string().contains("is for 640x480 images")
+                    && e.to_string().contains("rig.yml"),
+                "{e}"
+            );
+        }
+        let e = StreamCalibration::check_frame(None, &stream, &frame(FLAG_RAW, 320, 240))
+            .expect_err("raw");
+        assert_eq!(e.code(), 12);
+        assert!(e.to_string().contains("--calibration rig=FILE"), "{e}");
+        assert_eq!(sized.rig.baseline_m, 0.1);
+    }
+}
