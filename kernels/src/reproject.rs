@@ -325,16 +325,35 @@ pub(crate) fn run_job(job: &mut ReprojectJob<'_>) {
             steps_per_unit,
             out,
         } => {
+            // In blocks: depth in f32 first (the loop of DepthF32), then the conversion, which
+            // the compiler vectorises on its own but not fused with the division.
+            const BLOCK: usize = 64;
+            let mut depth = [0f32; BLOCK];
             for ((y, row), o) in
                 rows_of(disparity, *width, *first_row).zip(out.chunks_exact_mut(*width))
             {
-                for (x, (&d, o)) in row.iter().zip(o).enumerate() {
-                    let [_, _, z, w] = homogeneous(q, x as f32, y, d);
-                    // round() for the positive values kept, in a form the compiler
-                    // vectorises (no libm call): floor(v + 0.5) by truncation.
-                    let steps = (z / w * *steps_per_unit + 0.5).clamp(0.0, 65536.0) as i32;
-                    let keep = w > 0.0 && d.is_finite() && (1..65536).contains(&steps);
-                    *o = if keep { steps as u16 } else { 0 };
+                for (b, (d_block, o_block)) in
+                    row.chunks(BLOCK).zip(o.chunks_mut(BLOCK)).enumerate()
+                {
+                    let x0 = b * BLOCK;
+                    for (i, (&d, z_out)) in d_block.iter().zip(depth.iter_mut()).enumerate() {
+                        let [_, _, z, w] = homogeneous(q, (x0 + i) as f32, y, d);
+                        *z_out = if w > 0.0 && d.is_finite() {
+                            z / w
+                        } else {
+                            f32::NAN
+                        };
+                    }
+                    for (&z, o) in depth.iter().zip(o_block.iter_mut()) {
+                        // round() for the positive values kept (floor(v + 0.5)); NaN and values
+                        // outside 1..=65535 give 0.
+                        let steps = z * *steps_per_unit + 0.5;
+                        *o = if (1.0..65536.0).contains(&steps) {
+                            steps as u16
+                        } else {
+                            0
+                        };
+                    }
                 }
             }
         }
