@@ -24,6 +24,7 @@ pub mod domain;
 pub mod images;
 pub mod ipc;
 pub mod mapped;
+pub mod npy;
 pub mod pfm;
 pub mod protocol;
 pub mod session;

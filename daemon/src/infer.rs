@@ -92,7 +92,24 @@ pub const MAX_IMAGE_SIDE_PX: u32 = 8192;
 /// Most memory the decoder of one input image may allocate.
 pub const MAX_IMAGE_DECODE_BYTES: u64 = 512 << 20;
 
-pub fn load_image(path: &Path, side: &str) -> anyhow::Result<Loaded> {
+/// The left and right images of a pair, which must have one size.
+pub fn load_pair(left_path: &Path, right_path: &Path) -> anyhow::Result<(Loaded, Loaded)> {
+    let left = load_image(left_path, "left")?;
+    let right = load_image(right_path, "right")?;
+    ensure!(
+        left.width == right.width && left.height == right.height,
+        "the left image {} is {}x{} but the right image {} is {}x{}; a pair has one size",
+        left_path.display(),
+        left.width,
+        left.height,
+        right_path.display(),
+        right.width,
+        right.height
+    );
+    Ok((left, right))
+}
+
+fn load_image(path: &Path, side: &str) -> anyhow::Result<Loaded> {
     let mut reader = image::ImageReader::open(path)
         .with_context(|| format!("cannot open the {side} image {}", path.display()))?
         .with_guessed_format()
@@ -168,7 +185,7 @@ fn encode_output(
             }
             out
         }
-        OutputKind::Npy => npy_f32(disp, &[height, width]),
+        OutputKind::Npy => scv_client::npy::encode_f32(disp, &[height, width]),
         OutputKind::Png => {
             let values: Vec<u16> = disp
                 .iter()
@@ -221,30 +238,6 @@ fn points_kind(path: &Path) -> anyhow::Result<PointsKind> {
     }
 }
 
-/// A little-endian f32 `.npy` of `shape`.
-fn npy_f32(values: &[f32], shape: &[usize]) -> Vec<u8> {
-    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    // A Python tuple: `(n,)` for one dimension, `(a, b)` for more.
-    let tuple = match dims.as_slice() {
-        [one] => format!("({one},)"),
-        more => format!("({})", more.join(", ")),
-    };
-    let dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {tuple}, }}");
-    // Magic (6) + version (2) + length (2) + dict, padded with spaces to 64, then '\n'.
-    let mut header = dict.into_bytes();
-    while (10 + header.len() + 1) % 64 != 0 {
-        header.push(b' ');
-    }
-    header.push(b'\n');
-    let mut out = b"\x93NUMPY\x01\x00".to_vec();
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(&header);
-    for v in values {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
-    out
-}
-
 fn png_u16(values: Vec<u16>, width: usize, height: usize) -> anyhow::Result<Vec<u8>> {
     let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(
         width as u32,
@@ -295,18 +288,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let depth_kind = args.depth.as_deref().map(depth_kind).transpose()?;
     let points_kind = args.points.as_deref().map(points_kind).transpose()?;
     let calibration = args.calibration.load()?;
-    let mut left = load_image(&args.left, "left")?;
-    let mut right = load_image(&args.right, "right")?;
-    ensure!(
-        left.width == right.width && left.height == right.height,
-        "the left image {} is {}x{} but the right image {} is {}x{}; a rectified pair has one size",
-        args.left.display(),
-        left.width,
-        left.height,
-        args.right.display(),
-        right.width,
-        right.height
-    );
+    let (mut left, mut right) = load_pair(&args.left, &args.right)?;
     if let Some(calibration) = &calibration {
         calibration.check_size(left.width, left.height)?;
         if args.raw {
@@ -553,7 +535,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
                 DepthKind::Npy => {
                     let mut depth = vec![0f32; width * height];
                     reprojection.depth(&disparity, width, 0, &mut depth)?;
-                    npy_f32(&depth, &[height, width])
+                    scv_client::npy::encode_f32(&depth, &[height, width])
                 }
                 DepthKind::PngMillimetres => {
                     let mut depth = vec![0u16; width * height];
@@ -569,7 +551,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             let mut points = vec![0f32; 3 * width * height];
             reprojection.points(&disparity, width, 0, &mut points)?;
             let bytes = match kind {
-                PointsKind::Npy => npy_f32(&points, &[height, width, 3]),
+                PointsKind::Npy => scv_client::npy::encode_f32(&points, &[height, width, 3]),
                 PointsKind::Ply => ply(&points, &left.rgb),
             };
             std::fs::write(path, bytes)

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context as _, ensure};
+use anyhow::Context as _;
 use scv_kernels::rectify::{RectifyMap, RemapPlan, RemapPrecision};
 use scv_kernels::{ImageRef, Isa, PixelFormat};
 
@@ -216,18 +216,7 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
         .calibration
         .load()?
         .context("scvd rectify needs --calibration")?;
-    let left = crate::infer::load_image(&args.left, "left")?;
-    let right = crate::infer::load_image(&args.right, "right")?;
-    ensure!(
-        (left.width, left.height) == (right.width, right.height),
-        "the left image {} is {}x{} but the right image {} is {}x{}",
-        args.left.display(),
-        left.width,
-        left.height,
-        args.right.display(),
-        right.width,
-        right.height
-    );
+    let (left, right) = crate::infer::load_pair(&args.left, &args.right)?;
     let (w, h) = (left.width, left.height);
     let isa = match args.isa {
         Some(isa) => isa,

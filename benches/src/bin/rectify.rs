@@ -47,22 +47,7 @@ fn rot_y(a: f64) -> [[f64; 3]; 3] {
 }
 
 fn npy(path: &std::path::Path, values: &[f32], shape: &[usize]) -> anyhow::Result<()> {
-    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let mut header = format!(
-        "{{'descr': '<f4', 'fortran_order': False, 'shape': ({},), }}",
-        dims.join(", ")
-    )
-    .into_bytes();
-    while (10 + header.len() + 1) % 64 != 0 {
-        header.push(b' ');
-    }
-    header.push(b'\n');
-    let mut out = b"\x93NUMPY\x01\x00".to_vec();
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(&header);
-    for v in values {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
+    let out = scv_client::npy::encode_f32(values, shape);
     std::fs::write(path, out)?;
     Ok(())
 }
