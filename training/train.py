@@ -222,6 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--wdecay", type=float, default=1e-5)
     ap.add_argument("--clip", type=float, default=1.0)
     ap.add_argument("--cv-weight", type=float, default=1.0, help="cost-volume cross-entropy weight")
+    ap.add_argument("--loss-beta", type=float, default=1.0,
+                    help="smooth-L1 threshold of the sequence loss in px (eq. 4: 1, quadratic "
+                         "below it so sub-pixel errors get a fading gradient; 0: plain L1)")
     ap.add_argument("--schedule", default=DEFAULT_SCHEDULE, help="step:BxHxW,... crop curriculum")
     ap.add_argument("--seq-frac", type=float, default=0.3, help="fraction of warm-start sequence steps")
     ap.add_argument("--seq-len", type=int, default=3)
@@ -402,7 +405,7 @@ def main(argv=None):
             n_it = cold_iters if state is None else args.warm_iters
             kw = {} if state is None else {"init_disp": state[0], "init_hidden": state[1]}
             out = model(fr["left"], fr["right"], iters=n_it, return_volume=args.cv_weight > 0, **kw)
-            l_seq = sequence_loss(out["disp_full"], fr["disp"], args.max_disp)
+            l_seq = sequence_loss(out["disp_full"], fr["disp"], args.max_disp, beta_px=args.loss_beta)
             l = l_seq
             if args.cv_weight > 0:
                 l_cv = cost_volume_ce(out["volume"], fr["disp"], args.max_disp, valid=fr["nonocc"])
@@ -421,7 +424,8 @@ def main(argv=None):
                                 init_disp=out["disp"].detach(), init_hidden=out["hidden"].detach())
                 late = model(fr["left"], fr["right"], iters=args.warm_iters + 1,
                              init_disp=far["disp"], init_hidden=far["hidden"])
-                l_deep = sequence_loss(late["disp_full"], fr["disp"], args.max_disp)
+                l_deep = sequence_loss(late["disp_full"], fr["disp"], args.max_disp,
+                                       beta_px=args.loss_beta)
                 loss_total = loss_total + args.deep_weight * l_deep
                 parts["deep"] = parts.get("deep", 0.0) + float(l_deep.detach())
         opt.zero_grad(set_to_none=True)

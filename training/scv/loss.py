@@ -2,7 +2,9 @@
 
 * :func:`sequence_loss` — eq. (4) of the paper: ``sum_i w_i * mean_valid smoothL1(d_i - gt)``
   with ``w_i = alpha^(N-i) / sum_j alpha^(N-j)``, ``alpha = 0.8``; valid pixels have finite
-  ``0 <= gt < max_disparity_px``. The mean is over all valid pixels of the batch.
+  ``0 <= gt < max_disparity_px``. The mean is over all valid pixels of the batch. The paper's
+  smooth-L1 has ``beta = 1`` px (quadratic below 1 px, so its gradient fades with sub-pixel
+  errors); ``beta = 0`` is plain L1, whose gradient keeps its size down to 0 px.
 * :func:`cost_volume_ce` — cross-entropy between ``softmax_d C(p, .)`` over all ``Dq``
   candidates and a two-bin linear target at ``gt/4`` at quarter resolution.
 """
@@ -23,12 +25,17 @@ def sequence_weights(n: int, alpha: float = 0.8) -> list[float]:
 
 
 def sequence_loss(preds: list[torch.Tensor], gt: torch.Tensor, max_disparity_px: float,
-                  alpha: float = 0.8, valid: torch.Tensor | None = None) -> torch.Tensor:
+                  alpha: float = 0.8, valid: torch.Tensor | None = None,
+                  beta_px: float = 1.0) -> torch.Tensor:
     """Eq. (4). ``preds``: list of ``[B,H,W]`` (iteration 1..N); ``gt``: ``[B,H,W]``.
+
+    ``beta_px`` is the smooth-L1 threshold in pixels (1: the paper; 0: plain L1).
 
     ``valid`` (optional, bool ``[B,H,W]``) is and-ed with the GT validity rule.
     Returns 0 (with gradient) when no pixel is valid.
     """
+    if not beta_px >= 0:
+        raise ValueError(f"beta_px must be >= 0, got {beta_px}")
     v = valid_mask(gt, max_disparity_px)
     if valid is not None:
         v = v & valid
@@ -38,7 +45,10 @@ def sequence_loss(preds: list[torch.Tensor], gt: torch.Tensor, max_disparity_px:
     for w, p in zip(sequence_weights(len(preds), alpha), preds):
         if p.shape != gt.shape:
             raise ValueError(f"prediction {tuple(p.shape)} and ground truth {tuple(gt.shape)} differ")
-        e = F.smooth_l1_loss(p, gt0, reduction="none", beta=1.0)
+        if beta_px == 0:
+            e = (p - gt0).abs()
+        else:
+            e = F.smooth_l1_loss(p, gt0, reduction="none", beta=beta_px)
         total = total + w * (e * v).sum() / n_valid.clamp(min=1)
     return total
 

@@ -30,6 +30,27 @@ def test_sequence_loss_hand_computation():
     assert math.isclose(float(got), ref, rel_tol=1e-12)
 
 
+def test_sequence_loss_beta_zero_is_l1_and_beta_scales_the_quadratic_part():
+    gt = torch.tensor([[[1.0, 2.0, 10.0]]], dtype=torch.float64)
+    p = torch.tensor([[[1.3, 0.5, 10.05]]], dtype=torch.float64)
+    errs = [0.3, 1.5, 0.05]
+    l1 = sequence_loss([p], gt, 192, beta_px=0.0)
+    assert math.isclose(float(l1), sum(errs) / 3, rel_tol=1e-12)
+    b = 0.1
+    ref = sum((0.5 * e * e / b if e < b else e - 0.5 * b) for e in errs) / 3
+    assert math.isclose(float(sequence_loss([p], gt, 192, beta_px=b)), ref, rel_tol=1e-12)
+    # plain L1's gradient has the same size at 0.05 px as at 1.5 px
+    q = p.clone().requires_grad_(True)
+    sequence_loss([q], gt, 192, beta_px=0.0).backward()
+    assert torch.allclose(q.grad.abs(), torch.full_like(q.grad, 1 / 3))
+    try:
+        sequence_loss([p], gt, 192, beta_px=-1.0)
+    except ValueError as e:
+        assert "beta_px" in str(e)
+    else:
+        raise AssertionError("a negative beta was accepted")
+
+
 def test_sequence_loss_extra_mask_and_empty():
     gt = torch.full((1, 2, 2), float("nan"), dtype=torch.float64)
     p = torch.zeros(1, 2, 2, dtype=torch.float64, requires_grad=True)
