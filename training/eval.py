@@ -48,6 +48,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from scv import data as sdata  # noqa: E402
 from scv.config import PRESETS, ScvConfig  # noqa: E402
+from scv import confidence as scv_confidence  # noqa: E402
+from scv.sgbm import fill_scanline, sgbm, sgbm_raw  # noqa: E402,F401
 from scv.export import load_model  # noqa: E402
 from scv.metrics import accumulate, disparity_metrics, errors_by_range  # noqa: E402
 from scv.model import (area_downsample_disparity, count_params, resize_u8, scaled_len,  # noqa: E402
@@ -94,53 +96,6 @@ def gflops(cfg: ScvConfig, H: int = 384, W: int = 1248, iters: int | None = None
 # ---------------------------------------------------------------------------
 # SGBM baseline
 # ---------------------------------------------------------------------------
-
-def fill_scanline(disp: np.ndarray, invalid: np.ndarray) -> np.ndarray:
-    """KITTI devkit ``interpolateBackground``: fill invalid runs per row with the
-    minimum of the two bordering valid values (nearest valid one at the row ends)."""
-    out = disp.astype(np.float32).copy()
-    H, W = out.shape
-    for y in range(H):
-        row, inv = out[y], invalid[y]
-        if inv.all():
-            row[:] = 0.0
-            continue
-        valid_idx = np.flatnonzero(~inv)
-        x = 0
-        while x < W:
-            if not inv[x]:
-                x += 1
-                continue
-            x1 = x
-            while x1 < W and inv[x1]:
-                x1 += 1
-            left = row[x - 1] if x > 0 else None
-            right = row[x1] if x1 < W else None
-            if left is None:
-                val = row[valid_idx[0]]
-            elif right is None:
-                val = left
-            else:
-                val = min(left, right)
-            row[x:x1] = val
-            x = x1
-    return out
-
-
-def sgbm(left: np.ndarray, right: np.ndarray, num_disp: int) -> tuple[np.ndarray, float]:
-    """Dense SGBM disparity (holes filled) and its run time in seconds."""
-    bs = 5
-    m = cv2.StereoSGBM_create(minDisparity=0, numDisparities=int(num_disp), blockSize=bs,
-                              P1=8 * 3 * bs * bs, P2=32 * 3 * bs * bs, disp12MaxDiff=1,
-                              uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
-                              mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-    lb = cv2.cvtColor(left, cv2.COLOR_RGB2BGR)
-    rb = cv2.cvtColor(right, cv2.COLOR_RGB2BGR)
-    t0 = time.perf_counter()
-    d = m.compute(lb, rb).astype(np.float32) / 16.0
-    dt = time.perf_counter() - t0
-    return fill_scanline(d, d < 0), dt
-
 
 # ---------------------------------------------------------------------------
 # Model evaluation
@@ -867,6 +822,8 @@ def main(argv=None):
         for row in abl:
             L.append(row)
         L.append("")
+    L += scv_confidence.evaluate(
+        models, {n: (r["_pair"], REAL_PAIRS[n][1]) for n, r in pairs_res.items()}, sgbm_raw, asset_dir)
     L.append("## Learning curve\n")
     if "lc" in files:
         L.append(f"![learning curve](accuracy/{files['lc']})\n")

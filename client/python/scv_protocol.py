@@ -17,13 +17,15 @@ STATUS_NAMES = {0: "ok", 1: "dropped", 2: "invalid-frame", 3: "engine-error"}
 START_NAMES = {0: "none", 1: "cold", 2: "warm"}
 FLAG_RESET_WARM_START = 1
 FLAG_RAW = 2
-# The image outputs of a calibrated stream: service suffix, element ctype, elements per pixel
+# The image outputs of a stream (confidence: every stream; the others: calibrated ones): service
+# suffix, element ctype, elements per pixel
 # (rectified_left: bytes per pixel of the frame's format), DisparityHeader.outputs bit.
 OUTPUTS = {
     "depth": (ctypes.c_float, 1, 2),
     "depth_mm": (ctypes.c_uint16, 1, 4),
     "points": (ctypes.c_float, 4, 8),
     "rectified_left": (ctypes.c_uint8, None, 16),
+    "confidence": (ctypes.c_float, 1, 32),
 }
 OUTPUT_DISPARITY = 1
 EVENT_FRAME_READY = 1
@@ -88,7 +90,7 @@ class DisparityHeader(ctypes.Structure):
         ("valid_height", ctypes.c_uint32),
         ("frame_flags", ctypes.c_uint32),
         ("outputs", ctypes.c_uint32),
-        ("reserved", ctypes.c_uint32),
+        ("min_confidence", ctypes.c_float),
     ]
 
     @staticmethod

@@ -1,11 +1,12 @@
 """Subscribe to a stream's disparity (or another output) from scvd and print one line per image.
 
-    python subscribe_disparity.py --stream cam0 [--output disparity|depth|depth_mm|points|rectified_left]
+    python subscribe_disparity.py --stream cam0
+        [--output disparity|depth|depth_mm|points|rectified_left|confidence]
                                   [--count N] [--timeout S] [--save LAST.npy]
 
 Reads the image in place from shared memory with numpy (no copy), sleeping on the stream's
-event between images. The outputs other than disparity exist for streams served with a
-calibration and are computed only while someone subscribes (docs/protocol.md). --save writes
+event between images. confidence exists for every stream, the other outputs for streams
+served with a calibration; each is computed only while someone subscribes (docs/protocol.md). --save writes
 the last image received as .npy (points: [H, W, 4] f32, x y z and the packed colour) and its
 header's camera fields as a .json beside it.
 """
@@ -72,7 +73,7 @@ def main():
                 np.save(args.save, np.array(image))
                 fields = ["sequence", "width", "height", "fx_px", "fy_px", "cx_px", "cy_px", "right_cx_px",
                           "baseline", "min_disparity_px", "max_disparity_px", "delta_disparity_px", "valid_x",
-                          "valid_y", "valid_width", "valid_height", "frame_flags", "outputs"]
+                          "valid_y", "valid_width", "valid_height", "frame_flags", "outputs", "min_confidence"]
                 with open(args.save.rsplit(".", 1)[0] + ".json", "w") as f:
                     json.dump({k: getattr(header, k) for k in fields}, f)
             print(

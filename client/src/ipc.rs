@@ -614,6 +614,11 @@ impl FrameSpec {
 /// let sent = camera.send(frame, scv_client::clock::monotonic_nanos())?;
 /// # let _ = sent; Ok::<_, Box<dyn std::error::Error>>(())
 /// ```
+///
+/// A sent frame lives in this camera's shared memory until the daemon takes it: dropping the
+/// camera before the daemon has connected to it (right after its first `send`) loses the
+/// frame. Wait for its answer ([`StreamSubscriber`] with answers, [`Sent::is_answered_by`])
+/// before dropping a camera whose last frames matter (docs/protocol.md, "Cameras that exit").
 pub struct Camera<S: Service> {
     stream: StreamName,
     service_name: String,

@@ -53,6 +53,8 @@ pub const OUTPUT_DEPTH_MM: u32 = 4;
 pub const OUTPUT_POINTS: u32 = 8;
 /// [`DisparityHeader::outputs`] bit: the rectified left image on `scv/<stream>/rectified_left`.
 pub const OUTPUT_RECTIFIED_LEFT: u32 = 16;
+/// [`DisparityHeader::outputs`] bit: the confidence (f32 in 0..=1) on `scv/<stream>/confidence`.
+pub const OUTPUT_CONFIDENCE: u32 = 32;
 
 /// Pixel formats of the images in a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -399,8 +401,9 @@ pub struct DisparityHeader {
     pub frame_flags: u32,
     /// The services that published this frame ([`OUTPUT_DISPARITY`] ...); 0 unless `Ok`.
     pub outputs: u32,
-    /// 0.
-    pub reserved: u32,
+    /// The stream's confidence threshold: depth, depth in millimetres and points are invalid
+    /// where the confidence is below it; 0: none. (Offset 308 was `reserved`, always 0.)
+    pub min_confidence: f32,
 }
 
 impl Default for DisparityHeader {
@@ -439,7 +442,7 @@ impl Default for DisparityHeader {
             valid_height: 0,
             frame_flags: 0,
             outputs: 0,
-            reserved: 0,
+            min_confidence: 0.0,
         }
     }
 }
@@ -687,15 +690,18 @@ pub enum ImageOutput {
     /// `[u8]`, `height * width * bytes_per_pixel`: the rectified left image in the frame's
     /// pixel format.
     RectifiedLeft,
+    /// `[f32]`, `width * height`: the network's confidence in each pixel's disparity, 0..=1.
+    Confidence,
 }
 
 impl ImageOutput {
     /// Every output, in the order of their [`DisparityHeader::outputs`] bits.
-    pub const ALL: [Self; 4] = [
+    pub const ALL: [Self; 5] = [
         Self::Depth,
         Self::DepthMm,
         Self::Points,
         Self::RectifiedLeft,
+        Self::Confidence,
     ];
 
     /// The last part of the service name.
@@ -705,6 +711,7 @@ impl ImageOutput {
             Self::DepthMm => "depth_mm",
             Self::Points => "points",
             Self::RectifiedLeft => "rectified_left",
+            Self::Confidence => "confidence",
         }
     }
 
@@ -715,6 +722,7 @@ impl ImageOutput {
             Self::DepthMm => OUTPUT_DEPTH_MM,
             Self::Points => OUTPUT_POINTS,
             Self::RectifiedLeft => OUTPUT_RECTIFIED_LEFT,
+            Self::Confidence => OUTPUT_CONFIDENCE,
         }
     }
 }
@@ -727,7 +735,9 @@ impl std::str::FromStr for ImageOutput {
             .into_iter()
             .find(|o| o.name() == s)
             .ok_or_else(|| {
-                format!("{s:?} is not an output: depth, depth_mm, points or rectified_left")
+                format!(
+                    "{s:?} is not an output: depth, depth_mm, points, rectified_left or confidence"
+                )
             })
     }
 }

@@ -76,6 +76,13 @@ pub struct InferArgs {
     /// points with the left image's colours).
     #[arg(long, value_name = "FILE", requires = "calibration")]
     pub points: Option<PathBuf>,
+    /// Where to write the network's confidence in each pixel's disparity (0..=1, docs/model.md
+    /// section 8): `.npy` (f32, `[H, W]`).
+    #[arg(long, value_name = "FILE")]
+    pub confidence: Option<PathBuf>,
+    /// Mark --depth and --points invalid where the confidence is below this (0..=1; 0: off).
+    #[arg(long, value_name = "0..1", default_value_t = 0.0, value_parser = crate::serve::parse_min_confidence)]
+    pub min_confidence: f32,
     #[command(flatten)]
     pub rerun: crate::telemetry::RerunArgs,
 }
@@ -287,6 +294,14 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let kind = args.output.as_deref().map(output_kind).transpose()?;
     let depth_kind = args.depth.as_deref().map(depth_kind).transpose()?;
     let points_kind = args.points.as_deref().map(points_kind).transpose()?;
+    if let Some(path) = &args.confidence
+        && path.extension().and_then(|e| e.to_str()) != Some("npy")
+    {
+        anyhow::bail!(
+            "cannot tell the confidence format of {}: use a .npy name",
+            path.display()
+        );
+    }
     let calibration = args.calibration.load()?;
     let (mut left, mut right) = load_pair(&args.left, &args.right)?;
     if let Some(calibration) = &calibration {
@@ -527,6 +542,27 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         std::fs::write(path, bytes)
             .with_context(|| format!("cannot write the disparity to {}", path.display()))?;
         writeln!(err, "  wrote {}", path.display())?;
+    }
+    let mut confidence = Vec::new();
+    if args.confidence.is_some() || args.min_confidence > 0.0 {
+        confidence.resize(width * height, 0.0);
+        engine.confidence(&disparity, width, height, &mut confidence)?;
+    }
+    if let Some(path) = &args.confidence {
+        std::fs::write(
+            path,
+            scv_client::npy::encode_f32(&confidence, &[height, width]),
+        )
+        .with_context(|| format!("cannot write the confidence to {}", path.display()))?;
+        writeln!(err, "  wrote {}", path.display())?;
+    }
+    if args.min_confidence > 0.0 {
+        // Depth and points of the pixels under the threshold are invalid.
+        for (d, &c) in disparity.iter_mut().zip(&confidence) {
+            if c < args.min_confidence {
+                *d = f32::NAN;
+            }
+        }
     }
     if let Some(calibration) = &calibration {
         let reprojection = calibration.reprojection()?.with_isa(engine.isa());

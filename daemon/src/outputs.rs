@@ -1,6 +1,7 @@
-//! What a calibrated stream publishes besides disparity: the rectification of raw frames, and
-//! depth, depth in millimetres, the point cloud and the rectified left image, each on its own
-//! service and computed only while that service has a subscriber (docs/protocol.md).
+//! What a stream publishes besides disparity: the confidence (every stream), and for a
+//! calibrated stream the rectification of raw frames, depth, depth in millimetres, the point
+//! cloud and the rectified left image, each on its own service and computed only while that
+//! service has a subscriber (docs/protocol.md).
 //!
 //! A [`CalibratedOutputs`] belongs to one stream's worker. It keeps the rectification plans of
 //! the last two frame layouts it met (a camera may change size or switch between raw and
@@ -165,6 +166,83 @@ impl<T: scv_client::shm::Plain> Port<T> {
             })
         })?;
         Ok(())
+    }
+}
+
+/// A stream's confidence service and the buffers of its last frame.
+pub struct ConfidenceOutput {
+    stream: StreamName,
+    port: Port<f32>,
+    /// The confidence of the last frame [`ConfidenceOutput::compute`] rated.
+    values: Vec<f32>,
+    /// That frame's disparity with the pixels under the threshold set to NaN.
+    masked: Vec<f32>,
+}
+
+impl ConfidenceOutput {
+    /// Creates the confidence service of `stream`.
+    pub fn create(
+        node: &Node<Ipc>,
+        stream: &StreamName,
+        qos: &StreamQos,
+    ) -> Result<Self, IpcError> {
+        Ok(Self {
+            stream: stream.clone(),
+            port: Port::create(node, stream, ImageOutput::Confidence, qos)?,
+            values: Vec::new(),
+            masked: Vec::new(),
+        })
+    }
+
+    /// Whether the service has a subscriber now.
+    pub fn wanted(&self) -> bool {
+        self.port.wanted()
+    }
+
+    /// Rates `disparity`, the engine's answer to the frame it just ran (`width x height`).
+    pub fn compute(
+        &mut self,
+        engine: &mut Engine,
+        disparity: &[f32],
+        width: usize,
+        height: usize,
+    ) -> Result<(), OutputError> {
+        self.values.resize(disparity.len(), 0.0);
+        if self.values.capacity() > 8 * self.values.len() + 1024 {
+            self.values.shrink_to_fit(); // after a much larger frame
+        }
+        engine
+            .confidence(disparity, width, height, &mut self.values)
+            .map_err(|e| OutputError::Compute {
+                output: ImageOutput::Confidence.name(),
+                reason: e.to_string(),
+            })
+    }
+
+    /// `disparity` (the frame [`Self::compute`] rated) with NaN where the confidence is below
+    /// `min_confidence`: what depth and points are computed from under a threshold.
+    pub fn masked(&mut self, disparity: &[f32], min_confidence: f32) -> &[f32] {
+        self.masked.clear();
+        self.masked.extend(
+            disparity
+                .iter()
+                .zip(&self.values)
+                .map(|(&d, &c)| if c >= min_confidence { d } else { f32::NAN }),
+        );
+        if self.masked.capacity() > 8 * self.masked.len() + 1024 {
+            self.masked.shrink_to_fit();
+        }
+        &self.masked
+    }
+
+    /// Publishes the values of [`Self::compute`] with `header`.
+    pub fn publish(&self, header: &DisparityHeader) -> Result<(), OutputError> {
+        let values = &self.values;
+        self.port
+            .publish(&self.stream, values.len(), header, |out| {
+                out.copy_from_slice(values);
+                Ok(())
+            })
     }
 }
 

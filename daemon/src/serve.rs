@@ -111,6 +111,11 @@ pub struct DaemonArgs {
     /// Cameras per stream.
     #[arg(long, default_value_t = 2)]
     pub max_cameras: usize,
+    /// Mark depth, depth_mm and points invalid (NaN, 0, NaN) where the network's confidence
+    /// (the `confidence` output, 0..=1) is below this; the disparity is never masked. 0: off.
+    /// How many pixels a threshold keeps and how good they are: docs/accuracy.md, "Confidence".
+    #[arg(long, value_name = "0..1", default_value_t = 0.0, value_parser = parse_min_confidence)]
+    pub min_confidence: f32,
     /// Frames a camera may queue for the daemon.
     #[arg(long, default_value_t = 2)]
     pub frame_queue: usize,
@@ -168,6 +173,19 @@ pub fn parse_stream_calibration(value: &str) -> Result<StreamCalibrationArg, Str
         file,
         right_file,
     })
+}
+
+/// `--min-confidence`: a finite number from 0 to 1.
+pub fn parse_min_confidence(value: &str) -> Result<f32, String> {
+    let v: f32 = value
+        .parse()
+        .map_err(|_| format!("{value:?} is not a number"))?;
+    if !(0.0..=1.0).contains(&v) {
+        return Err(format!(
+            "{value} is outside 0..=1 (a confidence is a probability)"
+        ));
+    }
+    Ok(v)
 }
 
 /// The streams of a `--streams-file`: their names and calibrations.
@@ -482,6 +500,7 @@ impl Daemon {
                 telemetry: telemetry.clone(),
                 spin: scv_client::wait::SpinPolicy::from_micros(args.spin_us),
                 calibration: calibrations.get(&name).cloned(),
+                min_confidence: args.min_confidence,
             };
             let footprint =
                 qos.footprint_bytes(initial_width, initial_height, PixelFormat::Rgb8, 1);

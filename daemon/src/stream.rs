@@ -34,15 +34,16 @@ use scv_client::ipc::{self, IpcError, Open, StreamQos};
 use scv_client::mapped::Mappings;
 use scv_client::protocol::{
     AnswerStatus, DisparityHeader, ENGINE_ERROR_CODE, EVENT_ANSWER_READY, EVENT_SHUTDOWN,
-    FLAG_RESET_WARM_START, FrameError, FrameGeometry, FrameHeader, FrameLimits, OUTPUT_DISPARITY,
-    PixelFormat, ResetReason, StartKind, StreamName, StreamStatus, validate_frame,
+    FLAG_RESET_WARM_START, FrameError, FrameGeometry, FrameHeader, FrameLimits, OUTPUT_CONFIDENCE,
+    OUTPUT_DEPTH, OUTPUT_DEPTH_MM, OUTPUT_DISPARITY, OUTPUT_POINTS, PixelFormat, ResetReason,
+    StartKind, StreamName, StreamStatus, validate_frame,
 };
 use scv_client::wait::{SpinPolicy, Waiter, Wake, port_fd};
 use scv_kernels::{
     Capture, Engine, EngineOptions, ImageRef, InferRequest, InputScale, Model, WarmStart, WarmState,
 };
 
-use crate::outputs::{CalibratedOutputs, StreamCalibration};
+use crate::outputs::{CalibratedOutputs, ConfidenceOutput, StreamCalibration};
 use crate::warm::{CameraWarm, FrameFacts, MatchWarning, Outcome, Plan, WarmConfig};
 
 use crate::alloc_count::{large_transport_allocations, outside_transport, transport_section};
@@ -80,6 +81,9 @@ pub struct StreamConfig {
     /// The stream's stereo calibration: raw frames are rectified with it and depth, the point
     /// cloud and the rectified left image are published ([`crate::outputs`]).
     pub calibration: Option<Arc<StreamCalibration>>,
+    /// Depth, depth in millimetres and points are invalid where the confidence is below this
+    /// (`--min-confidence`, 0..=1); 0: no threshold.
+    pub min_confidence: f32,
 }
 
 /// Counters shared by the stream's threads and the status publisher.
@@ -485,6 +489,7 @@ impl RunningStream {
             .map(|c| CalibratedOutputs::create(node, &name, c, &config.qos))
             .transpose()
             .map_err(&err)?;
+        let confidence = ConfidenceOutput::create(node, &name, &config.qos).map_err(&err)?;
         let worker = Worker {
             config: config.clone(),
             engine,
@@ -498,6 +503,7 @@ impl RunningStream {
             keyframe_warm: Vec::new(),
             keyframe_state: WarmState::default(),
             calibrated,
+            confidence,
         };
         let spawn = |thread: String, f: Box<dyn FnOnce() + Send>| {
             std::thread::Builder::new()
@@ -982,6 +988,8 @@ struct Worker {
     keyframe_state: WarmState,
     /// The outputs of a calibrated stream besides disparity.
     calibrated: Option<CalibratedOutputs>,
+    /// The confidence output (every stream).
+    confidence: ConfidenceOutput,
 }
 
 /// The left and right images of a taken frame, as the frame lays them out.
@@ -1111,35 +1119,79 @@ impl Worker {
             header.valid_height,
         ) = prepared.valid_window;
         header.outputs = OUTPUT_DISPARITY;
+        header.min_confidence = self.config.min_confidence;
         let publish_time = monotonic_nanos();
         header.publish_time_nanos = publish_time;
-        if let Some(calibrated) = &mut self.calibrated {
-            calibrated.describe(&mut header);
-            let wanted = calibrated.ports.wanted();
-            if wanted != 0 {
-                header.outputs |= wanted;
-                let published = outside_transport(|| {
-                    let (left, _) = match frame_images(&taken) {
-                        Ok(images) => images,
-                        Err(_) => return 0,
-                    };
-                    let packed =
-                        crate::outputs::packed_left(&mut calibrated.left, &prepared, &left);
-                    let name = &self.config.name;
-                    let sequence = header.sequence;
-                    calibrated.ports.publish(
-                        &self.engine,
-                        wanted,
-                        &header,
-                        sample.payload(),
-                        packed,
-                        left.format(),
-                        |e| eprintln!("scvd: stream {name}: frame {sequence}: {e}"),
-                    )
-                });
-                header.outputs = OUTPUT_DISPARITY | published;
+        let name = self.config.name.clone();
+        let sequence = header.sequence;
+        let log =
+            |e: &dyn std::fmt::Display| eprintln!("scvd: stream {name}: frame {sequence}: {e}");
+        let mut calibrated_wanted = match &mut self.calibrated {
+            Some(calibrated) => {
+                calibrated.describe(&mut header);
+                calibrated.ports.wanted()
+            }
+            None => 0,
+        };
+        let confidence_wanted = self.confidence.wanted();
+        let threshold = self.config.min_confidence;
+        let masks = OUTPUT_DEPTH | OUTPUT_DEPTH_MM | OUTPUT_POINTS;
+        let needs_mask = threshold > 0.0 && calibrated_wanted & masks != 0;
+        let mut rated = false;
+        if confidence_wanted || needs_mask {
+            let (w, h) = (geometry.width as usize, geometry.height as usize);
+            let result = outside_transport(|| {
+                self.confidence
+                    .compute(&mut self.engine, sample.payload(), w, h)
+            });
+            match result {
+                Ok(()) => rated = true,
+                Err(e) => log(&e),
             }
         }
+        if needs_mask && !rated {
+            // Depth under a threshold that cannot be applied would be garbage: not published.
+            calibrated_wanted &= !masks;
+        }
+        let confidence_bit = if confidence_wanted && rated {
+            OUTPUT_CONFIDENCE
+        } else {
+            0
+        };
+        header.outputs |= calibrated_wanted | confidence_bit;
+        let mut published = OUTPUT_DISPARITY;
+        if confidence_bit != 0 {
+            match outside_transport(|| self.confidence.publish(&header)) {
+                Ok(()) => published |= OUTPUT_CONFIDENCE,
+                Err(e) => log(&e),
+            }
+        }
+        if let Some(calibrated) = &mut self.calibrated
+            && calibrated_wanted != 0
+        {
+            published |= outside_transport(|| {
+                let (left, _) = match frame_images(&taken) {
+                    Ok(images) => images,
+                    Err(_) => return 0,
+                };
+                let packed = crate::outputs::packed_left(&mut calibrated.left, &prepared, &left);
+                let disparity = if needs_mask {
+                    self.confidence.masked(sample.payload(), threshold)
+                } else {
+                    sample.payload()
+                };
+                calibrated.ports.publish(
+                    &self.engine,
+                    calibrated_wanted,
+                    &header,
+                    disparity,
+                    packed,
+                    left.format(),
+                    |e| log(e),
+                )
+            });
+        }
+        header.outputs = published;
         drop(taken); // releases the frame back to the camera
         *sample.user_header_mut() = header;
         let Ok(outputs) = self.outputs.lock() else {

@@ -672,6 +672,8 @@ pub struct Engine {
     /// The horizontal pass of the resize, one image at a time.
     up_rows: Vec<u32>,
     up_tables: ResizeTables,
+    /// The quarter-grid confidence of [`Engine::confidence`].
+    confidence_quarter: Vec<f32>,
 }
 
 /// Sampling tables between the input and the network's grid for one frame size.
@@ -742,6 +744,7 @@ impl Engine {
             up_out: Vec::new(),
             up_rows: Vec::new(),
             up_tables: ResizeTables::default(),
+            confidence_quarter: Vec::new(),
         })
     }
 
@@ -877,6 +880,76 @@ impl Engine {
             disparity[yi.min(height - 1) * width + xi.min(width - 1)] * factor / 4.0
         };
         Some(crate::match_check::support(left, right, h, w, f, at))
+    }
+
+    /// The per-pixel confidence in `[0, 1]` ([`crate::confidence`]) of `disparity`, an answer to
+    /// the last frame (`width x height` input pixels, as [`Engine::infer`] writes it, or another
+    /// estimate of the same frame), into `out` (`width * height`), on the engine's pool.
+    pub fn confidence(
+        &mut self,
+        disparity: &[f32],
+        width: usize,
+        height: usize,
+        out: &mut [f32],
+    ) -> Result<(), InferError> {
+        for found in [disparity.len(), out.len()] {
+            if found != width * height {
+                return Err(InferError::OutputLength {
+                    expected: width * height,
+                    found,
+                });
+            }
+        }
+        let (qw, qh, k) = (
+            self.state.quarter_width,
+            self.state.quarter_height,
+            self.cfg.top_k,
+        );
+        let s = &self.scratch;
+        if !self.state_valid
+            || !self.has_state_for(width, height)
+            || s.top_cost.len() < qw * qh * k
+            || s.top_disp.len() < qw * qh * k
+        {
+            return Err(InferError::NoFrameToRate { width, height });
+        }
+        let factor = self.state.width as f32 / width as f32;
+        let candidates = crate::confidence::Candidates {
+            cost: &s.top_cost[..qw * qh * k],
+            disparity: &s.top_disp[..qw * qh * k],
+            k,
+            width: qw,
+            height: qh,
+        };
+        let quarter = &mut self.confidence_quarter;
+        quarter.resize(qw * qh, 0.0);
+        shrink_if_oversized(quarter);
+        let rows = band_rows(height, self.threads);
+        self.pool.install(|| {
+            crate::confidence::quarter_confidence(
+                &candidates,
+                disparity,
+                width,
+                height,
+                factor,
+                quarter,
+            );
+            let quarter = &*quarter;
+            out.par_chunks_mut(rows * width)
+                .enumerate()
+                .for_each(|(i, chunk)| {
+                    crate::confidence::upsample_rows(
+                        quarter,
+                        qw,
+                        qh,
+                        factor,
+                        width,
+                        i * rows,
+                        chunk,
+                    );
+                });
+        });
+        Ok(())
     }
 
     /// Internals of the last frame, when it was run with a [`Capture`] other than `None`.

@@ -290,6 +290,16 @@ pub enum InferError {
         /// Height of this frame.
         height: usize,
     },
+    /// A confidence was asked for a frame the engine has not just run.
+    #[error(
+        "the confidence of a {width}x{height} answer needs that frame's cost volume, and the engine's last frame is not {width}x{height}"
+    )]
+    NoFrameToRate {
+        /// Width of the answer.
+        width: usize,
+        /// Height of the answer.
+        height: usize,
+    },
     /// Iteration count out of range.
     #[error("iters = {iters} is out of range 1..={max}")]
     Iters {

@@ -32,6 +32,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod confidence;
 mod config;
 mod engine;
 mod error;

@@ -214,6 +214,14 @@ fn engine_matches_golden_fixtures_cold_and_warm_on_every_isa() {
                 e.internals().unwrap(),
                 &out,
             );
+            check_confidence(
+                &format!("{isa}/{threads}t{conv} a"),
+                &fx,
+                &mut e,
+                &out,
+                w,
+                h,
+            );
             let expected = fx.residuals("residuals_a");
             assert_close(
                 "residuals a",
@@ -304,6 +312,34 @@ fn reference_oracle_matches_golden_fixtures() {
         QUARTER,
     );
     assert_close("ref disp.full", &t.disp_full, fx.get("a.disp.full"), FULL);
+}
+
+/// `Engine::confidence` of frame a's answer against `a.confidence` (scv/confidence.py on the
+/// reference's answer). A quarter pixel whose answer lies within 0.01 px of a candidate's
+/// `±1.5` quarter-pixel boundary may count that candidate on one side only, so a few values
+/// may differ by that candidate's probability; all others agree to 1e-4.
+fn check_confidence(what: &str, fx: &Fixture, e: &mut Engine, out: &[f32], w: usize, h: usize) {
+    let mut conf = vec![0.0; w * h];
+    e.confidence(out, w, h, &mut conf).unwrap();
+    let reference = fx.get("a.confidence");
+    assert!(
+        conf.iter().all(|c| (0.0..=1.0).contains(c)),
+        "{what}: confidence outside [0, 1]"
+    );
+    let off = conf
+        .iter()
+        .zip(reference)
+        .filter(|(a, b)| (**a - **b).abs() > 1e-4)
+        .count();
+    assert!(
+        off * 200 <= conf.len(),
+        "{what}: {off} of {} confidences differ from the reference by more than 1e-4 (max, index: {:?})",
+        conf.len(),
+        max_abs_diff(&conf, reference)
+    );
+    // A wrong size is refused, not read past.
+    let mut small = vec![0.0; 4];
+    assert!(e.confidence(&out[..4], 2, 2, &mut small).is_err());
 }
 
 fn req(iters: usize, warm: WarmStart<'_>) -> InferRequest<'_> {

@@ -40,6 +40,9 @@ SQUARE_M = 0.025  # the printed square's side is not recorded; depth is in this 
 DEFAULT_DATA = "/usr/share/doc/opencv-doc/examples/data"
 
 
+MIN_CONFIDENCE = 0.5  # scvd serve --min-confidence in the serve checks
+
+
 def find_corners(gray):
     ok, corners = cv2.findChessboardCorners(gray, BOARD, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
     if not ok:
@@ -158,11 +161,12 @@ def serve_checks(args, w, cal, lmap, summary, failures):
         failures.append(f"scvd serve with a calibration lacking P2 did not refuse it by name: {bad.stderr[-500:]}")
     daemon = subprocess.Popen(
         [args.scvd, "serve", "--stream", "plain", "--calibration", f"rig={w('stereo.xml')}", "--threads", "2",
-         "--initial-size", "640x480", "--cold-iters", "2", "--warm-iters", "1", "--max-cameras", "4"],
+         "--initial-size", "640x480", "--cold-iters", "2", "--warm-iters", "1", "--max-cameras", "4",
+         "--min-confidence", str(MIN_CONFIDENCE)],
         stdout=subprocess.DEVNULL, stderr=open(w("daemon.log"), "w"), env=env)
     subs = []
     try:
-        outputs = ["disparity", "depth", "depth_mm", "points", "rectified_left"]
+        outputs = ["disparity", "depth", "depth_mm", "points", "rectified_left", "confidence"]
         for out in outputs:
             p = subprocess.Popen([python, os.path.join(examples, "subscribe_disparity.py"), "--stream", "rig",
                                   "--output", out, "--count", "2", "--timeout", "240", "--save", w(f"srv_{out}.npy")],
@@ -202,9 +206,22 @@ def serve_checks(args, w, cal, lmap, summary, failures):
         left_diff = int(np.abs(got["rectified_left"].astype(np.int32) - want_left.astype(np.int32)).max())
         want_packed = (want_left[..., 0].astype(np.uint32) << 16) | (want_left[..., 1].astype(np.uint32) << 8) | want_left[..., 2]
         colour_diff = int(np.abs((colours & 0xFF).astype(np.int32) - (want_packed & 0xFF).astype(np.int32)).max())
+        # --min-confidence: depth and points are invalid exactly where the confidence is under it
+        # (or the point is behind the rig), and the confidence is the one scvd infer writes for
+        # the same pair (same engine, 2 cold iterations).
+        conf = got["confidence"]
+        conf_in_range = bool(np.isfinite(conf).all() and conf.min() >= 0 and conf.max() <= 1)
+        expect_valid = np.isfinite(disp) & (disp - doffs > 0) & (conf >= MIN_CONFIDENCE)
+        conf_mask_ok = bool((valid == expect_valid).all()) and bool((got["depth_mm"][~expect_valid] == 0).all())
+        conf_vs_infer = float(np.abs(conf - np.load(w("conf.npy"))).max())
+        summary["checks"]["confidence"] = dict(
+            in_range=conf_in_range, mean=float(conf.mean()), masked_fraction=float((conf < MIN_CONFIDENCE).mean()),
+            mask_matches=conf_mask_ok, max_diff_vs_infer=conf_vs_infer, min_confidence=head["min_confidence"])
+        if not conf_in_range or not conf_mask_ok or conf_vs_infer > 1e-6 or head["min_confidence"] != MIN_CONFIDENCE:
+            failures.append(f"serve: confidence or --min-confidence wrong: {summary['checks']['confidence']}")
         header_ok = (abs(head["fx_px"] - f) < 1e-3 * f and abs(head["baseline"] - b) < 1e-4 * abs(b)
                      and abs(head["cx_px"] - cal["P1"][0, 2]) < 1e-3 and abs(head["right_cx_px"] - cal["P2"][0, 2]) < 1e-3
-                     and head["frame_flags"] == 2 and head["outputs"] == 31 and head["valid_width"] > 0
+                     and head["frame_flags"] == 2 and head["outputs"] == 63 and head["valid_width"] > 0
                      and head["valid_x"] + head["valid_width"] <= disp.shape[1] and head["max_disparity_px"] > 0)
         summary["checks"]["serve"] = dict(
             points_max_rel_error=float(rel.max()) if rel.size else None, valid_fraction=float(valid.mean()),
@@ -341,7 +358,8 @@ def main():
     # Reprojection: scvd infer on the raw pair 0 with the calibration writes disparity, depth
     # and points; OpenCV's reprojectImageTo3D with the file's Q is the oracle.
     scvd(args.scvd, "infer", *flags["yaml"], "--raw", "--left", w("raw_l0.png"), "--right", w("raw_r0.png"),
-         "-o", w("disp.npy"), "--depth", w("depth.npy"), "--points", w("points.npy"), "--iters", "2")
+         "-o", w("disp.npy"), "--depth", w("depth.npy"), "--points", w("points.npy"), "--iters", "2",
+         "--confidence", w("conf.npy"))
     disp = np.load(w("disp.npy"))
     depth = np.load(w("depth.npy"))
     points = np.load(w("points.npy"))

@@ -1372,6 +1372,65 @@ fn python_examples_publish_a_pair_and_subscribe_to_disparity() {
     assert!(out.contains("sequence 1 ok 128x96 warm"), "{out}");
 }
 
+/// Short-lived cameras, one after another (more of them than the stream has camera slots,
+/// `--max-cameras`): each sends one frame and exits, and every frame is answered. A camera
+/// that dropped its publisher right after `send` lost its frame whenever the daemon had not
+/// yet mapped its segment (3 of 5 before client/python/publish_pair.py waited for answers).
+#[test]
+fn short_lived_python_cameras_one_after_another_are_all_answered() {
+    let domain = Domain::new("pyseq");
+    let _daemon = daemon(&domain, &["cam0"], &[]);
+    let node = domain.node("test");
+    drop(StreamSubscriber::connect(&node, &stream("cam0"), false, Some(LONG)).expect("served"));
+    let python = scv_e2e::python();
+    let examples = scv_e2e::workspace_root().join("client/python");
+    let script = |name: &str| examples.join(name).display().to_string();
+    let cameras = 2 * StreamQos::default().max_cameras + 1;
+    let count = cameras.to_string();
+    let subscriber = Proc::spawn(
+        &domain,
+        "py-sub",
+        &python,
+        &[
+            &script("subscribe_disparity.py"),
+            "--count",
+            &count,
+            "--timeout",
+            "200",
+        ],
+    );
+    assert!(
+        wait_for(LONG, || subscriber.stdout().contains("subscribed")),
+        "{}",
+        subscriber.stderr()
+    );
+    for i in 0..cameras {
+        let first = i.to_string();
+        let mut camera = Proc::spawn(
+            &domain,
+            &format!("py-cam{i}"),
+            &python,
+            &[
+                &script("publish_pair.py"),
+                "--count",
+                "1",
+                "--first-sequence",
+                &first,
+            ],
+        );
+        let exit = camera.wait_exit(LONG).expect("camera hung");
+        assert!(exit.success(), "{}{}", camera.stdout(), camera.stderr());
+        let answered = format!("sequence {i} ok");
+        assert!(
+            wait_for(LONG, || subscriber.stdout().contains(&answered)),
+            "camera {i} of {cameras} (one after another, {} slots) was not answered: {}\n{}",
+            StreamQos::default().max_cameras,
+            subscriber.stdout(),
+            camera.stdout()
+        );
+    }
+}
+
 /// Whether every thread of process `pid` is stopped (SIGSTOP has taken
 /// effect: `kill` returns before the threads actually stop).
 fn all_threads_stopped(pid: u32) -> bool {

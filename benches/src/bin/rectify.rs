@@ -1,8 +1,8 @@
 //! What rectification and reprojection add to a frame: the fixed-point remap of both raw images
-//! (every ISA this CPU has), depth (f32 and u16 millimetres) and the organised point cloud, on a
-//! rayon pool of `--threads`, beside the shipped model's warm (2 iterations) and cold frame on
-//! the same pool; prints medians in milliseconds and each stage's share of the warm frame, as
-//! one JSON line. `--maps-out DIR` writes the maps and the disparity it reprojects as `.npy`, so
+//! (every ISA this CPU has), depth (f32 and u16 millimetres), the organised point cloud and the
+//! confidence of the answer, on a rayon pool of `--threads`, beside the shipped model's warm
+//! (2 iterations) and cold frame on the same pool; prints medians in milliseconds and each
+//! stage's share of the warm frame, as one JSON line. `--maps-out DIR` writes the maps and the disparity it reprojects as `.npy`, so
 //! that benches/rectify_vs_opencv.py can time `cv2.remap` / `cv2.reprojectImageTo3D` on the
 //! same data, interleaved with this binary.
 //!
@@ -211,6 +211,18 @@ fn main() -> anyhow::Result<()> {
         };
         let cold = ms(median_time(3.min(args.reps), || run(8, false)));
         let warm = ms(median_time(args.reps.min(9), || run(2, true)));
+        // The confidence of the last frame's answer (its sparse cost volume is still in the
+        // engine).
+        let mut confidence = vec![0f32; w * h];
+        let confidence_ms = stage("confidence", &mut || {
+            engine
+                .confidence(&out, w, h, &mut confidence)
+                .expect("confidence")
+        });
+        std::hint::black_box(&confidence);
+        let added = added + confidence_ms;
+        fields.push(format!("\"confidence_ms\": {confidence_ms:.3}"));
+        fields.push(format!("\"added_with_confidence_ms\": {added:.3}"));
         fields.push(format!("\"frame_cold8_ms\": {cold:.2}"));
         fields.push(format!("\"frame_warm2_ms\": {warm:.2}"));
         fields.push(format!("\"added_share_of_warm2\": {:.4}", added / warm));

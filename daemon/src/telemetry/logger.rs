@@ -927,11 +927,16 @@ impl Logger {
         } else {
             DEFAULT_MAX_DISPARITY_PX
         }) / 4.0;
-        if let Some(([k, h, w], costs)) = internals.topk_cost.get() {
+        if let Some(([k, h, w], costs)) = internals.topk_cost.get()
+            && let Some((_, disparities)) = internals.topk_disparity.get()
+            && let Some(([iterations, _, _], iters)) = internals.iteration_disparity.get()
+            && iterations > 0
+        {
+            let answer = &iters[(iterations - 1) * h * w..];
             self.log_chunk(
                 &format!("{root}/output/confidence"),
                 &rerun::DepthImage::from_data_type_and_bytes(
-                    blob(top1_probability(k, h * w, costs)),
+                    blob(answer_confidence(k, h * w, costs, disparities, answer)),
                     [dim_u32(w), dim_u32(h)],
                     ChannelDatatype::F32,
                 )
@@ -939,6 +944,8 @@ impl Logger {
                 .with_colormap(rerun::components::Colormap::Viridis)
                 .with_depth_range([0.0, 1.0]),
             );
+        }
+        if let Some(([k, h, w], costs)) = internals.topk_cost.get() {
             self.log_chunk(
                 &format!("{root}/net/topk_cost"),
                 &rerun::Tensor::new(tensor([k, h, w], costs, ["k", "height", "width"])),
@@ -1286,19 +1293,32 @@ pub(super) fn error_map(maps: &MapKernels, disparity: &[f32], gt: &[f32]) -> Err
         .unwrap_or_default()
 }
 
-/// Probability of the best candidate under a softmax over the K kept costs
-/// (`[K, pixels]`, any order): 1 when one candidate dominates, 1/K when all
-/// are equal.
-pub(super) fn top1_probability(k: usize, pixels: usize, costs: &[f32]) -> Vec<f32> {
+/// The answer's confidence on the quarter grid (`scv_kernels::confidence`): per pixel, the
+/// softmax mass of the K kept candidates (`costs`, `disparities`: `[K, pixels]`) within the
+/// confidence radius of `answer` (`[pixels]`, quarter pixels: the last iteration's disparity).
+/// Pixels without a candidate or an answer get 0.
+pub(super) fn answer_confidence(
+    k: usize,
+    pixels: usize,
+    costs: &[f32],
+    disparities: &[f32],
+    answer: &[f32],
+) -> Vec<f32> {
+    let mut cost = vec![0.0; k];
+    let mut disparity = vec![0.0; k];
     (0..pixels)
         .map(|p| {
-            let candidates = || (0..k).filter_map(|i| costs.get(i * pixels + p).copied());
-            let best = candidates().fold(f32::NEG_INFINITY, f32::max);
-            if !best.is_finite() {
-                return 0.0;
+            for i in 0..k {
+                let (Some(&c), Some(&d)) =
+                    (costs.get(i * pixels + p), disparities.get(i * pixels + p))
+                else {
+                    return 0.0;
+                };
+                cost[i] = c;
+                disparity[i] = d;
             }
-            let sum: f32 = candidates().map(|c| (c - best).exp()).sum();
-            if sum > 0.0 { 1.0 / sum } else { 0.0 }
+            let d = answer.get(p).copied().unwrap_or(f32::NAN);
+            scv_kernels::confidence::quarter_pixel_confidence(&cost, &disparity, d)
         })
         .collect()
 }

@@ -919,11 +919,18 @@ fn serve_without_viewer_accepts_frames() {
 
 #[test]
 fn derived_maps() {
-    // Two pixels, K = 2: equal costs give 1/2, a large margin gives ~1.
+    // Two pixels, K = 2 ([K, pixels]): candidates 3 and 20 with equal costs at pixel 0, the
+    // answer at 3: half the mass is near it; at pixel 1 the near candidate (5) dominates.
     let costs = [0.0, 10.0, 0.0, -10.0];
-    let p = logger::top1_probability(2, 2, &costs);
-    assert!((p[0] - 0.5).abs() < 1e-6);
-    assert!(p[1] > 0.999);
+    let disparities = [3.0, 5.0, 20.0, 30.0];
+    let p = logger::answer_confidence(2, 2, &costs, &disparities, &[3.0, 5.2]);
+    assert!((p[0] - 0.5).abs() < 1e-6, "{p:?}");
+    assert!(p[1] > 0.999, "{p:?}");
+    // an answer far from both candidates: no confidence
+    assert_eq!(
+        logger::answer_confidence(2, 2, &costs, &disparities, &[10.0, 15.0]),
+        [0.0, 0.0]
+    );
 
     let maps = scv_kernels::maps::MapKernels::new();
     let (error, stats) = logger::error_map(&maps, &[1.0, 5.0, 3.0], &[1.5, 1.0, f32::NAN]);
