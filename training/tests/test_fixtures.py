@@ -37,7 +37,10 @@ def test_names_and_shapes():
         for k, shp in exp.items():
             assert tuple(t[f"{p}.{k}"].shape) == shp, k
             assert t[f"{p}.{k}"].dtype == torch.float32
-    assert len(t) == 2 * 11 + 8 + 2
+    assert tuple(t["a.confidence"].shape) == (H, W)
+    c = t["a.confidence"]
+    assert float(c.min()) >= 0.0 and float(c.max()) <= 1.0
+    assert len(t) == 2 * 11 + 8 + 2 + 1
     assert torch.equal(t["b.hidden.init"], t["a.hidden.final"])
 
 
