@@ -39,21 +39,46 @@ pub struct Candidates<'a> {
 /// The confidence of one quarter pixel whose candidates are `cost` / `disparity` (`K` each) and
 /// whose answer is `d` quarter pixels. A NaN answer has confidence 0.
 pub fn quarter_pixel_confidence(cost: &[f32], disparity: &[f32], d: f32) -> f32 {
-    if !d.is_finite() {
-        return 0.0;
+    if let (Ok(c), Ok(dk)) = (
+        <&[f32; 8]>::try_from(cost),
+        <&[f32; 8]>::try_from(disparity),
+    ) {
+        return confidence_of::<8>(c, dk, d);
     }
     let max = cost.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    if !max.is_finite() {
+    if !d.is_finite() || !max.is_finite() {
         return 0.0;
     }
     let (mut total, mut near) = (0.0f32, 0.0f32);
     for (&c, &dk) in cost.iter().zip(disparity) {
-        let p = (c - max).exp();
+        let p = exp_nonpositive(c - max);
         total += p;
         if (dk - d).abs() <= CONFIDENCE_RADIUS_QUARTER_PX {
             near += p;
         }
     }
+    ratio(near, total)
+}
+
+/// [`quarter_pixel_confidence`] for a fixed `K`: straight-line code the compiler vectorises.
+#[inline]
+fn confidence_of<const K: usize>(cost: &[f32; K], disparity: &[f32; K], d: f32) -> f32 {
+    let max = cost.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    if !d.is_finite() || !max.is_finite() {
+        return 0.0;
+    }
+    let p: [f32; K] = std::array::from_fn(|i| exp_nonpositive(cost[i] - max));
+    let near: [f32; K] = std::array::from_fn(|i| {
+        if (disparity[i] - d).abs() <= CONFIDENCE_RADIUS_QUARTER_PX {
+            p[i]
+        } else {
+            0.0
+        }
+    });
+    ratio(near.iter().sum(), p.iter().sum())
+}
+
+fn ratio(near: f32, total: f32) -> f32 {
     if total > 0.0 {
         (near / total).clamp(0.0, 1.0)
     } else {
@@ -103,45 +128,104 @@ pub fn quarter_confidence(
     });
 }
 
-/// One axis of the bilinear quarter-grid -> input upsampling: for input pixel `i`, the lower
-/// quarter index, the upper one and the weight of the upper one.
-fn axis(quarters: usize, factor: f32, i: usize) -> (usize, usize, f32) {
-    let pos = (i as f32 * factor / 4.0).clamp(0.0, (quarters - 1) as f32);
-    let lo = pos.floor() as usize;
-    (lo, (lo + 1).min(quarters - 1), pos - lo as f32)
+/// `e^x` for `x <= 0` (larger values are taken as 0), relative error under 3e-7:
+/// `e^x = 2^n · e^r` with `n` the nearest integer to `x·log2(e)`, `r = x − n·ln 2` in two
+/// parts (Cody and Waite), `|r| <= ln 2 / 2`, and a degree-7 polynomial for `e^r`, in plain
+/// arithmetic the compiler vectorises for any ISA. Below -87 (and for NaN) it returns `e^-87`,
+/// about 1.6e-38.
+#[inline]
+fn exp_nonpositive(x: f32) -> f32 {
+    // Branch-free: NaN and values below -87 become -87 (e^-87 < 2e-38), positive ones 0.
+    let x = x.max(-87.0).min(0.0);
+    // Round to nearest by the float trick (|x·log2 e| < 2^22).
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23
+    const LN2_HI: f32 = 0.693_145_75; // ln 2 with its low bits cleared: n·LN2_HI is exact
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0
+                        + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
+    // n is an integer in -126..=0 here: 2^n from its exponent bits.
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p * scale
+}
+
+/// One axis of the bilinear quarter-grid -> input upsampling, per input pixel `i`: the lower
+/// quarter index, the upper one and the weight of the upper one. Built once per frame size.
+#[derive(Debug, Default, Clone)]
+pub struct UpsampleAxis {
+    taps: Vec<(u32, u32, f32)>,
+    key: (usize, usize, u32),
+}
+
+impl UpsampleAxis {
+    /// The table for `len` input pixels over `quarters` quarter pixels at input scale `factor`
+    /// (kept when the arguments are those of the last call).
+    pub fn prepare(&mut self, quarters: usize, len: usize, factor: f32) {
+        let key = (quarters, len, factor.to_bits());
+        if key == self.key && self.taps.len() == len {
+            return;
+        }
+        self.key = key;
+        self.taps.clear();
+        let last = quarters.saturating_sub(1);
+        self.taps.extend((0..len).map(|i| {
+            let pos = (i as f32 * factor / 4.0).clamp(0.0, last as f32);
+            let lo = pos.floor() as usize;
+            (lo as u32, (lo + 1).min(last) as u32, pos - lo as f32)
+        }));
+    }
+
+    fn tap(&self, i: usize) -> (usize, usize, f32) {
+        let (lo, hi, w) = self.taps[i];
+        (lo as usize, hi as usize, w)
+    }
 }
 
 /// Rows `first_row ..` of the full-resolution confidence (`out` holds whole rows of `width`
-/// input pixels) from the quarter grid `quarter` (`quarter_width x quarter_height`), bilinear.
+/// input pixels) from the quarter grid `quarter` (`quarter_width x quarter_height`), bilinear:
+/// first between the two quarter rows into `row` (`quarter_width` values), then along it.
+/// `x_axis` and `y_axis` are [`UpsampleAxis`] tables for `width` and the image's height.
 ///
 /// # Panics
-/// If `quarter` is not `quarter_width * quarter_height` long or `out` not whole rows.
+/// If `quarter` is not `quarter_width * quarter_height` long, `out` not whole rows, `row`
+/// shorter than `quarter_width` or an axis table shorter than its image side.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "one band's inputs, tables and scratch"
+)]
 pub fn upsample_rows(
     quarter: &[f32],
     quarter_width: usize,
     quarter_height: usize,
-    factor: f32,
-    width: usize,
+    x_axis: &UpsampleAxis,
+    y_axis: &UpsampleAxis,
     first_row: usize,
+    row: &mut [f32],
     out: &mut [f32],
 ) {
     assert_eq!(quarter.len(), quarter_width * quarter_height);
+    let width = x_axis.taps.len();
     assert!(width > 0 && out.len().is_multiple_of(width));
     if quarter.is_empty() {
         out.fill(0.0);
         return;
     }
-    for (r, row) in out.chunks_exact_mut(width).enumerate() {
-        let (y0, y1, fy) = axis(quarter_height, factor, first_row + r);
-        let (top, bottom) = (
-            &quarter[y0 * quarter_width..(y0 + 1) * quarter_width],
-            &quarter[y1 * quarter_width..(y1 + 1) * quarter_width],
-        );
-        for (x, o) in row.iter_mut().enumerate() {
-            let (x0, x1, fx) = axis(quarter_width, factor, x);
-            let t = top[x0] + (top[x1] - top[x0]) * fx;
-            let b = bottom[x0] + (bottom[x1] - bottom[x0]) * fx;
-            *o = t + (b - t) * fy;
+    let row = &mut row[..quarter_width];
+    for (r, out_row) in out.chunks_exact_mut(width).enumerate() {
+        let (y0, y1, fy) = y_axis.tap(first_row + r);
+        let top = &quarter[y0 * quarter_width..(y0 + 1) * quarter_width];
+        let bottom = &quarter[y1 * quarter_width..(y1 + 1) * quarter_width];
+        for ((v, &t), &b) in row.iter_mut().zip(top).zip(bottom) {
+            *v = t + (b - t) * fy;
+        }
+        for (o, &(x0, x1, fx)) in out_row.iter_mut().zip(&x_axis.taps) {
+            let (a, b) = (row[x0 as usize], row[x1 as usize]);
+            *o = a + (b - a) * fx;
         }
     }
 }
@@ -220,7 +304,11 @@ mod tests {
         let q = [0.0, 0.4, 0.8, 1.0, 0.6, 0.2];
         let (w, h) = (12, 8);
         let mut out = vec![0.0; w * h];
-        upsample_rows(&q, qw, qh, 1.0, w, 0, &mut out);
+        let (mut xa, mut ya) = (UpsampleAxis::default(), UpsampleAxis::default());
+        xa.prepare(qw, w, 1.0);
+        ya.prepare(qh, h, 1.0);
+        let mut row = vec![0.0; qw];
+        upsample_rows(&q, qw, qh, &xa, &ya, 0, &mut row, &mut out);
         let at = |y: usize, x: usize| out[y * w + x];
         assert_eq!(at(0, 0), 0.0);
         assert!((at(0, 4) - 0.4).abs() < 1e-6);
@@ -230,7 +318,28 @@ mod tests {
         assert!((at(7, 11) - 0.2).abs() < 1e-6); // clamped past the last quarter centre
         // a band starting at row 4 gives the same rows
         let mut band = vec![0.0; 4 * w];
-        upsample_rows(&q, qw, qh, 1.0, w, 4, &mut band);
+        upsample_rows(&q, qw, qh, &xa, &ya, 4, &mut row, &mut band);
         assert_eq!(&band[..], &out[4 * w..]);
+    }
+
+    #[test]
+    fn the_fast_exponential_is_within_3e7_of_exp() {
+        let mut worst = 0.0f64;
+        let mut x = -87.0f32;
+        while x <= 0.0 {
+            if x < -86.9 {
+                x += 0.001;
+                continue;
+            }
+            let want = f64::from(x).exp();
+            let got = f64::from(exp_nonpositive(x));
+            worst = worst.max((got - want).abs() / want);
+            x += 0.001;
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        for tiny in [-100.0, f32::NEG_INFINITY, f32::NAN] {
+            assert!(exp_nonpositive(tiny) < 2e-38);
+        }
     }
 }

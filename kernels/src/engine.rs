@@ -672,8 +672,11 @@ pub struct Engine {
     /// The horizontal pass of the resize, one image at a time.
     up_rows: Vec<u32>,
     up_tables: ResizeTables,
-    /// The quarter-grid confidence of [`Engine::confidence`].
+    /// The quarter-grid confidence of [`Engine::confidence`], its upsampling tables and one
+    /// quarter row per band.
     confidence_quarter: Vec<f32>,
+    confidence_axes: [crate::confidence::UpsampleAxis; 2],
+    confidence_rows: Vec<f32>,
 }
 
 /// Sampling tables between the input and the network's grid for one frame size.
@@ -745,6 +748,8 @@ impl Engine {
             up_rows: Vec::new(),
             up_tables: ResizeTables::default(),
             confidence_quarter: Vec::new(),
+            confidence_axes: Default::default(),
+            confidence_rows: Vec::new(),
         })
     }
 
@@ -924,7 +929,13 @@ impl Engine {
         let quarter = &mut self.confidence_quarter;
         quarter.resize(qw * qh, 0.0);
         shrink_if_oversized(quarter);
+        let [x_axis, y_axis] = &mut self.confidence_axes;
+        x_axis.prepare(qw, width, factor);
+        y_axis.prepare(qh, height, factor);
         let rows = band_rows(height, self.threads);
+        let band_buffers = &mut self.confidence_rows;
+        band_buffers.resize(height.div_ceil(rows) * qw, 0.0);
+        shrink_if_oversized(band_buffers);
         self.pool.install(|| {
             crate::confidence::quarter_confidence(
                 &candidates,
@@ -934,17 +945,19 @@ impl Engine {
                 factor,
                 quarter,
             );
-            let quarter = &*quarter;
+            let (quarter, x_axis, y_axis) = (&*quarter, &*x_axis, &*y_axis);
             out.par_chunks_mut(rows * width)
+                .zip(band_buffers.par_chunks_mut(qw.max(1)))
                 .enumerate()
-                .for_each(|(i, chunk)| {
+                .for_each(|(i, (chunk, row))| {
                     crate::confidence::upsample_rows(
                         quarter,
                         qw,
                         qh,
-                        factor,
-                        width,
+                        x_axis,
+                        y_axis,
                         i * rows,
+                        row,
                         chunk,
                     );
                 });
