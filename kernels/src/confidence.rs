@@ -136,6 +136,10 @@ pub fn quarter_confidence(
 #[inline]
 fn exp_nonpositive(x: f32) -> f32 {
     // Branch-free: NaN and values below -87 become -87 (e^-87 < 2e-38), positive ones 0.
+    #[expect(
+        clippy::manual_clamp,
+        reason = "clamp keeps NaN; max turns it into -87"
+    )]
     let x = x.max(-87.0).min(0.0);
     // Round to nearest by the float trick (|x·log2 e| < 2^22).
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23
