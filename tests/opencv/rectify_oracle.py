@@ -3,7 +3,8 @@
 Calibrates a real stereo camera from OpenCV's sample chessboard pairs (Debian's opencv-doc:
 samples/data/left01..right14.jpg) with cv2.stereoCalibrate and cv2.stereoRectify, writes the
 calibration in every format scvd reads (OpenCV FileStorage YAML and XML, a ROS camera_info
-pair, plus an equidistant-fisheye variant), runs `scvd rectify` and `scvd infer` on raw pairs,
+pair, plus an equidistant-fisheye variant, and a stereoCalibrate file without rectification that
+scvd must rectify as cv2.stereoRectify does), runs `scvd rectify` and `scvd infer` on raw pairs,
 and checks:
 
 - the rectified images equal cv2.remap(INTER_LINEAR) of cv2.initUndistortRectifyMap's float maps
@@ -352,6 +353,24 @@ def main():
                 failures.append(f"equidistant pair {i} {side}: differs from cv2.remap by {max_diff} grey levels")
     summary["mean_abs_dy_raw_px"] = float(np.mean(dy_raw))
     summary["mean_abs_dy_rectified_px"] = float(np.mean(dy_rect)) if dy_rect else None
+    # A stereoCalibrate file (M1 D1 M2 D2 R T and the image size, no rectification): scvd
+    # rectifies it as cv2.stereoRectify does with its defaults (CALIB_ZERO_DISPARITY, alpha -1).
+    mdrt = {k: cal[k] for k in ("M1", "D1", "M2", "D2", "R", "T")}
+    write_opencv(w("mdrt.yml"), mdrt, size)
+    r1, r2, p1, p2, _, _, _ = cv2.stereoRectify(cal["M1"], cal["D1"], cal["M2"], cal["D2"], size, cal["R"], cal["T"])
+    gl, gr = cv2.imread(w("raw_l0.png"), 0), cv2.imread(w("raw_r0.png"), 0)
+    scvd(args.scvd, "rectify", "--calibration", w("mdrt.yml"), "--left", w("raw_l0.png"), "--right",
+         w("raw_r0.png"), "--left-out", w("rect_mdrt_l.png"), "--right-out", w("rect_mdrt_r.png"))
+    mdrt_diff = {}
+    for side, gray, m, d, r, p in (("left", gl, cal["M1"], cal["D1"], r1, p1), ("right", gr, cal["M2"], cal["D2"], r2, p2)):
+        want = cv2.remap(gray, *maps(m, d, r, p), cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        mdrt_diff[side] = compare(w(f"rect_mdrt_{side[0]}.png"), want)
+    summary["checks"]["stereoRectify of a stereoCalibrate file"] = dict(
+        P1=np.asarray(p1).round(4).tolist(), P2_tx=float(p2[0, 3]),
+        **{f"{k}_max_diff": v[0] for k, v in mdrt_diff.items()}, **{f"{k}_exact": round(v[1], 6) for k, v in mdrt_diff.items()})
+    if max(v[0] for v in mdrt_diff.values()) > 1:
+        failures.append(f"a stereoCalibrate file is not rectified as cv2.stereoRectify does: {mdrt_diff}")
+
     if dy_rect and max(dy_rect) >= 0.25:
         failures.append(f"rectified corners are {max(dy_rect):.3f} px apart in rows (must be under 0.25)")
 

@@ -4,13 +4,16 @@
 //! Two formats:
 //! - OpenCV `FileStorage`, YAML or XML, one file: `M1 D1 M2 D2` (camera matrices and distortion),
 //!   `R1 R2 P1 P2` (the rectification of `stereoRectify`), optionally `R T Q`, `image_width` /
-//!   `image_height` (or `image_size: [w, h]`) and `distortion_model`.
+//!   `image_height` (or `image_size: [w, h]`) and `distortion_model`. A file of
+//!   `stereoCalibrate` alone (`M1 D1 M2 D2 R T` and the image size) is rectified here as
+//!   `cv2.stereoRectify` does with its defaults ([`stereo_rectify`]).
 //! - A pair of ROS camera_info YAML files (left, right) as `camera_calibration` writes them.
 //!
 //! A calibration that cannot describe a row-aligned rig with a positive baseline is refused
 //! with an error naming the file and the field: the daemon never computes depth from it.
 
 mod files;
+pub mod stereo_rectify;
 
 use std::path::{Path, PathBuf};
 
@@ -494,8 +497,10 @@ fn parse_file(path: &Path) -> Result<Fields<'_>, CalibrationError> {
     Ok(Fields { path, nodes })
 }
 
-const NO_RECTIFICATION: &str = ": the rectification of cv2.stereoRectify (R1 R2 P1 P2) must be in \
-                                 the file; compute it with cv2.stereoRectify and write it beside M1 D1 M2 D2";
+const NO_RECTIFICATION: &str = ": a file with any of R1 R2 P1 P2 (cv2.stereoRectify's rectification) \
+                                 needs all four";
+const NO_EXTRINSICS: &str = ": without R1 R2 P1 P2 the file needs the extrinsics R and T of \
+                              cv2.stereoCalibrate (and the image size) to be rectified";
 
 impl StereoCalibration {
     /// An OpenCV `FileStorage` calibration (YAML or XML).
@@ -512,19 +517,53 @@ impl StereoCalibration {
                 distortion: f.distortion(d, model.as_deref(), "distortion_model")?,
             })
         };
-        let left = CameraCalibration {
-            camera: camera(&["M1", "K1"], "D1")?,
-            rectification: f.rotation(&["R1"], NO_RECTIFICATION)?,
-            projection: f.projection(&["P1"], NO_RECTIFICATION)?,
-        };
-        let right = CameraCalibration {
-            camera: camera(&["M2", "K2"], "D2")?,
-            rectification: f.rotation(&["R2"], NO_RECTIFICATION)?,
-            projection: f.projection(&["P2"], NO_RECTIFICATION)?,
+        let (left_camera, right_camera) =
+            (camera(&["M1", "K1"], "D1")?, camera(&["M2", "K2"], "D2")?);
+        let has_rectification = ["R1", "R2", "P1", "P2"]
+            .iter()
+            .any(|k| f.nodes.contains_key(*k));
+        let (left, right, image_size) = if has_rectification {
+            let left = CameraCalibration {
+                camera: left_camera,
+                rectification: f.rotation(&["R1"], NO_RECTIFICATION)?,
+                projection: f.projection(&["P1"], NO_RECTIFICATION)?,
+            };
+            let right = CameraCalibration {
+                camera: right_camera,
+                rectification: f.rotation(&["R2"], NO_RECTIFICATION)?,
+                projection: f.projection(&["P2"], NO_RECTIFICATION)?,
+            };
+            (left, right, f.image_size(false)?)
+        } else {
+            // A stereoCalibrate file: rectified here, as cv2.stereoRectify would.
+            let r = f.rotation(&["R"], NO_EXTRINSICS)?;
+            let t = f
+                .vector("T")?
+                .ok_or_else(|| f.missing(&["T"], NO_EXTRINSICS))?;
+            let t: [f64; 3] = t
+                .as_slice()
+                .try_into()
+                .map_err(|_| f.invalid("T", format!("holds {} values, not 3", t.len())))?;
+            let size = f
+                .image_size(true)?
+                .ok_or_else(|| f.missing(&["image_width"], ""))?;
+            let rect = stereo_rectify::stereo_rectify(&left_camera, &right_camera, &r, t, size)
+                .map_err(|e| f.invalid("R and T", e.to_string()))?;
+            let left = CameraCalibration {
+                camera: left_camera,
+                rectification: rect.r1,
+                projection: rect.p1,
+            };
+            let right = CameraCalibration {
+                camera: right_camera,
+                rectification: rect.r2,
+                projection: rect.p2,
+            };
+            (left, right, Some(size))
         };
         let calibration = Self {
             path: path.to_owned(),
-            image_size: f.image_size(false)?,
+            image_size,
             left,
             right,
         }

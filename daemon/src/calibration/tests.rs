@@ -128,6 +128,25 @@ fn opencv_yaml_xml_and_ros_pairs_read_as_the_same_rig() {
     assert!(e.contains("640x480") && e.contains("320x240"), "{e}");
 }
 
+#[test]
+fn a_stereo_calibrate_file_is_rectified_as_stereo_rectify_would() {
+    let dir = Dir::new("mdrt");
+    let mut f = fields();
+    f.retain(|x| !["R1", "R2", "P1", "P2"].contains(&x.0));
+    let path = dir.write(
+        "mdrt.yml",
+        &yaml(&f, "image_width: 640\nimage_height: 480\n"),
+    );
+    let c = StereoCalibration::load_opencv(&path).unwrap();
+    let rig = c.rig();
+    // The mean fy of the cameras, a baseline of |T|, shared rows, zero disparity at infinity.
+    assert!((rig.fx_px - (534.8 + 536.1) / 2.0).abs() < 1e-9, "{rig:?}");
+    assert!((rig.baseline_m - BASELINE_M).abs() < 1e-9, "{rig:?}");
+    assert_eq!(rig.cx_px, rig.right_cx_px);
+    assert_eq!(c.image_size, Some((640, 480)));
+    c.maps(640, 480).unwrap();
+}
+
 /// Loads the OpenCV YAML made of `fields` with `edit` applied; the error's text.
 fn opencv_error(
     edit: impl FnOnce(&mut Vec<(&'static str, usize, usize, Vec<f64>)>),
@@ -244,6 +263,45 @@ fn malformed_and_inconsistent_opencv_files_are_refused_by_field() {
             "kannala",
         ),
         (opencv_error(|_| {}, "image_width: 640\n"), "image_height"),
+        // stereoCalibrate files (no R1 R2 P1 P2) need R, T and the image size, and a fisheye
+        // rig's rectification is not stereoRectify's.
+        (
+            opencv_error(
+                |f| f.retain(|x| !["R1", "R2", "P1", "P2"].contains(&x.0)),
+                "",
+            ),
+            "image_width",
+        ),
+        (
+            opencv_error(
+                |f| f.retain(|x| !["R1", "R2", "P1", "P2", "T"].contains(&x.0)),
+                "image_width: 640\nimage_height: 480\n",
+            ),
+            "extrinsics R and T",
+        ),
+        (
+            opencv_error(
+                |f| {
+                    f.retain(|x| !["R1", "R2", "P1", "P2"].contains(&x.0));
+                    set(f, "T", 0, 0.0);
+                },
+                "image_width: 640\nimage_height: 480\n",
+            ),
+            "T is zero",
+        ),
+        (
+            opencv_error(
+                |f| {
+                    f.retain(|x| !["R1", "R2", "P1", "P2"].contains(&x.0));
+                    for d in ["D1", "D2"] {
+                        let e = f.iter_mut().find(|x| x.0 == d).unwrap();
+                        (e.1, e.2, e.3) = (1, 4, vec![0.05, -0.01, 0.002, -0.0003]);
+                    }
+                },
+                "image_width: 640\nimage_height: 480\ndistortion_model: equidistant\n",
+            ),
+            "cv2.fisheye.stereoRectify",
+        ),
         (
             opencv_error(|_| {}, "image_size: [ 640.5, 480 ]\n"),
             "640.5",
