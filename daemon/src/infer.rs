@@ -480,6 +480,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
                         focal_length_px: rig.fx_px as f32,
                         principal_point_px: [rig.cx_px as f32, rig.cy_px as f32],
                         baseline_meters: rig.baseline_m as f32,
+                        disparity_offset_px: (rig.cx_px - rig.right_cx_px) as f32,
                     }
                 }),
             });

@@ -69,6 +69,7 @@ pub(crate) enum MapJob<'a> {
         width: usize,
         stride: usize,
         focal_baseline_px_m: f32,
+        disparity_offset_px: f32,
         steps_per_meter: f32,
         out: &'a mut [u16],
     },
@@ -131,16 +132,22 @@ impl MapKernels {
     }
 
     /// Depth of every `stride`-th pixel in x and y of a `width`-wide disparity map:
-    /// `round(focal_baseline_px_m / d · steps_per_meter)` (e.g. millimetres with 1000 steps
-    /// per metre); 0 (unknown) where `d` is not finite or not above 0, or where the depth
-    /// reaches `u16::MAX` steps. `out` holds `ceil(width / stride) · ceil(rows / stride)`
+    /// `round(focal_baseline_px_m / (d − disparity_offset_px) · steps_per_meter)` (e.g.
+    /// millimetres with 1000 steps per metre; the offset is the rectified principal points'
+    /// `cx − right_cx`, 0 for most rigs); 0 (unknown) where `d − disparity_offset_px` is not
+    /// finite or not above 0, or where the depth reaches `u16::MAX` steps. `out` holds `ceil(width / stride) · ceil(rows / stride)`
     /// values, row by row.
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the map's layout and the rig's three numbers, each used once"
+    )]
     pub fn depth_u16(
         &self,
         disparity: &[f32],
         width: usize,
         stride: usize,
         focal_baseline_px_m: f32,
+        disparity_offset_px: f32,
         steps_per_meter: f32,
         out: &mut [u16],
     ) -> Result<(), MapError> {
@@ -159,6 +166,7 @@ impl MapKernels {
             width,
             stride,
             focal_baseline_px_m,
+            disparity_offset_px,
             steps_per_meter,
             out,
         };
@@ -239,6 +247,7 @@ pub(crate) fn run_job(job: &mut MapJob<'_>) {
             width,
             stride,
             focal_baseline_px_m,
+            disparity_offset_px,
             steps_per_meter,
             out,
         } => depth(
@@ -246,6 +255,7 @@ pub(crate) fn run_job(job: &mut MapJob<'_>) {
             *width,
             *stride,
             *focal_baseline_px_m * *steps_per_meter,
+            *disparity_offset_px,
             out,
         ),
         MapJob::Error {
@@ -286,7 +296,14 @@ fn quantize(values: &[f32], steps_per_unit: f32, out: &mut [u16]) {
 }
 
 #[inline(always)]
-fn depth(disparity: &[f32], width: usize, stride: usize, steps_per_px: f32, out: &mut [u16]) {
+fn depth(
+    disparity: &[f32],
+    width: usize,
+    stride: usize,
+    steps_per_px: f32,
+    offset_px: f32,
+    out: &mut [u16],
+) {
     let out_width = width.div_ceil(stride);
     for (out_row, row) in out
         .chunks_exact_mut(out_width)
@@ -294,20 +311,20 @@ fn depth(disparity: &[f32], width: usize, stride: usize, steps_per_px: f32, out:
     {
         if stride == 1 {
             for (o, &d) in out_row.iter_mut().zip(row) {
-                *o = depth_steps(d, steps_per_px);
+                *o = depth_steps(d - offset_px, steps_per_px);
             }
         } else if stride == 2 {
             // Pairs vectorise (a shuffle keeps the first of each); `step_by` does not.
             let (pairs, last) = row.as_chunks::<2>();
             for (o, pair) in out_row.iter_mut().zip(pairs) {
-                *o = depth_steps(pair[0], steps_per_px);
+                *o = depth_steps(pair[0] - offset_px, steps_per_px);
             }
             if let (Some(o), Some(&d)) = (out_row.get_mut(pairs.len()), last.first()) {
-                *o = depth_steps(d, steps_per_px);
+                *o = depth_steps(d - offset_px, steps_per_px);
             }
         } else {
             for (o, &d) in out_row.iter_mut().zip(row.iter().step_by(stride)) {
-                *o = depth_steps(d, steps_per_px);
+                *o = depth_steps(d - offset_px, steps_per_px);
             }
         }
     }

@@ -82,24 +82,31 @@ fn quantize_matches_the_rule_on_every_isa() {
 }
 
 #[test]
-fn depth_matches_the_rule_for_every_stride() {
+fn depth_matches_the_rule_for_every_stride_and_offset() {
     let (focal_baseline, steps) = (0.54 * 720.0, 1000.0);
     for (width, rows) in [(1, 1), (7, 5), (16, 3), (33, 9), (640, 12)] {
         let d = values(width * rows, (width * 31 + rows) as u64, 200.0);
-        for stride in 1..=4 {
+        for (stride, offset) in (1..=4).flat_map(|s| [(s, 0.0f32), (s, 3.5)]) {
             let (ow, oh) = (width.div_ceil(stride), rows.div_ceil(stride));
             let mut expected = Vec::new();
             for y in (0..rows).step_by(stride) {
                 for x in (0..width).step_by(stride) {
-                    expected.push(depth_reference(d[y * width + x], focal_baseline, steps));
+                    expected.push(depth_reference(
+                        d[y * width + x] - offset,
+                        focal_baseline,
+                        steps,
+                    ));
                 }
             }
             for isa in isas() {
                 let mut out = vec![9u16; ow * oh];
                 MapKernels::with_isa(isa)
-                    .depth_u16(&d, width, stride, focal_baseline, steps, &mut out)
+                    .depth_u16(&d, width, stride, focal_baseline, offset, steps, &mut out)
                     .unwrap();
-                assert_eq!(out, expected, "{isa}: {width}x{rows}, stride {stride}");
+                assert_eq!(
+                    out, expected,
+                    "{isa}: {width}x{rows}, stride {stride}, offset {offset}"
+                );
             }
         }
     }
@@ -190,14 +197,14 @@ fn wrong_lengths_are_refused_with_what_was_wrong() {
         "the ground truth holds 12 values, but the map needs 10"
     );
     let err = kernels
-        .depth_u16(&[1.0; 10], 3, 1, 1.0, 1000.0, &mut [0; 10])
+        .depth_u16(&[1.0; 10], 3, 1, 1.0, 0.0, 1000.0, &mut [0; 10])
         .unwrap_err();
     assert_eq!(
         err.to_string(),
         "a map of width 3 cannot hold 10 values in whole rows"
     );
     let err = kernels
-        .depth_u16(&[1.0; 12], 4, 2, 1.0, 1000.0, &mut [0; 5])
+        .depth_u16(&[1.0; 12], 4, 2, 1.0, 0.0, 1000.0, &mut [0; 5])
         .unwrap_err();
     assert_eq!(
         err,
@@ -207,7 +214,11 @@ fn wrong_lengths_are_refused_with_what_was_wrong() {
             actual: 5
         }
     );
-    assert!(kernels.depth_u16(&[], 0, 1, 1.0, 1.0, &mut []).is_err());
+    assert!(
+        kernels
+            .depth_u16(&[], 0, 1, 1.0, 0.0, 1.0, &mut [])
+            .is_err()
+    );
 }
 
 #[test]

@@ -144,7 +144,7 @@ fn main() -> anyhow::Result<()> {
         |depth| plain_depth(&disparity, width, depth),
         |k, depth| {
             let (f_b, steps) = (FOCAL_BASELINE_PX_M, DEPTH_STEPS_PER_METER);
-            k.depth_u16(&disparity, width, DEPTH_STRIDE, f_b, steps, depth)
+            k.depth_u16(&disparity, width, DEPTH_STRIDE, f_b, 0.0, steps, depth)
                 .ok();
         },
     );

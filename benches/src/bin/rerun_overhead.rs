@@ -422,6 +422,7 @@ fn main() -> anyhow::Result<()> {
         focal_length_px: width as f32,
         principal_point_px: [width as f32 / 2.0, height as f32 / 2.0],
         baseline_meters: 0.1,
+        disparity_offset_px: 0.0,
     };
     let dir = std::env::temp_dir().join(format!("scv-rerun-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;

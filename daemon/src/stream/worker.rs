@@ -493,6 +493,7 @@ impl Worker {
                         focal_length_px: c.rig.fx_px as f32,
                         principal_point_px: [c.rig.cx_px as f32, c.rig.cy_px as f32],
                         baseline_meters: c.rig.baseline_m as f32,
+                        disparity_offset_px: (c.rig.cx_px - c.rig.right_cx_px) as f32,
                     }
                 }),
             });

@@ -696,6 +696,7 @@ impl Logger {
         let depth = calibration.map(|c| DepthRequest {
             stride,
             focal_baseline: c.focal_length_px * c.baseline_meters,
+            disparity_offset_px: c.disparity_offset_px,
         });
         // One pass over the disparity for all its maps, written straight into the rows of the
         // stream's batches: each piece is read from memory once.
@@ -811,12 +812,18 @@ impl Logger {
                 &depth_pinhole(&calibration, stride, depth_width, depth_height),
             );
         }
-        let focal_baseline = request.focal_baseline;
         if record.internals.any()
             && let Some((pixels, iw, ih, format)) = record.left.get()
             && (iw, ih) == (width, height)
         {
-            let depth_mm = depth_image(&self.maps, disparity, width, POINT_STRIDE, focal_baseline);
+            let depth_mm = depth_image(
+                &self.maps,
+                disparity,
+                width,
+                POINT_STRIDE,
+                request.focal_baseline,
+                request.disparity_offset_px,
+            );
             let (positions, colors) = point_cloud(&depth_mm, width, &calibration, pixels, format);
             self.log(
                 &format!("{root}/scene/points"),
@@ -1091,6 +1098,8 @@ pub(super) fn pause() {
 pub(super) struct DepthRequest {
     pub stride: usize,
     pub focal_baseline: f32,
+    /// `cx − right_cx` of the rectified rig: depth is `focal_baseline / (d − offset)`.
+    pub disparity_offset_px: f32,
 }
 
 /// An error map in 1/16 px and `(mean error, fraction above 2 px)` over its valid pixels
@@ -1213,6 +1222,7 @@ pub(super) fn frame_maps_into(
                 width,
                 stride,
                 request.focal_baseline,
+                request.disparity_offset_px,
                 DEPTH_STEPS_PER_METER,
                 &mut out[out_start..out_start + out_len],
             )
@@ -1231,14 +1241,16 @@ fn blob<T: rerun::external::arrow::datatypes::ArrowNativeType>(
     rerun::external::arrow::buffer::Buffer::from_vec(values).into()
 }
 
-/// Depth in millimetres of every `stride`-th pixel in x and y of a `width`-wide disparity map
-/// (`MapKernels::depth_u16`; 0 is unknown), through [`frame_maps_into`].
+/// Depth in millimetres of every `stride`-th pixel in x and y of a `width`-wide disparity map,
+/// `focal_baseline / (d − disparity_offset_px)` (`MapKernels::depth_u16`; 0 is unknown),
+/// through [`frame_maps_into`].
 pub(super) fn depth_image(
     maps: &MapKernels,
     disparity: &[f32],
     width: usize,
     stride: usize,
     focal_baseline: f32,
+    disparity_offset_px: f32,
 ) -> Vec<u16> {
     if width == 0 {
         return Vec::new();
@@ -1246,6 +1258,7 @@ pub(super) fn depth_image(
     let request = DepthRequest {
         stride,
         focal_baseline,
+        disparity_offset_px,
     };
     let mut depth = vec![0u16; depth_len(width, disparity.len() / width, stride)];
     let rows = MapRows {

@@ -210,6 +210,7 @@ fn parse_calibration(s: &str) -> Result<Calibration, String> {
         focal_length_px: fx,
         principal_point_px: [cx, cy],
         baseline_meters: baseline,
+        disparity_offset_px: 0.0,
     })
 }
 

@@ -221,6 +221,9 @@ pub struct Calibration {
     pub focal_length_px: f32,
     pub principal_point_px: [f32; 2],
     pub baseline_meters: f32,
+    /// The disparity of a point at infinity, the rectified principal points' `cx − right_cx`
+    /// (0 for `CALIB_ZERO_DISPARITY` rigs): depth is `f·B / (d − disparity_offset_px)`.
+    pub disparity_offset_px: f32,
 }
 
 /// Per-stage wall times of one frame; `None` for a stage that did not run or

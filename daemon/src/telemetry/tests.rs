@@ -17,6 +17,7 @@ fn args(mode: RerunMode) -> RerunArgs {
             focal_length_px: 100.0,
             principal_point_px: [16.0, 8.0],
             baseline_meters: 0.1,
+            disparity_offset_px: 0.0,
         }),
         ..RerunArgs::default()
     }
@@ -276,7 +277,8 @@ fn clap_flags_parse() {
         Some(Calibration {
             focal_length_px: 700.0,
             principal_point_px: [620.5, 187.0],
-            baseline_meters: 0.54
+            baseline_meters: 0.54,
+            disparity_offset_px: 0.0,
         })
     );
     let defaults = Cli::try_parse_from(["scvd"]).unwrap();
@@ -960,15 +962,18 @@ fn derived_maps() {
 
     // Every 2nd pixel of a 3x3 map: (0,0), (2,0), (0,2), (2,2); f·B = 10 m·px.
     let disparity = [10.0, 0.0, 20.0, 0.0, 0.0, 0.0, -1.0, 0.0, f32::NAN];
-    let depth = logger::depth_image(&maps, &disparity, 3, 2, 10.0);
+    let depth = logger::depth_image(&maps, &disparity, 3, 2, 10.0, 0.0);
     assert_eq!(depth, [1000, 500, 0, 0]); // mm; unknown x2
-    assert_eq!(logger::depth_image(&maps, &disparity, 3, 1, 10.0).len(), 9);
+    assert_eq!(
+        logger::depth_image(&maps, &disparity, 3, 1, 10.0, 0.0).len(),
+        9
+    );
     // Many pieces of rows, an odd row count and stride 3: the same as one pass.
     let (w, h) = (640, 161);
     let tall: Vec<f32> = (0..w * h).map(|i| 1.0 + (i % 97) as f32).collect();
-    let depth = logger::depth_image(&maps, &tall, w, 3, 10.0);
+    let depth = logger::depth_image(&maps, &tall, w, 3, 10.0, 0.0);
     let mut one_pass = vec![0u16; w.div_ceil(3) * h.div_ceil(3)];
-    maps.depth_u16(&tall, w, 3, 10.0, 1000.0, &mut one_pass)
+    maps.depth_u16(&tall, w, 3, 10.0, 0.0, 1000.0, &mut one_pass)
         .unwrap();
     assert_eq!(depth, one_pass);
 }
@@ -1006,6 +1011,7 @@ fn frame_maps_in_pieces_match_whole_map_kernels() {
             let request = logger::DepthRequest {
                 stride,
                 focal_baseline: 12.5,
+                disparity_offset_px: 0.0,
             };
             let got = logger::frame_maps(&maps, &disparity, w, true, Some(&truth), Some(request));
             assert_eq!(got.disparity, quantized, "{w}x{h} stride {stride}");
@@ -1020,7 +1026,7 @@ fn frame_maps_in_pieces_match_whole_map_kernels() {
             );
             assert!((bad - want_bad).abs() < 1e-12);
             let mut depth = vec![0u16; w.div_ceil(stride) * h.div_ceil(stride)];
-            maps.depth_u16(&disparity, w, stride, 12.5, 1000.0, &mut depth)
+            maps.depth_u16(&disparity, w, stride, 12.5, 0.0, 1000.0, &mut depth)
                 .unwrap();
             assert_eq!(got.depth.unwrap(), depth, "{w}x{h} stride {stride}");
         }
@@ -1035,13 +1041,14 @@ fn point_cloud_back_projects_the_kept_pixels() {
         focal_length_px: 100.0,
         principal_point_px: [16.0, 8.0],
         baseline_meters: 0.1,
+        disparity_offset_px: 0.0,
     };
     let (w, h) = (6, 5);
     let mut disparity = vec![10.0f32; w * h];
     disparity[4] = 20.0;
     disparity[4 * w + 4] = 0.0;
     let maps = scv_kernels::maps::MapKernels::new();
-    let depth = logger::depth_image(&maps, &disparity, w, 4, 10.0);
+    let depth = logger::depth_image(&maps, &disparity, w, 4, 10.0, 0.0);
     assert_eq!(depth, [1000, 500, 1000, 0]);
     let rgb: Vec<u8> = (0..w * h * 3).map(|i| i as u8).collect();
     let (points, colours) = logger::point_cloud(&depth, w, &calibration, &rgb, ImageFormat::Rgb8);
@@ -1059,6 +1066,54 @@ fn point_cloud_back_projects_the_kept_pixels() {
     // Colours of pixels 0, 4 and 24 (row 4, column 0).
     let c = |i: usize| rerun::Color::from_rgb((3 * i) as u8, (3 * i + 1) as u8, (3 * i + 2) as u8);
     assert_eq!(colours, [c(0), c(4), c(24)]);
+}
+
+/// The 3D view's cloud is the published one (`scv/S/points`, `Reprojection::points` with the
+/// rig's Q) at the kept pixels, for a rig whose rectified principal points differ (a disparity
+/// offset), to the depth image's millimetre steps.
+#[test]
+fn the_logged_cloud_is_the_published_points_service_even_with_a_disparity_offset() {
+    let (f, cx, cy, right_cx, baseline) = (700.0f64, 310.0, 120.0, 296.5, 0.12);
+    let calibration = Calibration {
+        focal_length_px: f as f32,
+        principal_point_px: [cx as f32, cy as f32],
+        baseline_meters: baseline as f32,
+        disparity_offset_px: (cx - right_cx) as f32,
+    };
+    let (w, h) = (64, 24);
+    let disparity: Vec<f32> = (0..w * h)
+        .map(|i| 20.0 + (i % 37) as f32 * 1.7 + (i / w) as f32 * 0.3)
+        .collect();
+    let maps = scv_kernels::maps::MapKernels::new();
+    let stride = 4;
+    let depth = logger::depth_image(
+        &maps,
+        &disparity,
+        w,
+        stride,
+        calibration.focal_length_px * calibration.baseline_meters,
+        calibration.disparity_offset_px,
+    );
+    let rgb = vec![100u8; w * h * 3];
+    let (points, _) = logger::point_cloud(&depth, w, &calibration, &rgb, ImageFormat::Rgb8);
+    let q = scv_kernels::reproject::Reprojection::from_rig(f, cx, cy, right_cx, baseline).unwrap();
+    let mut published = vec![0f32; 3 * w * h];
+    q.points(&disparity, w, 0, &mut published).unwrap();
+    let kept: Vec<usize> = (0..h)
+        .step_by(stride)
+        .flat_map(|y| (0..w).step_by(stride).map(move |x| y * w + x))
+        .collect();
+    assert_eq!(points.len(), kept.len());
+    for (p, &i) in points.iter().zip(&kept) {
+        let want = &published[3 * i..3 * i + 3];
+        for (a, b) in p.iter().zip(want) {
+            // Depth is logged in whole millimetres: half a step, scaled for x and y.
+            assert!(
+                (a - b).abs() <= 6e-4,
+                "pixel {i}: logged {p:?}, published {want:?}"
+            );
+        }
+    }
 }
 
 #[test]
