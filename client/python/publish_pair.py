@@ -94,14 +94,16 @@ def main():
             if got is None:
                 return
             a = got.payload().contents
-            seq, send_time, status = a.sequence, a.frame_send_time_nanos, a.status
+            seq, send_time, status, code = a.sequence, a.frame_send_time_nanos, a.status, a.error_code
+            message = a.message_text()
             # Frames of ours overwritten in the queue before the daemon took them are named by
             # the next answer (no answer of their own).
             skipped = list(a.overwritten_sequences()) if pending.get(seq) == send_time else []
             got.delete()
             if pending.get(seq) == send_time:
                 del pending[seq]
-                print(f"answered sequence {seq} {scv.STATUS_NAMES.get(status, '?')}", flush=True)
+                detail = f" code {code}: {message}" if status != 0 else ""
+                print(f"answered sequence {seq} {scv.STATUS_NAMES.get(status, '?')}{detail}", flush=True)
                 for s in skipped:
                     if s in pending:
                         del pending[s]

@@ -247,10 +247,19 @@ def serve_checks(args, w, cal, lmap, summary, failures):
         summary["checks"]["switch raw to rectified"] = head1["frame_flags"] == 0 and head1["sequence"] == 1
         if not summary["checks"]["switch raw to rectified"]:
             failures.append(f"serve: the rectified frame after a raw one was not answered as rectified: {head1}")
-        # A frame of another size and a raw frame on a stream without calibration are refused by
-        # name: daemon/src/outputs.rs (check_frame) and tests/tests/transport.rs (code 12).
-        log = open(w("daemon.log")).read()
         camera.wait(timeout=60)
+        # A camera that switches to another size than the calibration's: answered invalid-frame
+        # with code 13 naming both sizes, over shared memory; the stream goes on serving.
+        other = subprocess.run([python, os.path.join(examples, "publish_pair.py"), "--stream", "rig", "--raw",
+                                "--width", "320", "--height", "240", "--count", "1", "--first-sequence", "7"],
+                               capture_output=True, text=True, env=env, timeout=120)
+        wrong_size = "answered sequence 7 invalid-frame code 13" in other.stdout and "640x480" in other.stdout
+        summary["checks"]["another size than the calibration's"] = other.stdout.strip().splitlines()[-1:]
+        if not wrong_size:
+            failures.append(f"serve: a 320x240 raw frame on a 640x480 calibration was not refused with code 13: "
+                            f"{other.stdout[-400:]}{other.stderr[-400:]}")
+        # A raw frame on a stream without calibration is refused (code 12): tests/tests/transport.rs.
+        log = open(w("daemon.log")).read()
         if daemon.poll() is not None:
             failures.append(f"serve: the daemon exited ({daemon.returncode}): {log[-800:]}")
     finally:
