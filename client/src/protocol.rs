@@ -515,7 +515,7 @@ unsafe impl ZeroCopySend for DisparityHeader {
     }
 }
 
-/// Payload of a `scv/<stream>/status` sample (type name `ScvStreamStatusV1`),
+/// Payload of a `scv/<stream>/status` sample (type name `ScvStreamStatusV2`),
 /// published by the daemon about once a second. Counters count since the
 /// daemon started; latencies cover the last status period (0 when no frame).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -563,6 +563,12 @@ pub struct StreamStatus {
     pub uptime_nanos: u64,
     /// Stream name, NUL padded.
     pub stream: [u8; STREAM_NAME_CAPACITY],
+    /// `Ok` answers that carried a warning (the views do not match: codes 201, 202).
+    pub frames_warned: u64,
+    /// The warning code of the last `Ok` answer (0: it had none).
+    pub last_warning_code: u32,
+    /// 0.
+    pub reserved: u32,
 }
 
 /// Allocation size from which [`StreamStatus::transport_large_allocations`] counts.
@@ -572,7 +578,7 @@ pub const LARGE_ALLOCATION_BYTES: usize = 64 * 1024;
 // only (no pointers, no padding: checked below); the type name is fixed.
 unsafe impl ZeroCopySend for StreamStatus {
     unsafe fn type_name() -> &'static str {
-        "ScvStreamStatusV1"
+        "ScvStreamStatusV2"
     }
 }
 
@@ -588,7 +594,7 @@ const _: () = {
     assert!(std::mem::align_of::<FrameHeader>() == 8);
     assert!(std::mem::size_of::<DisparityHeader>() == 312);
     assert!(std::mem::align_of::<DisparityHeader>() == 8);
-    assert!(std::mem::size_of::<StreamStatus>() == 8 + 16 * 8 + STREAM_NAME_CAPACITY);
+    assert!(std::mem::size_of::<StreamStatus>() == 8 + 16 * 8 + STREAM_NAME_CAPACITY + 16);
 };
 
 /// Reads a NUL-padded UTF-8 field (lossy).

@@ -671,12 +671,20 @@ fn exchanged_views_are_answered_with_a_warning_and_serving_goes_on() {
             h.message_text()
         );
     }
+    // The status counts the warned answers and names the last one's code.
+    let status = status_until(&node, "s", |s| s.frames_warned >= 3);
+    assert_eq!(
+        status.last_warning_code,
+        scv_client::protocol::WARNING_VIEWS_SWAPPED
+    );
     // The other camera is unaffected (a sequence of its own: answers carry every camera's).
     let h = client.round_trip(10, |_| {});
     assert_eq!(
         (h.answer_status(), h.error_code),
         (Some(AnswerStatus::Ok), 0)
     );
+    let status = status_until(&node, "s", |s| s.frames_ok >= 5 && s.last_warning_code == 0);
+    assert_eq!(status.frames_warned, 3, "{status:?}");
 }
 
 #[test]

@@ -392,7 +392,7 @@ fn status(domain: &str, args: StatusArgs) -> anyhow::Result<()> {
         match read_status(&node, &name, timeout)? {
             None => println!("{name}: no status within {:.1} s", timeout.as_secs_f64()),
             Some(s) => println!(
-                "{name}: daemon pid {} up {:.0} s | taken {} ok {} (warm {} cold {}) dropped {} invalid {} failed {} unseen {} | last seq {} | latency p50 {} us p99 {} us, compute p50 {} us, hand-off p50 {} us p99 {} us | transport allocations {}",
+                "{name}: daemon pid {} up {:.0} s | taken {} ok {} (warm {} cold {}) dropped {} invalid {} failed {} unseen {} | warned {} (last code {}) | last seq {} | latency p50 {} us p99 {} us, compute p50 {} us, hand-off p50 {} us p99 {} us | transport allocations {}",
                 s.daemon_pid,
                 s.uptime_nanos as f64 / 1e9,
                 s.frames_taken,
@@ -403,6 +403,8 @@ fn status(domain: &str, args: StatusArgs) -> anyhow::Result<()> {
                 s.frames_invalid,
                 s.frames_failed,
                 s.frames_overwritten,
+                s.frames_warned,
+                s.last_warning_code,
                 s.last_sequence,
                 micros(s.latency_p50_nanos),
                 micros(s.latency_p99_nanos),

@@ -18,7 +18,7 @@
 //! errors are logged only here.
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -103,6 +103,8 @@ pub struct Counters {
     warm: AtomicU64,
     cold: AtomicU64,
     unseen: AtomicU64,
+    warned: AtomicU64,
+    last_warning_code: AtomicU32,
     last_sequence: AtomicU64,
     window: Mutex<Window>,
     /// The previous period's window, swapped in by [`Counters::snapshot`] so that neither
@@ -191,6 +193,9 @@ impl Counters {
             transport_large_allocations: large_transport_allocations(),
             uptime_nanos,
             stream: stream.to_field(),
+            frames_warned: load(&self.warned),
+            last_warning_code: self.last_warning_code.load(Ordering::Relaxed),
+            reserved: 0,
         }
     }
 }

@@ -137,7 +137,11 @@ impl Worker {
         if let Some((warning, message)) = &computed.warning {
             header.error_code = warning.code();
             header.set_message(message);
+            self.counters.warned.fetch_add(1, Ordering::Relaxed);
         }
+        self.counters
+            .last_warning_code
+            .store(header.error_code, Ordering::Relaxed);
         header.start = computed.start as u32;
         header.reset_reason = computed.reset as u32;
         header.iterations = computed.iterations as u32;
