@@ -6,7 +6,9 @@
 //! node of the domain fail. Before and after each node is created, [`secure`] makes that file
 //! owner-only and refuses a domain whose file belongs to another user (planted before the first
 //! scv process ran); [`diagnose`] names the file behind an iceoryx2 failure that is a
-//! permission problem.
+//! permission problem; [`remove_abandoned_service_configs`] removes what a process killed in
+//! the middle of creating a service left, which would make every later creator of that service
+//! fail with `HangsInCreation`.
 
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::path::{Path, PathBuf};
@@ -76,6 +78,60 @@ pub fn secure(domain: &str) -> Result<(), IpcError> {
         }
     }
     Ok(())
+}
+
+/// Service files of `domain` that a process began to create and never finished.
+///
+/// iceoryx2 0.10 marks a file as being created by its permissions, and makes it final when
+/// done: a service's static configuration (`<root>/services/<domain>_<hash>.service`) is `0600`
+/// while written and `0400` after, its dynamic configuration (`/dev/shm/<domain>_*.dynamic`)
+/// `0200` while written and `0600` after. A process killed in between leaves the mark, and every
+/// later process that opens or creates the service waits for it: `HangsInCreation` after a
+/// second for a static configuration, forever for a dynamic one (iceoryx2 retries the open
+/// without a deadline). Such files last modified more than `older_than` ago (a live creator
+/// finishes within milliseconds) and owned by this process's user are removed, after which
+/// iceoryx2 treats the service as corrupted, removes the rest and creates it again; returns the
+/// paths removed. Other users' files and complete ones are left alone.
+pub fn remove_abandoned_service_configs(
+    domain: &str,
+    older_than: std::time::Duration,
+) -> Vec<PathBuf> {
+    let Some(uid) = effective_uid() else {
+        return Vec::new();
+    };
+    let prefix = format!("{domain}_");
+    let mut removed = Vec::new();
+    let places = [
+        (Path::new(ROOT_DIR).join("services"), ".service", 0o600),
+        (PathBuf::from(SHM_DIR), ".dynamic", 0o200),
+    ];
+    for (dir, suffix, in_creation_mode) in places {
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if !(name.starts_with(&prefix) && name.ends_with(suffix)) {
+                continue;
+            }
+            let path = entry.path();
+            let Ok(meta) = std::fs::symlink_metadata(&path) else {
+                continue;
+            };
+            let abandoned = meta.file_type().is_file()
+                && meta.uid() == uid
+                && meta.mode() & 0o777 == in_creation_mode
+                && meta
+                    .modified()
+                    .ok()
+                    .and_then(|t| t.elapsed().ok())
+                    .is_some_and(|age| age > older_than);
+            if abandoned && std::fs::remove_file(&path).is_ok() {
+                removed.push(path);
+            }
+        }
+    }
+    removed
 }
 
 /// A sentence naming the file or directory of `domain` this process may not use, if any: what

@@ -175,6 +175,60 @@ pub fn parse_stream_calibration(value: &str) -> Result<StreamCalibrationArg, Str
     })
 }
 
+/// A service file still being written after this long was abandoned by its creator (creating
+/// one takes milliseconds).
+const ABANDONED_CREATION_AGE: Duration = Duration::from_secs(1);
+
+fn report_removed(paths: &[PathBuf]) {
+    for path in paths {
+        eprintln!(
+            "scvd: removed {}, a service file a killed process left half-written",
+            path.display()
+        );
+    }
+}
+
+/// While it lives, a named thread that removes the domain's abandoned half-created service
+/// files ([`scv_client::domain::remove_abandoned_service_configs`]) every 200 ms: the daemon's
+/// own service creation may be waiting on one. Stopped and joined on drop.
+struct AbandonedCreationWatchdog {
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl AbandonedCreationWatchdog {
+    fn start(domain: &str) -> Self {
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        report_removed(&scv_client::domain::remove_abandoned_service_configs(
+            domain,
+            ABANDONED_CREATION_AGE,
+        ));
+        let (flag, domain) = (stop.clone(), domain.to_owned());
+        let thread = std::thread::Builder::new()
+            .name("scvd-creation-watchdog".to_owned())
+            .spawn(move || {
+                while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                    std::thread::sleep(Duration::from_millis(200));
+                    report_removed(&scv_client::domain::remove_abandoned_service_configs(
+                        &domain,
+                        ABANDONED_CREATION_AGE,
+                    ));
+                }
+            })
+            .ok();
+        Self { stop, thread }
+    }
+}
+
+impl Drop for AbandonedCreationWatchdog {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
 /// `--min-confidence`: a finite number from 0 to 1.
 pub fn parse_min_confidence(value: &str) -> Result<f32, String> {
     let v: f32 = value
@@ -469,6 +523,10 @@ impl Daemon {
         // Resources of a daemon (or client) that was killed are removed now,
         // before the services are opened again.
         node.try_cleanup_dead_nodes();
+        // A process killed while it created a service leaves half-written files that make
+        // this daemon wait for them (iceoryx2 waits for a dynamic configuration without end):
+        // a watchdog removes such files while the services are created.
+        let watchdog = AbandonedCreationWatchdog::start(&args.domain);
         let qos = StreamQos {
             frame_queue: args.frame_queue.max(1),
             max_cameras: args.max_cameras.max(1),
@@ -508,8 +566,26 @@ impl Daemon {
                 "scvd: stream {name}: shared memory about {:.1} MiB for one {initial_width}x{initial_height} RGB camera",
                 footprint as f64 / (1024.0 * 1024.0)
             );
-            streams.push(RunningStream::start(&node, config, model.clone())?);
+            let stream = match RunningStream::start(&node, config.clone(), model.clone()) {
+                Err(e) if format!("{e:?}").contains("HangsInCreation") => {
+                    // A creator that died before this daemon started: the open waited for it
+                    // for iceoryx2's creation timeout, so its files are abandoned now.
+                    let removed = scv_client::domain::remove_abandoned_service_configs(
+                        &args.domain,
+                        Duration::from_millis(500),
+                    );
+                    anyhow::ensure!(
+                        !removed.is_empty(),
+                        "stream {name}: {e} (no abandoned service file found to remove)"
+                    );
+                    report_removed(&removed);
+                    RunningStream::start(&node, config, model.clone())?
+                }
+                other => other?,
+            };
+            streams.push(stream);
         }
+        drop(watchdog);
         Ok(Self {
             node,
             streams,

@@ -1040,6 +1040,68 @@ fn killed_camera_and_subscriber_do_not_stall_the_daemon() {
     drop(daemon);
 }
 
+/// A daemon SIGKILLed while it creates its services (within milliseconds of its start) leaves
+/// half-written service files: a static configuration still owner read-write (iceoryx2 makes it
+/// read-only when complete), or a dynamic one still write-only. Every later daemon then failed
+/// with `HangsInCreation` (or waited forever inside iceoryx2). The state is made here
+/// deterministically: the complete configurations of a daemon of another domain, copied into
+/// this domain's names, marked as being written and ten seconds old. The next daemon removes
+/// them, serves, and answers.
+#[test]
+fn half_written_service_files_of_a_killed_daemon_do_not_brick_the_domain() {
+    use std::os::unix::fs::PermissionsExt;
+    let source = Domain::new("creation-source");
+    let target = Domain::new("creation-target");
+    let mut first = daemon(&source, &["s"], &[]);
+    assert!(
+        wait_for(LONG, || first.stderr().contains("serving s")),
+        "{}",
+        first.stderr()
+    );
+    let services = std::path::Path::new(scv_client::domain::ROOT_DIR).join("services");
+    let mut planted = Vec::new();
+    for entry in std::fs::read_dir(&services)
+        .expect("services directory")
+        .flatten()
+    {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(hash) = name.strip_prefix(&format!("{}_", source.name)) else {
+            continue;
+        };
+        let dest = services.join(format!("{}_{hash}", target.name));
+        std::fs::copy(entry.path(), &dest).expect("copy");
+        std::fs::set_permissions(&dest, std::fs::Permissions::from_mode(0o600)).expect("chmod");
+        let file = std::fs::File::options()
+            .write(true)
+            .open(&dest)
+            .expect("open");
+        file.set_modified(std::time::SystemTime::now() - Duration::from_secs(10))
+            .expect("mtime");
+        planted.push(dest);
+    }
+    assert!(
+        !planted.is_empty(),
+        "the first daemon made no service files"
+    );
+    first.signal("INT");
+    first
+        .wait_exit(LONG)
+        .expect("the first daemon ignored SIGINT");
+
+    let mut next = daemon(&target, &["s"], &[]);
+    assert!(
+        wait_for(LONG, || next.stderr().contains("serving s")),
+        "a daemon on a domain with half-written service files does not serve: {}",
+        next.stderr()
+    );
+    assert!(next.stderr().contains("half-written"), "{}", next.stderr());
+    let node = target.node("test");
+    Client::connect(&node, "s", 96, 64).round_trip_ok(0);
+    next.signal("INT");
+    let exit = next.wait_exit(LONG).expect("the daemon ignored SIGINT");
+    assert!(exit.success(), "{}", next.stderr());
+}
+
 #[test]
 fn daemon_killed_and_restarted_clients_resume_by_themselves() {
     let domain = Domain::new("restart");
