@@ -185,8 +185,14 @@ pub fn domain_config(domain: &str) -> Result<Config, IpcError> {
     Ok(config)
 }
 
-/// Creates a node in `domain`. iceoryx2's signal handling is disabled: the
-/// caller decides what SIGINT/SIGTERM do.
+/// A service file still being written after this long was abandoned by its creator (creating
+/// one takes milliseconds): [`create_node`] removes such files of the domain
+/// ([`crate::domain::remove_abandoned_service_configs`]).
+pub const ABANDONED_CREATION_AGE: Duration = Duration::from_secs(1);
+
+/// Creates a node in `domain`, after removing the service files a process killed in the middle
+/// of creating them left. iceoryx2's signal handling is disabled: the caller decides what
+/// SIGINT/SIGTERM do.
 pub fn create_node<S: Service>(domain: &str, node_name: &str) -> Result<Node<S>, IpcError> {
     let config = domain_config(domain)?;
     let name = NodeName::new(node_name).map_err(|e| IpcError::Node {
@@ -194,6 +200,9 @@ pub fn create_node<S: Service>(domain: &str, node_name: &str) -> Result<Node<S>,
         details: format!("node name {node_name:?}: {e:?}"),
     })?;
     crate::domain::secure(domain)?;
+    // A process killed while it created a service left files every opener would wait on
+    // (iceoryx2 waits for a half-written dynamic configuration without a deadline).
+    crate::domain::remove_abandoned_service_configs(domain, ABANDONED_CREATION_AGE);
     let node = NodeBuilder::new()
         .name(&name)
         .config(&config)

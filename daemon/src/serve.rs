@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context as _;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
-use scv_client::ipc::{self, StreamQos};
+use scv_client::ipc::{self, ABANDONED_CREATION_AGE, StreamQos};
 use scv_client::protocol::{FrameLimits, PixelFormat, StreamName};
 use scv_kernels::{InputScale, Model};
 
@@ -174,10 +174,6 @@ pub fn parse_stream_calibration(value: &str) -> Result<StreamCalibrationArg, Str
         right_file,
     })
 }
-
-/// A service file still being written after this long was abandoned by its creator (creating
-/// one takes milliseconds).
-const ABANDONED_CREATION_AGE: Duration = Duration::from_secs(1);
 
 fn report_removed(paths: &[PathBuf]) {
     for path in paths {

@@ -1040,24 +1040,11 @@ fn killed_camera_and_subscriber_do_not_stall_the_daemon() {
     drop(daemon);
 }
 
-/// A daemon SIGKILLed while it creates its services (within milliseconds of its start) leaves
-/// half-written service files: a static configuration still owner read-write (iceoryx2 makes it
-/// read-only when complete), or a dynamic one still write-only. Every later daemon then failed
-/// with `HangsInCreation` (or waited forever inside iceoryx2). The state is made here
-/// deterministically: the complete configurations of a daemon of another domain, copied into
-/// this domain's names, marked as being written and ten seconds old. The next daemon removes
-/// them, serves, and answers.
-#[test]
-fn half_written_service_files_of_a_killed_daemon_do_not_brick_the_domain() {
+/// Copies the complete service configurations of domain `from` into domain `to`'s names, marked
+/// as still being written (`0600`) and ten seconds old: what a daemon of `to` SIGKILLed in the
+/// middle of creating its services leaves behind.
+fn plant_half_written_service_files(from: &Domain, to: &Domain) -> Vec<std::path::PathBuf> {
     use std::os::unix::fs::PermissionsExt;
-    let source = Domain::new("creation-source");
-    let target = Domain::new("creation-target");
-    let mut first = daemon(&source, &["s"], &[]);
-    assert!(
-        wait_for(LONG, || first.stderr().contains("serving s")),
-        "{}",
-        first.stderr()
-    );
     let services = std::path::Path::new(scv_client::domain::ROOT_DIR).join("services");
     let mut planted = Vec::new();
     for entry in std::fs::read_dir(&services)
@@ -1065,10 +1052,10 @@ fn half_written_service_files_of_a_killed_daemon_do_not_brick_the_domain() {
         .flatten()
     {
         let name = entry.file_name().to_string_lossy().into_owned();
-        let Some(hash) = name.strip_prefix(&format!("{}_", source.name)) else {
+        let Some(hash) = name.strip_prefix(&format!("{}_", from.name)) else {
             continue;
         };
-        let dest = services.join(format!("{}_{hash}", target.name));
+        let dest = services.join(format!("{}_{hash}", to.name));
         std::fs::copy(entry.path(), &dest).expect("copy");
         std::fs::set_permissions(&dest, std::fs::Permissions::from_mode(0o600)).expect("chmod");
         let file = std::fs::File::options()
@@ -1081,20 +1068,65 @@ fn half_written_service_files_of_a_killed_daemon_do_not_brick_the_domain() {
     }
     assert!(
         !planted.is_empty(),
-        "the first daemon made no service files"
+        "domain {} has no service files",
+        from.name
     );
+    planted
+}
+
+/// A daemon SIGKILLed while it creates its services (within milliseconds of its start) leaves
+/// half-written service files: a static configuration still owner read-write (iceoryx2 makes it
+/// read-only when complete), or a dynamic one still write-only. Every later daemon then failed
+/// with `HangsInCreation` (or waited forever inside iceoryx2). Made here deterministically
+/// ([`plant_half_written_service_files`]): a client (`scv status`) removes them when it creates
+/// its node and answers at once; a daemon removes them and serves and answers.
+#[test]
+fn half_written_service_files_of_a_killed_daemon_do_not_brick_the_domain() {
+    let source = Domain::new("creation-source");
+    let mut first = daemon(&source, &["s"], &[]);
+    assert!(
+        wait_for(LONG, || first.stderr().contains("serving s")),
+        "{}",
+        first.stderr()
+    );
+    let client_domain = Domain::new("creation-client");
+    let planted = plant_half_written_service_files(&source, &client_domain);
+    let started = std::time::Instant::now();
+    let mut status = Proc::spawn(
+        &client_domain,
+        "scv-status",
+        &scv_e2e::binary("scv"),
+        &["status", "--stream", "s", "--timeout", "1"],
+    );
+    status.wait_exit(LONG).expect("scv status hung");
+    assert!(
+        started.elapsed() < Duration::from_secs(10),
+        "scv status took {:?}",
+        started.elapsed()
+    );
+    assert!(
+        planted.iter().all(|p| !p.exists()),
+        "scv status left the half-written files: {}",
+        status.stderr()
+    );
+
+    let target = Domain::new("creation-target");
+    let planted = plant_half_written_service_files(&source, &target);
     first.signal("INT");
     first
         .wait_exit(LONG)
         .expect("the first daemon ignored SIGINT");
-
     let mut next = daemon(&target, &["s"], &[]);
     assert!(
         wait_for(LONG, || next.stderr().contains("serving s")),
         "a daemon on a domain with half-written service files does not serve: {}",
         next.stderr()
     );
-    assert!(next.stderr().contains("half-written"), "{}", next.stderr());
+    assert!(planted.iter().all(|p| !p.exists()
+        || p.metadata().is_ok_and(|m| {
+            use std::os::unix::fs::PermissionsExt;
+            m.permissions().mode() & 0o777 != 0o600
+        })));
     let node = target.node("test");
     Client::connect(&node, "s", 96, 64).round_trip_ok(0);
     next.signal("INT");
