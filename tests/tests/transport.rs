@@ -1426,6 +1426,15 @@ fn scv_send_status_and_demo_work_end_to_end() {
     assert!(demo.stdout().contains("unanswered 0"), "{}", demo.stdout());
 }
 
+/// The path of the client example `name` (client/python).
+fn script(name: &str) -> String {
+    scv_e2e::workspace_root()
+        .join("client/python")
+        .join(name)
+        .display()
+        .to_string()
+}
+
 #[test]
 fn python_examples_publish_a_pair_and_subscribe_to_disparity() {
     let domain = Domain::new("python");
@@ -1434,8 +1443,6 @@ fn python_examples_publish_a_pair_and_subscribe_to_disparity() {
     // Wait until the daemon serves the stream.
     drop(StreamSubscriber::connect(&node, &stream("cam0"), false, Some(LONG)).expect("served"));
     let python = scv_e2e::python();
-    let examples = scv_e2e::workspace_root().join("client/python");
-    let script = |name: &str| examples.join(name).display().to_string();
     let sub_script = script("subscribe_disparity.py");
     let pub_script = script("publish_pair.py");
     let mut subscriber = Proc::spawn(
@@ -1485,8 +1492,6 @@ fn short_lived_python_cameras_one_after_another_are_all_answered() {
     let node = domain.node("test");
     drop(StreamSubscriber::connect(&node, &stream("cam0"), false, Some(LONG)).expect("served"));
     let python = scv_e2e::python();
-    let examples = scv_e2e::workspace_root().join("client/python");
-    let script = |name: &str| examples.join(name).display().to_string();
     let cameras = 2 * StreamQos::default().max_cameras + 1;
     let count = cameras.to_string();
     let subscriber = Proc::spawn(
