@@ -15,6 +15,7 @@
 //!   sample's claimed length is checked against).
 //! - [`synthetic`]: a deterministic moving stereo scene with exact ground truth.
 //! - [`pfm`], [`images`]: file formats for `scv send` and `scv stream`.
+//! - [`signals`]: SIGINT/SIGTERM for long-running processes.
 //! - [`clock`]: the protocol clock (`CLOCK_MONOTONIC` nanoseconds).
 //! - [`wait`]: sleeping on an event with a bounded spin around the predicted
 //!   arrival of a periodic stream.
@@ -29,6 +30,7 @@ pub mod pfm;
 pub mod protocol;
 pub mod session;
 pub mod shm;
+pub mod signals;
 pub mod stats;
 pub mod synthetic;
 pub mod wait;

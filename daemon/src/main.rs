@@ -11,7 +11,6 @@ mod infer;
 mod outputs;
 mod rectify;
 mod serve;
-mod signals;
 mod stream;
 mod telemetry;
 mod warm;
@@ -44,7 +43,7 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     if matches!(cli.command, Command::Serve(_) | Command::Demo(_)) {
-        signals::install();
+        scv_client::signals::install();
     }
     let result = match cli.command {
         Command::Infer(args) => infer::run(args),

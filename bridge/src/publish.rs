@@ -1,0 +1,796 @@
+//! The outward direction: each stream's newest maps, read in place from the daemon's shared
+//! memory like any subscriber, put on Zenoh as ROS 2 topics (rmw_zenoh_cpp's format) and as
+//! plain compact keys. One named thread per stream; a slow or absent network drops messages
+//! (congestion control `Drop`), it never blocks the thread, and the daemon never waits for a
+//! subscriber.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use scv_client::clock::monotonic_nanos;
+use iceoryx2::prelude::ipc as iox;
+use scv_client::ipc::{self, Open, StreamSubscriber};
+use scv_client::protocol::{AnswerStatus, DisparityHeader, ImageOutput, StreamName};
+use thiserror::Error;
+use zenoh::Wait;
+use zenoh::bytes::ZBytes;
+use zenoh::liveliness::LivelinessToken;
+use zenoh::pubsub::Publisher;
+use zenoh::qos::CongestionControl;
+
+use crate::cdr::CdrWriter;
+use crate::compact::{self, Encoding, MapInfo};
+use crate::msgs::{self, CameraInfo, DisparityInfo, Roi, Time, TypeDef};
+use crate::rmw::{self, Attachment, Endpoint, EndpointKind, NodeName, Qos};
+
+/// The ROS 2 topics of a stream, as templates where `{stream}` is the stream's name; relative
+/// names resolve against the node's namespace.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TopicTemplates {
+    /// `stereo_msgs/DisparityImage`.
+    pub disparity: String,
+    /// `sensor_msgs/Image`, 32FC1 depth (calibrated streams).
+    pub depth: String,
+    /// `sensor_msgs/PointCloud2` (calibrated streams).
+    pub points: String,
+    /// `sensor_msgs/CameraInfo` of the rectified left camera (calibrated streams).
+    pub camera_info: String,
+}
+
+impl Default for TopicTemplates {
+    fn default() -> Self {
+        Self {
+            disparity: "{stream}/disparity".into(),
+            depth: "{stream}/depth/image_rect".into(),
+            points: "{stream}/points2".into(),
+            camera_info: "{stream}/left/camera_info".into(),
+        }
+    }
+}
+
+/// What the publishing side does.
+#[derive(Debug, Clone)]
+pub struct PublishOptions {
+    /// The daemon's iceoryx2 domain.
+    pub scv_domain: String,
+    /// Streams to carry; empty: every stream the daemon serves, looked for again every second.
+    pub streams: Vec<StreamName>,
+    /// The ROS 2 node the topics belong to.
+    pub node: NodeName,
+    /// Topic names.
+    pub topics: TopicTemplates,
+    /// `header.frame_id`, `{stream}` replaced.
+    pub frame_id: String,
+    /// QoS announced for every publisher.
+    pub qos: Qos,
+    /// Publish ROS 2 topics.
+    pub ros: bool,
+    /// Publish plain keys under this prefix (`<prefix>/<stream>/disparity`); None: none.
+    pub plain_prefix: Option<String>,
+    /// The plain disparity's encoding.
+    pub plain_encoding: Encoding,
+}
+
+/// What stops the bridge.
+#[derive(Debug, Error)]
+pub enum BridgeError {
+    /// A ROS name or topic is not valid.
+    #[error(transparent)]
+    Name(#[from] rmw::NameError),
+    /// Zenoh refused something.
+    #[error("zenoh could not {what}: {details}")]
+    Zenoh {
+        /// What was attempted.
+        what: String,
+        /// Zenoh's error.
+        details: String,
+    },
+    /// The daemon's shared memory could not be read.
+    #[error(transparent)]
+    Ipc(#[from] ipc::IpcError),
+}
+
+fn zerr(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> BridgeError {
+    let what = what.into();
+    move |e| BridgeError::Zenoh {
+        what,
+        details: e.to_string(),
+    }
+}
+
+/// Counters of one stream, shared with whoever reports them.
+#[derive(Debug, Default)]
+pub struct StreamCounters {
+    /// Answers read from the daemon.
+    pub answers_read: AtomicU64,
+    /// Messages put on Zenoh (every topic and key).
+    pub messages_put: AtomicU64,
+    /// Puts Zenoh refused.
+    pub put_errors: AtomicU64,
+    /// Nanoseconds spent encoding and putting.
+    pub busy_nanos: AtomicU64,
+}
+
+/// Buffers that come back when Zenoh is done with them, so that steady publishing does not
+/// allocate: a message's bytes are a [`bytes::Bytes`] whose owner returns its `Vec` here.
+#[derive(Debug)]
+struct BufferPool {
+    home: SyncSender<Vec<u8>>,
+    free: Receiver<Vec<u8>>,
+}
+
+#[derive(Debug)]
+struct PooledBuffer {
+    buf: Vec<u8>,
+    home: SyncSender<Vec<u8>>,
+}
+
+impl AsRef<[u8]> for PooledBuffer {
+    fn as_ref(&self) -> &[u8] {
+        &self.buf
+    }
+}
+
+impl Drop for PooledBuffer {
+    fn drop(&mut self) {
+        // A full pool drops the buffer.
+        let _ = self.home.try_send(std::mem::take(&mut self.buf));
+    }
+}
+
+impl BufferPool {
+    fn new(capacity: usize) -> Self {
+        let (home, free) = sync_channel(capacity);
+        Self { home, free }
+    }
+
+    fn get(&self) -> Vec<u8> {
+        self.free.try_recv().unwrap_or_default()
+    }
+
+    fn bytes(&self, buf: Vec<u8>) -> ZBytes {
+        ZBytes::from(bytes::Bytes::from_owner(PooledBuffer {
+            buf,
+            home: self.home.clone(),
+        }))
+    }
+}
+
+/// The session-wide state every stream thread shares.
+struct Shared {
+    session: zenoh::Session,
+    zid: String,
+    options: PublishOptions,
+    next_entity_id: AtomicU64,
+    stop: Arc<AtomicBool>,
+}
+
+/// One Zenoh publisher and, for ROS topics, its liveliness token and attachment state.
+struct Output {
+    publisher: Publisher<'static>,
+    _token: Option<LivelinessToken>,
+    gid: [u8; rmw::GID_BYTES],
+    sequence_number: i64,
+    ros: bool,
+}
+
+impl Output {
+    fn ros(shared: &Shared, topic: &str, type_def: &'static TypeDef) -> Result<Self, BridgeError> {
+        let o = &shared.options;
+        let hash = msgs::type_hash(type_def).map_err(|e| BridgeError::Zenoh {
+            what: format!("hash {}", type_def.name),
+            details: e.to_string(),
+        })?;
+        let key = rmw::topic_key(o.node.domain_id, topic, type_def, &hash);
+        let entity_id = shared.next_entity_id.fetch_add(1, Ordering::Relaxed);
+        let token_key = rmw::endpoint_token(
+            &o.node,
+            &Endpoint {
+                zid: &shared.zid,
+                node_id: 0,
+                entity_id,
+                kind: EndpointKind::Publisher,
+                topic,
+                type_def,
+                type_hash: &hash,
+                qos: o.qos,
+            },
+        );
+        let publisher = shared
+            .session
+            .declare_publisher(key.clone())
+            .congestion_control(CongestionControl::Drop)
+            .wait()
+            .map_err(zerr(format!("declare a publisher on {key}")))?;
+        let token = shared
+            .session
+            .liveliness()
+            .declare_token(token_key.clone())
+            .wait()
+            .map_err(zerr(format!("declare the liveliness token {token_key}")))?;
+        Ok(Self {
+            publisher,
+            _token: Some(token),
+            gid: rmw::gid(&shared.zid, entity_id),
+            sequence_number: 0,
+            ros: true,
+        })
+    }
+
+    fn plain(shared: &Shared, key: String) -> Result<Self, BridgeError> {
+        let publisher = shared
+            .session
+            .declare_publisher(key.clone())
+            .congestion_control(CongestionControl::Drop)
+            .wait()
+            .map_err(zerr(format!("declare a publisher on {key}")))?;
+        Ok(Self {
+            publisher,
+            _token: None,
+            gid: [0; rmw::GID_BYTES],
+            sequence_number: 0,
+            ros: false,
+        })
+    }
+
+    /// Whether a subscriber anywhere matches (Zenoh's routing knows).
+    fn matched(&self) -> bool {
+        self.publisher
+            .matching_status()
+            .wait()
+            .map(|s| s.matching())
+            .unwrap_or(true)
+    }
+
+    fn put(&mut self, payload: ZBytes, counters: &StreamCounters) {
+        let mut put = self.publisher.put(payload);
+        if self.ros {
+            self.sequence_number += 1;
+            let attachment = Attachment {
+                sequence_number: self.sequence_number,
+                source_timestamp: system_nanos(),
+                source_gid: self.gid,
+            };
+            put = put.attachment(attachment.to_bytes());
+        }
+        match put.wait() {
+            Ok(()) => counters.messages_put.fetch_add(1, Ordering::Relaxed),
+            Err(_) => counters.put_errors.fetch_add(1, Ordering::Relaxed),
+        };
+    }
+}
+
+/// Nanoseconds since the Unix epoch on the system clock.
+pub fn system_nanos() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
+}
+
+/// The system-clock time of a protocol (`CLOCK_MONOTONIC`) time of this host.
+fn stamp_of(monotonic: u64) -> i64 {
+    system_nanos() - (monotonic_nanos() as i64 - monotonic as i64)
+}
+
+/// An iceoryx2 subscriber of one image output, made when a remote subscriber first wants it.
+struct OutputSubscriber<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> {
+    subscriber: Subscriber<iox::Service, [T], DisparityHeader>,
+    _service: PortFactory<iox::Service, [T], DisparityHeader>,
+}
+
+impl<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> OutputSubscriber<T> {
+    fn open(
+        node: &iceoryx2::node::Node<iox::Service>,
+        stream: &StreamName,
+        output: ImageOutput,
+    ) -> Result<Self, ipc::IpcError> {
+        let service = ipc::output_service::<iox::Service, T>(node, stream, output, Open::Existing)?;
+        let subscriber =
+            service
+                .subscriber_builder()
+                .create()
+                .map_err(|e| ipc::IpcError::Port {
+                    port: "subscriber",
+                    service: stream.output_service(output),
+                    details: format!("{e:?}"),
+                })?;
+        Ok(Self {
+            subscriber,
+            _service: service,
+        })
+    }
+}
+
+/// The ROS 2 publishers of a calibrated stream, declared on its first calibrated answer.
+struct CalibratedOutputs {
+    depth: Output,
+    points: Output,
+    camera_info: Output,
+    depth_mm_plain: Option<Output>,
+    depth_sub: Option<OutputSubscriber<f32>>,
+    points_sub: Option<OutputSubscriber<f32>>,
+    depth_mm_sub: Option<OutputSubscriber<u16>>,
+}
+
+/// The state of one stream's thread.
+struct StreamBridge {
+    shared: Arc<Shared>,
+    stream: StreamName,
+    frame_id: String,
+    disparity: Option<Output>,
+    disparity_plain: Option<Output>,
+    calibrated: Option<CalibratedOutputs>,
+    pool: BufferPool,
+    counters: Arc<StreamCounters>,
+}
+
+fn template(t: &str, stream: &StreamName) -> String {
+    t.replace("{stream}", stream.as_str())
+}
+
+impl StreamBridge {
+    fn new(
+        shared: Arc<Shared>,
+        stream: StreamName,
+        counters: Arc<StreamCounters>,
+    ) -> Result<Self, BridgeError> {
+        let o = &shared.options;
+        let disparity = if o.ros {
+            let topic = o.node.resolve_topic(&template(&o.topics.disparity, &stream))?;
+            Some(Output::ros(&shared, &topic, &msgs::DISPARITY_IMAGE)?)
+        } else {
+            None
+        };
+        let disparity_plain = match &o.plain_prefix {
+            Some(p) => Some(Output::plain(&shared, format!("{p}/{stream}/disparity"))?),
+            None => None,
+        };
+        let frame_id = template(&o.frame_id, &stream);
+        Ok(Self {
+            stream,
+            frame_id,
+            disparity,
+            disparity_plain,
+            calibrated: None,
+            pool: BufferPool::new(8),
+            counters,
+            shared,
+        })
+    }
+
+    fn declare_calibrated(&mut self) -> Result<(), BridgeError> {
+        let shared = self.shared.clone();
+        let o = &shared.options;
+        let (depth, points, camera_info) = if o.ros {
+            let t = |tpl: &str| o.node.resolve_topic(&template(tpl, &self.stream));
+            (
+                Output::ros(&shared, &t(&o.topics.depth)?, &msgs::IMAGE)?,
+                Output::ros(&shared, &t(&o.topics.points)?, &msgs::POINT_CLOUD2)?,
+                Output::ros(&shared, &t(&o.topics.camera_info)?, &msgs::CAMERA_INFO)?,
+            )
+        } else {
+            // Without ROS topics only the plain depth is carried; these never match.
+            let never = |name: &str| {
+                Output::plain(&shared, format!("@scv_zenoh_unused/{}/{name}", self.stream))
+            };
+            (never("depth")?, never("points")?, never("camera_info")?)
+        };
+        let depth_mm_plain = match &o.plain_prefix {
+            Some(p) => Some(Output::plain(&shared, format!("{p}/{}/depth_mm", self.stream))?),
+            None => None,
+        };
+        self.calibrated = Some(CalibratedOutputs {
+            depth,
+            points,
+            camera_info,
+            depth_mm_plain,
+            depth_sub: None,
+            points_sub: None,
+            depth_mm_sub: None,
+        });
+        Ok(())
+    }
+
+    fn encode_and_put(
+        &mut self,
+        which: fn(&mut Self) -> Option<&mut Output>,
+        encode: impl FnOnce(&mut CdrWriter),
+    ) {
+        let mut w = CdrWriter::with_buffer(self.pool.get());
+        encode(&mut w);
+        let payload = self.pool.bytes(w.take());
+        let counters = self.counters.clone();
+        if let Some(out) = which(self) {
+            out.put(payload, &counters);
+        }
+    }
+
+    /// Publishes what one answer carries.
+    fn publish(
+        &mut self,
+        node: &iceoryx2::node::Node<iox::Service>,
+        h: &DisparityHeader,
+        disparity: &[f32],
+    ) -> Result<(), BridgeError> {
+        let started = Instant::now();
+        let stamp_nanos = stamp_of(h.capture_time_nanos);
+        let stamp = Time::from_nanos(stamp_nanos);
+        let (w, ht) = (h.width, h.height);
+        let pixels = w as usize * ht as usize;
+        if disparity.len() < pixels {
+            return Ok(());
+        }
+        let disparity = &disparity[..pixels];
+        let valid_window = Roi {
+            x_offset: h.valid_x,
+            y_offset: h.valid_y,
+            height: h.valid_height,
+            width: h.valid_width,
+            do_rectify: false,
+        };
+        if self.disparity.as_ref().is_some_and(Output::matched) {
+            let frame_id = self.frame_id.clone();
+            let info = DisparityInfo {
+                f: h.fx_px,
+                t: h.baseline,
+                valid_window,
+                min_disparity: h.min_disparity_px,
+                max_disparity: h.max_disparity_px,
+                delta_d: h.delta_disparity_px,
+            };
+            self.encode_and_put(
+                |s| s.disparity.as_mut(),
+                |wr| msgs::write_disparity_image(wr, stamp, &frame_id, w, ht, disparity, &info),
+            );
+        }
+        let map_info = MapInfo {
+            width: w,
+            height: ht,
+            sequence: h.sequence,
+            stamp_nanos,
+            counts_per_unit: compact::disparity_counts_per_px(h.max_disparity_px),
+            fx_px: h.fx_px,
+            baseline: h.baseline,
+            cx_px: h.cx_px,
+            right_cx_px: h.right_cx_px,
+            min_disparity_px: h.min_disparity_px,
+            max_disparity_px: h.max_disparity_px,
+        };
+        if self.disparity_plain.as_ref().is_some_and(Output::matched) {
+            let mut buf = self.pool.get();
+            compact::encode_f32_map(&mut buf, &map_info, disparity, self.shared.options.plain_encoding);
+            let payload = self.pool.bytes(buf);
+            if let Some(out) = self.disparity_plain.as_mut() {
+                out.put(payload, &self.counters);
+            }
+        }
+        if h.fx_px > 0.0 {
+            if self.calibrated.is_none() {
+                self.declare_calibrated()?;
+            }
+            self.publish_calibrated(node, h, stamp, &map_info)?;
+        }
+        self.counters
+            .busy_nanos
+            .fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        Ok(())
+    }
+
+    fn publish_calibrated(
+        &mut self,
+        node: &iceoryx2::node::Node<iox::Service>,
+        h: &DisparityHeader,
+        stamp: Time,
+        map_info: &MapInfo,
+    ) -> Result<(), BridgeError> {
+        let frame_id = self.frame_id.clone();
+        let stream = self.stream.clone();
+        let Some(c) = self.calibrated.as_mut() else {
+            return Ok(());
+        };
+        let (w, ht) = (h.width, h.height);
+        let pixels = w as usize * ht as usize;
+        if c.camera_info.matched() {
+            let info = CameraInfo {
+                height: ht,
+                width: w,
+                distortion_model: "plumb_bob".into(),
+                d: vec![0.0; 5],
+                k: [
+                    h.fx_px as f64, 0.0, h.cx_px as f64,
+                    0.0, h.fy_px as f64, h.cy_px as f64,
+                    0.0, 0.0, 1.0,
+                ],
+                r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                p: [
+                    h.fx_px as f64, 0.0, h.cx_px as f64, 0.0,
+                    0.0, h.fy_px as f64, h.cy_px as f64, 0.0,
+                    0.0, 0.0, 1.0, 0.0,
+                ],
+                binning_x: 0,
+                binning_y: 0,
+                roi: Roi::default(),
+            };
+            let mut wr = CdrWriter::with_buffer(self.pool.get());
+            msgs::write_camera_info(&mut wr, stamp, &frame_id, &info);
+            let payload = self.pool.bytes(wr.take());
+            c.camera_info.put(payload, &self.counters);
+        }
+        // Each output is subscribed in shared memory only while someone remote wants it, so the
+        // daemon computes it only then.
+        if c.depth.matched() {
+            if c.depth_sub.is_none() {
+                c.depth_sub = OutputSubscriber::open(node, &stream, ImageOutput::Depth).ok();
+            }
+            if let Some(sub) = &c.depth_sub {
+                if let Some(s) = newest(&sub.subscriber) {
+                    if s.payload().len() >= pixels {
+                        let sh = s.user_header();
+                        let mut wr = CdrWriter::with_buffer(self.pool.get());
+                        msgs::write_image_f32(
+                            &mut wr,
+                            Time::from_nanos(stamp_of(sh.capture_time_nanos)),
+                            &frame_id,
+                            sh.width,
+                            sh.height,
+                            &s.payload()[..sh.width as usize * sh.height as usize],
+                        );
+                        let payload = self.pool.bytes(wr.take());
+                        c.depth.put(payload, &self.counters);
+                    }
+                }
+            }
+        } else {
+            c.depth_sub = None;
+        }
+        if c.points.matched() {
+            if c.points_sub.is_none() {
+                c.points_sub = OutputSubscriber::open(node, &stream, ImageOutput::Points).ok();
+            }
+            if let Some(sub) = &c.points_sub {
+                if let Some(s) = newest(&sub.subscriber) {
+                    let sh = s.user_header();
+                    let n = 4 * sh.width as usize * sh.height as usize;
+                    if s.payload().len() >= n {
+                        let mut wr = CdrWriter::with_buffer(self.pool.get());
+                        msgs::write_point_cloud_xyzrgb(
+                            &mut wr,
+                            Time::from_nanos(stamp_of(sh.capture_time_nanos)),
+                            &frame_id,
+                            sh.width,
+                            sh.height,
+                            &s.payload()[..n],
+                        );
+                        let payload = self.pool.bytes(wr.take());
+                        c.points.put(payload, &self.counters);
+                    }
+                }
+            }
+        } else {
+            c.points_sub = None;
+        }
+        if let Some(out) = c.depth_mm_plain.as_mut() {
+            if out.matched() {
+                if c.depth_mm_sub.is_none() {
+                    c.depth_mm_sub = OutputSubscriber::open(node, &stream, ImageOutput::DepthMm).ok();
+                }
+                if let Some(sub) = &c.depth_mm_sub {
+                    if let Some(s) = newest(&sub.subscriber) {
+                        let sh = s.user_header();
+                        let n = sh.width as usize * sh.height as usize;
+                        if s.payload().len() >= n {
+                            let info = MapInfo {
+                                width: sh.width,
+                                height: sh.height,
+                                sequence: sh.sequence,
+                                stamp_nanos: stamp_of(sh.capture_time_nanos),
+                                counts_per_unit: 1.0,
+                                ..*map_info
+                            };
+                            let mut buf = self.pool.get();
+                            compact::encode_u16_map(&mut buf, &info, &s.payload()[..n]);
+                            let payload = self.pool.bytes(buf);
+                            out.put(payload, &self.counters);
+                        }
+                    }
+                }
+            } else {
+                c.depth_mm_sub = None;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn newest<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static>(
+    sub: &Subscriber<iox::Service, [T], DisparityHeader>,
+) -> Option<iceoryx2::sample::Sample<iox::Service, [T], DisparityHeader>> {
+    let mut last = None;
+    while let Ok(Some(s)) = sub.receive() {
+        last = Some(s);
+    }
+    last
+}
+
+/// Runs one stream until `stop`: connects to the daemon (waiting for it), then publishes every
+/// answer it reads; reconnects when the daemon goes away and comes back.
+fn run_stream(shared: Arc<Shared>, stream: StreamName, counters: Arc<StreamCounters>) {
+    let domain = shared.options.scv_domain.clone();
+    let mut bridge = match StreamBridge::new(shared.clone(), stream.clone(), counters.clone()) {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!("scv-zenoh: stream {stream}: {e}");
+            return;
+        }
+    };
+    let mut announced_wait = false;
+    while !shared.stop.load(Ordering::Relaxed) {
+        let node = match ipc::create_node::<iox::Service>(&domain, &format!("scv-zenoh-{stream}")) {
+            Ok(n) => n,
+            Err(e) => {
+                eprintln!("scv-zenoh: stream {stream}: {e}");
+                std::thread::sleep(Duration::from_secs(1));
+                continue;
+            }
+        };
+        let subscriber =
+            match StreamSubscriber::connect(&node, &stream, false, Some(Duration::from_secs(1))) {
+                Ok(s) => s,
+                Err(_) => {
+                    if !announced_wait {
+                        eprintln!("scv-zenoh: stream {stream}: waiting for scvd to serve it");
+                        announced_wait = true;
+                    }
+                    continue;
+                }
+            };
+        eprintln!("scv-zenoh: stream {stream}: connected to scvd");
+        announced_wait = false;
+        let mut last_answer = Instant::now();
+        while !shared.stop.load(Ordering::Relaxed) {
+            if let Err(e) = subscriber.wait(Duration::from_millis(200)) {
+                eprintln!("scv-zenoh: stream {stream}: {e}");
+                break;
+            }
+            let mut sample = None;
+            loop {
+                match subscriber.receive_disparity() {
+                    Ok(Some(s)) => sample = Some(s),
+                    Ok(None) => break,
+                    Err(e) => {
+                        eprintln!("scv-zenoh: stream {stream}: {e}");
+                        break;
+                    }
+                }
+            }
+            let Some(sample) = sample else {
+                // A stream the daemon no longer serves: drop the ports and connect anew, which
+                // waits for a daemon that comes back.
+                if last_answer.elapsed() > Duration::from_secs(2)
+                    && !ipc::list_streams::<iox::Service>(&domain)
+                        .map(|l| l.contains(&stream))
+                        .unwrap_or(false)
+                {
+                    eprintln!("scv-zenoh: stream {stream}: scvd stopped serving it");
+                    break;
+                }
+                continue;
+            };
+            last_answer = Instant::now();
+            counters.answers_read.fetch_add(1, Ordering::Relaxed);
+            let h = *sample.user_header();
+            if h.status != AnswerStatus::Ok as u32 {
+                continue;
+            }
+            if let Err(e) = bridge.publish(&node, &h, sample.payload()) {
+                eprintln!("scv-zenoh: stream {stream}: {e}");
+            }
+        }
+        // Output subscribers belong to this node: drop them with it.
+        if let Some(c) = bridge.calibrated.as_mut() {
+            c.depth_sub = None;
+            c.points_sub = None;
+            c.depth_mm_sub = None;
+        }
+    }
+}
+
+/// A running bridge: its session, node token and stream threads.
+pub struct Bridge {
+    shared: Arc<Shared>,
+    _node_token: Option<LivelinessToken>,
+    threads: Vec<(StreamName, std::thread::JoinHandle<()>, Arc<StreamCounters>)>,
+}
+
+impl Bridge {
+    /// Declares the node and starts a thread for each stream given (or each stream served now;
+    /// [`Bridge::follow_new_streams`] adds later ones).
+    pub fn start(
+        session: zenoh::Session,
+        options: PublishOptions,
+        stop: Arc<AtomicBool>,
+    ) -> Result<Self, BridgeError> {
+        let zid = session.zid().to_string();
+        let node_token = if options.ros {
+            let key = rmw::node_token(&options.node, &zid, 0);
+            Some(
+                session
+                    .liveliness()
+                    .declare_token(key.clone())
+                    .wait()
+                    .map_err(zerr(format!("declare the liveliness token {key}")))?,
+            )
+        } else {
+            None
+        };
+        let shared = Arc::new(Shared {
+            session,
+            zid,
+            options,
+            next_entity_id: AtomicU64::new(1),
+            stop,
+        });
+        let mut bridge = Self {
+            shared,
+            _node_token: node_token,
+            threads: Vec::new(),
+        };
+        let streams = bridge.shared.options.streams.clone();
+        for s in streams {
+            bridge.add_stream(s)?;
+        }
+        Ok(bridge)
+    }
+
+    fn add_stream(&mut self, stream: StreamName) -> Result<(), BridgeError> {
+        if self.threads.iter().any(|(s, _, _)| *s == stream) {
+            return Ok(());
+        }
+        let counters = Arc::new(StreamCounters::default());
+        let shared = self.shared.clone();
+        let (s, c) = (stream.clone(), counters.clone());
+        let handle = std::thread::Builder::new()
+            .name(format!("zenoh-{stream}"))
+            .spawn(move || run_stream(shared, s, c))
+            .map_err(|e| BridgeError::Zenoh {
+                what: format!("start the thread of stream {stream}"),
+                details: e.to_string(),
+            })?;
+        self.threads.push((stream, handle, counters));
+        Ok(())
+    }
+
+    /// With no streams named, starts threads for streams the daemon serves now that have none.
+    pub fn follow_new_streams(&mut self) -> Result<(), BridgeError> {
+        if !self.shared.options.streams.is_empty() {
+            return Ok(());
+        }
+        let domain = self.shared.options.scv_domain.clone();
+        if let Ok(list) = ipc::list_streams::<iox::Service>(&domain) {
+            for s in list {
+                self.add_stream(s)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Each stream and its counters.
+    pub fn counters(&self) -> Vec<(StreamName, Arc<StreamCounters>)> {
+        self.threads
+            .iter()
+            .map(|(s, _, c)| (s.clone(), c.clone()))
+            .collect()
+    }
+
+    /// Waits for the stream threads after `stop` was set.
+    pub fn join(self) {
+        for (_, h, _) in self.threads {
+            let _ = h.join();
+        }
+    }
+}
