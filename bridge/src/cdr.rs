@@ -129,7 +129,9 @@ impl CdrWriter {
 #[derive(Debug, Error, PartialEq, Eq)]
 pub enum CdrError {
     /// The message ended inside a field.
-    #[error("the CDR message ends at byte {len} inside field {field:?} (it needs {needed} more bytes)")]
+    #[error(
+        "the CDR message ends at byte {len} inside field {field:?} (it needs {needed} more bytes)"
+    )]
     Truncated {
         /// The field being read.
         field: &'static str,
@@ -139,9 +141,7 @@ pub enum CdrError {
         needed: usize,
     },
     /// The encapsulation header is not plain little-endian CDR.
-    #[error(
-        "the CDR encapsulation header is {0:02x?}, not plain little-endian CDR (00 01 00 00)"
-    )]
+    #[error("the CDR encapsulation header is {0:02x?}, not plain little-endian CDR (00 01 00 00)")]
     Encapsulation([u8; 4]),
     /// A string without its NUL or not UTF-8.
     #[error("CDR string field {0:?} is not NUL-terminated UTF-8")]
@@ -317,7 +317,10 @@ mod tests {
         assert_eq!(r.u8("c").unwrap(), 1);
         assert_eq!(r.f64("d").unwrap(), 1.5);
         assert_eq!(r.string("e").unwrap(), "ab");
-        assert!(matches!(r.u8("f"), Err(CdrError::Truncated { field: "f", .. })));
+        assert!(matches!(
+            r.u8("f"),
+            Err(CdrError::Truncated { field: "f", .. })
+        ));
     }
 
     #[test]

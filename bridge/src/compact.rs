@@ -135,7 +135,9 @@ pub enum CompactError {
         len: usize,
     },
     /// Another version or encoding.
-    #[error("the message is SCVZ version {version}, encoding {encoding}: this reader knows version 1, encodings 1 (u16) and 2 (f32)")]
+    #[error(
+        "the message is SCVZ version {version}, encoding {encoding}: this reader knows version 1, encodings 1 (u16) and 2 (f32)"
+    )]
     Unsupported {
         /// Its version.
         version: u16,
@@ -143,7 +145,9 @@ pub enum CompactError {
         encoding: u16,
     },
     /// The map's size disagrees with the header.
-    #[error("the {width}x{height} map needs {needed} bytes after the header, the message has {len}")]
+    #[error(
+        "the {width}x{height} map needs {needed} bytes after the header, the message has {len}"
+    )]
     Size {
         /// Columns.
         width: u32,
@@ -163,9 +167,8 @@ pub fn decode(message: &[u8]) -> Result<(MapInfo, Vec<f32>), CompactError> {
         return Err(CompactError::NotCompact { len: message.len() });
     }
     let u16_at = |o: usize| u16::from_le_bytes([message[o], message[o + 1]]);
-    let u32_at = |o: usize| {
-        u32::from_le_bytes([message[o], message[o + 1], message[o + 2], message[o + 3]])
-    };
+    let u32_at =
+        |o: usize| u32::from_le_bytes([message[o], message[o + 1], message[o + 2], message[o + 3]]);
     let f32_at = |o: usize| f32::from_bits(u32_at(o));
     let u64_at = |o: usize| u32_at(o) as u64 | (u32_at(o + 4) as u64) << 32;
     let (version, encoding) = (u16_at(4), u16_at(6));
@@ -253,10 +256,19 @@ mod tests {
         let (_, back) = decode(&out).unwrap();
         assert_eq!(back[2], 17.25);
         // A truncated or foreign message is refused, naming why.
-        assert!(matches!(decode(&out[..out.len() - 1]), Err(CompactError::Size { .. })));
-        assert!(matches!(decode(&out[..10]), Err(CompactError::NotCompact { len: 10 })));
+        assert!(matches!(
+            decode(&out[..out.len() - 1]),
+            Err(CompactError::Size { .. })
+        ));
+        assert!(matches!(
+            decode(&out[..10]),
+            Err(CompactError::NotCompact { len: 10 })
+        ));
         let mut other = out.clone();
         other[4] = 9;
-        assert!(matches!(decode(&other), Err(CompactError::Unsupported { version: 9, .. })));
+        assert!(matches!(
+            decode(&other),
+            Err(CompactError::Unsupported { version: 9, .. })
+        ));
     }
 }

@@ -26,7 +26,9 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Publish the daemon's streams on Zenoh.
-    #[command(after_help = "Example: scv-zenoh publish --stream cam0 --connect tcp/192.168.1.10:7447")]
+    #[command(
+        after_help = "Example: scv-zenoh publish --stream cam0 --connect tcp/192.168.1.10:7447"
+    )]
     Publish(PublishArgs),
 }
 

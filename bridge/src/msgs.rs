@@ -618,10 +618,22 @@ mod tests {
         // implementation of REP 2011 over the ROS 2 Jazzy definitions (tests/zenoh/ros2_check.py
         // checks the live tokens and keys against it too).
         for (t, want) in [
-            (&DISPARITY_IMAGE, "RIHS01_1ec1ff6b5bace919e4544a37f2d96ead9f81783701b7b7a4d97a09325ecf2711"),
-            (&IMAGE, "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47"),
-            (&POINT_CLOUD2, "RIHS01_9198cabf7da3796ae6fe19c4cb3bdd3525492988c70522628af5daa124bae2b5"),
-            (&CAMERA_INFO, "RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275"),
+            (
+                &DISPARITY_IMAGE,
+                "RIHS01_1ec1ff6b5bace919e4544a37f2d96ead9f81783701b7b7a4d97a09325ecf2711",
+            ),
+            (
+                &IMAGE,
+                "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47",
+            ),
+            (
+                &POINT_CLOUD2,
+                "RIHS01_9198cabf7da3796ae6fe19c4cb3bdd3525492988c70522628af5daa124bae2b5",
+            ),
+            (
+                &CAMERA_INFO,
+                "RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275",
+            ),
         ] {
             assert_eq!(type_hash(t).unwrap(), want, "{}", t.name);
         }
@@ -659,7 +671,10 @@ mod tests {
         let m = read_image(w.bytes()).unwrap();
         assert_eq!(m.stamp, stamp);
         assert_eq!(stamp.nanos(), 1_700_000_000_123_456_789);
-        assert_eq!((m.frame_id, m.width, m.height, m.encoding, m.step), ("cam", 2, 1, "rgb8", 6));
+        assert_eq!(
+            (m.frame_id, m.width, m.height, m.encoding, m.step),
+            ("cam", 2, 1, "rgb8", 6)
+        );
         assert_eq!(m.data, &[1, 2, 3, 4, 5, 6]);
         m.check_geometry(3).unwrap();
         assert!(m.check_geometry(4).is_err());

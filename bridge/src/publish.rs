@@ -10,9 +10,9 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::ipc as iox;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use scv_client::clock::monotonic_nanos;
-use iceoryx2::prelude::ipc as iox;
 use scv_client::ipc::{self, Open, StreamSubscriber};
 use scv_client::protocol::{AnswerStatus, DisparityHeader, ImageOutput, StreamName};
 use thiserror::Error;
@@ -341,7 +341,9 @@ impl StreamBridge {
     ) -> Result<Self, BridgeError> {
         let o = &shared.options;
         let disparity = if o.ros {
-            let topic = o.node.resolve_topic(&template(&o.topics.disparity, &stream))?;
+            let topic = o
+                .node
+                .resolve_topic(&template(&o.topics.disparity, &stream))?;
             Some(Output::ros(&shared, &topic, &msgs::DISPARITY_IMAGE)?)
         } else {
             None
@@ -381,7 +383,10 @@ impl StreamBridge {
             (never("depth")?, never("points")?, never("camera_info")?)
         };
         let depth_mm_plain = match &o.plain_prefix {
-            Some(p) => Some(Output::plain(&shared, format!("{p}/{}/depth_mm", self.stream))?),
+            Some(p) => Some(Output::plain(
+                &shared,
+                format!("{p}/{}/depth_mm", self.stream),
+            )?),
             None => None,
         };
         self.calibrated = Some(CalibratedOutputs {
@@ -463,7 +468,12 @@ impl StreamBridge {
         };
         if self.disparity_plain.as_ref().is_some_and(Output::matched) {
             let mut buf = self.pool.get();
-            compact::encode_f32_map(&mut buf, &map_info, disparity, self.shared.options.plain_encoding);
+            compact::encode_f32_map(
+                &mut buf,
+                &map_info,
+                disparity,
+                self.shared.options.plain_encoding,
+            );
             let payload = self.pool.bytes(buf);
             if let Some(out) = self.disparity_plain.as_mut() {
                 out.put(payload, &self.counters);
@@ -502,15 +512,30 @@ impl StreamBridge {
                 distortion_model: "plumb_bob".into(),
                 d: vec![0.0; 5],
                 k: [
-                    h.fx_px as f64, 0.0, h.cx_px as f64,
-                    0.0, h.fy_px as f64, h.cy_px as f64,
-                    0.0, 0.0, 1.0,
+                    h.fx_px as f64,
+                    0.0,
+                    h.cx_px as f64,
+                    0.0,
+                    h.fy_px as f64,
+                    h.cy_px as f64,
+                    0.0,
+                    0.0,
+                    1.0,
                 ],
                 r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
                 p: [
-                    h.fx_px as f64, 0.0, h.cx_px as f64, 0.0,
-                    0.0, h.fy_px as f64, h.cy_px as f64, 0.0,
-                    0.0, 0.0, 1.0, 0.0,
+                    h.fx_px as f64,
+                    0.0,
+                    h.cx_px as f64,
+                    0.0,
+                    0.0,
+                    h.fy_px as f64,
+                    h.cy_px as f64,
+                    0.0,
+                    0.0,
+                    0.0,
+                    1.0,
+                    0.0,
                 ],
                 binning_x: 0,
                 binning_y: 0,
@@ -577,7 +602,8 @@ impl StreamBridge {
         if let Some(out) = c.depth_mm_plain.as_mut() {
             if out.matched() {
                 if c.depth_mm_sub.is_none() {
-                    c.depth_mm_sub = OutputSubscriber::open(node, &stream, ImageOutput::DepthMm).ok();
+                    c.depth_mm_sub =
+                        OutputSubscriber::open(node, &stream, ImageOutput::DepthMm).ok();
                 }
                 if let Some(sub) = &c.depth_mm_sub {
                     if let Some(s) = newest(&sub.subscriber) {
@@ -649,9 +675,9 @@ fn run_stream(shared: Arc<Shared>, stream: StreamName, counters: Arc<StreamCount
                     continue;
                 }
             };
-        eprintln!("scv-zenoh: stream {stream}: connected to scvd");
         announced_wait = false;
         let mut last_answer = Instant::now();
+        let mut receiving = false;
         while !shared.stop.load(Ordering::Relaxed) {
             if let Err(e) = subscriber.wait(Duration::from_millis(200)) {
                 eprintln!("scv-zenoh: stream {stream}: {e}");
@@ -679,9 +705,17 @@ fn run_stream(shared: Arc<Shared>, stream: StreamName, counters: Arc<StreamCount
                     eprintln!("scv-zenoh: stream {stream}: scvd stopped serving it");
                     break;
                 }
+                if receiving && last_answer.elapsed() > Duration::from_secs(2) {
+                    eprintln!("scv-zenoh: stream {stream}: no answer for 2 s");
+                    receiving = false;
+                }
                 continue;
             };
             last_answer = Instant::now();
+            if !receiving {
+                eprintln!("scv-zenoh: stream {stream}: receiving scvd's answers");
+                receiving = true;
+            }
             counters.answers_read.fetch_add(1, Ordering::Relaxed);
             let h = *sample.user_header();
             if h.status != AnswerStatus::Ok as u32 {

@@ -332,10 +332,16 @@ mod tests {
     fn names_resolve_and_bad_ones_are_named() {
         let n = NodeName::new(3, "robot", "scv_stereo").unwrap();
         assert_eq!(n.namespace, "/robot");
-        assert_eq!(n.resolve_topic("cam0/disparity").unwrap(), "/robot/cam0/disparity");
+        assert_eq!(
+            n.resolve_topic("cam0/disparity").unwrap(),
+            "/robot/cam0/disparity"
+        );
         assert_eq!(n.resolve_topic("/abs/x").unwrap(), "/abs/x");
         let root = NodeName::new(0, "/", "scv").unwrap();
-        assert_eq!(root.resolve_topic("cam0/disparity").unwrap(), "/cam0/disparity");
+        assert_eq!(
+            root.resolve_topic("cam0/disparity").unwrap(),
+            "/cam0/disparity"
+        );
         let e = NodeName::new(0, "/", "9lives").unwrap_err();
         assert!(e.to_string().contains("\"9lives\""), "{e}");
         assert!(root.resolve_topic("a//b").is_err());

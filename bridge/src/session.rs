@@ -78,8 +78,16 @@ pub fn config(options: &SessionOptions) -> Result<zenoh::Config, SessionError> {
         None => {
             let mut c = zenoh::Config::default();
             set(&mut c, "mode", "\"peer\"".into())?;
-            set(&mut c, "connect/endpoints", endpoints(&["tcp/localhost:7447".into()]))?;
-            set(&mut c, "listen/endpoints", endpoints(&["tcp/localhost:0".into()]))?;
+            set(
+                &mut c,
+                "connect/endpoints",
+                endpoints(&["tcp/localhost:7447".into()]),
+            )?;
+            set(
+                &mut c,
+                "listen/endpoints",
+                endpoints(&["tcp/localhost:0".into()]),
+            )?;
             set(&mut c, "scouting/multicast/enabled", "false".into())?;
             set(&mut c, "scouting/gossip/enabled", "true".into())?;
             c
@@ -89,7 +97,11 @@ pub fn config(options: &SessionOptions) -> Result<zenoh::Config, SessionError> {
         set(&mut config, "mode", format!("{mode:?}"))?;
     }
     if !options.connect.is_empty() {
-        set(&mut config, "connect/endpoints", endpoints(&options.connect))?;
+        set(
+            &mut config,
+            "connect/endpoints",
+            endpoints(&options.connect),
+        )?;
     }
     if !options.listen.is_empty() {
         set(&mut config, "listen/endpoints", endpoints(&options.listen))?;

@@ -375,11 +375,19 @@ def collect(remote, local, seconds, want=None):
     return not want
 
 
-def flowing(remote, local, procs, seconds):
-    """Whether new ROS disparity messages arrive within `seconds`."""
-    n0 = len(remote.received["disparity"]) and remote.received["disparity"][-1][3]
-    return collect(remote, local, seconds,
-                   lambda: remote.received["disparity"] and remote.received["disparity"][-1][3] != n0)
+def flowing(remote, local, seconds, after_nanos):
+    """Whether a ROS disparity message stamped after `after_nanos` (system clock) arrives within
+    `seconds`."""
+    store = remote.store
+
+    def fresh():
+        for _, payload, _, _ in remote.received["disparity"][-3:]:
+            stamp = store.deserialize_cdr(payload, "stereo_msgs/msg/DisparityImage").header.stamp
+            if stamp.sec * 10**9 + stamp.nanosec > after_nanos:
+                return True
+        return False
+
+    return collect(remote, local, seconds, fresh)
 
 
 def main():
@@ -430,8 +438,8 @@ def main():
         time.sleep(1.0)
         procs.start("router", [sys.executable, os.path.join(HERE, "zenoh_router.py"), "--listen", router_ep])
         procs.wait_log("router", "router up", 20)
-        t0 = time.monotonic()
-        back = flowing(remote, local, procs, 30)
+        t0, restarted = time.monotonic(), time.time_ns()
+        back = flowing(remote, local, 30, restarted)
         checks["router restart: disparity again after s"] = round(time.monotonic() - t0, 2) if back else None
         if not back:
             failures.append("after the router restarted no disparity arrived within 30 s")
@@ -442,9 +450,9 @@ def main():
         procs.start("scvd", serve)
         procs.start("camera", [bin_("scv"), "stream", "--stream", STREAM, "--synthetic", "--size",
                                f"{WIDTH}x{HEIGHT}", "--rate", "8", "--wait", "60", "--quiet"])
+        t0, restarted = time.monotonic(), time.time_ns()
         local.open()
-        t0 = time.monotonic()
-        back = flowing(remote, local, procs, 60)
+        back = flowing(remote, local, 60, restarted)
         checks["daemon restart: disparity again after s"] = round(time.monotonic() - t0, 2) if back else None
         if not back:
             failures.append(f"after scvd restarted no disparity arrived within 60 s: {procs.log('bridge')[-800:]}")
