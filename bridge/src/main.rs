@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context as _;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use scv_bridge::compact::Encoding;
+use scv_bridge::feed::{Feed, FeedOptions, FeedState};
 use scv_bridge::publish::{Bridge, PublishOptions, TopicTemplates};
 use scv_bridge::rmw::{Durability, NodeName, Qos, Reliability};
 use scv_bridge::session::{self, SessionOptions};
@@ -30,6 +31,49 @@ enum Command {
         after_help = "Example: scv-zenoh publish --stream cam0 --connect tcp/192.168.1.10:7447"
     )]
     Publish(PublishArgs),
+    /// Feed a ROS 2 stereo pair (rectified left/right sensor_msgs/Image) to the daemon and
+    /// publish its disparity back (stereo_image_proc's disparity node).
+    #[command(
+        after_help = "Example: scv-zenoh feed --stream ros --namespace /stereo --disparity-topic disparity\n  (reads /stereo/left/image_rect, /stereo/right/image_rect and their camera_info)"
+    )]
+    Feed(FeedArgs),
+}
+
+#[derive(Debug, Args)]
+struct PublishArgs {
+    /// Stream to carry (repeatable); default: every stream the daemon serves, now and later.
+    #[arg(long)]
+    stream: Vec<StreamName>,
+    #[command(flatten)]
+    out: OutArgs,
+}
+
+#[derive(Debug, Args)]
+struct FeedArgs {
+    /// The daemon's stream the pairs are sent on (scvd serve --stream).
+    #[arg(long)]
+    stream: StreamName,
+    /// Left rectified image topic (sensor_msgs/Image: rgb8, bgr8 or mono8).
+    #[arg(long, default_value = "left/image_rect")]
+    left_topic: String,
+    /// Right rectified image topic.
+    #[arg(long, default_value = "right/image_rect")]
+    right_topic: String,
+    /// Left camera_info topic (sensor_msgs/CameraInfo).
+    #[arg(long, default_value = "left/camera_info")]
+    left_info_topic: String,
+    /// Right camera_info topic: its projection gives the DisparityImage's f and T when scvd has
+    /// no calibration for the stream.
+    #[arg(long, default_value = "right/camera_info")]
+    right_info_topic: String,
+    /// Do not subscribe to the camera_info topics.
+    #[arg(long)]
+    no_camera_info: bool,
+    /// Largest difference of a pair's left and right stamps, milliseconds.
+    #[arg(long, default_value_t = 1.0)]
+    stamp_tolerance_ms: f64,
+    #[command(flatten)]
+    out: OutArgs,
 }
 
 #[derive(Debug, Args)]
@@ -70,13 +114,10 @@ enum PlainEncoding {
 }
 
 #[derive(Debug, Args)]
-struct PublishArgs {
+struct OutArgs {
     /// iceoryx2 domain of the daemon ($SCV_DOMAIN).
     #[arg(long, default_value_t = default_domain())]
     domain: String,
-    /// Stream to carry (repeatable); default: every stream the daemon serves, now and later.
-    #[arg(long)]
-    stream: Vec<StreamName>,
     /// ROS domain id (default $ROS_DOMAIN_ID, else 0).
     #[arg(long)]
     ros_domain_id: Option<u32>,
@@ -129,8 +170,8 @@ struct PublishArgs {
     zenoh: ZenohArgs,
 }
 
-fn publish(args: PublishArgs) -> anyhow::Result<()> {
-    let ros_domain_id = match args.ros_domain_id {
+fn ros_domain_id(arg: Option<u32>) -> anyhow::Result<u32> {
+    Ok(match arg {
         Some(d) => d,
         None => match std::env::var("ROS_DOMAIN_ID") {
             Ok(v) if !v.is_empty() => v
@@ -138,52 +179,74 @@ fn publish(args: PublishArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("ROS_DOMAIN_ID={v:?} is not a number"))?,
             _ => 0,
         },
-    };
-    let node = NodeName::new(ros_domain_id, &args.namespace, &args.node_name)?;
-    let options = PublishOptions {
-        scv_domain: args.domain,
-        streams: args.stream,
+    })
+}
+
+fn qos(out: &OutArgs) -> Qos {
+    Qos {
+        reliability: match out.reliability {
+            ReliabilityArg::Reliable => Reliability::Reliable,
+            ReliabilityArg::BestEffort => Reliability::BestEffort,
+        },
+        durability: match out.durability {
+            DurabilityArg::Volatile => Durability::Volatile,
+            DurabilityArg::TransientLocal => Durability::TransientLocal,
+        },
+        depth: out.depth,
+    }
+}
+
+fn publish_options(
+    out: &OutArgs,
+    node: NodeName,
+    streams: Vec<StreamName>,
+    feeds: Vec<(StreamName, Arc<FeedState>)>,
+) -> PublishOptions {
+    PublishOptions {
+        scv_domain: out.domain.clone(),
+        streams,
         node,
         topics: TopicTemplates {
-            disparity: args.disparity_topic,
-            depth: args.depth_topic,
-            points: args.points_topic,
-            camera_info: args.camera_info_topic,
+            disparity: out.disparity_topic.clone(),
+            depth: out.depth_topic.clone(),
+            points: out.points_topic.clone(),
+            camera_info: out.camera_info_topic.clone(),
         },
-        frame_id: args.frame_id,
-        qos: Qos {
-            reliability: match args.reliability {
-                ReliabilityArg::Reliable => Reliability::Reliable,
-                ReliabilityArg::BestEffort => Reliability::BestEffort,
-            },
-            durability: match args.durability {
-                DurabilityArg::Volatile => Durability::Volatile,
-                DurabilityArg::TransientLocal => Durability::TransientLocal,
-            },
-            depth: args.depth,
-        },
-        ros: !args.no_ros,
-        plain_prefix: (!args.no_plain).then_some(args.plain_prefix),
-        plain_encoding: match args.plain_encoding {
+        frame_id: out.frame_id.clone(),
+        qos: qos(out),
+        ros: !out.no_ros,
+        plain_prefix: (!out.no_plain).then(|| out.plain_prefix.clone()),
+        plain_encoding: match out.plain_encoding {
             PlainEncoding::U16 => Encoding::U16,
             PlainEncoding::F32 => Encoding::F32,
         },
-    };
-    let stop = Arc::new(AtomicBool::new(false));
+        feeds,
+    }
+}
+
+fn open_session(out: &OutArgs) -> anyhow::Result<zenoh::Session> {
     let session = session::open(&SessionOptions {
-        config_file: args.zenoh.zenoh_config,
-        mode: args.zenoh.mode,
-        connect: args.zenoh.connect,
-        listen: args.zenoh.listen,
+        config_file: out.zenoh.zenoh_config.clone(),
+        mode: out.zenoh.mode.clone(),
+        connect: out.zenoh.connect.clone(),
+        listen: out.zenoh.listen.clone(),
     })?;
     eprintln!("scv-zenoh: Zenoh session {} open", session.zid());
-    let mut bridge = Bridge::start(session.clone(), options, stop.clone())?;
+    Ok(session)
+}
+
+/// Runs until SIGINT/SIGTERM, printing the counters every `--report-every` seconds.
+fn serve_until_stopped(
+    bridge: &mut Bridge,
+    feed: Option<&Feed>,
+    report_every: f64,
+) -> anyhow::Result<()> {
     println!("publishing");
     let mut last_report = Instant::now();
     while !scv_client::signals::termination_requested() {
         bridge.follow_new_streams()?;
         std::thread::sleep(Duration::from_millis(250));
-        if args.report_every > 0.0 && last_report.elapsed().as_secs_f64() >= args.report_every {
+        if report_every > 0.0 && last_report.elapsed().as_secs_f64() >= report_every {
             last_report = Instant::now();
             for (stream, c) in bridge.counters() {
                 println!(
@@ -194,10 +257,75 @@ fn publish(args: PublishArgs) -> anyhow::Result<()> {
                     c.busy_nanos.load(Ordering::Relaxed) as f64 / 1e6,
                 );
             }
+            if let Some(f) = feed {
+                println!("feed: {}", f.state.counters.render());
+            }
         }
     }
+    Ok(())
+}
+
+fn publish(args: PublishArgs) -> anyhow::Result<()> {
+    let out = &args.out;
+    let node = NodeName::new(
+        ros_domain_id(out.ros_domain_id)?,
+        &out.namespace,
+        &out.node_name,
+    )?;
+    let options = publish_options(out, node, args.stream, Vec::new());
+    let stop = Arc::new(AtomicBool::new(false));
+    let session = open_session(out)?;
+    let mut bridge = Bridge::start(session.clone(), options, stop.clone())?;
+    serve_until_stopped(&mut bridge, None, out.report_every)?;
     stop.store(true, Ordering::Relaxed);
     bridge.join();
+    let _ = zenoh::Wait::wait(session.close());
+    eprintln!("scv-zenoh: stopped");
+    Ok(())
+}
+
+fn feed(args: FeedArgs) -> anyhow::Result<()> {
+    let out = &args.out;
+    let node = NodeName::new(
+        ros_domain_id(out.ros_domain_id)?,
+        &out.namespace,
+        &out.node_name,
+    )?;
+    anyhow::ensure!(
+        args.stamp_tolerance_ms.is_finite() && args.stamp_tolerance_ms >= 0.0,
+        "--stamp-tolerance-ms {} is not a duration",
+        args.stamp_tolerance_ms
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    let session = open_session(out)?;
+    let entity_ids = std::sync::atomic::AtomicU64::new(1_000);
+    let feed = Feed::start(
+        &session,
+        FeedOptions {
+            scv_domain: out.domain.clone(),
+            stream: args.stream.clone(),
+            node: node.clone(),
+            left_topic: args.left_topic,
+            right_topic: args.right_topic,
+            left_info_topic: (!args.no_camera_info).then_some(args.left_info_topic),
+            right_info_topic: (!args.no_camera_info).then_some(args.right_info_topic),
+            stamp_tolerance_nanos: (args.stamp_tolerance_ms * 1e6) as i64,
+            qos: qos(out),
+        },
+        &entity_ids,
+        stop.clone(),
+    )?;
+    let options = publish_options(
+        out,
+        node,
+        vec![args.stream.clone()],
+        vec![(args.stream, feed.state.clone())],
+    );
+    let mut bridge = Bridge::start(session.clone(), options, stop.clone())?;
+    serve_until_stopped(&mut bridge, Some(&feed), out.report_every)?;
+    stop.store(true, Ordering::Relaxed);
+    bridge.join();
+    feed.join();
     let _ = zenoh::Wait::wait(session.close());
     eprintln!("scv-zenoh: stopped");
     Ok(())
@@ -208,6 +336,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Publish(args) => publish(args),
+        Command::Feed(args) => feed(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -577,6 +577,42 @@ pub fn read_image(message: &[u8]) -> Result<ImageMsg<'_>, CdrError> {
     })
 }
 
+/// Reads a `sensor_msgs/CameraInfo`.
+pub fn read_camera_info(message: &[u8]) -> Result<CameraInfo, CdrError> {
+    let mut r = CdrReader::new(message)?;
+    let _sec = r.i32("header.stamp.sec")?;
+    let _nanosec = r.u32("header.stamp.nanosec")?;
+    let _frame_id = r.string("header.frame_id")?;
+    let height = r.u32("height")?;
+    let width = r.u32("width")?;
+    let distortion_model = r.string("distortion_model")?.to_string();
+    let d = r.f64_sequence("d")?;
+    let k = r.f64_array::<9>("k")?;
+    let rr = r.f64_array::<9>("r")?;
+    let p = r.f64_array::<12>("p")?;
+    let binning_x = r.u32("binning_x")?;
+    let binning_y = r.u32("binning_y")?;
+    let roi = Roi {
+        x_offset: r.u32("roi.x_offset")?,
+        y_offset: r.u32("roi.y_offset")?,
+        height: r.u32("roi.height")?,
+        width: r.u32("roi.width")?,
+        do_rectify: r.u8("roi.do_rectify")? != 0,
+    };
+    Ok(CameraInfo {
+        height,
+        width,
+        distortion_model,
+        d,
+        k,
+        r: rr,
+        p,
+        binning_x,
+        binning_y,
+        roi,
+    })
+}
+
 impl ImageMsg<'_> {
     /// Checks that `step` and the data hold `height` rows of `width * bytes_per_pixel` bytes.
     pub fn check_geometry(&self, bytes_per_pixel: u32) -> Result<(), ImageMsgError> {
@@ -661,6 +697,36 @@ mod tests {
             dds_type_name(&DISPARITY_IMAGE),
             "stereo_msgs::msg::dds_::DisparityImage_"
         );
+    }
+
+    #[test]
+    fn a_camera_info_reads_back_as_written() {
+        let info = CameraInfo {
+            height: 240,
+            width: 320,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.1, 0.0, 0.0, 0.0, 0.0],
+            k: [300.0, 0.0, 160.0, 0.0, 300.0, 120.0, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [
+                300.0, 0.0, 160.0, -36.0, 0.0, 300.0, 120.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
+            binning_x: 1,
+            binning_y: 2,
+            roi: Roi {
+                x_offset: 1,
+                y_offset: 2,
+                height: 3,
+                width: 4,
+                do_rectify: true,
+            },
+        };
+        let mut w = CdrWriter::default();
+        write_camera_info(&mut w, Time::default(), "cam", &info);
+        assert_eq!(read_camera_info(w.bytes()).unwrap(), info);
+        for len in 0..w.bytes().len() {
+            assert!(read_camera_info(&w.bytes()[..len]).is_err(), "length {len}");
+        }
     }
 
     #[test]

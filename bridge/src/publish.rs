@@ -24,6 +24,7 @@ use zenoh::qos::CongestionControl;
 
 use crate::cdr::CdrWriter;
 use crate::compact::{self, Encoding, MapInfo};
+use crate::feed::FeedState;
 use crate::msgs::{self, CameraInfo, DisparityInfo, Roi, Time, TypeDef};
 use crate::rmw::{self, Attachment, Endpoint, EndpointKind, NodeName, Qos};
 
@@ -73,6 +74,9 @@ pub struct PublishOptions {
     pub plain_prefix: Option<String>,
     /// The plain disparity's encoding.
     pub plain_encoding: Encoding,
+    /// Streams fed from ROS 2 topics by this process ([`crate::feed`]): their answers carry
+    /// the inputs' stamps and frame ids.
+    pub feeds: Vec<(StreamName, Arc<FeedState>)>,
 }
 
 /// What stops the bridge.
@@ -277,6 +281,16 @@ fn stamp_of(monotonic: u64) -> i64 {
     system_nanos() - (monotonic_nanos() as i64 - monotonic as i64)
 }
 
+/// The stamp of an output sample: the answer's when it is the same frame, else its own capture
+/// time on the system clock.
+fn stamp_same_or(capture: u64, answer_capture: u64, answer_stamp: Time) -> Time {
+    if capture == answer_capture {
+        answer_stamp
+    } else {
+        Time::from_nanos(stamp_of(capture))
+    }
+}
+
 /// An iceoryx2 subscriber of one image output, made when a remote subscriber first wants it.
 struct OutputSubscriber<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> {
     subscriber: Subscriber<iox::Service, [T], DisparityHeader>,
@@ -321,7 +335,12 @@ struct CalibratedOutputs {
 struct StreamBridge {
     shared: Arc<Shared>,
     stream: StreamName,
+    /// The configured frame_id of this stream.
+    frame_id_default: String,
+    /// The frame_id of the answer being published (the input's for a fed stream).
     frame_id: String,
+    /// The ROS inputs of a fed stream: exact stamps, frame ids, camera infos.
+    feed: Option<Arc<FeedState>>,
     disparity: Option<Output>,
     disparity_plain: Option<Output>,
     calibrated: Option<CalibratedOutputs>,
@@ -353,9 +372,16 @@ impl StreamBridge {
             None => None,
         };
         let frame_id = template(&o.frame_id, &stream);
+        let feed = o
+            .feeds
+            .iter()
+            .find(|(s, _)| *s == stream)
+            .map(|(_, f)| f.clone());
         Ok(Self {
             stream,
+            frame_id_default: frame_id.clone(),
             frame_id,
+            feed,
             disparity,
             disparity_plain,
             calibrated: None,
@@ -401,18 +427,17 @@ impl StreamBridge {
         Ok(())
     }
 
-    fn encode_and_put(
-        &mut self,
-        which: fn(&mut Self) -> Option<&mut Output>,
-        encode: impl FnOnce(&mut CdrWriter),
-    ) {
-        let mut w = CdrWriter::with_buffer(self.pool.get());
-        encode(&mut w);
-        let payload = self.pool.bytes(w.take());
-        let counters = self.counters.clone();
-        if let Some(out) = which(self) {
-            out.put(payload, &counters);
+    /// The stamp of an answer (the input's exact stamp for a fed stream, else its capture time
+    /// on the system clock); sets `self.frame_id` to the input's or the configured one.
+    fn stamp_for(&mut self, capture_time_nanos: u64) -> Time {
+        if let Some(feed) = &self.feed {
+            if let Some(stamp) = feed.input_of(capture_time_nanos, &mut self.frame_id) {
+                return stamp;
+            }
         }
+        self.frame_id.clear();
+        self.frame_id.push_str(&self.frame_id_default);
+        Time::from_nanos(stamp_of(capture_time_nanos))
     }
 
     /// Publishes what one answer carries.
@@ -423,8 +448,8 @@ impl StreamBridge {
         disparity: &[f32],
     ) -> Result<(), BridgeError> {
         let started = Instant::now();
-        let stamp_nanos = stamp_of(h.capture_time_nanos);
-        let stamp = Time::from_nanos(stamp_nanos);
+        let stamp = self.stamp_for(h.capture_time_nanos);
+        let stamp_nanos = stamp.nanos();
         let (w, ht) = (h.width, h.height);
         let pixels = w as usize * ht as usize;
         if disparity.len() < pixels {
@@ -438,20 +463,26 @@ impl StreamBridge {
             width: h.valid_width,
             do_rectify: false,
         };
+        // A fed stream the daemon has no calibration for: f and T of its camera infos.
+        let (f, t) = match (h.fx_px > 0.0, &self.feed) {
+            (false, Some(feed)) => feed.focal_and_baseline().unwrap_or((0.0, 0.0)),
+            _ => (h.fx_px, h.baseline),
+        };
         if self.disparity.as_ref().is_some_and(Output::matched) {
-            let frame_id = self.frame_id.clone();
             let info = DisparityInfo {
-                f: h.fx_px,
-                t: h.baseline,
+                f,
+                t,
                 valid_window,
                 min_disparity: h.min_disparity_px,
                 max_disparity: h.max_disparity_px,
                 delta_d: h.delta_disparity_px,
             };
-            self.encode_and_put(
-                |s| s.disparity.as_mut(),
-                |wr| msgs::write_disparity_image(wr, stamp, &frame_id, w, ht, disparity, &info),
-            );
+            let mut wr = CdrWriter::with_buffer(self.pool.get());
+            msgs::write_disparity_image(&mut wr, stamp, &self.frame_id, w, ht, disparity, &info);
+            let payload = self.pool.bytes(wr.take());
+            if let Some(out) = self.disparity.as_mut() {
+                out.put(payload, &self.counters);
+            }
         }
         let map_info = MapInfo {
             width: w,
@@ -459,8 +490,8 @@ impl StreamBridge {
             sequence: h.sequence,
             stamp_nanos,
             counts_per_unit: compact::disparity_counts_per_px(h.max_disparity_px),
-            fx_px: h.fx_px,
-            baseline: h.baseline,
+            fx_px: f,
+            baseline: t,
             cx_px: h.cx_px,
             right_cx_px: h.right_cx_px,
             min_disparity_px: h.min_disparity_px,
@@ -498,9 +529,10 @@ impl StreamBridge {
         stamp: Time,
         map_info: &MapInfo,
     ) -> Result<(), BridgeError> {
-        let frame_id = self.frame_id.clone();
         let stream = self.stream.clone();
+        let frame_id = std::mem::take(&mut self.frame_id);
         let Some(c) = self.calibrated.as_mut() else {
+            self.frame_id = frame_id;
             return Ok(());
         };
         let (w, ht) = (h.width, h.height);
@@ -559,7 +591,7 @@ impl StreamBridge {
                         let mut wr = CdrWriter::with_buffer(self.pool.get());
                         msgs::write_image_f32(
                             &mut wr,
-                            Time::from_nanos(stamp_of(sh.capture_time_nanos)),
+                            stamp_same_or(sh.capture_time_nanos, h.capture_time_nanos, stamp),
                             &frame_id,
                             sh.width,
                             sh.height,
@@ -585,7 +617,7 @@ impl StreamBridge {
                         let mut wr = CdrWriter::with_buffer(self.pool.get());
                         msgs::write_point_cloud_xyzrgb(
                             &mut wr,
-                            Time::from_nanos(stamp_of(sh.capture_time_nanos)),
+                            stamp_same_or(sh.capture_time_nanos, h.capture_time_nanos, stamp),
                             &frame_id,
                             sh.width,
                             sh.height,
@@ -614,7 +646,12 @@ impl StreamBridge {
                                 width: sh.width,
                                 height: sh.height,
                                 sequence: sh.sequence,
-                                stamp_nanos: stamp_of(sh.capture_time_nanos),
+                                stamp_nanos: stamp_same_or(
+                                    sh.capture_time_nanos,
+                                    h.capture_time_nanos,
+                                    stamp,
+                                )
+                                .nanos(),
                                 counts_per_unit: 1.0,
                                 ..*map_info
                             };
@@ -629,6 +666,7 @@ impl StreamBridge {
                 c.depth_mm_sub = None;
             }
         }
+        self.frame_id = frame_id;
         Ok(())
     }
 }

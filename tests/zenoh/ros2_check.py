@@ -13,6 +13,11 @@ receives went through the router) and as a local iceoryx2 subscriber of the daem
   sensor_msgs/CameraInfo decoded by rosbags, each field against the daemon's answer of the same
   capture time; the rmw_zenoh attachment (sequence number, source timestamp, GID);
 - the plain keys scv/rig/disparity (16-bit, 1/256 px) and scv/rig/depth_mm against the daemon's;
+- the other direction (`scv-zenoh feed`): this process publishes a rectified stereo pair and its
+  camera infos as ROS 2 CDR in rmw_zenoh's format (rosbags' serializer, Zenoh's attachment
+  serializer); the disparity comes back with the exact stamps and frame_id, f and T of the camera
+  infos, and the texture's known shift; a truncated image, a 16UC1 image, a malformed attachment
+  and a left and right of different sizes are refused and counted, and feeding goes on;
 - faults: the router killed and restarted (the bridge reconnects), the daemon restarted under
   the running bridge, the bridge killed (the daemon serves on).
 
@@ -23,6 +28,7 @@ import argparse
 import ctypes
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -390,6 +396,140 @@ def flowing(remote, local, seconds, after_nanos):
     return collect(remote, local, seconds, fresh)
 
 
+SHIFT_PX = 8
+
+
+def feed_checks(procs, bin_, router_ep, remote, failures, checks):
+    """ROS 2 images in, disparity out: stamps, frame_id, f, T, values; bad inputs refused."""
+    store = remote.store
+    t = store.types
+    hashes = {n: store.hash_rihs01(n) for n in ("sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo")}
+    procs.start("feed", [bin_("scv-zenoh"), "feed", "--stream", "ros", "--namespace", "/stereo",
+                         "--disparity-topic", "disparity", "--node-name", "scv_disparity", "--no-plain",
+                         "--connect", router_ep, "--listen", "tcp/127.0.0.1:0", "--report-every", "0.5"])
+    if not procs.wait_log("feed", "publishing", 20):
+        failures.append(f"scv-zenoh feed did not start: {procs.log('feed')}")
+        return
+    got = []
+    sub = remote.session.declare_subscriber(
+        "0/stereo/disparity/stereo_msgs::msg::dds_::DisparityImage_/*",
+        lambda s: got.append(store.deserialize_cdr(s.payload.to_bytes(), "stereo_msgs/msg/DisparityImage")))
+    pubs = {}
+    for side in ("left", "right"):
+        for what, typename in (("image_rect", "sensor_msgs/msg/Image"), ("camera_info", "sensor_msgs/msg/CameraInfo")):
+            pkg, _, name = typename.split("/")
+            key = f"0/stereo/{side}/{what}/{pkg}::msg::dds_::{name}_/{hashes[typename]}"
+            pubs[side, what] = remote.session.declare_publisher(key)
+    seqs = {k: 0 for k in pubs}
+    gid = [zenoh.ext.UInt8(b) for b in range(16)]
+
+    def put(side, what, payload, attachment=None):
+        seqs[side, what] += 1
+        if attachment is None:
+            attachment = zenoh.ext.z_serialize((zenoh.ext.Int64(seqs[side, what]), zenoh.ext.Int64(time.time_ns()), gid))
+        pubs[side, what].put(payload, attachment=attachment)
+
+    Header, Time = t["std_msgs/msg/Header"], t["builtin_interfaces/msg/Time"]
+
+    def image(stamp, frame_id, pixels, encoding="rgb8"):
+        pixels = np.ascontiguousarray(pixels)
+        h, w = pixels.shape[:2]
+        msg = t["sensor_msgs/msg/Image"](header=Header(stamp=stamp, frame_id=frame_id), height=h, width=w,
+                                         encoding=encoding, is_bigendian=0, step=pixels.strides[0],
+                                         data=np.ascontiguousarray(pixels).reshape(-1).view(np.uint8))
+        return bytes(store.serialize_cdr(msg, "sensor_msgs/msg/Image"))
+
+    def camera_info(stamp, frame_id, tx):
+        cx, cy = WIDTH / 2 - 0.5, HEIGHT / 2 - 0.5
+        roi = t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+        msg = t["sensor_msgs/msg/CameraInfo"](
+            header=Header(stamp=stamp, frame_id=frame_id), height=HEIGHT, width=WIDTH, distortion_model="plumb_bob",
+            d=np.zeros(5), k=np.array([FOCAL_PX, 0, cx, 0, FOCAL_PX, cy, 0, 0, 1.0]), r=np.eye(3).ravel(),
+            p=np.array([FOCAL_PX, 0, cx, tx, 0, FOCAL_PX, cy, 0, 0, 0, 1, 0.0]), binning_x=0, binning_y=0, roi=roi)
+        return bytes(store.serialize_cdr(msg, "sensor_msgs/msg/CameraInfo"))
+
+    rng = np.random.default_rng(3)
+    texture = rng.integers(0, 256, size=(HEIGHT, WIDTH + SHIFT_PX, 3), dtype=np.uint8)
+    # Smooth it a little so that the network sees texture, not noise.
+    texture = ((texture.astype(np.uint16) + np.roll(texture, 1, 1) + np.roll(texture, 1, 0)) // 3).astype(np.uint8)
+    left_px, right_px = texture[:, :-SHIFT_PX], texture[:, SHIFT_PX:]
+    sent = []
+
+    def send_pair(stamp):
+        put("left", "camera_info", camera_info(stamp, "stereo_left", 0.0))
+        put("right", "camera_info", camera_info(stamp, "stereo_right", -FOCAL_PX * BASELINE_M))
+        put("left", "image_rect", image(stamp, "stereo_left", left_px))
+        put("right", "image_rect", image(stamp, "stereo_right", right_px))
+        sent.append((stamp.sec, stamp.nanosec))
+
+    # Wait until the feed's subscriptions are known to the router.
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        toks = remote.tokens()
+        if sum("/MS/" in k and "%stereo%" in k for k in toks) >= 4:
+            break
+        time.sleep(0.2)
+    checks["feed subscription tokens"] = sorted(k.split("/")[9] for k in toks if "/MS/" in k)
+    now = time.time_ns()
+    for i in range(6):
+        ns = now + i * 200_000_000
+        send_pair(Time(sec=ns // 10**9, nanosec=ns % 10**9))
+        time.sleep(0.2)
+    # A replayed stamp of long ago comes back exactly too.
+    send_pair(Time(sec=1000, nanosec=123456789))
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not any((m.header.stamp.sec, m.header.stamp.nanosec) == sent[-1] for m in got):
+        time.sleep(0.05)
+    stamps = [(m.header.stamp.sec, m.header.stamp.nanosec) for m in got]
+    checks["feed: pairs sent, disparities back"] = (len(sent), len(got))
+    if not got or any(s not in sent for s in stamps) or sent[-1] not in stamps:
+        failures.append(f"feed: disparity stamps {stamps} are not the stamps sent {sent}")
+    good = True
+    for m in got:
+        d = np.frombuffer(m.image.data.tobytes(), "<f4").reshape(m.image.height, m.image.width)
+        inner = d[16:-16, 24:-16]
+        med = float(np.median(inner))
+        good &= (m.header.frame_id == "stereo_left" and m.image.header.frame_id == "stereo_left"
+                 and (m.image.width, m.image.height) == (WIDTH, HEIGHT) and abs(m.f - FOCAL_PX) < 1e-3
+                 and abs(m.t - BASELINE_M) < 1e-6 and abs(med - SHIFT_PX) < 1.0)
+        checks["feed: median disparity px"] = med
+    if not good:
+        failures.append("feed: a disparity's frame_id, size, f, T or values are wrong "
+                        f"(median {checks.get('feed: median disparity px')}, f {got[-1].f if got else None}, "
+                        f"t {got[-1].t if got else None}, frame_id {got[-1].header.frame_id if got else None})")
+
+    # Bad inputs: refused, counted, and feeding goes on.
+    ok_image = image(Time(sec=5, nanosec=0), "stereo_left", left_px)
+    put("left", "image_rect", ok_image[: len(ok_image) // 2])
+    put("left", "image_rect", image(Time(sec=6, nanosec=0), "stereo_left", np.zeros((HEIGHT, WIDTH, 2), np.uint8),
+                                    encoding="16UC1"))
+    put("left", "image_rect", ok_image, attachment=zenoh.ZBytes(b"\x01\x02\x03"))
+    put("left", "image_rect", image(Time(sec=7, nanosec=0), "stereo_left", left_px[:, :160]))
+    put("right", "image_rect", image(Time(sec=7, nanosec=0), "stereo_right", right_px))
+    time.sleep(1.0)
+    n_before = len(got)
+    send_pair(Time(sec=2000, nanosec=1))
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and len(got) == n_before:
+        time.sleep(0.05)
+    if len(got) == n_before or (got[-1].header.stamp.sec, got[-1].header.stamp.nanosec) != (2000, 1):
+        failures.append("feed: no disparity for a good pair after the bad inputs")
+    time.sleep(1.2)
+    lines = [ln for ln in procs.log("feed").splitlines() if ln.startswith("feed: ")]
+    last = lines[-1] if lines else ""
+    checks["feed counters"] = last
+    counts = dict(re.findall(r"(malformed|bad encoding|bad attachment|mismatched) (\d+)", last))
+    if any(int(counts.get(k, 0)) < 1 for k in ("malformed", "bad encoding", "bad attachment", "mismatched")):
+        failures.append(f"feed: bad inputs not all counted: {last!r}")
+    for what in ("16UC1", "attachment", "differ", "claims 230400 elements"):
+        if what not in procs.log("feed"):
+            failures.append(f"feed: no log line naming {what!r}: {procs.log('feed')[-1500:]}")
+    if procs.procs["feed"].poll() is not None:
+        failures.append("feed: scv-zenoh feed exited")
+    sub.undeclare()
+    procs.stop("feed")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bin-dir", required=True, help="where scvd, scv and scv-zenoh are")
@@ -406,7 +546,7 @@ def main():
     router_ep = f"tcp/127.0.0.1:{port}"
     procs = Procs(args.work, env)
     failures, checks = [], {}
-    serve = [bin_("scvd"), "serve", "--stream", STREAM, "--calibration", f"{STREAM}={left},{right}", "--threads", "1"]
+    serve = [bin_("scvd"), "serve", "--stream", STREAM, "--stream", "ros", "--calibration", f"{STREAM}={left},{right}", "--threads", "1"]
     if args.model:
         serve += ["--model", args.model]
     try:
@@ -432,6 +572,7 @@ def main():
         check_ros(remote, local, failures, checks)
         check_plain(remote, local, failures, checks)
         checks["type hashes (rosbags)"] = remote.hashes
+        feed_checks(procs, bin_, router_ep, remote, failures, checks)
 
         # The router dies and comes back: the bridge (a peer) and this client reconnect.
         procs.stop("router", signal.SIGKILL)
