@@ -112,14 +112,14 @@ pub struct FeedState {
 impl FeedState {
     fn remember(&self, capture_time_nanos: u64, stamp: Time, frame_id: &str) {
         if let Ok(mut s) = self.stamps.lock() {
-            if s.len() == STAMPS_KEPT {
-                if let Some((_, _, mut old)) = s.pop_front() {
-                    // Reuse the string's buffer: no allocation per frame once warm.
-                    old.clear();
-                    old.push_str(frame_id);
-                    s.push_back((capture_time_nanos, stamp, old));
-                    return;
-                }
+            if s.len() == STAMPS_KEPT
+                && let Some((_, _, mut old)) = s.pop_front()
+            {
+                // Reuse the string's buffer: no allocation per frame once warm.
+                old.clear();
+                old.push_str(frame_id);
+                s.push_back((capture_time_nanos, stamp, old));
+                return;
             }
             s.push_back((capture_time_nanos, stamp, frame_id.to_string()));
         }
@@ -269,7 +269,7 @@ impl Feed {
 
 /// A refusal worth a log line: the first of each kind, then every 100th.
 fn log_refusal(count: u64, stream: &StreamName, what: &str) {
-    if count == 1 || count % 100 == 0 {
+    if count == 1 || count.is_multiple_of(100) {
         eprintln!("scv-zenoh: feed {stream}: refused ({count} so far): {what}");
     }
 }
@@ -336,14 +336,14 @@ impl Pairer {
 
     fn take(&mut self, side: Side, sample: Sample) {
         let c = &self.state.counters;
-        if let Some(att) = sample.attachment() {
-            if let Err(e) = Attachment::from_bytes(att) {
-                self.refuse(
-                    &c.bad_attachment,
-                    &format!("{} on {}", e, sample.key_expr()),
-                );
-                return;
-            }
+        if let Some(att) = sample.attachment()
+            && let Err(e) = Attachment::from_bytes(att)
+        {
+            self.refuse(
+                &c.bad_attachment,
+                &format!("{} on {}", e, sample.key_expr()),
+            );
+            return;
         }
         match side {
             Side::LeftInfo | Side::RightInfo => {

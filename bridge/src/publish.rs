@@ -430,10 +430,10 @@ impl StreamBridge {
     /// The stamp of an answer (the input's exact stamp for a fed stream, else its capture time
     /// on the system clock); sets `self.frame_id` to the input's or the configured one.
     fn stamp_for(&mut self, capture_time_nanos: u64) -> Time {
-        if let Some(feed) = &self.feed {
-            if let Some(stamp) = feed.input_of(capture_time_nanos, &mut self.frame_id) {
-                return stamp;
-            }
+        if let Some(feed) = &self.feed
+            && let Some(stamp) = feed.input_of(capture_time_nanos, &mut self.frame_id)
+        {
+            return stamp;
         }
         self.frame_id.clear();
         self.frame_id.push_str(&self.frame_id_default);
@@ -584,23 +584,22 @@ impl StreamBridge {
             if c.depth_sub.is_none() {
                 c.depth_sub = OutputSubscriber::open(node, &stream, ImageOutput::Depth).ok();
             }
-            if let Some(sub) = &c.depth_sub {
-                if let Some(s) = newest(&sub.subscriber) {
-                    if s.payload().len() >= pixels {
-                        let sh = s.user_header();
-                        let mut wr = CdrWriter::with_buffer(self.pool.get());
-                        msgs::write_image_f32(
-                            &mut wr,
-                            stamp_same_or(sh.capture_time_nanos, h.capture_time_nanos, stamp),
-                            &frame_id,
-                            sh.width,
-                            sh.height,
-                            &s.payload()[..sh.width as usize * sh.height as usize],
-                        );
-                        let payload = self.pool.bytes(wr.take());
-                        c.depth.put(payload, &self.counters);
-                    }
-                }
+            if let Some(sub) = &c.depth_sub
+                && let Some(s) = newest(&sub.subscriber)
+                && s.payload().len() >= pixels
+            {
+                let sh = s.user_header();
+                let mut wr = CdrWriter::with_buffer(self.pool.get());
+                msgs::write_image_f32(
+                    &mut wr,
+                    stamp_same_or(sh.capture_time_nanos, h.capture_time_nanos, stamp),
+                    &frame_id,
+                    sh.width,
+                    sh.height,
+                    &s.payload()[..sh.width as usize * sh.height as usize],
+                );
+                let payload = self.pool.bytes(wr.take());
+                c.depth.put(payload, &self.counters);
             }
         } else {
             c.depth_sub = None;
@@ -609,23 +608,23 @@ impl StreamBridge {
             if c.points_sub.is_none() {
                 c.points_sub = OutputSubscriber::open(node, &stream, ImageOutput::Points).ok();
             }
-            if let Some(sub) = &c.points_sub {
-                if let Some(s) = newest(&sub.subscriber) {
-                    let sh = s.user_header();
-                    let n = 4 * sh.width as usize * sh.height as usize;
-                    if s.payload().len() >= n {
-                        let mut wr = CdrWriter::with_buffer(self.pool.get());
-                        msgs::write_point_cloud_xyzrgb(
-                            &mut wr,
-                            stamp_same_or(sh.capture_time_nanos, h.capture_time_nanos, stamp),
-                            &frame_id,
-                            sh.width,
-                            sh.height,
-                            &s.payload()[..n],
-                        );
-                        let payload = self.pool.bytes(wr.take());
-                        c.points.put(payload, &self.counters);
-                    }
+            if let Some(sub) = &c.points_sub
+                && let Some(s) = newest(&sub.subscriber)
+            {
+                let sh = s.user_header();
+                let n = 4 * sh.width as usize * sh.height as usize;
+                if s.payload().len() >= n {
+                    let mut wr = CdrWriter::with_buffer(self.pool.get());
+                    msgs::write_point_cloud_xyzrgb(
+                        &mut wr,
+                        stamp_same_or(sh.capture_time_nanos, h.capture_time_nanos, stamp),
+                        &frame_id,
+                        sh.width,
+                        sh.height,
+                        &s.payload()[..n],
+                    );
+                    let payload = self.pool.bytes(wr.take());
+                    c.points.put(payload, &self.counters);
                 }
             }
         } else {
@@ -637,29 +636,29 @@ impl StreamBridge {
                     c.depth_mm_sub =
                         OutputSubscriber::open(node, &stream, ImageOutput::DepthMm).ok();
                 }
-                if let Some(sub) = &c.depth_mm_sub {
-                    if let Some(s) = newest(&sub.subscriber) {
-                        let sh = s.user_header();
-                        let n = sh.width as usize * sh.height as usize;
-                        if s.payload().len() >= n {
-                            let info = MapInfo {
-                                width: sh.width,
-                                height: sh.height,
-                                sequence: sh.sequence,
-                                stamp_nanos: stamp_same_or(
-                                    sh.capture_time_nanos,
-                                    h.capture_time_nanos,
-                                    stamp,
-                                )
-                                .nanos(),
-                                counts_per_unit: 1.0,
-                                ..*map_info
-                            };
-                            let mut buf = self.pool.get();
-                            compact::encode_u16_map(&mut buf, &info, &s.payload()[..n]);
-                            let payload = self.pool.bytes(buf);
-                            out.put(payload, &self.counters);
-                        }
+                if let Some(sub) = &c.depth_mm_sub
+                    && let Some(s) = newest(&sub.subscriber)
+                {
+                    let sh = s.user_header();
+                    let n = sh.width as usize * sh.height as usize;
+                    if s.payload().len() >= n {
+                        let info = MapInfo {
+                            width: sh.width,
+                            height: sh.height,
+                            sequence: sh.sequence,
+                            stamp_nanos: stamp_same_or(
+                                sh.capture_time_nanos,
+                                h.capture_time_nanos,
+                                stamp,
+                            )
+                            .nanos(),
+                            counts_per_unit: 1.0,
+                            ..*map_info
+                        };
+                        let mut buf = self.pool.get();
+                        compact::encode_u16_map(&mut buf, &info, &s.payload()[..n]);
+                        let payload = self.pool.bytes(buf);
+                        out.put(payload, &self.counters);
                     }
                 }
             } else {

@@ -572,6 +572,29 @@ def main():
         check_ros(remote, local, failures, checks)
         check_plain(remote, local, failures, checks)
         checks["type hashes (rosbags)"] = remote.hashes
+        # The Python example for non-ROS consumers (client/python/zenoh_subscribe.py).
+        saved = os.path.join(args.work, "example.npy")
+        ex = subprocess.Popen([sys.executable, os.path.join(ROOT, "client", "python", "zenoh_subscribe.py"),
+                               "--connect", router_ep, "--stream", STREAM, "--count", "2", "--save", saved],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        while ex.poll() is None:
+            local.poll()
+            time.sleep(0.01)
+        example_out = ex.stdout.read()
+        local.poll()
+        entry = None
+        if ex.returncode == 0:
+            with open(saved.replace(".npy", ".json")) as f:
+                head = json.load(f)
+            entry = local.by_sequence("disparity", head["sequence"])
+        if entry is None:
+            failures.append(f"zenoh_subscribe.py failed or its map matched no answer: {example_out[-600:]}")
+        else:
+            h, data = entry
+            err = float(np.max(np.abs(np.load(saved) - data[: h["width"] * h["height"]].reshape(h["height"], h["width"]))))
+            checks["zenoh_subscribe.py worst error px"] = err
+            if err > 0.5 / 256 + 1e-6:
+                failures.append(f"zenoh_subscribe.py's map differs from the daemon's by {err} px")
         feed_checks(procs, bin_, router_ep, remote, failures, checks)
 
         # The router dies and comes back: the bridge (a peer) and this client reconnect.
