@@ -106,6 +106,12 @@ enum DurabilityArg {
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
+enum ColorEncoding {
+    Rgb8,
+    Bgr8,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
 enum PlainEncoding {
     /// 16-bit fixed point, up to 256 counts a pixel.
     U16,
@@ -139,6 +145,13 @@ struct OutArgs {
     /// sensor_msgs/CameraInfo of the rectified left camera (calibrated streams).
     #[arg(long, default_value = "{stream}/left/camera_info")]
     camera_info_topic: String,
+    /// sensor_msgs/Image topic of the rectified left image (calibrated streams).
+    #[arg(long, default_value = "{stream}/left/image_rect_color")]
+    left_image_topic: String,
+    /// Encoding of 3-byte rectified left images, the camera's channel order (1-byte images
+    /// are mono8).
+    #[arg(long, value_enum, default_value = "rgb8")]
+    color_encoding: ColorEncoding,
     /// header.frame_id of every message.
     #[arg(long, default_value = "{stream}_left_optical_frame")]
     frame_id: String,
@@ -211,6 +224,11 @@ fn publish_options(
             depth: out.depth_topic.clone(),
             points: out.points_topic.clone(),
             camera_info: out.camera_info_topic.clone(),
+            left_image: out.left_image_topic.clone(),
+        },
+        color_encoding: match out.color_encoding {
+            ColorEncoding::Rgb8 => "rgb8",
+            ColorEncoding::Bgr8 => "bgr8",
         },
         frame_id: out.frame_id.clone(),
         qos: qos(out),

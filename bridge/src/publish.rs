@@ -40,6 +40,8 @@ pub struct TopicTemplates {
     pub points: String,
     /// `sensor_msgs/CameraInfo` of the rectified left camera (calibrated streams).
     pub camera_info: String,
+    /// `sensor_msgs/Image`, the rectified left image (calibrated streams).
+    pub left_image: String,
 }
 
 impl Default for TopicTemplates {
@@ -49,6 +51,7 @@ impl Default for TopicTemplates {
             depth: "{stream}/depth/image_rect".into(),
             points: "{stream}/points2".into(),
             camera_info: "{stream}/left/camera_info".into(),
+            left_image: "{stream}/left/image_rect_color".into(),
         }
     }
 }
@@ -74,6 +77,9 @@ pub struct PublishOptions {
     pub plain_prefix: Option<String>,
     /// The plain disparity's encoding.
     pub plain_encoding: Encoding,
+    /// The encoding of 3-byte rectified left images (`rgb8` or `bgr8`: the camera's order,
+    /// which the answers do not carry); 1-byte images are `mono8`.
+    pub color_encoding: &'static str,
     /// Streams fed from ROS 2 topics by this process ([`crate::feed`]): their answers carry
     /// the inputs' stamps and frame ids.
     pub feeds: Vec<(StreamName, Arc<FeedState>)>,
@@ -325,10 +331,12 @@ struct CalibratedOutputs {
     depth: Output,
     points: Output,
     camera_info: Output,
+    left_image: Output,
     depth_mm_plain: Option<Output>,
     depth_sub: Option<OutputSubscriber<f32>>,
     points_sub: Option<OutputSubscriber<f32>>,
     depth_mm_sub: Option<OutputSubscriber<u16>>,
+    left_sub: Option<OutputSubscriber<u8>>,
 }
 
 /// The state of one stream's thread.
@@ -394,19 +402,25 @@ impl StreamBridge {
     fn declare_calibrated(&mut self) -> Result<(), BridgeError> {
         let shared = self.shared.clone();
         let o = &shared.options;
-        let (depth, points, camera_info) = if o.ros {
+        let (depth, points, camera_info, left_image) = if o.ros {
             let t = |tpl: &str| o.node.resolve_topic(&template(tpl, &self.stream));
             (
                 Output::ros(&shared, &t(&o.topics.depth)?, &msgs::IMAGE)?,
                 Output::ros(&shared, &t(&o.topics.points)?, &msgs::POINT_CLOUD2)?,
                 Output::ros(&shared, &t(&o.topics.camera_info)?, &msgs::CAMERA_INFO)?,
+                Output::ros(&shared, &t(&o.topics.left_image)?, &msgs::IMAGE)?,
             )
         } else {
             // Without ROS topics only the plain depth is carried; these never match.
             let never = |name: &str| {
                 Output::plain(&shared, format!("@scv_zenoh_unused/{}/{name}", self.stream))
             };
-            (never("depth")?, never("points")?, never("camera_info")?)
+            (
+                never("depth")?,
+                never("points")?,
+                never("camera_info")?,
+                never("left")?,
+            )
         };
         let depth_mm_plain = match &o.plain_prefix {
             Some(p) => Some(Output::plain(
@@ -419,10 +433,12 @@ impl StreamBridge {
             depth,
             points,
             camera_info,
+            left_image,
             depth_mm_plain,
             depth_sub: None,
             points_sub: None,
             depth_mm_sub: None,
+            left_sub: None,
         });
         Ok(())
     }
@@ -630,6 +646,41 @@ impl StreamBridge {
         } else {
             c.points_sub = None;
         }
+        if c.left_image.matched() {
+            if c.left_sub.is_none() {
+                c.left_sub = OutputSubscriber::open(node, &stream, ImageOutput::RectifiedLeft).ok();
+            }
+            if let Some(sub) = &c.left_sub
+                && let Some(s) = newest(&sub.subscriber)
+            {
+                let sh = s.user_header();
+                let n = sh.width as usize * sh.height as usize;
+                let len = s.payload().len();
+                // The sample holds the image in the frame's format: 1 or 3 bytes a pixel.
+                let (encoding, bpp) = if len >= 3 * n {
+                    (self.shared.options.color_encoding, 3)
+                } else {
+                    ("mono8", 1)
+                };
+                if n > 0 && len >= bpp * n {
+                    let mut wr = CdrWriter::with_buffer(self.pool.get());
+                    msgs::write_image_u8(
+                        &mut wr,
+                        stamp_same_or(sh.capture_time_nanos, h.capture_time_nanos, stamp),
+                        &frame_id,
+                        sh.width,
+                        sh.height,
+                        encoding,
+                        sh.width * bpp as u32,
+                        &s.payload()[..bpp * n],
+                    );
+                    let payload = self.pool.bytes(wr.take());
+                    c.left_image.put(payload, &self.counters);
+                }
+            }
+        } else {
+            c.left_sub = None;
+        }
         if let Some(out) = c.depth_mm_plain.as_mut() {
             if out.matched() {
                 if c.depth_mm_sub.is_none() {
@@ -767,6 +818,7 @@ fn run_stream(shared: Arc<Shared>, stream: StreamName, counters: Arc<StreamCount
             c.depth_sub = None;
             c.points_sub = None;
             c.depth_mm_sub = None;
+            c.left_sub = None;
         }
     }
 }

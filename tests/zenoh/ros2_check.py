@@ -8,9 +8,9 @@ calibration for stream "rig", a synthetic camera (`scv stream`), and `scv-zenoh 
 connected to the router; this process joins as a Zenoh *client* of the router (so everything it
 receives went through the router) and as a local iceoryx2 subscriber of the daemon. Then:
 
-- the liveliness tokens of the node and its four publishers, parsed field by field;
-- stereo_msgs/DisparityImage, sensor_msgs/Image (32FC1 depth), sensor_msgs/PointCloud2 and
-  sensor_msgs/CameraInfo decoded by rosbags, each field against the daemon's answer of the same
+- the liveliness tokens of the node and its five publishers, parsed field by field;
+- stereo_msgs/DisparityImage, sensor_msgs/Image (32FC1 depth and the rgb8 rectified left image),
+  sensor_msgs/PointCloud2 and sensor_msgs/CameraInfo decoded by rosbags, each field against the daemon's answer of the same
   capture time; the rmw_zenoh attachment (sequence number, source timestamp, GID);
 - the plain keys scv/rig/disparity (16-bit, 1/256 px) and scv/rig/depth_mm against the daemon's;
 - the other direction (`scv-zenoh feed`): this process publishes a rectified stereo pair and its
@@ -53,6 +53,7 @@ TYPES = {
     "depth": ("/rig/depth/image_rect", "sensor_msgs/msg/Image"),
     "points": ("/rig/points2", "sensor_msgs/msg/PointCloud2"),
     "camera_info": ("/rig/left/camera_info", "sensor_msgs/msg/CameraInfo"),
+    "left_image": ("/rig/left/image_rect_color", "sensor_msgs/msg/Image"),
 }
 FRAME_ID = "rig_left_optical_frame"
 
@@ -135,12 +136,12 @@ class Local:
         self.node = scv.create_node("py-zenoh-check", domain)
         self.subs = {}
         self.open()
-        self.answers = {"disparity": {}, "depth": {}, "points": {}}
+        self.answers = {"disparity": {}, "depth": {}, "points": {}, "rectified_left": {}}
 
     def open(self):
         self.subs = {}
         for output, element in (("disparity", ctypes.c_float), ("depth", ctypes.c_float),
-                                ("points", ctypes.c_float)):
+                                ("points", ctypes.c_float), ("rectified_left", ctypes.c_uint8)):
             name = iox2.ServiceName.new(f"scv/{STREAM}/{output}")
             service = scv.open_with_retry(
                 lambda: self.node.service_builder(name).publish_subscribe(iox2.Slice[element])
@@ -294,7 +295,7 @@ def check_ros(remote, local, failures, checks):
             stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
             if msg.header.frame_id != FRAME_ID:
                 failures.append(f"{kind}: frame_id {msg.header.frame_id!r}")
-            source = "points" if kind == "points" else "depth" if kind == "depth" else "disparity"
+            source = {"points": "points", "depth": "depth", "left_image": "rectified_left"}.get(kind, "disparity")
             entry = local.by_stamp(source, stamp)
             if entry is None:
                 continue
@@ -320,6 +321,9 @@ def check_ros(remote, local, failures, checks):
                       and msg.width == w and msg.height == ht and msg.point_step == 16 and msg.row_step == 16 * w
                       and not msg.is_bigendian and not msg.is_dense
                       and nan_equal(np.frombuffer(msg.data.tobytes(), "<f4"), data[: 4 * w * ht]))
+            elif kind == "left_image":
+                ok = (msg.encoding == "rgb8" and msg.width == w and msg.height == ht and msg.step == 3 * w
+                      and np.array_equal(msg.data, data[: 3 * w * ht]))
             else:
                 k = [h["fx_px"], 0, h["cx_px"], 0, h["fy_px"], h["cy_px"], 0, 0, 1]
                 p = [h["fx_px"], 0, h["cx_px"], 0, 0, h["fy_px"], h["cy_px"], 0, 0, 0, 1, 0]
@@ -419,7 +423,9 @@ def feed_checks(procs, bin_, router_ep, remote, failures, checks):
         for what, typename in (("image_rect", "sensor_msgs/msg/Image"), ("camera_info", "sensor_msgs/msg/CameraInfo")):
             pkg, _, name = typename.split("/")
             key = f"0/stereo/{side}/{what}/{pkg}::msg::dds_::{name}_/{hashes[typename]}"
-            pubs[side, what] = remote.session.declare_publisher(key)
+            # Blocking congestion control: this test's inputs must all arrive (a camera driver
+            # would rather drop, as the bridge does).
+            pubs[side, what] = remote.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
     seqs = {k: 0 for k in pubs}
     gid = [zenoh.ext.UInt8(b) for b in range(16)]
 
