@@ -18,8 +18,9 @@ receives went through the router) and as a local iceoryx2 subscriber of the daem
   serializer); the disparity comes back with the exact stamps and frame_id, f and T of the camera
   infos, and the texture's known shift; a truncated image, a 16UC1 image, a malformed attachment
   and a left and right of different sizes are refused and counted, and feeding goes on;
-- faults: the router killed and restarted (the bridge reconnects), the daemon restarted under
-  the running bridge, the bridge killed (the daemon serves on).
+- faults: the router killed and restarted (the bridge reconnects), the remote subscriber gone
+  and a new one come, the daemon restarted under the running bridge, the bridge killed (the
+  daemon serves on).
 
 Usage: ros2_check.py --bin-dir DIR --work DIR. Prints one JSON summary line; exits 1 on failure.
 """
@@ -613,6 +614,18 @@ def main():
         checks["router restart: disparity again after s"] = round(time.monotonic() - t0, 2) if back else None
         if not back:
             failures.append("after the router restarted no disparity arrived within 30 s")
+
+        # The remote subscriber goes away and a new one comes: the bridge stops putting when nobody
+        # matches and starts again for the newcomer.
+        remote.session.close()
+        time.sleep(1.5)
+        old_hashes = remote.hashes
+        remote = Remote(router_ep)
+        t0, rejoined = time.monotonic(), time.time_ns()
+        back = flowing(remote, local, 30, rejoined)
+        checks["remote peer restart: disparity again after s"] = round(time.monotonic() - t0, 2) if back else None
+        if not back or remote.hashes != old_hashes:
+            failures.append("after the remote subscriber came back no disparity arrived within 30 s")
 
         # The daemon restarts under the running bridge.
         procs.stop("scvd")
