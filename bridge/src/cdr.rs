@@ -101,10 +101,7 @@ impl CdrWriter {
     /// `uint8[]` of `f32` values, little-endian, as ROS images and point clouds carry them.
     pub fn f32_bytes_sequence(&mut self, values: &[f32]) {
         self.u32((values.len() * 4) as u32);
-        self.buf.reserve(values.len() * 4);
-        for v in values {
-            self.buf.extend_from_slice(&v.to_le_bytes());
-        }
+        extend_f32_le(&mut self.buf, values);
     }
 
     /// The message written so far.
@@ -122,6 +119,16 @@ impl CdrWriter {
         if buf.capacity() > self.buf.capacity() {
             self.buf = buf;
         }
+    }
+}
+
+/// Appends `values` little-endian (sized once, then filled in place: the compiler turns this
+/// into a plain copy on little-endian hosts).
+pub fn extend_f32_le(buf: &mut Vec<u8>, values: &[f32]) {
+    let start = buf.len();
+    buf.resize(start + values.len() * 4, 0);
+    for (dst, v) in buf[start..].chunks_exact_mut(4).zip(values) {
+        dst.copy_from_slice(&v.to_le_bytes());
     }
 }
 

@@ -104,25 +104,27 @@ fn header(out: &mut Vec<u8>, info: &MapInfo, encoding: Encoding) {
 /// Writes `map` (`width * height` values) into `out` in `encoding`.
 pub fn encode_f32_map(out: &mut Vec<u8>, info: &MapInfo, map: &[f32], encoding: Encoding) {
     header(out, info, encoding);
-    out.reserve(map.len() * encoding.bytes());
     match encoding {
         Encoding::U16 => {
             let c = info.counts_per_unit;
-            out.extend(map.iter().flat_map(|&d| {
+            out.resize(HEADER_BYTES + map.len() * 2, 0);
+            for (dst, &d) in out[HEADER_BYTES..].chunks_exact_mut(2).zip(map) {
                 // NaN and negatives become 0; `as` saturates above 65535.
                 let v = (d * c).round().max(0.0) as u16;
-                v.to_le_bytes()
-            }));
+                dst.copy_from_slice(&v.to_le_bytes());
+            }
         }
-        Encoding::F32 => out.extend(map.iter().flat_map(|d| d.to_le_bytes())),
+        Encoding::F32 => crate::cdr::extend_f32_le(out, map),
     }
 }
 
 /// Writes a map already in 16-bit fixed point (depth in millimetres: 1 count a unit).
 pub fn encode_u16_map(out: &mut Vec<u8>, info: &MapInfo, map: &[u16]) {
     header(out, info, Encoding::U16);
-    out.reserve(map.len() * 2);
-    out.extend(map.iter().flat_map(|v| v.to_le_bytes()));
+    out.resize(HEADER_BYTES + map.len() * 2, 0);
+    for (dst, v) in out[HEADER_BYTES..].chunks_exact_mut(2).zip(map) {
+        dst.copy_from_slice(&v.to_le_bytes());
+    }
 }
 
 /// A message that is not this encoding.
