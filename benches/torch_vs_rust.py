@@ -89,7 +89,7 @@ def rust_time(scvd, model_path, lp, rp, threads, reps, iters, warm_iters, extra=
     cmd = [str(scvd), "infer", "--left", str(lp), "--right", str(rp), "--model", str(model_path),
            "--threads", str(threads), "--repeat", str(reps + 1), *extra]
     if iters is not None:
-        cmd += ["--iters", str(iters)]
+        cmd += ["--cold-iters", str(iters)]
     if warm_iters:
         cmd += ["--warm-iters", str(warm_iters)]
     res = subprocess.run(cmd, capture_output=True, text=True, check=True)

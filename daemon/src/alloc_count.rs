@@ -1,4 +1,4 @@
-//! A counting global allocator: counts heap allocations of at least
+//! A counting global allocator (installed by the `scvd` binary): counts heap allocations of at least
 //! [`LARGE_ALLOCATION_BYTES`] made inside transport sections (receive,
 //! validate, loan, publish) of the daemon's stream threads. The count is
 //! published in every `StreamStatus`, so an end-to-end test can show that no
@@ -14,8 +14,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use scv_client::protocol::LARGE_ALLOCATION_BYTES;
 
-/// The system allocator plus a counter.
-struct Counting;
+/// The system allocator plus a counter of large allocations in transport sections. The binary
+/// installs it as its `#[global_allocator]`; in a program that does not, nothing is counted.
+pub struct CountingAllocator;
 
 static LARGE_IN_TRANSPORT: AtomicU64 = AtomicU64::new(0);
 
@@ -32,7 +33,7 @@ fn note(size: usize) {
 // SAFETY: every call is forwarded unchanged to the system allocator; the
 // counter only reads a const-initialised thread-local (no allocation) and
 // bumps an atomic.
-unsafe impl GlobalAlloc for Counting {
+unsafe impl GlobalAlloc for CountingAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         note(layout.size());
         // SAFETY: same contract as our caller's.
@@ -56,9 +57,6 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
 
 /// Large allocations counted so far in transport sections.
 pub fn large_transport_allocations() -> u64 {

@@ -16,7 +16,8 @@ use scv_client::protocol::{AnswerStatus, PixelFormat, ResetReason, StartKind, St
 use scv_client::session::{FrameReport, FrameSource, SessionOptions, run_session};
 use scv_client::synthetic::SyntheticScene;
 
-use crate::serve::{Daemon, DaemonArgs, parse_size};
+use crate::args::parse_size;
+use crate::serve::{Daemon, DaemonArgs};
 
 /// Arguments of `scvd demo`.
 #[derive(Debug, clap::Args)]

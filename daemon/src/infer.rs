@@ -2,12 +2,11 @@
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context as _, bail, ensure};
 use scv_kernels::{
-    Capture, Engine, EngineOptions, ImageRef, InferReport, InferRequest, Isa, Model, PixelFormat,
+    Capture, Engine, EngineOptions, ImageRef, InferReport, InferRequest, Isa, PixelFormat,
     WarmStart,
 };
 
@@ -27,16 +26,8 @@ pub struct InferArgs {
     /// convention; 0 = invalid) or `.npy` (f32, `[H, W]`).
     #[arg(long, short, value_name = "FILE")]
     pub output: Option<PathBuf>,
-    /// Model weights: a .safetensors path, or the name of a shipped model (`fast`, `accurate`);
-    /// default: `$SCV_MODEL`, else `fast`.
-    #[arg(long, value_name = "PATH|NAME")]
-    pub model: Option<PathBuf>,
-    /// GRU iterations (default: the model's `iters`).
-    #[arg(long)]
-    pub iters: Option<usize>,
-    /// Kernel threads (0: one per core).
-    #[arg(long, default_value_t = 0)]
-    pub threads: usize,
+    #[command(flatten)]
+    pub network: crate::args::NetworkArgs,
     /// Instruction set: scalar | avx2 | avx512 (default: `$SCV_ISA`, else the best available).
     #[arg(long)]
     pub isa: Option<Isa>,
@@ -44,12 +35,6 @@ pub struct InferArgs {
     /// results differ by rounding only).
     #[arg(long)]
     pub direct_convolutions: bool,
-    /// Run the network on the pair resized by this factor (1 to 4 in steps of 0.25), or at the
-    /// scale the model ships with (`model`). Above 1: finer sub-pixel disparity on real images,
-    /// for about the factor squared in compute and a search range of `max_disparity_px / factor`
-    /// input pixels (docs/accuracy.md).
-    #[arg(long, value_name = "model|FACTOR", default_value = "model", value_parser = crate::serve::parse_input_scale)]
-    pub input_scale: crate::serve::InputScaleArg,
     /// Run the pair N times and print the median per-frame compute time.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub repeat: u32,
@@ -81,7 +66,7 @@ pub struct InferArgs {
     #[arg(long, value_name = "FILE")]
     pub confidence: Option<PathBuf>,
     /// Mark --depth and --points invalid where the confidence is below this (0..=1; 0: off).
-    #[arg(long, value_name = "0..1", default_value_t = 0.0, value_parser = crate::serve::parse_min_confidence)]
+    #[arg(long, value_name = "0..1", default_value_t = 0.0, value_parser = crate::args::parse_min_confidence)]
     pub min_confidence: f32,
     #[command(flatten)]
     pub rerun: crate::telemetry::RerunArgs,
@@ -325,33 +310,17 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             right.rgb = ro;
         }
     }
-    let model_path = crate::serve::model_path(args.model.as_deref());
-    let model = Arc::new(Model::load(&model_path).with_context(|| {
-        format!(
-            "cannot load the model {} (give one with --model or $SCV_MODEL)",
-            model_path.display()
-        )
-    })?);
-    let iters = args.iters.unwrap_or(model.config().iters);
-    ensure!(
-        (1..=scv_kernels::MAX_ITERS).contains(&iters),
-        "--iters {iters} is out of range 1..={}",
-        scv_kernels::MAX_ITERS
-    );
-    ensure!(
-        args.warm_iters <= scv_kernels::MAX_ITERS,
-        "--warm-iters {} is out of range 0..={}",
-        args.warm_iters,
-        scv_kernels::MAX_ITERS
-    );
+    let network = args.network.load()?;
+    let (model, model_path, iters) = (network.model, network.model_path, network.cold_iters);
+    crate::args::check_iters("--warm-iters", args.warm_iters, 0)?;
     let mut engine = Engine::new(
         model.clone(),
         EngineOptions {
-            threads: args.threads,
+            threads: args.network.threads,
             isa: args.isa,
             thread_name: "scv-kernel-infer".to_owned(),
             direct_convolutions: args.direct_convolutions,
-            input_scale: args.input_scale.resolve(&model),
+            input_scale: network.input_scale,
         },
     )
     .context("cannot start the inference engine")?;

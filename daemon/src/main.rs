@@ -1,23 +1,16 @@
 //! `scvd`: the scv-stereo daemon and its offline commands.
 //!
-//! Subcommands live in their own modules: `infer` (offline pair -> disparity),
-//! `serve` (the shared-memory service), `demo` (daemon plus a synthetic
-//! camera), and `telemetry` (Rerun logging shared by all three).
-
-mod alloc_count;
-mod calibration;
-mod demo;
-mod infer;
-mod outputs;
-mod rectify;
-mod serve;
-mod stream;
-mod telemetry;
-mod warm;
+//! Parses the command line and dispatches to the library's commands (`scv_daemon::infer`,
+//! `rectify`, `serve`, `demo`); installs the counting allocator the daemon's allocation
+//! accounting reads ([`scv_daemon::alloc_count`]).
 
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use scv_daemon::{alloc_count, demo, infer, rectify, serve};
+
+#[global_allocator]
+static GLOBAL: alloc_count::CountingAllocator = alloc_count::CountingAllocator;
 
 /// Low-latency SCV-Stereo depth service over iceoryx2 shared memory.
 #[derive(Debug, Parser)]

@@ -386,7 +386,7 @@ def main():
     # Reprojection: scvd infer on the raw pair 0 with the calibration writes disparity, depth
     # and points; OpenCV's reprojectImageTo3D with the file's Q is the oracle.
     scvd(args.scvd, "infer", *flags["yaml"], "--raw", "--left", w("raw_l0.png"), "--right", w("raw_r0.png"),
-         "-o", w("disp.npy"), "--depth", w("depth.npy"), "--points", w("points.npy"), "--iters", "2",
+         "-o", w("disp.npy"), "--depth", w("depth.npy"), "--points", w("points.npy"), "--cold-iters", "2",
          "--confidence", w("conf.npy"))
     disp = np.load(w("disp.npy"))
     depth = np.load(w("depth.npy"))

@@ -1,6 +1,6 @@
 //! Frames/s of the engine on a synthetic moving stereo sequence with Rerun
 //! off, saving to a file, and serving with no viewer connected — the same
-//! `Telemetry` code as `scvd` (the daemon's module, compiled in here), images
+//! `Telemetry` code as `scvd` (the daemon library's `telemetry`), images
 //! every frame and internals every `--internals-every` frames.
 //!
 //! `--rate FPS` paces the frames like a camera (a fixed schedule, below the
@@ -14,16 +14,6 @@
 //! relative to the baseline's in the same round (with the spread of those ratios).
 //!
 //! `cargo run --release -p scv-bench --bin rerun_overhead -- --size 640x480 --frames 40`
-
-#[path = "../../../daemon/src/telemetry/mod.rs"]
-#[cfg_attr(
-    not(test),
-    expect(
-        dead_code,
-        reason = "the daemon's telemetry module; the bench uses part of it"
-    )
-)]
-mod telemetry;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -39,7 +29,9 @@ use scv_kernels::{
     WarmStart,
 };
 
-use telemetry::{Calibration, Compression, CpuLimit, FrameView, RerunArgs, RerunMode, Telemetry};
+use scv_daemon::telemetry::{
+    self, Calibration, Compression, CpuLimit, FrameView, RerunArgs, RerunMode, Telemetry,
+};
 
 #[derive(Debug, Parser)]
 struct Args {
