@@ -43,28 +43,30 @@ impl CdrWriter {
         self.buf.push(v);
     }
 
+    /// A primitive of `N` bytes, aligned to its size (CDR's rule), little-endian.
+    fn primitive<const N: usize>(&mut self, le_bytes: [u8; N]) {
+        self.align(N);
+        self.buf.extend_from_slice(&le_bytes);
+    }
+
     /// `int32`.
     pub fn i32(&mut self, v: i32) {
-        self.align(4);
-        self.buf.extend_from_slice(&v.to_le_bytes());
+        self.primitive(v.to_le_bytes());
     }
 
     /// `uint32`.
     pub fn u32(&mut self, v: u32) {
-        self.align(4);
-        self.buf.extend_from_slice(&v.to_le_bytes());
+        self.primitive(v.to_le_bytes());
     }
 
     /// `float32`.
     pub fn f32(&mut self, v: f32) {
-        self.align(4);
-        self.buf.extend_from_slice(&v.to_le_bytes());
+        self.primitive(v.to_le_bytes());
     }
 
     /// `float64`.
     pub fn f64(&mut self, v: f64) {
-        self.align(8);
-        self.buf.extend_from_slice(&v.to_le_bytes());
+        self.primitive(v.to_le_bytes());
     }
 
     /// `string`: length with the NUL, the UTF-8 bytes, the NUL.
@@ -217,24 +219,26 @@ impl<'a> CdrReader<'a> {
         Ok(self.take(field, 1, 1)?[0])
     }
 
+    /// A primitive of `N` bytes, aligned to its size, as little-endian bytes.
+    fn primitive<const N: usize>(&mut self, field: &'static str) -> Result<[u8; N], CdrError> {
+        let mut bytes = [0u8; N];
+        bytes.copy_from_slice(self.take(field, N, N)?);
+        Ok(bytes)
+    }
+
     /// `int32`.
     pub fn i32(&mut self, field: &'static str) -> Result<i32, CdrError> {
-        let b = self.take(field, 4, 4)?;
-        Ok(i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        self.primitive(field).map(i32::from_le_bytes)
     }
 
     /// `uint32`.
     pub fn u32(&mut self, field: &'static str) -> Result<u32, CdrError> {
-        let b = self.take(field, 4, 4)?;
-        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        self.primitive(field).map(u32::from_le_bytes)
     }
 
     /// `float64`.
     pub fn f64(&mut self, field: &'static str) -> Result<f64, CdrError> {
-        let b = self.take(field, 8, 8)?;
-        let mut a = [0u8; 8];
-        a.copy_from_slice(b);
-        Ok(f64::from_le_bytes(a))
+        self.primitive(field).map(f64::from_le_bytes)
     }
 
     /// `string`, borrowed from the message.

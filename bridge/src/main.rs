@@ -285,30 +285,19 @@ fn serve_until_stopped(
 
 fn publish(args: PublishArgs) -> anyhow::Result<()> {
     let out = &args.out;
-    let node = NodeName::new(
-        ros_domain_id(out.ros_domain_id)?,
-        &out.namespace,
-        &out.node_name,
-    )?;
+    let node = node_name(out)?;
     let options = publish_options(out, node, args.stream, Vec::new());
     let stop = Arc::new(AtomicBool::new(false));
     let session = open_session(out)?;
     let mut bridge = Bridge::start(session.clone(), options, stop.clone())?;
     serve_until_stopped(&mut bridge, None, out.report_every)?;
-    stop.store(true, Ordering::Relaxed);
-    bridge.join();
-    let _ = zenoh::Wait::wait(session.close());
-    eprintln!("scv-zenoh: stopped");
+    shut_down(&stop, bridge, None, &session);
     Ok(())
 }
 
 fn feed(args: FeedArgs) -> anyhow::Result<()> {
     let out = &args.out;
-    let node = NodeName::new(
-        ros_domain_id(out.ros_domain_id)?,
-        &out.namespace,
-        &out.node_name,
-    )?;
+    let node = node_name(out)?;
     anyhow::ensure!(
         args.stamp_tolerance_ms.is_finite() && args.stamp_tolerance_ms >= 0.0,
         "--stamp-tolerance-ms {} is not a duration",
@@ -341,12 +330,29 @@ fn feed(args: FeedArgs) -> anyhow::Result<()> {
     );
     let mut bridge = Bridge::start(session.clone(), options, stop.clone())?;
     serve_until_stopped(&mut bridge, Some(&feed), out.report_every)?;
+    shut_down(&stop, bridge, Some(feed), &session);
+    Ok(())
+}
+
+/// The ROS node the bridge is, from the output flags.
+fn node_name(out: &OutArgs) -> anyhow::Result<NodeName> {
+    Ok(NodeName::new(
+        ros_domain_id(out.ros_domain_id)?,
+        &out.namespace,
+        &out.node_name,
+    )?)
+}
+
+/// Stops every thread, joins them and closes the Zenoh session (its liveliness tokens go with
+/// it, so remote graphs see the node leave).
+fn shut_down(stop: &AtomicBool, bridge: Bridge, feed: Option<Feed>, session: &zenoh::Session) {
     stop.store(true, Ordering::Relaxed);
     bridge.join();
-    feed.join();
+    if let Some(feed) = feed {
+        feed.join();
+    }
     let _ = zenoh::Wait::wait(session.close());
     eprintln!("scv-zenoh: stopped");
-    Ok(())
 }
 
 fn main() -> std::process::ExitCode {

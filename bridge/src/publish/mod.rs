@@ -9,12 +9,10 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::ipc as iox;
-use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use scv_client::clock::monotonic_nanos;
-use scv_client::ipc::{self, Open, StreamSubscriber};
-use scv_client::protocol::{AnswerStatus, DisparityHeader, ImageOutput, StreamName};
+use scv_client::ipc::{self, StreamSubscriber};
+use scv_client::protocol::{AnswerStatus, DisparityHeader, StreamName};
 use thiserror::Error;
 use zenoh::Wait;
 use zenoh::bytes::ZBytes;
@@ -25,8 +23,12 @@ use zenoh::qos::CongestionControl;
 use crate::cdr::CdrWriter;
 use crate::compact::{self, Encoding, MapInfo};
 use crate::feed::FeedState;
-use crate::msgs::{self, CameraInfo, DisparityInfo, Roi, Time, TypeDef};
+use crate::msgs::{self, DisparityInfo, Roi, Time, TypeDef};
 use crate::rmw::{self, Attachment, Endpoint, EndpointKind, NodeName, Qos};
+
+mod outputs;
+
+use outputs::{Answer, CalibratedOutputs};
 
 /// The ROS 2 topics of a stream, as templates where `{stream}` is the stream's name; relative
 /// names resolve against the node's namespace.
@@ -297,48 +299,6 @@ fn stamp_same_or(capture: u64, answer_capture: u64, answer_stamp: Time) -> Time 
     }
 }
 
-/// An iceoryx2 subscriber of one image output, made when a remote subscriber first wants it.
-struct OutputSubscriber<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> {
-    subscriber: Subscriber<iox::Service, [T], DisparityHeader>,
-    _service: PortFactory<iox::Service, [T], DisparityHeader>,
-}
-
-impl<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> OutputSubscriber<T> {
-    fn open(
-        node: &iceoryx2::node::Node<iox::Service>,
-        stream: &StreamName,
-        output: ImageOutput,
-    ) -> Result<Self, ipc::IpcError> {
-        let service = ipc::output_service::<iox::Service, T>(node, stream, output, Open::Existing)?;
-        let subscriber =
-            service
-                .subscriber_builder()
-                .create()
-                .map_err(|e| ipc::IpcError::Port {
-                    port: "subscriber",
-                    service: stream.output_service(output),
-                    details: format!("{e:?}"),
-                })?;
-        Ok(Self {
-            subscriber,
-            _service: service,
-        })
-    }
-}
-
-/// The ROS 2 publishers of a calibrated stream, declared on its first calibrated answer.
-struct CalibratedOutputs {
-    depth: Output,
-    points: Output,
-    camera_info: Output,
-    left_image: Output,
-    depth_mm_plain: Option<Output>,
-    depth_sub: Option<OutputSubscriber<f32>>,
-    points_sub: Option<OutputSubscriber<f32>>,
-    depth_mm_sub: Option<OutputSubscriber<u16>>,
-    left_sub: Option<OutputSubscriber<u8>>,
-}
-
 /// The state of one stream's thread.
 struct StreamBridge {
     shared: Arc<Shared>,
@@ -429,17 +389,13 @@ impl StreamBridge {
             )?),
             None => None,
         };
-        self.calibrated = Some(CalibratedOutputs {
+        self.calibrated = Some(CalibratedOutputs::new(
             depth,
             points,
             camera_info,
             left_image,
             depth_mm_plain,
-            depth_sub: None,
-            points_sub: None,
-            depth_mm_sub: None,
-            left_sub: None,
-        });
+        ));
         Ok(())
     }
 
@@ -530,205 +486,27 @@ impl StreamBridge {
             if self.calibrated.is_none() {
                 self.declare_calibrated()?;
             }
-            self.publish_calibrated(node, h, stamp, &map_info)?;
+            if let Some(c) = self.calibrated.as_mut() {
+                c.publish(
+                    node,
+                    &Answer {
+                        stream: &self.stream,
+                        header: h,
+                        stamp,
+                        frame_id: &self.frame_id,
+                        map_info: &map_info,
+                    },
+                    &self.pool,
+                    &self.counters,
+                    self.shared.options.color_encoding,
+                );
+            }
         }
         self.counters
             .busy_nanos
             .fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
         Ok(())
     }
-
-    fn publish_calibrated(
-        &mut self,
-        node: &iceoryx2::node::Node<iox::Service>,
-        h: &DisparityHeader,
-        stamp: Time,
-        map_info: &MapInfo,
-    ) -> Result<(), BridgeError> {
-        let stream = self.stream.clone();
-        let frame_id = std::mem::take(&mut self.frame_id);
-        let Some(c) = self.calibrated.as_mut() else {
-            self.frame_id = frame_id;
-            return Ok(());
-        };
-        let (w, ht) = (h.width, h.height);
-        let pixels = w as usize * ht as usize;
-        if c.camera_info.matched() {
-            let info = CameraInfo {
-                height: ht,
-                width: w,
-                distortion_model: "plumb_bob".into(),
-                d: vec![0.0; 5],
-                k: [
-                    h.fx_px as f64,
-                    0.0,
-                    h.cx_px as f64,
-                    0.0,
-                    h.fy_px as f64,
-                    h.cy_px as f64,
-                    0.0,
-                    0.0,
-                    1.0,
-                ],
-                r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                p: [
-                    h.fx_px as f64,
-                    0.0,
-                    h.cx_px as f64,
-                    0.0,
-                    0.0,
-                    h.fy_px as f64,
-                    h.cy_px as f64,
-                    0.0,
-                    0.0,
-                    0.0,
-                    1.0,
-                    0.0,
-                ],
-                binning_x: 0,
-                binning_y: 0,
-                roi: Roi::default(),
-            };
-            let mut wr = CdrWriter::with_buffer(self.pool.get());
-            msgs::write_camera_info(&mut wr, stamp, &frame_id, &info);
-            let payload = self.pool.bytes(wr.take());
-            c.camera_info.put(payload, &self.counters);
-        }
-        // Each output is subscribed in shared memory only while someone remote wants it, so the
-        // daemon computes it only then.
-        if c.depth.matched() {
-            if c.depth_sub.is_none() {
-                c.depth_sub = OutputSubscriber::open(node, &stream, ImageOutput::Depth).ok();
-            }
-            if let Some(sub) = &c.depth_sub
-                && let Some(s) = newest(&sub.subscriber)
-                && s.payload().len() >= pixels
-            {
-                let sh = s.user_header();
-                let mut wr = CdrWriter::with_buffer(self.pool.get());
-                msgs::write_image_f32(
-                    &mut wr,
-                    stamp_same_or(sh.capture_time_nanos, h.capture_time_nanos, stamp),
-                    &frame_id,
-                    sh.width,
-                    sh.height,
-                    &s.payload()[..sh.width as usize * sh.height as usize],
-                );
-                let payload = self.pool.bytes(wr.take());
-                c.depth.put(payload, &self.counters);
-            }
-        } else {
-            c.depth_sub = None;
-        }
-        if c.points.matched() {
-            if c.points_sub.is_none() {
-                c.points_sub = OutputSubscriber::open(node, &stream, ImageOutput::Points).ok();
-            }
-            if let Some(sub) = &c.points_sub
-                && let Some(s) = newest(&sub.subscriber)
-            {
-                let sh = s.user_header();
-                let n = 4 * sh.width as usize * sh.height as usize;
-                if s.payload().len() >= n {
-                    let mut wr = CdrWriter::with_buffer(self.pool.get());
-                    msgs::write_point_cloud_xyzrgb(
-                        &mut wr,
-                        stamp_same_or(sh.capture_time_nanos, h.capture_time_nanos, stamp),
-                        &frame_id,
-                        sh.width,
-                        sh.height,
-                        &s.payload()[..n],
-                    );
-                    let payload = self.pool.bytes(wr.take());
-                    c.points.put(payload, &self.counters);
-                }
-            }
-        } else {
-            c.points_sub = None;
-        }
-        if c.left_image.matched() {
-            if c.left_sub.is_none() {
-                c.left_sub = OutputSubscriber::open(node, &stream, ImageOutput::RectifiedLeft).ok();
-            }
-            if let Some(sub) = &c.left_sub
-                && let Some(s) = newest(&sub.subscriber)
-            {
-                let sh = s.user_header();
-                let n = sh.width as usize * sh.height as usize;
-                let len = s.payload().len();
-                // The sample holds the image in the frame's format: 1 or 3 bytes a pixel.
-                let (encoding, bpp) = if len >= 3 * n {
-                    (self.shared.options.color_encoding, 3)
-                } else {
-                    ("mono8", 1)
-                };
-                if n > 0 && len >= bpp * n {
-                    let mut wr = CdrWriter::with_buffer(self.pool.get());
-                    msgs::write_image_u8(
-                        &mut wr,
-                        stamp_same_or(sh.capture_time_nanos, h.capture_time_nanos, stamp),
-                        &frame_id,
-                        sh.width,
-                        sh.height,
-                        encoding,
-                        sh.width * bpp as u32,
-                        &s.payload()[..bpp * n],
-                    );
-                    let payload = self.pool.bytes(wr.take());
-                    c.left_image.put(payload, &self.counters);
-                }
-            }
-        } else {
-            c.left_sub = None;
-        }
-        if let Some(out) = c.depth_mm_plain.as_mut() {
-            if out.matched() {
-                if c.depth_mm_sub.is_none() {
-                    c.depth_mm_sub =
-                        OutputSubscriber::open(node, &stream, ImageOutput::DepthMm).ok();
-                }
-                if let Some(sub) = &c.depth_mm_sub
-                    && let Some(s) = newest(&sub.subscriber)
-                {
-                    let sh = s.user_header();
-                    let n = sh.width as usize * sh.height as usize;
-                    if s.payload().len() >= n {
-                        let info = MapInfo {
-                            width: sh.width,
-                            height: sh.height,
-                            sequence: sh.sequence,
-                            stamp_nanos: stamp_same_or(
-                                sh.capture_time_nanos,
-                                h.capture_time_nanos,
-                                stamp,
-                            )
-                            .nanos(),
-                            counts_per_unit: 1.0,
-                            ..*map_info
-                        };
-                        let mut buf = self.pool.get();
-                        compact::encode_u16_map(&mut buf, &info, &s.payload()[..n]);
-                        let payload = self.pool.bytes(buf);
-                        out.put(payload, &self.counters);
-                    }
-                }
-            } else {
-                c.depth_mm_sub = None;
-            }
-        }
-        self.frame_id = frame_id;
-        Ok(())
-    }
-}
-
-fn newest<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static>(
-    sub: &Subscriber<iox::Service, [T], DisparityHeader>,
-) -> Option<iceoryx2::sample::Sample<iox::Service, [T], DisparityHeader>> {
-    let mut last = None;
-    while let Ok(Some(s)) = sub.receive() {
-        last = Some(s);
-    }
-    last
 }
 
 /// Runs one stream until `stop`: connects to the daemon (waiting for it), then publishes every
@@ -815,10 +593,7 @@ fn run_stream(shared: Arc<Shared>, stream: StreamName, counters: Arc<StreamCount
         }
         // Output subscribers belong to this node: drop them with it.
         if let Some(c) = bridge.calibrated.as_mut() {
-            c.depth_sub = None;
-            c.points_sub = None;
-            c.depth_mm_sub = None;
-            c.left_sub = None;
+            c.close_subscribers();
         }
     }
 }
