@@ -2,16 +2,15 @@
 //!
 //! Rerun 0.36's own serving sink LZ4-compresses every message on its way into the
 //! server's history, and its gRPC client compresses everything it sends; neither can be
-//! turned off from the SDK's sinks. On the daemon's per-frame maps that is about 2.5 ms of
-//! CPU per 640x480 frame, taken from inference when the engine keeps every core busy.
+//! turned off from the SDK's sinks. On the daemon's per-frame maps that CPU is taken from
+//! inference when the engine keeps every core busy.
 //!
 //! [`UncompressedGrpcSink`] sends through Rerun's gRPC client with compression off.
 //! [`UncompressedServer`] hosts Rerun's gRPC server (the same service, history and
 //! web-viewer endpoints as `serve_grpc`) on a thread of its own, and the daemon's
 //! recording reaches it through such a client over loopback. That path (protobuf, HTTP/2,
-//! two copies through the kernel, decoding in the server) costs most of what LZ4 did: it
-//! measured 0.6-1.0 ms less per frame (docs/rerun.md). Viewers receive the messages
-//! uncompressed, about 25% more bytes; `--rerun-compression lz4` keeps Rerun's own sinks
+//! two copies through the kernel, decoding in the server) costs less than LZ4 did
+//! (docs/rerun.md, "Overhead"). Viewers receive the messages uncompressed, more bytes; `--rerun-compression lz4` keeps Rerun's own sinks
 //! for remote viewers on slow links.
 
 use std::net::{IpAddr, Ipv4Addr, SocketAddr, TcpListener};

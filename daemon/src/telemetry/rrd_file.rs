@@ -71,7 +71,7 @@ impl UncompressedFileSink {
     ///
     /// The thread inherits the caller's scheduling priority.
     pub fn create(path: &Path, footer: bool) -> Result<Self, RrdFileError> {
-        let file = DirectFile::create(path, WriteMode::Direct, super::logger::pause).map_err(
+        let file = DirectFile::create(path, WriteMode::Direct, super::priority::pause).map_err(
             |source| RrdFileError::Create {
                 path: path.to_owned(),
                 source,

@@ -723,7 +723,7 @@ fn connect_streams_every_entity_uncompressed() {
     // Started from a SCHED_IDLE thread, as the daemon starts it, so that the policy test,
     // running beside this one, sees only idle `scv-rerun-grpc` threads.
     let server = std::thread::spawn(move || {
-        logger::lower_thread_priority();
+        priority::lower_thread_priority();
         grpc_sink::UncompressedServer::start(addr, rerun::ServerOptions::default())
     })
     .join()
@@ -925,21 +925,21 @@ fn derived_maps() {
     // answer at 3: half the mass is near it; at pixel 1 the near candidate (5) dominates.
     let costs = [0.0, 10.0, 0.0, -10.0];
     let disparities = [3.0, 5.0, 20.0, 30.0];
-    let p = logger::answer_confidence(2, 2, &costs, &disparities, &[3.0, 5.2]);
+    let p = maps::answer_confidence(2, 2, &costs, &disparities, &[3.0, 5.2]);
     assert!((p[0] - 0.5).abs() < 1e-6, "{p:?}");
     assert!(p[1] > 0.999, "{p:?}");
     // an answer far from both candidates: no confidence
     assert_eq!(
-        logger::answer_confidence(2, 2, &costs, &disparities, &[10.0, 15.0]),
+        maps::answer_confidence(2, 2, &costs, &disparities, &[10.0, 15.0]),
         [0.0, 0.0]
     );
 
     let maps = scv_kernels::maps::MapKernels::new();
-    let (error, stats) = logger::error_map(&maps, &[1.0, 5.0, 3.0], &[1.5, 1.0, f32::NAN]);
+    let (error, stats) = maps::error_map(&maps, &[1.0, 5.0, 3.0], &[1.5, 1.0, f32::NAN]);
     // 0.5 px, 4 px and unknown, in 1/16 px.
     assert_eq!(error, [8, 64, 0]);
     // Saturates at 255/16 px.
-    assert_eq!(logger::error_map(&maps, &[100.0], &[0.0]).0, [255]);
+    assert_eq!(maps::error_map(&maps, &[100.0], &[0.0]).0, [255]);
     let (epe, bad) = stats.unwrap();
     assert!((epe - 2.25).abs() < 1e-9);
     assert!((bad - 0.5).abs() < 1e-9);
@@ -949,11 +949,10 @@ fn derived_maps() {
     let mut whole = vec![0u8; long.len()];
     maps.error_u8(&long, &truth[..long.len()], 16.0, 2.0, &mut whole)
         .unwrap();
-    assert_eq!(logger::error_map(&maps, &long, &truth).0, whole);
+    assert_eq!(maps::error_map(&maps, &long, &truth).0, whole);
 
     // The disparity in 1/256 px: non-finite and negative values are 0, large ones saturate.
-    let quantize =
-        |values: &[f32]| logger::frame_maps(&maps, values, values.len(), true, None, None);
+    let quantize = |values: &[f32]| maps::frame_maps(&maps, values, values.len(), true, None, None);
     let q = quantize(&[1.5, -1.0, f32::INFINITY, 1000.0]);
     assert_eq!(q.disparity, [384, 0, 0, 65535]);
     assert!(q.error.is_none() && q.depth.is_none());
@@ -962,16 +961,16 @@ fn derived_maps() {
 
     // Every 2nd pixel of a 3x3 map: (0,0), (2,0), (0,2), (2,2); f·B = 10 m·px.
     let disparity = [10.0, 0.0, 20.0, 0.0, 0.0, 0.0, -1.0, 0.0, f32::NAN];
-    let depth = logger::depth_image(&maps, &disparity, 3, 2, 10.0, 0.0);
+    let depth = maps::depth_image(&maps, &disparity, 3, 2, 10.0, 0.0);
     assert_eq!(depth, [1000, 500, 0, 0]); // mm; unknown x2
     assert_eq!(
-        logger::depth_image(&maps, &disparity, 3, 1, 10.0, 0.0).len(),
+        maps::depth_image(&maps, &disparity, 3, 1, 10.0, 0.0).len(),
         9
     );
     // Many pieces of rows, an odd row count and stride 3: the same as one pass.
     let (w, h) = (640, 161);
     let tall: Vec<f32> = (0..w * h).map(|i| 1.0 + (i % 97) as f32).collect();
-    let depth = logger::depth_image(&maps, &tall, w, 3, 10.0, 0.0);
+    let depth = maps::depth_image(&maps, &tall, w, 3, 10.0, 0.0);
     let mut one_pass = vec![0u16; w.div_ceil(3) * h.div_ceil(3)];
     maps.depth_u16(&tall, w, 3, 10.0, 0.0, 1000.0, &mut one_pass)
         .unwrap();
@@ -1008,12 +1007,12 @@ fn frame_maps_in_pieces_match_whole_map_kernels() {
             .error_u8(&disparity, &truth, 16.0, 2.0, &mut error)
             .unwrap();
         for stride in 1..=4 {
-            let request = logger::DepthRequest {
+            let request = maps::DepthRequest {
                 stride,
                 focal_baseline: 12.5,
                 disparity_offset_px: 0.0,
             };
-            let got = logger::frame_maps(&maps, &disparity, w, true, Some(&truth), Some(request));
+            let got = maps::frame_maps(&maps, &disparity, w, true, Some(&truth), Some(request));
             assert_eq!(got.disparity, quantized, "{w}x{h} stride {stride}");
             let (got_error, stats) = got.error.unwrap();
             assert_eq!(got_error, error, "{w}x{h} stride {stride}");
@@ -1048,10 +1047,10 @@ fn point_cloud_back_projects_the_kept_pixels() {
     disparity[4] = 20.0;
     disparity[4 * w + 4] = 0.0;
     let maps = scv_kernels::maps::MapKernels::new();
-    let depth = logger::depth_image(&maps, &disparity, w, 4, 10.0, 0.0);
+    let depth = maps::depth_image(&maps, &disparity, w, 4, 10.0, 0.0);
     assert_eq!(depth, [1000, 500, 1000, 0]);
     let rgb: Vec<u8> = (0..w * h * 3).map(|i| i as u8).collect();
-    let (points, colours) = logger::point_cloud(&depth, w, &calibration, &rgb, ImageFormat::Rgb8);
+    let (points, colours) = maps::point_cloud(&depth, w, &calibration, &rgb, ImageFormat::Rgb8);
     let expected = [
         [-0.16, -0.08, 1.0],
         [(4.0 - 16.0) * 0.5 / 100.0, -0.04, 0.5],
@@ -1086,7 +1085,7 @@ fn the_logged_cloud_is_the_published_points_service_even_with_a_disparity_offset
         .collect();
     let maps = scv_kernels::maps::MapKernels::new();
     let stride = 4;
-    let depth = logger::depth_image(
+    let depth = maps::depth_image(
         &maps,
         &disparity,
         w,
@@ -1095,7 +1094,7 @@ fn the_logged_cloud_is_the_published_points_service_even_with_a_disparity_offset
         calibration.disparity_offset_px,
     );
     let rgb = vec![100u8; w * h * 3];
-    let (points, _) = logger::point_cloud(&depth, w, &calibration, &rgb, ImageFormat::Rgb8);
+    let (points, _) = maps::point_cloud(&depth, w, &calibration, &rgb, ImageFormat::Rgb8);
     let q = scv_kernels::reproject::Reprojection::from_rig(f, cx, cy, right_cx, baseline).unwrap();
     let mut published = vec![0f32; 3 * w * h];
     q.points(&disparity, w, 0, &mut published).unwrap();
@@ -1129,7 +1128,7 @@ fn jpeg_of_each_format_decodes() {
         let mut encoder = scv_kernels::jpeg::JpegEncoder::with_clamped_quality(80);
         // Appended after what the buffer holds.
         let mut jpeg = vec![7u8; 3];
-        logger::encode_jpeg(&mut encoder, data, w, h, format, &mut jpeg).unwrap();
+        maps::encode_jpeg(&mut encoder, data, w, h, format, &mut jpeg).unwrap();
         assert_eq!(jpeg[..3], [7, 7, 7]);
         let jpeg = &jpeg[3..];
         let decoded = image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg)
@@ -1142,7 +1141,7 @@ fn jpeg_of_each_format_decodes() {
     }
     let mut encoder = scv_kernels::jpeg::JpegEncoder::with_clamped_quality(80);
     assert!(matches!(
-        logger::encode_jpeg(
+        maps::encode_jpeg(
             &mut encoder,
             &[0; 70_000],
             70_000,
@@ -1150,13 +1149,13 @@ fn jpeg_of_each_format_decodes() {
             ImageFormat::Gray8,
             &mut Vec::new()
         ),
-        Err(logger::JpegError::Encode(
+        Err(maps::JpegError::Encode(
             scv_kernels::jpeg::JpegError::TooLarge { .. }
         ))
     ));
     // A buffer shorter than the size says is refused, not read past.
     assert!(matches!(
-        logger::encode_jpeg(
+        maps::encode_jpeg(
             &mut encoder,
             &[0; 10],
             4,
@@ -1164,7 +1163,7 @@ fn jpeg_of_each_format_decodes() {
             ImageFormat::Rgb8,
             &mut Vec::new()
         ),
-        Err(logger::JpegError::Image(_))
+        Err(maps::JpegError::Image(_))
     ));
 }
 
@@ -1543,4 +1542,39 @@ fn a_camera_paced_stream_keeps_its_images_under_a_tiny_cpu_limit() {
         "{thinned_paced} of the {queued_after_warm_up} camera-paced frames queued after the \
          warm-up were thinned: {stats:?}"
     );
+}
+
+/// Every entity path the logger writes is in docs/rerun.md's table, and a stream's paths are
+/// built under its sanitised root.
+#[test]
+fn every_entity_path_is_documented() {
+    let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/rerun.md"))
+        .expect("docs/rerun.md");
+    let relative = paths::STREAM_PATHS
+        .iter()
+        .filter(|p| !p.ends_with("**") && **p != paths::TIMINGS);
+    for path in relative {
+        assert!(
+            doc.contains(&format!("`/S/{path}`")),
+            "docs/rerun.md lacks /S/{path}"
+        );
+    }
+    for path in [
+        paths::TELEMETRY_LOG,
+        paths::DROPPED_FRAMES,
+        paths::THINNED_FRAMES,
+    ] {
+        assert!(
+            doc.contains(&format!("`{path}`")),
+            "docs/rerun.md lacks {path}"
+        );
+    }
+    let p = paths::StreamPaths::new(paths::stream_root("left cam/0"));
+    assert_eq!(p.root, "/left_cam_0");
+    assert_eq!(p.depth, "/left_cam_0/scene/camera/depth");
+    assert_eq!(
+        p.timings.first().map(String::as_str),
+        Some("/left_cam_0/timings/encoder")
+    );
+    assert_eq!(paths::stream_root(""), "/stream");
 }
