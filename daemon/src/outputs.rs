@@ -310,7 +310,9 @@ pub fn packed_left<'a>(
     buffer
 }
 
-fn kernel_format(format: scv_client::protocol::PixelFormat) -> PixelFormat {
+/// The kernels' pixel format of a frame's wire pixel format (`scv_client` and `scv_kernels`
+/// are independent crates: the daemon, above both, is where one becomes the other).
+pub fn kernel_format(format: scv_client::protocol::PixelFormat) -> PixelFormat {
     match format {
         scv_client::protocol::PixelFormat::Rgb8 => PixelFormat::Rgb8,
         scv_client::protocol::PixelFormat::Bgr8 => PixelFormat::Bgr8,

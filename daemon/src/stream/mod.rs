@@ -35,8 +35,8 @@ use scv_client::mapped::Mappings;
 use scv_client::protocol::{
     AnswerStatus, DisparityHeader, ENGINE_ERROR_CODE, EVENT_ANSWER_READY, EVENT_SHUTDOWN,
     FLAG_RESET_WARM_START, FrameError, FrameGeometry, FrameHeader, FrameLimits, OUTPUT_CONFIDENCE,
-    OUTPUT_DEPTH, OUTPUT_DEPTH_MM, OUTPUT_DISPARITY, OUTPUT_POINTS, PixelFormat, ResetReason,
-    StartKind, StreamName, StreamStatus, validate_frame,
+    OUTPUT_DEPTH, OUTPUT_DEPTH_MM, OUTPUT_DISPARITY, OUTPUT_POINTS, ResetReason, StartKind,
+    StreamName, StreamStatus, validate_frame,
 };
 use scv_client::wait::{SpinPolicy, Waiter, Wake, port_fd};
 use scv_kernels::{

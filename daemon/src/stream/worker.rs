@@ -33,11 +33,7 @@ fn frame_images(taken: &Taken) -> Result<(ImageRef<'_>, ImageRef<'_>), String> {
     let geometry = taken.geometry;
     let payload = taken.sample.payload();
     let (left_bytes, right_bytes) = payload.split_at(geometry.right_offset_bytes);
-    let format = match geometry.pixel_format {
-        PixelFormat::Rgb8 => scv_kernels::PixelFormat::Rgb8,
-        PixelFormat::Bgr8 => scv_kernels::PixelFormat::Bgr8,
-        PixelFormat::Gray8 => scv_kernels::PixelFormat::Gray8,
-    };
+    let format = crate::outputs::kernel_format(geometry.pixel_format);
     let image = |bytes| {
         ImageRef::new(
             bytes,

@@ -5,10 +5,10 @@
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use scv_kernels::{ImageRef, InferReport, Internals, PixelFormat};
+use scv_kernels::{ImageRef, InferReport, Internals};
 
 use super::TelemetryHandle;
-use super::record::{Calibration, FrameRecord, ImageFormat, RecordError, StageTimings};
+use super::record::{Calibration, FrameRecord, RecordError, StageTimings};
 
 /// Borrowed views of everything logged about one frame.
 #[derive(Debug, Clone, Copy)]
@@ -41,21 +41,13 @@ pub struct FrameView<'a> {
     pub calibration: Option<Calibration>,
 }
 
-fn format_of(format: PixelFormat) -> ImageFormat {
-    match format {
-        PixelFormat::Gray8 => ImageFormat::Gray8,
-        PixelFormat::Rgb8 => ImageFormat::Rgb8,
-        PixelFormat::Bgr8 => ImageFormat::Bgr8,
-    }
-}
-
 fn copy_image(dst: &mut super::record::Image8, src: &ImageRef<'_>) -> Result<(), RecordError> {
     dst.set(
         src.bytes(),
         src.width(),
         src.height(),
         src.row_stride_bytes(),
-        format_of(src.format()),
+        src.format(),
     )
 }
 

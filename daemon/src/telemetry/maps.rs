@@ -8,7 +8,7 @@ use scv_kernels::maps::MapKernels;
 use scv_kernels::{ImageRef, PixelFormat};
 
 use super::priority::{PAUSE_EVERY_VALUES, pause};
-use super::record::{Calibration, ImageFormat};
+use super::record::Calibration;
 
 /// Why an input image could not be JPEG-encoded.
 #[derive(Debug, thiserror::Error)]
@@ -315,11 +315,11 @@ pub(super) fn point_cloud(
     width: usize,
     calibration: &Calibration,
     pixels: &[u8],
-    format: ImageFormat,
+    format: PixelFormat,
 ) -> (Vec<[f32; 3]>, Vec<rerun::Color>) {
     let f = calibration.focal_length_px;
     let [cx, cy] = calibration.principal_point_px;
-    let channels = format.channels();
+    let channels = format.bytes_per_pixel();
     let kept_width = width.div_ceil(POINT_STRIDE).max(1);
     let mut positions = Vec::new();
     let mut colors = Vec::new();
@@ -335,9 +335,9 @@ pub(super) fn point_cloud(
         positions.push([(u - cx) * z / f, (v - cy) * z / f, z]);
         let px = pixels.get(i * channels..(i + 1) * channels).unwrap_or(&[]);
         colors.push(match (format, px) {
-            (ImageFormat::Rgb8, &[r, g, b]) => rerun::Color::from_rgb(r, g, b),
-            (ImageFormat::Bgr8, &[b, g, r]) => rerun::Color::from_rgb(r, g, b),
-            (ImageFormat::Gray8, &[l]) => rerun::Color::from_rgb(l, l, l),
+            (PixelFormat::Rgb8, &[r, g, b]) => rerun::Color::from_rgb(r, g, b),
+            (PixelFormat::Bgr8, &[b, g, r]) => rerun::Color::from_rgb(r, g, b),
+            (PixelFormat::Gray8, &[l]) => rerun::Color::from_rgb(l, l, l),
             _ => rerun::Color::from_rgb(128, 128, 128),
         });
     }
@@ -351,14 +351,9 @@ pub(super) fn encode_jpeg(
     data: &[u8],
     width: usize,
     height: usize,
-    format: ImageFormat,
+    format: PixelFormat,
     out: &mut Vec<u8>,
 ) -> Result<(), JpegError> {
-    let format = match format {
-        ImageFormat::Gray8 => PixelFormat::Gray8,
-        ImageFormat::Rgb8 => PixelFormat::Rgb8,
-        ImageFormat::Bgr8 => PixelFormat::Bgr8,
-    };
     let row_bytes = width.saturating_mul(format.bytes_per_pixel());
     let image = ImageRef::new(data, width, height, row_bytes, format)?;
     encoder.encode_pausing(image, out, pause)?;

@@ -11,6 +11,7 @@
 
 use std::time::Duration;
 
+use scv_kernels::PixelFormat;
 use scv_kernels::maps::MapKernels;
 
 /// Gives `buf` exactly `len` elements: nothing to do when a frame has the size of the last one
@@ -39,30 +40,12 @@ pub enum RecordError {
     },
 }
 
-/// Pixel layout of an 8-bit input image.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ImageFormat {
-    Gray8,
-    Rgb8,
-    Bgr8,
-}
-
-impl ImageFormat {
-    /// Bytes per pixel.
-    pub fn channels(self) -> usize {
-        match self {
-            Self::Gray8 => 1,
-            Self::Rgb8 | Self::Bgr8 => 3,
-        }
-    }
-}
-
 /// A tightly packed 8-bit image (rows without padding).
 #[derive(Debug, Default)]
 pub struct Image8 {
     width: usize,
     height: usize,
-    format: Option<ImageFormat>,
+    format: Option<PixelFormat>,
     data: Vec<u8>,
 }
 
@@ -74,10 +57,10 @@ impl Image8 {
         width: usize,
         height: usize,
         row_stride_bytes: usize,
-        format: ImageFormat,
+        format: PixelFormat,
     ) -> Result<(), RecordError> {
         let row = width
-            .checked_mul(format.channels())
+            .checked_mul(format.bytes_per_pixel())
             .filter(|&r| r > 0 && height > 0 && row_stride_bytes >= r)
             .ok_or(RecordError::InvalidSize {
                 what: "image",
@@ -116,7 +99,7 @@ impl Image8 {
     }
 
     /// `(bytes, width, height, format)` when an image is set.
-    pub fn get(&self) -> Option<(&[u8], usize, usize, ImageFormat)> {
+    pub fn get(&self) -> Option<(&[u8], usize, usize, PixelFormat)> {
         self.format
             .map(|f| (self.data.as_slice(), self.width, self.height, f))
     }
@@ -372,9 +355,9 @@ mod tests {
         let mut img = Image8::default();
         // 2x2 RGB with a stride of 8 bytes (2 bytes padding per row).
         let bytes = [1, 2, 3, 4, 5, 6, 0, 0, 7, 8, 9, 10, 11, 12];
-        img.set(&bytes, 2, 2, 8, ImageFormat::Rgb8).unwrap();
+        img.set(&bytes, 2, 2, 8, PixelFormat::Rgb8).unwrap();
         let (data, w, h, f) = img.get().unwrap();
-        assert_eq!((w, h, f), (2, 2, ImageFormat::Rgb8));
+        assert_eq!((w, h, f), (2, 2, PixelFormat::Rgb8));
         assert_eq!(data, &[1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]);
     }
 
@@ -382,7 +365,7 @@ mod tests {
     fn short_inputs_are_rejected() {
         let mut img = Image8::default();
         assert!(matches!(
-            img.set(&[0; 5], 2, 1, 6, ImageFormat::Rgb8),
+            img.set(&[0; 5], 2, 1, 6, PixelFormat::Rgb8),
             Err(RecordError::TooShort { needed: 6, .. })
         ));
         let mut planes = Planes::default();

@@ -4,7 +4,7 @@ use std::time::Duration;
 
 use scv_kernels::{Capture, ImageRef, PixelFormat};
 
-use super::record::{ImageFormat, StageTimings};
+use super::record::StageTimings;
 use super::*;
 
 /// The tests' settings: `mode`, a calibration, and no CPU limit (tests count every frame's rows;
@@ -53,11 +53,11 @@ fn fill(record: &mut FrameRecord, sequence: u64, internals: bool) {
     let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
     record
         .left
-        .set(&rgb, w, h, w * 3, ImageFormat::Rgb8)
+        .set(&rgb, w, h, w * 3, PixelFormat::Rgb8)
         .unwrap();
     record
         .right
-        .set(&rgb, w, h, w * 3, ImageFormat::Bgr8)
+        .set(&rgb, w, h, w * 3, PixelFormat::Bgr8)
         .unwrap();
     let disparity: Vec<f32> = (0..w * h).map(|i| 1.0 + (i % w) as f32 * 0.5).collect();
     record.disparity.set(1, h, w, &disparity).unwrap();
@@ -494,7 +494,7 @@ fn every_entity_is_sent_on_each_batch_while_large_images_fill_the_batcher() {
                 record.sequence = sequence;
                 record.capture_time_nanos = 1 + 10_000_000 * sequence;
                 record.disparity.set(1, dh, dw, &disparity).unwrap();
-                record.left.set(&grey, w, h, w, ImageFormat::Gray8).unwrap();
+                record.left.set(&grey, w, h, w, PixelFormat::Gray8).unwrap();
                 record.max_disparity_px = 64.0;
                 record.timings = StageTimings {
                     total: Some(Duration::from_millis(10)),
@@ -1050,7 +1050,7 @@ fn point_cloud_back_projects_the_kept_pixels() {
     let depth = maps::depth_image(&maps, &disparity, w, 4, 10.0, 0.0);
     assert_eq!(depth, [1000, 500, 1000, 0]);
     let rgb: Vec<u8> = (0..w * h * 3).map(|i| i as u8).collect();
-    let (points, colours) = maps::point_cloud(&depth, w, &calibration, &rgb, ImageFormat::Rgb8);
+    let (points, colours) = maps::point_cloud(&depth, w, &calibration, &rgb, PixelFormat::Rgb8);
     let expected = [
         [-0.16, -0.08, 1.0],
         [(4.0 - 16.0) * 0.5 / 100.0, -0.04, 0.5],
@@ -1094,7 +1094,7 @@ fn the_logged_cloud_is_the_published_points_service_even_with_a_disparity_offset
         calibration.disparity_offset_px,
     );
     let rgb = vec![100u8; w * h * 3];
-    let (points, _) = maps::point_cloud(&depth, w, &calibration, &rgb, ImageFormat::Rgb8);
+    let (points, _) = maps::point_cloud(&depth, w, &calibration, &rgb, PixelFormat::Rgb8);
     let q = scv_kernels::reproject::Reprojection::from_rig(f, cx, cy, right_cx, baseline).unwrap();
     let mut published = vec![0f32; 3 * w * h];
     q.points(&disparity, w, 0, &mut published).unwrap();
@@ -1121,9 +1121,9 @@ fn jpeg_of_each_format_decodes() {
     let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
     let grey: Vec<u8> = (0..w * h).map(|i| (i * 3 % 256) as u8).collect();
     for (data, format, color) in [
-        (&rgb, ImageFormat::Rgb8, image::ColorType::Rgb8),
-        (&rgb, ImageFormat::Bgr8, image::ColorType::Rgb8),
-        (&grey, ImageFormat::Gray8, image::ColorType::L8),
+        (&rgb, PixelFormat::Rgb8, image::ColorType::Rgb8),
+        (&rgb, PixelFormat::Bgr8, image::ColorType::Rgb8),
+        (&grey, PixelFormat::Gray8, image::ColorType::L8),
     ] {
         let mut encoder = scv_kernels::jpeg::JpegEncoder::with_clamped_quality(80);
         // Appended after what the buffer holds.
@@ -1146,7 +1146,7 @@ fn jpeg_of_each_format_decodes() {
             &[0; 70_000],
             70_000,
             1,
-            ImageFormat::Gray8,
+            PixelFormat::Gray8,
             &mut Vec::new()
         ),
         Err(maps::JpegError::Encode(
@@ -1160,7 +1160,7 @@ fn jpeg_of_each_format_decodes() {
             &[0; 10],
             4,
             4,
-            ImageFormat::Rgb8,
+            PixelFormat::Rgb8,
             &mut Vec::new()
         ),
         Err(maps::JpegError::Image(_))
@@ -1319,23 +1319,23 @@ fn records_copy_strided_images_and_follow_size_changes() {
     let mut image = super::record::Image8::default();
     // 5x3 RGB rows of 15 bytes in a stride of 19; then a smaller and a larger packed image.
     let strided: Vec<u8> = (0..19 * 2 + 15).map(|i| i as u8).collect();
-    image.set(&strided, 5, 3, 19, ImageFormat::Rgb8).unwrap();
+    image.set(&strided, 5, 3, 19, PixelFormat::Rgb8).unwrap();
     let (data, w, h, format) = image.get().unwrap();
-    assert_eq!((w, h, format), (5, 3, ImageFormat::Rgb8));
+    assert_eq!((w, h, format), (5, 3, PixelFormat::Rgb8));
     let expected: Vec<u8> = (0..3)
         .flat_map(|r| (r * 19..r * 19 + 15).map(|i| i as u8))
         .collect();
     assert_eq!(data, expected.as_slice());
     for (w, h) in [(2, 2), (640, 480), (3, 1)] {
         let packed: Vec<u8> = (0..w * h).map(|i| (i * 7) as u8).collect();
-        image.set(&packed, w, h, w, ImageFormat::Gray8).unwrap();
+        image.set(&packed, w, h, w, PixelFormat::Gray8).unwrap();
         assert_eq!(image.get().unwrap().0, packed.as_slice(), "{w}x{h}");
     }
     // A stride shorter than a row, or too few bytes, is refused and names the problem.
-    assert!(image.set(&strided, 5, 3, 14, ImageFormat::Rgb8).is_err());
+    assert!(image.set(&strided, 5, 3, 14, PixelFormat::Rgb8).is_err());
     assert!(
         image
-            .set(&strided[..40], 5, 3, 19, ImageFormat::Rgb8)
+            .set(&strided[..40], 5, 3, 19, PixelFormat::Rgb8)
             .is_err()
     );
 

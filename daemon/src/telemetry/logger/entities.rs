@@ -11,7 +11,9 @@ use super::super::maps::{
     frame_maps_into, point_cloud, tensor, to_f16,
 };
 use super::super::paths::StreamPaths;
-use super::super::record::{FrameRecord, ImageFormat};
+use scv_kernels::PixelFormat;
+
+use super::super::record::FrameRecord;
 use super::*;
 
 impl Logger {
@@ -41,9 +43,9 @@ impl Logger {
             };
             if self.options.image_codec == super::super::ImageCodec::Raw {
                 let color_model = match format {
-                    ImageFormat::Gray8 => rerun::ColorModel::L,
-                    ImageFormat::Rgb8 => rerun::ColorModel::RGB,
-                    ImageFormat::Bgr8 => rerun::ColorModel::BGR,
+                    PixelFormat::Gray8 => rerun::ColorModel::L,
+                    PixelFormat::Rgb8 => rerun::ColorModel::RGB,
+                    PixelFormat::Bgr8 => rerun::ColorModel::BGR,
                 };
                 self.log(
                     path,
