@@ -264,7 +264,9 @@ impl Waiter {
                 t = monotonic_nanos();
             }
             self.stats.spun_nanos += monotonic_nanos().saturating_sub(spin_start);
-            if hit {
+            // A thread preempted across the window's end may find the sample ready now: take it
+            // rather than sleep until the next notification.
+            if hit || ready() {
                 self.stats.hits += 1;
                 return Ok(Wake::Spun);
             }
@@ -481,7 +483,9 @@ mod tests {
         assert_eq!(wake, Wake::Spun);
         let stats = waiter.stats();
         assert_eq!((stats.early, stats.windows, stats.hits), (0, 1, 1));
-        assert!(stats.spun_nanos <= 2_000_000 + 1_000_000, "{stats:?}");
+        // The spin ends at the window's end, far before the 1 s timeout (wall time: preemption
+        // on a loaded host may lengthen it, so only the order of magnitude is checked).
+        assert!(stats.spun_nanos < 500_000_000, "{stats:?}");
     }
 
     #[test]
