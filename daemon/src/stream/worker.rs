@@ -28,8 +28,26 @@ pub(super) struct Worker {
     pub(super) confidence: ConfidenceOutput,
 }
 
+/// Why a taken frame got no disparity: answered with [`AnswerStatus::EngineError`] and this
+/// message, logged once ([`Worker::fail`]).
+#[derive(Debug, thiserror::Error)]
+pub(super) enum FrameFailure {
+    #[error("cannot loan the disparity sample: {0}")]
+    Loan(#[source] IpcError),
+    #[error("the stream's output ports are poisoned by a panic")]
+    OutputsPoisoned,
+    #[error("the engine rejects the image: {0}")]
+    Image(#[source] scv_kernels::ImageError),
+    #[error("the engine rejects the rectified image: {0}")]
+    RectifiedImage(#[source] scv_kernels::ImageError),
+    #[error(transparent)]
+    Rectify(#[from] crate::outputs::OutputError),
+    #[error("engine failed: {0}")]
+    Engine(#[from] scv_kernels::InferError),
+}
+
 /// The left and right images of a taken frame, as the frame lays them out.
-fn frame_images(taken: &Taken) -> Result<(ImageRef<'_>, ImageRef<'_>), String> {
+fn frame_images(taken: &Taken) -> Result<(ImageRef<'_>, ImageRef<'_>), FrameFailure> {
     let geometry = taken.geometry;
     let payload = taken.sample.payload();
     let (left_bytes, right_bytes) = payload.split_at(geometry.right_offset_bytes);
@@ -42,7 +60,7 @@ fn frame_images(taken: &Taken) -> Result<(ImageRef<'_>, ImageRef<'_>), String> {
             geometry.row_stride_bytes as usize,
             format,
         )
-        .map_err(|e| format!("the engine rejects the image: {e}"))
+        .map_err(FrameFailure::Image)
     };
     Ok((image(left_bytes)?, image(right_bytes)?))
 }
@@ -91,13 +109,13 @@ impl Worker {
         let pixels = geometry.pixels();
         let loaned = match self.outputs.lock() {
             Ok(outputs) => ipc::loan_disparity(&outputs.disparity, &self.config.name, pixels)
-                .map_err(|e| e.to_string()),
-            Err(_) => Err("output lock poisoned".to_owned()),
+                .map_err(FrameFailure::Loan),
+            Err(_) => Err(FrameFailure::OutputsPoisoned),
         };
         let mut sample = match loaned {
             Ok(sample) => sample,
-            Err(err) => {
-                self.fail(taken, &format!("cannot loan the disparity sample: {err}"));
+            Err(failure) => {
+                self.fail(taken, &failure);
                 return;
             }
         };
@@ -116,13 +134,13 @@ impl Worker {
         let _section = transport_section();
         let computed = match computed {
             Ok(computed) => computed,
-            Err(message) => {
+            Err(failure) => {
                 drop(sample);
                 self.camera(taken.camera).failed();
                 if self.engine_camera == Some(taken.camera) {
                     self.engine_camera = None;
                 }
-                self.fail(taken, &message);
+                self.fail(taken, &failure);
                 return;
             }
         };
@@ -261,7 +279,7 @@ impl Worker {
         taken: &Taken,
         facts: &FrameFacts,
         out: &mut [f32],
-    ) -> Result<(Computed, crate::outputs::Prepared), String> {
+    ) -> Result<(Computed, crate::outputs::Prepared), FrameFailure> {
         let (left, right) = frame_images(taken)?;
         let geometry = taken.geometry;
         let Some(mut calibrated) = self.calibrated.take() else {
@@ -276,16 +294,14 @@ impl Worker {
             ));
         };
         let result = (|| {
-            let prepared = calibrated
-                .prepare(&self.engine, &taken.header, &geometry, &left, &right)
-                .map_err(|e| e.to_string())?;
+            let prepared =
+                calibrated.prepare(&self.engine, &taken.header, &geometry, &left, &right)?;
             let computed = if prepared.rectified {
                 let (w, h) = (geometry.width as usize, geometry.height as usize);
                 let format = left.format();
                 let stride = w * format.bytes_per_pixel();
                 let image = |bytes| {
-                    ImageRef::new(bytes, w, h, stride, format)
-                        .map_err(|e| format!("the engine rejects the rectified image: {e}"))
+                    ImageRef::new(bytes, w, h, stride, format).map_err(FrameFailure::RectifiedImage)
                 };
                 let (l, r) = (image(&calibrated.left)?, image(&calibrated.right)?);
                 self.compute(taken, facts, out, l, r)?
@@ -324,7 +340,7 @@ impl Worker {
         out: &mut [f32],
         left: ImageRef<'_>,
         right: ImageRef<'_>,
-    ) -> Result<Computed, String> {
+    ) -> Result<Computed, FrameFailure> {
         let geometry = taken.geometry;
         let (width, height) = (geometry.width as usize, geometry.height as usize);
         let warm_config = self.config.warm;
@@ -377,7 +393,7 @@ impl Worker {
             };
             engine
                 .infer(left, right, &request, out)
-                .map_err(|e| format!("engine failed: {e}"))
+                .map_err(FrameFailure::Engine)
         };
         let final_of = |r: &scv_kernels::InferReport| r.residuals().last().copied().unwrap_or(0.0);
         let mut drift = None;
@@ -413,7 +429,7 @@ impl Worker {
                     let cold = run(&mut self.engine, false, out)?;
                     let cold_support = self.engine.support(out, width, height);
                     drift = Some(crate::warm::mean_abs_difference(&warm_out, out));
-                    Ok::<_, String>(match (warm_support, cold_support) {
+                    Ok::<_, FrameFailure>(match (warm_support, cold_support) {
                         (Some(w), Some(c)) if w > c => {
                             out.copy_from_slice(&warm_out);
                             keep_warm_state = true;
@@ -508,7 +524,8 @@ impl Worker {
         })
     }
 
-    fn fail(&self, taken: Taken, message: &str) {
+    fn fail(&self, taken: Taken, failure: &FrameFailure) {
+        let message = failure.to_string();
         let mut answer = taken.base_answer();
         drop(taken);
         eprintln!(
@@ -525,7 +542,7 @@ impl Worker {
         }
         answer.status = AnswerStatus::EngineError as u32;
         answer.error_code = ENGINE_ERROR_CODE;
-        answer.set_message(message);
+        answer.set_message(&message);
         if let Ok(outputs) = self.outputs.lock() {
             outputs.answer(answer);
         }
