@@ -115,6 +115,17 @@ assert ctypes.sizeof(FrameHeader) == 88
 assert ctypes.sizeof(DisparityHeader) == 312
 
 
+def payload_array(sample, element):
+    """The payload of a received slice sample as a ctypes array of `element` (wrap it with
+    `numpy.ctypeslib.as_array`), a view into shared memory valid until `sample.delete()`.
+
+    The element count comes from the iceoryx2 header: `Slice.len()` counts bytes for non-byte
+    elements in iceoryx2 0.10 (issue #1533).
+    """
+    n = sample.header.number_of_elements
+    return (element * n).from_address(sample.payload_ptr)
+
+
 def domain_config(domain=None):
     """The iceoryx2 config of an scv domain: prefix '<domain>_' (default 'scv')."""
     domain = domain or os.environ.get("SCV_DOMAIN") or "scv"

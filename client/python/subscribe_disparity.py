@@ -58,10 +58,8 @@ def main():
             if sample is None:
                 break
             header = sample.user_header().contents
-            # Slice.len() counts bytes for non-byte elements in iceoryx2 0.10 (issue #1533):
-            # take the element count from the iceoryx2 header instead.
-            n = sample.header.number_of_elements
-            image = np.ctypeslib.as_array((element * n).from_address(sample.payload_ptr))
+            image = np.ctypeslib.as_array(scv.payload_array(sample, element))
+            n = image.size
             channels = n // max(header.height * header.width, 1)
             shape = (header.height, header.width) + ((channels,) if channels > 1 else ())
             image = image.reshape(shape)

@@ -157,8 +157,7 @@ class Local:
                 if sample is None:
                     break
                 h = sample.user_header().contents
-                n = sample.header.number_of_elements
-                data = np.ctypeslib.as_array((element * n).from_address(sample.payload_ptr)).copy()
+                data = np.ctypeslib.as_array(scv.payload_array(sample, element)).copy()
                 fields = {k: getattr(h, k) for k in (
                     "sequence", "capture_time_nanos", "width", "height", "fx_px", "fy_px", "cx_px", "cy_px",
                     "right_cx_px", "baseline", "min_disparity_px", "max_disparity_px", "delta_disparity_px",
