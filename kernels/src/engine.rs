@@ -7,7 +7,10 @@ use std::time::{Duration, Instant};
 use rayon::prelude::*;
 
 use crate::match_check::{MatchCheck, check_matches};
-use crate::simd::{self, Act, ConvJob, CostRow, Epi, Kernels, Seg, SplatJob, UpRow};
+use crate::ops::conv::winograd as simd;
+use crate::ops::conv::{ConvJob, Epi, Seg};
+use crate::ops::{Kernels, cost::CostRow, splat::SplatJob, upsample::UpRow};
+use crate::simd::Act;
 use crate::{EngineError, ImageRef, InferError, Isa, MAX_ITERS, Model, ModelConfig};
 
 /// How an engine is built.

@@ -34,6 +34,7 @@
 
 pub mod confidence;
 mod config;
+mod copy;
 mod engine;
 mod error;
 mod image;
@@ -41,7 +42,9 @@ mod isa;
 pub mod jpeg;
 pub mod maps;
 pub mod match_check;
+mod ops;
 pub mod rectify;
+mod remap;
 pub mod reproject;
 mod simd;
 mod weights;
@@ -75,7 +78,9 @@ pub const MAX_RESIZED_SIDE_PX: usize = 8192;
 /// given (returns `None` if the CPU lacks it).
 pub mod kernels {
     use crate::Isa;
-    use crate::simd::{self, Act, ConvJob, CostRow, Epi, Kernels, Seg, SplatJob, UpRow};
+    use crate::ops::conv::{ConvJob, Epi, Seg, winograd};
+    use crate::ops::{Kernels, cost::CostRow, probe, splat::SplatJob, upsample::UpRow};
+    use crate::simd::Act;
 
     /// Activation of a convolution epilogue.
     #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -160,7 +165,7 @@ pub mod kernels {
         let mut packed = pack_direct(p);
         let ci: usize = p.inputs.iter().map(|i| i.1).sum();
         if let Some((wino, wino2)) =
-            simd::wino_transforms(&packed.weights, p.k, p.stride, ci, p.co, packed.co_pad)
+            winograd::wino_transforms(&packed.weights, p.k, p.stride, ci, p.co, packed.co_pad)
         {
             (packed.wino, packed.wino2) = (wino, wino2);
         }
@@ -377,7 +382,7 @@ pub mod kernels {
     /// for `rounds` rounds and returns `(flops, seconds)`.
     pub fn fma_peak(isa: Isa, rounds: usize) -> Option<(f64, f64)> {
         let t = std::time::Instant::now();
-        let (flops, check) = simd::fma_peak(isa, rounds)?;
+        let (flops, check) = probe::fma_peak(isa, rounds)?;
         let secs = t.elapsed().as_secs_f64();
         std::hint::black_box(check);
         Some((flops, secs))
@@ -385,6 +390,7 @@ pub mod kernels {
 
     /// `exp` of every value with the ISA's vector polynomial.
     pub fn exp(isa: Isa, values: &mut [f32]) -> Option<()> {
-        isa.is_available().then(|| simd::exp_slice(isa, values))
+        isa.is_available()
+            .then(|| probe::exp_slice_entry(isa)(values))
     }
 }

@@ -8,6 +8,7 @@
 //! each tier with a per-pixel reference written from those rules).
 
 use crate::Isa;
+use crate::simd::{Simd, dispatch};
 
 /// Why a map could not be computed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -57,7 +58,7 @@ impl std::ops::AddAssign for ErrorSums {
     }
 }
 
-/// One map computation, as the ISA wrappers in `simd` receive it.
+/// One map computation, as the per-ISA entry points ([`map_job_entry`]) receive it.
 pub(crate) enum MapJob<'a> {
     Quantize {
         values: &'a [f32],
@@ -127,7 +128,7 @@ impl MapKernels {
             steps_per_unit,
             out,
         };
-        crate::simd::map_job(self.isa, &mut job);
+        map_job_entry(self.isa)(&mut job);
         Ok(())
     }
 
@@ -170,7 +171,7 @@ impl MapKernels {
             steps_per_meter,
             out,
         };
-        crate::simd::map_job(self.isa, &mut job);
+        map_job_entry(self.isa)(&mut job);
         Ok(())
     }
 
@@ -198,7 +199,7 @@ impl MapKernels {
             out,
             sums: &mut sums,
         };
-        crate::simd::map_job(self.isa, &mut job);
+        map_job_entry(self.isa)(&mut job);
         Ok(sums)
     }
 
@@ -209,14 +210,14 @@ impl MapKernels {
     /// buffer is handed over with the usual synchronisation (a channel, a mutex).
     pub fn copy_f32(&self, src: &[f32], dst: &mut [f32]) -> Result<(), MapError> {
         check_len("copy's destination", src.len(), dst.len())?;
-        crate::simd::stream_copy_f32(self.isa, src, dst);
+        crate::copy::stream_copy_f32(self.isa, src, dst);
         Ok(())
     }
 
     /// As [`Self::copy_f32`], for bytes.
     pub fn copy_u8(&self, src: &[u8], dst: &mut [u8]) -> Result<(), MapError> {
         check_len("copy's destination", src.len(), dst.len())?;
-        crate::simd::stream_copy_u8(self.isa, src, dst);
+        crate::copy::stream_copy_u8(self.isa, src, dst);
         Ok(())
     }
 }
@@ -233,9 +234,10 @@ fn check_len(what: &'static str, expected: usize, actual: usize) -> Result<(), M
     }
 }
 
-/// Runs `job` with plain loops; `simd` compiles this once per ISA.
+/// Runs `job` with plain loops, compiled for the tier of `_tier` (which selects the
+/// compilation only).
 #[inline(always)]
-pub(crate) fn run_job(job: &mut MapJob<'_>) {
+fn run_job<S: Simd>(_tier: S, job: &mut MapJob<'_>) {
     match job {
         MapJob::Quantize {
             values,
@@ -268,6 +270,11 @@ pub(crate) fn run_job(job: &mut MapJob<'_>) {
         } => **sums = error(disparity, truth, *steps_per_px, *bad_threshold_px, out),
     }
 }
+
+dispatch!(
+    /// The map entry point of `isa`.
+    fn map_job_entry(job: &mut MapJob<'_>) = run_job
+);
 
 /// `floor(x + 0.5)` clamped to `[0, limit]` (NaN gives 0), for `limit < 2^22`.
 ///

@@ -593,9 +593,8 @@ impl RemapPlan {
             });
         }
         let taps = rows.start * self.width..rows.end * self.width;
-        crate::simd::remap(
-            isa,
-            &crate::simd::RemapJob {
+        crate::remap::remap_entry(isa)(
+            &crate::remap::RemapJob {
                 src: src.bytes(),
                 row_stride_bytes: self.row_stride_bytes,
                 channels: bpp,

@@ -7,6 +7,7 @@
 //! rig); invalid pixels give NaN in f32 outputs and 0 in u16 ones (ROS's conventions for
 //! 32FC1 and 16UC1 depth). The loops are compiled per ISA like [`crate::maps`].
 
+use crate::simd::{Simd, dispatch};
 use crate::{Isa, PixelFormat};
 
 /// Why a reprojection could not be made or run.
@@ -35,7 +36,8 @@ pub struct Reprojection {
     isa: Isa,
 }
 
-/// One reprojection over whole rows, as the ISA wrappers in `simd` receive it.
+/// One reprojection over whole rows, as the per-ISA entry points ([`reproject_job_entry`])
+/// receive it.
 pub(crate) enum ReprojectJob<'a> {
     DepthF32 {
         q: &'a [[f32; 4]; 4],
@@ -159,16 +161,13 @@ impl Reprojection {
         Self::rows(width, disparity.len())?;
         Self::check_out("depth", disparity.len(), out.len())?;
         let q = self.q32();
-        crate::simd::reproject_job(
-            self.isa,
-            &mut ReprojectJob::DepthF32 {
-                q: &q,
-                disparity,
-                width,
-                first_row,
-                out,
-            },
-        );
+        reproject_job_entry(self.isa)(&mut ReprojectJob::DepthF32 {
+            q: &q,
+            disparity,
+            width,
+            first_row,
+            out,
+        });
         Ok(())
     }
 
@@ -185,17 +184,14 @@ impl Reprojection {
         Self::rows(width, disparity.len())?;
         Self::check_out("u16 depth", disparity.len(), out.len())?;
         let q = self.q32();
-        crate::simd::reproject_job(
-            self.isa,
-            &mut ReprojectJob::DepthU16 {
-                q: &q,
-                disparity,
-                width,
-                first_row,
-                steps_per_unit,
-                out,
-            },
-        );
+        reproject_job_entry(self.isa)(&mut ReprojectJob::DepthU16 {
+            q: &q,
+            disparity,
+            width,
+            first_row,
+            steps_per_unit,
+            out,
+        });
         Ok(())
     }
 
@@ -211,16 +207,13 @@ impl Reprojection {
         Self::rows(width, disparity.len())?;
         Self::check_out("point cloud", disparity.len() * 3, out.len())?;
         let q = self.q32();
-        crate::simd::reproject_job(
-            self.isa,
-            &mut ReprojectJob::Points {
-                q: &q,
-                disparity,
-                width,
-                first_row,
-                out,
-            },
-        );
+        reproject_job_entry(self.isa)(&mut ReprojectJob::Points {
+            q: &q,
+            disparity,
+            width,
+            first_row,
+            out,
+        });
         Ok(())
     }
 }
@@ -247,18 +240,15 @@ impl Reprojection {
             image.len(),
         )?;
         let q = self.q32();
-        crate::simd::reproject_job(
-            self.isa,
-            &mut ReprojectJob::PointsRgb {
-                q: &q,
-                disparity,
-                width,
-                first_row,
-                image,
-                format,
-                out,
-            },
-        );
+        reproject_job_entry(self.isa)(&mut ReprojectJob::PointsRgb {
+            q: &q,
+            disparity,
+            width,
+            first_row,
+            image,
+            format,
+            out,
+        });
         Ok(())
     }
 }
@@ -293,9 +283,10 @@ fn rows_of(
         .map(move |(r, row)| ((first_row + r) as f32, row))
 }
 
-/// The loops of one job (compiled once per ISA by `simd::reproject_job`).
+/// The loops of one job, compiled for the tier of `_tier` (which selects the compilation
+/// only).
 #[inline(always)]
-pub(crate) fn run_job(job: &mut ReprojectJob<'_>) {
+fn run_job<S: Simd>(_tier: S, job: &mut ReprojectJob<'_>) {
     match job {
         ReprojectJob::DepthF32 {
             q,
@@ -403,3 +394,8 @@ pub(crate) fn run_job(job: &mut ReprojectJob<'_>) {
         }
     }
 }
+
+dispatch!(
+    /// The reprojection entry point of `isa`.
+    fn reproject_job_entry(job: &mut ReprojectJob<'_>) = run_job
+);

@@ -1,19 +1,13 @@
-//! Every kernel, on every ISA this CPU has, against the naive oracles of `reference`.
-//! ISAs the machine lacks are reported as skipped.
+//! Every kernel against the naive oracles of `reference`, one test per ISA tier (`::portable`,
+//! `::avx2`, `::avx512`); a tier the machine lacks prints that it was skipped.
 
 use scv_kernels::Isa;
 use scv_kernels::kernels::{self, Activation, Conv2d};
 use scv_kernels::reference::{self, Map};
 use scv_kernels::testing::{Rng, Tolerance, assert_close};
 
-fn isas() -> Vec<Isa> {
-    for isa in Isa::ALL {
-        if !isa.is_available() {
-            eprintln!("SKIPPED: ISA {isa} is not available on this CPU");
-        }
-    }
-    Isa::available()
-}
+mod common;
+use common::per_isa;
 
 struct Case {
     name: &'static str,
@@ -117,8 +111,8 @@ fn cases() -> Vec<Case> {
     ]
 }
 
-#[test]
-fn conv2d_matches_reference_on_every_isa() {
+per_isa!(conv2d_matches_reference);
+fn conv2d_matches_reference(isa: Isa) {
     let mut rng = Rng::new(7);
     let mut winograd_cases = 0;
     for case in cases() {
@@ -179,17 +173,15 @@ fn conv2d_matches_reference_on_every_isa() {
         winograd_cases += usize::from(expect_wino);
         let direct = kernels::pack_direct(&p);
         assert!(!direct.is_winograd());
-        for isa in isas() {
-            for (path, pw) in [("engine packing", &packed), ("direct", &direct)] {
-                let mut out = vec![f32::NAN; oh * ow * case.co];
-                kernels::conv2d(isa, &p, pw, &mut out).unwrap();
-                assert_close(
-                    &format!("{} ({path}) on {isa}", case.name),
-                    &out,
-                    &expected,
-                    Tolerance::F32Accum,
-                );
-            }
+        for (path, pw) in [("engine packing", &packed), ("direct", &direct)] {
+            let mut out = vec![f32::NAN; oh * ow * case.co];
+            kernels::conv2d(isa, &p, pw, &mut out).unwrap();
+            assert_close(
+                &format!("{} ({path}) on {isa}", case.name),
+                &out,
+                &expected,
+                Tolerance::F32Accum,
+            );
         }
     }
     assert!(winograd_cases >= 8, "{winograd_cases} Winograd cases");
@@ -232,8 +224,8 @@ fn normalised(rng: &mut Rng, n: usize, f: usize) -> Vec<f32> {
     v
 }
 
-#[test]
-fn cost_topk_matches_reference_on_every_isa() {
+per_isa!(cost_topk_matches_reference);
+fn cost_topk_matches_reference(isa: Isa) {
     let mut rng = Rng::new(11);
     for &(h, w, f, dq, k) in &[
         (3, 70, 32, 48, 8),
@@ -260,35 +252,33 @@ fn cost_topk_matches_reference_on_every_isa() {
             scale,
         );
         let (rc, rd) = (rc.to_hwc(), rd.to_hwc());
-        for isa in isas() {
-            let mut tc = vec![0.0; h * w * k];
-            let mut td = vec![0.0; h * w * k];
-            kernels::cost_topk(isa, &fl, &fr, h, w, f, dq, k, scale, &mut tc, &mut td).unwrap();
-            assert_close(&format!("topk cost {isa}"), &tc, &rc, Tolerance::F32Accum);
-            for i in 0..td.len() {
-                if td[i] != rd[i] {
-                    // Allowed only where the two costs are a near-tie.
-                    let near = (tc[i] - rc[i]).abs() < 1e-4
-                        && rc
-                            .iter()
-                            .skip(i - i % k)
-                            .take(k)
-                            .filter(|&&c| (c - rc[i]).abs() < 1e-4)
-                            .count()
-                            > 1;
-                    assert!(
-                        near,
-                        "{isa}: disparity at {i}: {} vs {} (cost {} vs {})",
-                        td[i], rd[i], tc[i], rc[i]
-                    );
-                }
+        let mut tc = vec![0.0; h * w * k];
+        let mut td = vec![0.0; h * w * k];
+        kernels::cost_topk(isa, &fl, &fr, h, w, f, dq, k, scale, &mut tc, &mut td).unwrap();
+        assert_close(&format!("topk cost {isa}"), &tc, &rc, Tolerance::F32Accum);
+        for i in 0..td.len() {
+            if td[i] != rd[i] {
+                // Allowed only where the two costs are a near-tie.
+                let near = (tc[i] - rc[i]).abs() < 1e-4
+                    && rc
+                        .iter()
+                        .skip(i - i % k)
+                        .take(k)
+                        .filter(|&&c| (c - rc[i]).abs() < 1e-4)
+                        .count()
+                        > 1;
+                assert!(
+                    near,
+                    "{isa}: disparity at {i}: {} vs {} (cost {} vs {})",
+                    td[i], rd[i], tc[i], rc[i]
+                );
             }
         }
     }
 }
 
-#[test]
-fn convex_upsample_matches_reference_on_every_isa() {
+per_isa!(convex_upsample_matches_reference);
+fn convex_upsample_matches_reference(isa: Isa) {
     let mut rng = Rng::new(5);
     for &(h, w, height, width) in &[(4, 6, 16, 24), (3, 5, 10, 17), (1, 1, 3, 2)] {
         let mask = rng.vec(h * w * 144, 4.0);
@@ -304,43 +294,39 @@ fn convex_upsample_matches_reference_on_every_isa() {
             height,
             width,
         );
-        for isa in isas() {
-            let mut out = vec![f32::NAN; height * width];
-            kernels::convex_upsample(isa, &mask, &disp, h, w, height, width, &mut out).unwrap();
-            assert_close(
-                &format!("upsample {isa}"),
-                &out,
-                &expected,
-                Tolerance::Custom {
-                    abs: 1e-4,
-                    rel: 1e-5,
-                },
-            );
-        }
-    }
-}
-
-#[test]
-fn exp_matches_std_on_every_isa() {
-    let values: Vec<f32> = (-2000..=2000).map(|i| i as f32 * 0.0437).collect();
-    let expected: Vec<f32> = values.iter().map(|v| v.max(-87.3).exp()).collect();
-    for isa in isas() {
-        let mut v = values.clone();
-        kernels::exp(isa, &mut v).unwrap();
+        let mut out = vec![f32::NAN; height * width];
+        kernels::convex_upsample(isa, &mask, &disp, h, w, height, width, &mut out).unwrap();
         assert_close(
-            &format!("exp {isa}"),
-            &v,
+            &format!("upsample {isa}"),
+            &out,
             &expected,
             Tolerance::Custom {
-                abs: 1e-30,
-                rel: 3e-7,
+                abs: 1e-4,
+                rel: 1e-5,
             },
         );
     }
 }
 
-#[test]
-fn fused_gru_epilogues_match_reference_and_unfused_on_every_isa() {
+per_isa!(exp_matches_std);
+fn exp_matches_std(isa: Isa) {
+    let values: Vec<f32> = (-2000..=2000).map(|i| i as f32 * 0.0437).collect();
+    let expected: Vec<f32> = values.iter().map(|v| v.max(-87.3).exp()).collect();
+    let mut v = values.clone();
+    kernels::exp(isa, &mut v).unwrap();
+    assert_close(
+        &format!("exp {isa}"),
+        &v,
+        &expected,
+        Tolerance::Custom {
+            abs: 1e-30,
+            rel: 3e-7,
+        },
+    );
+}
+
+per_isa!(fused_gru_epilogues_match_reference_and_unfused);
+fn fused_gru_epilogues_match_reference_and_unfused(isa: Isa) {
     let mut rng = Rng::new(23);
     // (hidden channels, motion channels, h, w, k): the fast GRU shape, a 3x3 GRU (paper), plus
     // channel counts that put the r/z split inside a vector.
@@ -388,71 +374,69 @@ fn fused_gru_epilogues_match_reference_and_unfused_on_every_isa() {
         let wq = rng.vec(hc * ci * k * k, 0.3);
         let bq = rng.vec(hc, 0.3);
         let ctx_q = rng.vec(n * hc, 1.0);
-        for isa in isas() {
-            let mut zr = vec![f32::NAN; n * 2 * hc];
-            let epi = kernels::GruEpilogue::MulUpper { h: &hid, split: hc };
-            kernels::conv2d_gru(isa, &pzr, &packed_zr, Some(epi), &mut zr).unwrap();
-            let what = format!("zr {hc}x{k} on {isa}");
-            assert_close(&what, &zr, &zr_ref, Tolerance::F32Accum);
-            // Bit-equal to the unfused kernel followed by the f32 product.
-            let mut plain = vec![f32::NAN; n * 2 * hc];
-            kernels::conv2d(isa, &pzr, &packed_zr, &mut plain).unwrap();
-            for p in 0..n {
-                for c in hc..2 * hc {
-                    plain[p * 2 * hc + c] *= hid[p * hc + c - hc];
-                }
+        let mut zr = vec![f32::NAN; n * 2 * hc];
+        let epi = kernels::GruEpilogue::MulUpper { h: &hid, split: hc };
+        kernels::conv2d_gru(isa, &pzr, &packed_zr, Some(epi), &mut zr).unwrap();
+        let what = format!("zr {hc}x{k} on {isa}");
+        assert_close(&what, &zr, &zr_ref, Tolerance::F32Accum);
+        // Bit-equal to the unfused kernel followed by the f32 product.
+        let mut plain = vec![f32::NAN; n * 2 * hc];
+        kernels::conv2d(isa, &pzr, &packed_zr, &mut plain).unwrap();
+        for p in 0..n {
+            for c in hc..2 * hc {
+                plain[p * 2 * hc + c] *= hid[p * hc + c - hc];
             }
-            assert_eq!(zr, plain, "{what}: fused differs from unfused");
-
-            // q over [r * h (strided view of zr), m], tanh, then the in-place blend.
-            let rh: Vec<f32> = (0..n * hc)
-                .map(|i| zr[(i / hc) * 2 * hc + hc + i % hc])
-                .collect();
-            let pq = Conv2d {
-                inputs: vec![(&rh, hc), (&mot, m)],
-                in_h: h,
-                in_w: w,
-                weight: &wq,
-                bias: &bq,
-                co: hc,
-                k,
-                stride: 1,
-                act: Activation::Tanh,
-                addend: Some(&ctx_q),
-            };
-            let packed_q = kernels::pack_direct(&pq);
-            let xq = Map::cat(&[&Map::from_hwc(hc, h, w, &rh), &Map::from_hwc(m, h, w, &mot)]);
-            let q_ref = reference::conv2d(&xq, &wq, &bq, hc, k, 1).to_hwc();
-            let blend_ref: Vec<f32> = (0..n * hc)
-                .map(|i| {
-                    let z = zr[(i / hc) * 2 * hc + i % hc];
-                    let q = (q_ref[i] + ctx_q[i]).tanh();
-                    (1.0 - z) * hid[i] + z * q
-                })
-                .collect();
-            let mut state = hid.clone();
-            let epi = kernels::GruEpilogue::Blend {
-                z: &zr,
-                z_stride: 2 * hc,
-            };
-            kernels::conv2d_gru(isa, &pq, &packed_q, Some(epi), &mut state).unwrap();
-            let what = format!("q blend {hc}x{k} on {isa}");
-            assert_close(&what, &state, &blend_ref, Tolerance::F32Accum);
-            let mut q = vec![f32::NAN; n * hc];
-            kernels::conv2d(isa, &pq, &packed_q, &mut q).unwrap();
-            let unfused: Vec<f32> = (0..n * hc)
-                .map(|i| {
-                    let z = zr[(i / hc) * 2 * hc + i % hc];
-                    (1.0 - z) * hid[i] + z * q[i]
-                })
-                .collect();
-            assert_eq!(state, unfused, "{what}: fused differs from unfused");
         }
+        assert_eq!(zr, plain, "{what}: fused differs from unfused");
+
+        // q over [r * h (strided view of zr), m], tanh, then the in-place blend.
+        let rh: Vec<f32> = (0..n * hc)
+            .map(|i| zr[(i / hc) * 2 * hc + hc + i % hc])
+            .collect();
+        let pq = Conv2d {
+            inputs: vec![(&rh, hc), (&mot, m)],
+            in_h: h,
+            in_w: w,
+            weight: &wq,
+            bias: &bq,
+            co: hc,
+            k,
+            stride: 1,
+            act: Activation::Tanh,
+            addend: Some(&ctx_q),
+        };
+        let packed_q = kernels::pack_direct(&pq);
+        let xq = Map::cat(&[&Map::from_hwc(hc, h, w, &rh), &Map::from_hwc(m, h, w, &mot)]);
+        let q_ref = reference::conv2d(&xq, &wq, &bq, hc, k, 1).to_hwc();
+        let blend_ref: Vec<f32> = (0..n * hc)
+            .map(|i| {
+                let z = zr[(i / hc) * 2 * hc + i % hc];
+                let q = (q_ref[i] + ctx_q[i]).tanh();
+                (1.0 - z) * hid[i] + z * q
+            })
+            .collect();
+        let mut state = hid.clone();
+        let epi = kernels::GruEpilogue::Blend {
+            z: &zr,
+            z_stride: 2 * hc,
+        };
+        kernels::conv2d_gru(isa, &pq, &packed_q, Some(epi), &mut state).unwrap();
+        let what = format!("q blend {hc}x{k} on {isa}");
+        assert_close(&what, &state, &blend_ref, Tolerance::F32Accum);
+        let mut q = vec![f32::NAN; n * hc];
+        kernels::conv2d(isa, &pq, &packed_q, &mut q).unwrap();
+        let unfused: Vec<f32> = (0..n * hc)
+            .map(|i| {
+                let z = zr[(i / hc) * 2 * hc + i % hc];
+                (1.0 - z) * hid[i] + z * q[i]
+            })
+            .collect();
+        assert_eq!(state, unfused, "{what}: fused differs from unfused");
     }
 }
 
-#[test]
-fn splat_matches_reference_exactly_on_every_isa() {
+per_isa!(splat_matches_reference_exactly);
+fn splat_matches_reference_exactly(isa: Isa) {
     let mut rng = Rng::new(29);
     for &(h, w, k, levels, radius) in &[(3, 17, 8, 5, 4), (2, 9, 5, 3, 2), (1, 13, 19, 4, 6)] {
         let n = h * w;
@@ -478,15 +462,13 @@ fn splat_matches_reference_exactly_on_every_isa() {
             levels,
         )
         .data; // channel-major, as the kernel writes it
-        for isa in isas() {
-            let mut out = vec![f32::NAN; n * levels * (2 * radius + 1)];
-            kernels::splat(isa, &cost, &cand, &disp, k, levels, radius, &mut out).unwrap();
-            assert_close(
-                &format!("splat k{k} l{levels} r{radius} on {isa}"),
-                &out,
-                &expected,
-                Tolerance::Exact,
-            );
-        }
+        let mut out = vec![f32::NAN; n * levels * (2 * radius + 1)];
+        kernels::splat(isa, &cost, &cand, &disp, k, levels, radius, &mut out).unwrap();
+        assert_close(
+            &format!("splat k{k} l{levels} r{radius} on {isa}"),
+            &out,
+            &expected,
+            Tolerance::Exact,
+        );
     }
 }

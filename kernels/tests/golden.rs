@@ -13,6 +13,9 @@ use scv_kernels::reference;
 use scv_kernels::testing::{Tolerance, assert_close, max_abs_diff};
 use scv_kernels::*;
 
+mod common;
+use common::per_isa;
+
 /// The workspace root: cargo's `CARGO_MANIFEST_DIR` of this run (a target directory
 /// shared by several clones may hold a binary compiled in another one), else the
 /// compile-time one.
@@ -174,8 +177,8 @@ fn check_frame(what: &str, fx: &Fixture, p: &str, int: &Internals, out: &[f32]) 
     eprintln!("{what}: max |disp.full - golden| = {err:.2e} px");
 }
 
-#[test]
-fn engine_matches_golden_fixtures_cold_and_warm_on_every_isa() {
+per_isa!(engine_matches_golden_fixtures_cold_and_warm);
+fn engine_matches_golden_fixtures_cold_and_warm(isa: Isa) {
     let fx = Fixture::load();
     let model = model();
     let (la, w, h) = fx.image("a.left");
@@ -185,107 +188,101 @@ fn engine_matches_golden_fixtures_cold_and_warm_on_every_isa() {
     let lb = leak(fx.image("b.left").0);
     let rb = leak(fx.image("b.right").0);
     let img = |b: &'static [u8]| ImageRef::new(b, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
-    for isa in Isa::ALL {
-        if !isa.is_available() {
-            eprintln!("SKIPPED: ISA {isa} is not available on this CPU");
-            continue;
-        }
-        // The engine's Winograd 3x3 convolutions, and the direct ones as well.
-        for (threads, direct_convolutions) in [(1, false), (2, false), (2, true)] {
-            let conv = if direct_convolutions { " direct" } else { "" };
-            let mut e = Engine::new(
-                model.clone(),
-                EngineOptions {
-                    threads,
-                    isa: Some(isa),
-                    direct_convolutions,
-                    ..Default::default()
-                },
+    // The engine's Winograd 3x3 convolutions, and the direct ones as well.
+    for (threads, direct_convolutions) in [(1, false), (2, false), (2, true)] {
+        let conv = if direct_convolutions { " direct" } else { "" };
+        let mut e = Engine::new(
+            model.clone(),
+            EngineOptions {
+                threads,
+                isa: Some(isa),
+                direct_convolutions,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let mut out = vec![0.0; w * h];
+        let rep = e
+            .infer(img(la), img(ra), &req(8, WarmStart::Cold), &mut out)
+            .unwrap();
+        check_frame(
+            &format!("{isa}/{threads}t{conv} a (cold)"),
+            &fx,
+            "a",
+            e.internals().unwrap(),
+            &out,
+        );
+        check_confidence(
+            &format!("{isa}/{threads}t{conv} a"),
+            &fx,
+            &mut e,
+            &out,
+            w,
+            h,
+        );
+        let expected = fx.residuals("residuals_a");
+        assert_close(
+            "residuals a",
+            rep.residuals(),
+            &expected,
+            Tolerance::Custom {
+                abs: 1e-4,
+                rel: 1e-3,
+            },
+        );
+        let rep = e
+            .infer(img(lb), img(rb), &req(2, WarmStart::Previous), &mut out)
+            .unwrap();
+        check_frame(
+            &format!("{isa}/{threads}t{conv} b (warm, previous)"),
+            &fx,
+            "b",
+            e.internals().unwrap(),
+            &out,
+        );
+        assert_close(
+            "residuals b",
+            rep.residuals(),
+            &fx.residuals("residuals_b"),
+            Tolerance::Custom {
+                abs: 1e-4,
+                rel: 1e-3,
+            },
+        );
+        // Warm start from the fixture's own state, passed explicitly to a fresh engine.
+        let state = WarmState::from_chw(
+            w,
+            h,
+            fx.get("a.disp.iter8").to_vec(),
+            fx.get("a.hidden.final"),
+            32,
+        );
+        let mut fresh = Engine::new(
+            model.clone(),
+            EngineOptions {
+                threads,
+                isa: Some(isa),
+                direct_convolutions,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let mut out2 = vec![0.0; w * h];
+        fresh
+            .infer(
+                img(lb),
+                img(rb),
+                &req(2, WarmStart::Explicit(&state)),
+                &mut out2,
             )
             .unwrap();
-            let mut out = vec![0.0; w * h];
-            let rep = e
-                .infer(img(la), img(ra), &req(8, WarmStart::Cold), &mut out)
-                .unwrap();
-            check_frame(
-                &format!("{isa}/{threads}t{conv} a (cold)"),
-                &fx,
-                "a",
-                e.internals().unwrap(),
-                &out,
-            );
-            check_confidence(
-                &format!("{isa}/{threads}t{conv} a"),
-                &fx,
-                &mut e,
-                &out,
-                w,
-                h,
-            );
-            let expected = fx.residuals("residuals_a");
-            assert_close(
-                "residuals a",
-                rep.residuals(),
-                &expected,
-                Tolerance::Custom {
-                    abs: 1e-4,
-                    rel: 1e-3,
-                },
-            );
-            let rep = e
-                .infer(img(lb), img(rb), &req(2, WarmStart::Previous), &mut out)
-                .unwrap();
-            check_frame(
-                &format!("{isa}/{threads}t{conv} b (warm, previous)"),
-                &fx,
-                "b",
-                e.internals().unwrap(),
-                &out,
-            );
-            assert_close(
-                "residuals b",
-                rep.residuals(),
-                &fx.residuals("residuals_b"),
-                Tolerance::Custom {
-                    abs: 1e-4,
-                    rel: 1e-3,
-                },
-            );
-            // Warm start from the fixture's own state, passed explicitly to a fresh engine.
-            let state = WarmState::from_chw(
-                w,
-                h,
-                fx.get("a.disp.iter8").to_vec(),
-                fx.get("a.hidden.final"),
-                32,
-            );
-            let mut fresh = Engine::new(
-                model.clone(),
-                EngineOptions {
-                    threads,
-                    isa: Some(isa),
-                    direct_convolutions,
-                    ..Default::default()
-                },
-            )
-            .unwrap();
-            let mut out2 = vec![0.0; w * h];
-            fresh
-                .infer(
-                    img(lb),
-                    img(rb),
-                    &req(2, WarmStart::Explicit(&state)),
-                    &mut out2,
-                )
-                .unwrap();
-            check_frame(
-                &format!("{isa}/{threads}t{conv} b (warm, explicit)"),
-                &fx,
-                "b",
-                fresh.internals().unwrap(),
-                &out2,
-            );
-        }
+        check_frame(
+            &format!("{isa}/{threads}t{conv} b (warm, explicit)"),
+            &fx,
+            "b",
+            fresh.internals().unwrap(),
+            &out2,
+        );
     }
 }
 

@@ -1,19 +1,14 @@
-//! The JPEG encoder on every ISA this CPU has: its transform against a naive DCT-II written from
-//! the definition, identical bytes on every tier, and files that an independent decoder (the
-//! `image` crate) reads back close to the input. ISAs the machine lacks are reported as skipped.
+//! The JPEG encoder on every ISA tier: its transform against a naive DCT-II written from the
+//! definition, the same bytes as the portable tier, and files that an independent decoder (the
+//! `image` crate) reads back close to the input. A tier the machine lacks prints that it was
+//! skipped.
 
 use scv_kernels::jpeg::{JpegEncoder, JpegError, reference_block, transform_block_with};
 use scv_kernels::testing::{Rng, psnr_db as psnr};
 use scv_kernels::{ImageRef, Isa, PixelFormat};
 
-fn isas() -> Vec<Isa> {
-    for isa in Isa::ALL {
-        if !isa.is_available() {
-            eprintln!("SKIPPED: ISA {isa} is not available on this CPU");
-        }
-    }
-    Isa::available()
-}
+mod common;
+use common::per_isa;
 
 /// A smooth pattern with texture and noise, like a camera frame.
 fn test_image(width: usize, height: usize, channels: usize, seed: u64) -> Vec<u8> {
@@ -40,14 +35,8 @@ fn test_image(width: usize, height: usize, channels: usize, seed: u64) -> Vec<u8
     out
 }
 
-#[test]
-fn transform_matches_the_dct_definition() {
-    for isa in isas() {
-        transform_matches_the_dct_definition_on(isa);
-    }
-}
-
-fn transform_matches_the_dct_definition_on(isa: Isa) {
+per_isa!(transform_matches_the_dct_definition);
+fn transform_matches_the_dct_definition(isa: Isa) {
     let mut rng = Rng::new(11);
     let mut mismatches = 0;
     for case in 0..300 {
@@ -85,8 +74,8 @@ fn transform_matches_the_dct_definition_on(isa: Isa) {
     );
 }
 
-#[test]
-fn every_tier_writes_the_same_bytes() {
+per_isa!(writes_the_same_bytes_as_the_portable_tier);
+fn writes_the_same_bytes_as_the_portable_tier(isa: Isa) {
     for (format, channels) in [
         (PixelFormat::Rgb8, 3),
         (PixelFormat::Bgr8, 3),
@@ -101,69 +90,65 @@ fn every_tier_writes_the_same_bytes() {
             .unwrap()
             .encode(image, &mut expected)
             .unwrap();
-        for isa in isas() {
-            let mut encoder = JpegEncoder::with_isa(80, isa).unwrap();
-            assert_eq!(encoder.isa(), isa);
-            let mut out = Vec::new();
-            encoder.encode(image, &mut out).unwrap();
-            assert!(
-                out == expected,
-                "{isa} {format:?}: bytes differ from the portable code"
-            );
-        }
+        let mut encoder = JpegEncoder::with_isa(80, isa).unwrap();
+        assert_eq!(encoder.isa(), isa);
+        let mut out = Vec::new();
+        encoder.encode(image, &mut out).unwrap();
+        assert!(
+            out == expected,
+            "{isa} {format:?}: bytes differ from the portable code"
+        );
     }
 }
 
-#[test]
-fn decodes_close_to_the_input_at_every_size_and_format() {
-    for isa in isas() {
-        for (w, h) in [(1, 1), (8, 8), (16, 16), (17, 9), (640, 480), (123, 37)] {
-            for (format, channels) in [
-                (PixelFormat::Rgb8, 3),
-                (PixelFormat::Bgr8, 3),
-                (PixelFormat::Gray8, 1),
-            ] {
-                let pixels = test_image(w, h, channels, 5);
-                // A stride larger than the row: the encoder must read only the pixels.
-                let stride = w * channels + 5;
-                let mut padded = vec![0xAAu8; stride * h];
-                for (dst, src) in padded.chunks_mut(stride).zip(pixels.chunks(w * channels)) {
-                    dst[..src.len()].copy_from_slice(src);
-                }
-                let image = ImageRef::new(&padded, w, h, stride, format).unwrap();
-                let mut encoder = JpegEncoder::with_isa(90, isa).unwrap();
-                let mut out = Vec::new();
-                encoder.encode(image, &mut out).unwrap();
-                // A second image through the same encoder must not depend on the first.
-                let mut again = Vec::new();
-                encoder.encode(image, &mut again).unwrap();
-                assert!(
-                    out == again,
-                    "{isa} {w}x{h} {format:?}: encoder state leaked"
-                );
-                let decoded = image::load_from_memory_with_format(&out, image::ImageFormat::Jpeg)
-                    .unwrap_or_else(|e| panic!("{isa} {w}x{h} {format:?}: {e}"));
-                assert_eq!(
-                    (decoded.width() as usize, decoded.height() as usize),
-                    (w, h)
-                );
-                let (decoded, original) = match format {
-                    PixelFormat::Gray8 => (decoded.to_luma8().into_raw(), pixels),
-                    PixelFormat::Rgb8 => (decoded.to_rgb8().into_raw(), pixels),
-                    PixelFormat::Bgr8 => {
-                        // Decoded as RGB: swap the input to compare.
-                        let rgb: Vec<u8> = pixels
-                            .chunks_exact(3)
-                            .flat_map(|p| [p[2], p[1], p[0]])
-                            .collect();
-                        (decoded.to_rgb8().into_raw(), rgb)
-                    }
-                };
-                let db = psnr(&decoded, &original);
-                // Quality 90; colour loses more to the 4:2:0 subsampling of this test pattern.
-                let floor = if channels == 1 { 36.0 } else { 28.0 };
-                assert!(db > floor, "{isa} {w}x{h} {format:?}: PSNR {db:.1} dB");
+per_isa!(decodes_close_to_the_input_at_every_size_and_format);
+fn decodes_close_to_the_input_at_every_size_and_format(isa: Isa) {
+    for (w, h) in [(1, 1), (8, 8), (16, 16), (17, 9), (640, 480), (123, 37)] {
+        for (format, channels) in [
+            (PixelFormat::Rgb8, 3),
+            (PixelFormat::Bgr8, 3),
+            (PixelFormat::Gray8, 1),
+        ] {
+            let pixels = test_image(w, h, channels, 5);
+            // A stride larger than the row: the encoder must read only the pixels.
+            let stride = w * channels + 5;
+            let mut padded = vec![0xAAu8; stride * h];
+            for (dst, src) in padded.chunks_mut(stride).zip(pixels.chunks(w * channels)) {
+                dst[..src.len()].copy_from_slice(src);
             }
+            let image = ImageRef::new(&padded, w, h, stride, format).unwrap();
+            let mut encoder = JpegEncoder::with_isa(90, isa).unwrap();
+            let mut out = Vec::new();
+            encoder.encode(image, &mut out).unwrap();
+            // A second image through the same encoder must not depend on the first.
+            let mut again = Vec::new();
+            encoder.encode(image, &mut again).unwrap();
+            assert!(
+                out == again,
+                "{isa} {w}x{h} {format:?}: encoder state leaked"
+            );
+            let decoded = image::load_from_memory_with_format(&out, image::ImageFormat::Jpeg)
+                .unwrap_or_else(|e| panic!("{isa} {w}x{h} {format:?}: {e}"));
+            assert_eq!(
+                (decoded.width() as usize, decoded.height() as usize),
+                (w, h)
+            );
+            let (decoded, original) = match format {
+                PixelFormat::Gray8 => (decoded.to_luma8().into_raw(), pixels),
+                PixelFormat::Rgb8 => (decoded.to_rgb8().into_raw(), pixels),
+                PixelFormat::Bgr8 => {
+                    // Decoded as RGB: swap the input to compare.
+                    let rgb: Vec<u8> = pixels
+                        .chunks_exact(3)
+                        .flat_map(|p| [p[2], p[1], p[0]])
+                        .collect();
+                    (decoded.to_rgb8().into_raw(), rgb)
+                }
+            };
+            let db = psnr(&decoded, &original);
+            // Quality 90; colour loses more to the 4:2:0 subsampling of this test pattern.
+            let floor = if channels == 1 { 36.0 } else { 28.0 };
+            assert!(db > floor, "{isa} {w}x{h} {format:?}: PSNR {db:.1} dB");
         }
     }
 }

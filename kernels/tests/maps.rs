@@ -4,14 +4,8 @@
 use scv_kernels::Isa;
 use scv_kernels::maps::{ErrorSums, MapError, MapKernels};
 
-fn isas() -> Vec<Isa> {
-    for isa in Isa::ALL {
-        if !isa.is_available() {
-            eprintln!("SKIPPED: ISA {isa} is not available on this CPU");
-        }
-    }
-    Isa::available()
-}
+mod common;
+use common::per_isa;
 
 /// A deterministic mix of ordinary values and every special case the rules name.
 fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
@@ -65,24 +59,22 @@ fn depth_reference(d: f32, focal_baseline: f32, steps_per_meter: f32) -> u16 {
     }
 }
 
-#[test]
-fn quantize_matches_the_rule_on_every_isa() {
+per_isa!(quantize_matches_the_rule);
+fn quantize_matches_the_rule(isa: Isa) {
     for n in [0, 1, 15, 16, 17, 1000, 640 * 48 + 3] {
         let v = values(n, n as u64 + 1, 1200.0);
         let expected: Vec<u16> = v.iter().map(|&x| quantize_reference(x, 64.0)).collect();
-        for isa in isas() {
-            let kernels = MapKernels::with_isa(isa);
-            let mut out = vec![7u16; n];
-            kernels.quantize_u16(&v, 64.0, &mut out).unwrap();
-            for (i, (&o, &e)) in out.iter().zip(&expected).enumerate() {
-                assert_eq!(o, e, "{isa}: n {n}, value {i} = {}", v[i]);
-            }
+        let kernels = MapKernels::with_isa(isa);
+        let mut out = vec![7u16; n];
+        kernels.quantize_u16(&v, 64.0, &mut out).unwrap();
+        for (i, (&o, &e)) in out.iter().zip(&expected).enumerate() {
+            assert_eq!(o, e, "{isa}: n {n}, value {i} = {}", v[i]);
         }
     }
 }
 
-#[test]
-fn depth_matches_the_rule_for_every_stride_and_offset() {
+per_isa!(depth_matches_the_rule_for_every_stride_and_offset);
+fn depth_matches_the_rule_for_every_stride_and_offset(isa: Isa) {
     let (focal_baseline, steps) = (0.54 * 720.0, 1000.0);
     for (width, rows) in [(1, 1), (7, 5), (16, 3), (33, 9), (640, 12)] {
         let d = values(width * rows, (width * 31 + rows) as u64, 200.0);
@@ -98,22 +90,20 @@ fn depth_matches_the_rule_for_every_stride_and_offset() {
                     ));
                 }
             }
-            for isa in isas() {
-                let mut out = vec![9u16; ow * oh];
-                MapKernels::with_isa(isa)
-                    .depth_u16(&d, width, stride, focal_baseline, offset, steps, &mut out)
-                    .unwrap();
-                assert_eq!(
-                    out, expected,
-                    "{isa}: {width}x{rows}, stride {stride}, offset {offset}"
-                );
-            }
+            let mut out = vec![9u16; ow * oh];
+            MapKernels::with_isa(isa)
+                .depth_u16(&d, width, stride, focal_baseline, offset, steps, &mut out)
+                .unwrap();
+            assert_eq!(
+                out, expected,
+                "{isa}: {width}x{rows}, stride {stride}, offset {offset}"
+            );
         }
     }
 }
 
-#[test]
-fn error_map_and_sums_match_the_rule() {
+per_isa!(error_map_and_sums_match_the_rule);
+fn error_map_and_sums_match_the_rule(isa: Isa) {
     let (steps, threshold) = (16.0, 2.0);
     for n in [0, 1, 15, 16, 17, 4095, 4096, 4097, 640 * 480] {
         // Errors near f32::MAX would overflow the f32 block sums (documented); 1e6 px stands in.
@@ -143,20 +133,18 @@ fn error_map_and_sums_match_the_rule() {
                 expected[i] = if q >= 255.0 { 255 } else { q as u8 };
             }
         }
-        for isa in isas() {
-            let mut out = vec![3u8; n];
-            let sums = MapKernels::with_isa(isa)
-                .error_u8(&d, &gt, steps, threshold, &mut out)
-                .unwrap();
-            assert_eq!(out, expected, "{isa}: n {n}");
-            assert_eq!((sums.valid, sums.bad), (valid, bad), "{isa}: n {n}");
-            let tolerance = 1e-5 * sum.max(1.0);
-            assert!(
-                (sums.abs_error_sum_px - sum).abs() <= tolerance,
-                "{isa}: n {n}: sum {} vs {sum}",
-                sums.abs_error_sum_px
-            );
-        }
+        let mut out = vec![3u8; n];
+        let sums = MapKernels::with_isa(isa)
+            .error_u8(&d, &gt, steps, threshold, &mut out)
+            .unwrap();
+        assert_eq!(out, expected, "{isa}: n {n}");
+        assert_eq!((sums.valid, sums.bad), (valid, bad), "{isa}: n {n}");
+        let tolerance = 1e-5 * sum.max(1.0);
+        assert!(
+            (sums.abs_error_sum_px - sum).abs() <= tolerance,
+            "{isa}: n {n}: sum {} vs {sum}",
+            sums.abs_error_sum_px
+        );
     }
 }
 
@@ -221,63 +209,61 @@ fn wrong_lengths_are_refused_with_what_was_wrong() {
     );
 }
 
-#[test]
-fn streaming_copies_match_copy_from_slice_at_every_length_and_alignment() {
+per_isa!(streaming_copies_match_copy_from_slice_at_every_length_and_alignment);
+fn streaming_copies_match_copy_from_slice_at_every_length_and_alignment(isa: Isa) {
     let bytes: Vec<u8> = (0..5000u32).map(|i| (i * 131 % 251) as u8).collect();
     let floats = values(3000, 9, 100.0);
-    for isa in isas() {
-        let maps = MapKernels::with_isa(isa);
-        // Lengths around the 32- and 64-byte blocks, offsets that misalign source and
-        // destination differently, and a frame-sized copy.
-        let lengths = (0..200).chain([255, 256, 257, 1000, 4096, 4900]);
-        for len in lengths {
-            for (src_off, dst_off) in [(0, 0), (1, 0), (0, 3), (5, 17), (31, 1), (63, 62)] {
-                let src = &bytes[src_off..src_off + len];
-                let mut dst = vec![0xAAu8; len + 64];
-                maps.copy_u8(src, &mut dst[dst_off..dst_off + len]).unwrap();
-                assert_eq!(
-                    &dst[dst_off..dst_off + len],
-                    src,
-                    "{isa}: {len} bytes at +{src_off} -> +{dst_off}"
-                );
-                assert!(
-                    dst[..dst_off].iter().all(|&b| b == 0xAA),
-                    "{isa}: wrote before the destination"
-                );
-                assert!(
-                    dst[dst_off + len..].iter().all(|&b| b == 0xAA),
-                    "{isa}: wrote past the destination"
-                );
-            }
-        }
-        for (len, off) in [
-            (0, 0),
-            (1, 0),
-            (15, 1),
-            (16, 3),
-            (17, 7),
-            (1000, 5),
-            (2990, 9),
-        ] {
-            let src = &floats[off..off + len];
-            let mut dst = vec![0.0f32; len];
-            maps.copy_f32(src, &mut dst).unwrap();
-            // Bit for bit, NaNs included.
+    let maps = MapKernels::with_isa(isa);
+    // Lengths around the 32- and 64-byte blocks, offsets that misalign source and
+    // destination differently, and a frame-sized copy.
+    let lengths = (0..200).chain([255, 256, 257, 1000, 4096, 4900]);
+    for len in lengths {
+        for (src_off, dst_off) in [(0, 0), (1, 0), (0, 3), (5, 17), (31, 1), (63, 62)] {
+            let src = &bytes[src_off..src_off + len];
+            let mut dst = vec![0xAAu8; len + 64];
+            maps.copy_u8(src, &mut dst[dst_off..dst_off + len]).unwrap();
+            assert_eq!(
+                &dst[dst_off..dst_off + len],
+                src,
+                "{isa}: {len} bytes at +{src_off} -> +{dst_off}"
+            );
             assert!(
-                src.iter()
-                    .zip(&dst)
-                    .all(|(a, b)| a.to_bits() == b.to_bits()),
-                "{isa}: {len} f32"
+                dst[..dst_off].iter().all(|&b| b == 0xAA),
+                "{isa}: wrote before the destination"
+            );
+            assert!(
+                dst[dst_off + len..].iter().all(|&b| b == 0xAA),
+                "{isa}: wrote past the destination"
             );
         }
-        assert_eq!(
-            maps.copy_f32(&floats[..4], &mut [0.0; 3]),
-            Err(MapError::Length {
-                what: "copy's destination",
-                expected: 4,
-                actual: 3
-            })
-        );
-        assert!(maps.copy_u8(&bytes[..2], &mut [0; 5]).is_err());
     }
+    for (len, off) in [
+        (0, 0),
+        (1, 0),
+        (15, 1),
+        (16, 3),
+        (17, 7),
+        (1000, 5),
+        (2990, 9),
+    ] {
+        let src = &floats[off..off + len];
+        let mut dst = vec![0.0f32; len];
+        maps.copy_f32(src, &mut dst).unwrap();
+        // Bit for bit, NaNs included.
+        assert!(
+            src.iter()
+                .zip(&dst)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{isa}: {len} f32"
+        );
+    }
+    assert_eq!(
+        maps.copy_f32(&floats[..4], &mut [0.0; 3]),
+        Err(MapError::Length {
+            what: "copy's destination",
+            expected: 4,
+            actual: 3
+        })
+    );
+    assert!(maps.copy_u8(&bytes[..2], &mut [0; 5]).is_err());
 }

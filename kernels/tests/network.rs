@@ -6,6 +6,9 @@ use scv_kernels::reference::{self, Map};
 use scv_kernels::testing::{Tolerance, assert_close, synthetic_model_bytes, synthetic_pair};
 use scv_kernels::*;
 
+mod common;
+use common::per_isa;
+
 fn model(cfg: &ModelConfig) -> Arc<Model> {
     Arc::new(Model::from_bytes(&synthetic_model_bytes(cfg, 42), "synthetic").unwrap())
 }
@@ -21,15 +24,6 @@ fn engine(model: &Arc<Model>, isa: Isa, threads: usize) -> Engine {
         },
     )
     .unwrap()
-}
-
-fn isas() -> Vec<Isa> {
-    for isa in Isa::ALL {
-        if !isa.is_available() {
-            eprintln!("SKIPPED: ISA {isa} is not available on this CPU");
-        }
-    }
-    Isa::available()
 }
 
 fn req(iters: usize, warm: WarmStart<'_>) -> InferRequest<'_> {
@@ -122,8 +116,8 @@ fn compare(what: &str, int: &Internals, out: Option<&[f32]>, t: &reference::Trac
     }
 }
 
-#[test]
-fn engine_matches_reference_cold_and_warm_on_every_isa() {
+per_isa!(engine_matches_reference_cold_and_warm);
+fn engine_matches_reference_cold_and_warm(isa: Isa) {
     for cfg in [ModelConfig::FAST, ModelConfig::ACCURATE] {
         let model = model(&cfg);
         // Not a multiple of 8: exercises replicate padding and the crop.
@@ -141,41 +135,39 @@ fn engine_matches_reference_cold_and_warm_on_every_isa() {
             Some((&cold.disp_iters[2], &cold.hidden_final)),
         );
         assert_eq!((cold.hidden_final.h, cold.hidden_final.w), (qh, qw));
-        for isa in isas() {
-            let mut e = engine(&model, isa, 2);
-            let mut out = vec![0.0; w * h];
-            let rep = e
-                .infer(left, right, &req(3, WarmStart::Cold), &mut out)
-                .unwrap();
-            assert_eq!(rep.iters_run, 3);
-            assert_eq!(rep.residuals().len(), 3);
-            compare(
-                &format!("{}/{isa}/cold", cfg.hidden_channels),
-                e.internals().unwrap(),
-                Some(&out),
-                &cold,
-            );
-            // Residual = mean |ΔD| of the reference trajectory.
-            let d1 = &cold.disp_iters[0].data;
-            let res1 = d1.iter().map(|v| v.abs()).sum::<f32>() / d1.len() as f32;
-            assert!((rep.residuals()[0] - res1).abs() < 1e-3 * (1.0 + res1));
-            let rep = e
-                .infer(left, right, &req(2, WarmStart::Previous), &mut out)
-                .unwrap();
-            assert_eq!(rep.iters_run, 2);
-            compare(
-                &format!("{}/{isa}/warm", cfg.hidden_channels),
-                e.internals().unwrap(),
-                Some(&out),
-                &warm,
-            );
-        }
+        let mut e = engine(&model, isa, 2);
+        let mut out = vec![0.0; w * h];
+        let rep = e
+            .infer(left, right, &req(3, WarmStart::Cold), &mut out)
+            .unwrap();
+        assert_eq!(rep.iters_run, 3);
+        assert_eq!(rep.residuals().len(), 3);
+        compare(
+            &format!("{}/{isa}/cold", cfg.hidden_channels),
+            e.internals().unwrap(),
+            Some(&out),
+            &cold,
+        );
+        // Residual = mean |ΔD| of the reference trajectory.
+        let d1 = &cold.disp_iters[0].data;
+        let res1 = d1.iter().map(|v| v.abs()).sum::<f32>() / d1.len() as f32;
+        assert!((rep.residuals()[0] - res1).abs() < 1e-3 * (1.0 + res1));
+        let rep = e
+            .infer(left, right, &req(2, WarmStart::Previous), &mut out)
+            .unwrap();
+        assert_eq!(rep.iters_run, 2);
+        compare(
+            &format!("{}/{isa}/warm", cfg.hidden_channels),
+            e.internals().unwrap(),
+            Some(&out),
+            &warm,
+        );
     }
 }
 
+per_isa!(paper_preset_matches_reference);
 /// The `paper` preset (SCV widths) runs in the engine too, on every ISA.
-#[test]
-fn paper_preset_matches_reference_on_every_isa() {
+fn paper_preset_matches_reference(isa: Isa) {
     let cfg = ModelConfig::PAPER;
     let model = model(&cfg);
     let (w, h) = (37, 21);
@@ -183,20 +175,18 @@ fn paper_preset_matches_reference_on_every_isa() {
     let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
     let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
     let cold = reference::forward(&model, &left, &right, 2, None);
-    for isa in isas() {
-        let mut e = engine(&model, isa, 2);
-        let mut out = vec![0.0; w * h];
-        let rep = e
-            .infer(left, right, &req(2, WarmStart::Cold), &mut out)
-            .unwrap();
-        assert_eq!(rep.iters_run, 2);
-        compare(
-            &format!("paper/{isa}/cold"),
-            e.internals().unwrap(),
-            Some(&out),
-            &cold,
-        );
-    }
+    let mut e = engine(&model, isa, 2);
+    let mut out = vec![0.0; w * h];
+    let rep = e
+        .infer(left, right, &req(2, WarmStart::Cold), &mut out)
+        .unwrap();
+    assert_eq!(rep.iters_run, 2);
+    compare(
+        &format!("paper/{isa}/cold"),
+        e.internals().unwrap(),
+        Some(&out),
+        &cold,
+    );
 }
 
 #[test]
@@ -361,8 +351,8 @@ fn warm_previous_equals_explicit_state_over_a_sequence() {
     assert_eq!(&back, s);
 }
 
-#[test]
-fn output_is_deterministic_per_isa_and_thread_count() {
+per_isa!(output_is_deterministic_per_thread_count);
+fn output_is_deterministic_per_thread_count(isa: Isa) {
     let model = model(&ModelConfig::FAST);
     // 34 quarter rows: the 2-D Winograd tiles and single leftover rows both occur, and the
     // thread counts below split the rows into different bands.
@@ -370,25 +360,23 @@ fn output_is_deterministic_per_isa_and_thread_count() {
     let (l, r) = synthetic_pair(w, h, 5, 9);
     let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
     let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
-    for isa in isas() {
-        let mut outs = Vec::new();
-        for threads in [1, 2, 3, 2] {
-            let mut e = engine(&model, isa, threads);
-            let mut out = vec![0.0; w * h];
-            e.infer(left, right, &req(3, WarmStart::Cold), &mut out)
-                .unwrap();
-            // Same engine again: scratch reuse must not change anything.
-            let mut again = vec![0.0; w * h];
-            e.infer(left, right, &req(3, WarmStart::Cold), &mut again)
-                .unwrap();
-            assert_eq!(out, again);
-            outs.push(out);
-        }
-        assert!(
-            outs.windows(2).all(|p| p[0] == p[1]),
-            "{isa}: thread count changed the output"
-        );
+    let mut outs = Vec::new();
+    for threads in [1, 2, 3, 2] {
+        let mut e = engine(&model, isa, threads);
+        let mut out = vec![0.0; w * h];
+        e.infer(left, right, &req(3, WarmStart::Cold), &mut out)
+            .unwrap();
+        // Same engine again: scratch reuse must not change anything.
+        let mut again = vec![0.0; w * h];
+        e.infer(left, right, &req(3, WarmStart::Cold), &mut again)
+            .unwrap();
+        assert_eq!(out, again);
+        outs.push(out);
     }
+    assert!(
+        outs.windows(2).all(|p| p[0] == p[1]),
+        "{isa}: thread count changed the output"
+    );
 }
 
 #[test]
@@ -536,11 +524,11 @@ fn pool_threads_are_named() {
     let _ = Map::zeros(1, 1, 1);
 }
 
+per_isa!(input_scales_are_the_network_on_the_resized_pair);
 /// An input scale above 1 equals the reference network run on the pair resized by its
 /// definition, averaged back over each input pixel's footprint; warm start and internals live on
 /// the resized grid. 2x, 1.5x and 1.25x (grids that do not divide the input evenly).
-#[test]
-fn input_scales_are_the_network_on_the_resized_pair() {
+fn input_scales_are_the_network_on_the_resized_pair(isa: Isa) {
     let model = model(&ModelConfig::FAST);
     let (w, h) = (37, 21);
     let (l, r) = synthetic_pair(w, h, 5, 3);
@@ -568,64 +556,62 @@ fn input_scales_are_the_network_on_the_resized_pair() {
             Some((&cold.disp_iters[2], &cold.hidden_final)),
         );
         let down = |full: &[f32]| reference::area_downsample_disparity(full, (sw, sh), (w, h));
-        for isa in isas() {
-            let mut e = Engine::new(
-                model.clone(),
-                EngineOptions {
-                    threads: 2,
-                    isa: Some(isa),
-                    input_scale: scale,
-                    ..Default::default()
-                },
-            )
+        let mut e = Engine::new(
+            model.clone(),
+            EngineOptions {
+                threads: 2,
+                isa: Some(isa),
+                input_scale: scale,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(e.input_scale(), scale);
+        let mut out = vec![0.0; w * h];
+        assert!(!e.has_state_for(w, h));
+        let rep = e
+            .infer(left, right, &req(3, WarmStart::Cold), &mut out)
             .unwrap();
-            assert_eq!(e.input_scale(), scale);
-            let mut out = vec![0.0; w * h];
-            assert!(!e.has_state_for(w, h));
-            let rep = e
-                .infer(left, right, &req(3, WarmStart::Cold), &mut out)
-                .unwrap();
-            assert!(rep.timings.resample > std::time::Duration::ZERO);
-            let int = e.internals().unwrap();
-            let (qh, qw) = quarter_size(sh, sw);
-            assert_eq!((int.quarter_height, int.quarter_width), (qh, qw));
-            // Internals against the reference on the resized grid; the output after averaging.
-            compare(&format!("x{scale}/{isa}/cold"), int, None, &cold);
-            assert_close(
-                &format!("x{scale}/{isa}/cold output"),
-                &out,
-                &down(&cold.disp_full),
-                tol,
-            );
-            assert!(e.has_state_for(w, h));
-            assert!(!e.has_state_for(sw, sh));
-            let scratch = e.scratch_bytes();
-            e.infer(left, right, &req(2, WarmStart::Previous), &mut out)
-                .unwrap();
-            // The resized pair and output are sized once per frame size, like the rest.
-            assert_eq!(e.scratch_bytes(), scratch);
-            assert_close(
-                &format!("x{scale}/{isa}/warm output"),
-                &out,
-                &down(&warm.disp_full),
-                tol,
-            );
-            // A frame of another size has no previous state, named in input pixels.
-            let (l3, r3) = synthetic_pair(w + 4, h, 5, 4);
-            let left3 = ImageRef::new(&l3, w + 4, h, 3 * (w + 4), PixelFormat::Rgb8).unwrap();
-            let right3 = ImageRef::new(&r3, w + 4, h, 3 * (w + 4), PixelFormat::Rgb8).unwrap();
-            let mut out3 = vec![0.0; (w + 4) * h];
-            let err = e
-                .infer(left3, right3, &req(2, WarmStart::Previous), &mut out3)
-                .unwrap_err();
-            assert_eq!(
-                err,
-                InferError::NoPreviousState {
-                    width: w + 4,
-                    height: h
-                }
-            );
-        }
+        assert!(rep.timings.resample > std::time::Duration::ZERO);
+        let int = e.internals().unwrap();
+        let (qh, qw) = quarter_size(sh, sw);
+        assert_eq!((int.quarter_height, int.quarter_width), (qh, qw));
+        // Internals against the reference on the resized grid; the output after averaging.
+        compare(&format!("x{scale}/{isa}/cold"), int, None, &cold);
+        assert_close(
+            &format!("x{scale}/{isa}/cold output"),
+            &out,
+            &down(&cold.disp_full),
+            tol,
+        );
+        assert!(e.has_state_for(w, h));
+        assert!(!e.has_state_for(sw, sh));
+        let scratch = e.scratch_bytes();
+        e.infer(left, right, &req(2, WarmStart::Previous), &mut out)
+            .unwrap();
+        // The resized pair and output are sized once per frame size, like the rest.
+        assert_eq!(e.scratch_bytes(), scratch);
+        assert_close(
+            &format!("x{scale}/{isa}/warm output"),
+            &out,
+            &down(&warm.disp_full),
+            tol,
+        );
+        // A frame of another size has no previous state, named in input pixels.
+        let (l3, r3) = synthetic_pair(w + 4, h, 5, 4);
+        let left3 = ImageRef::new(&l3, w + 4, h, 3 * (w + 4), PixelFormat::Rgb8).unwrap();
+        let right3 = ImageRef::new(&r3, w + 4, h, 3 * (w + 4), PixelFormat::Rgb8).unwrap();
+        let mut out3 = vec![0.0; (w + 4) * h];
+        let err = e
+            .infer(left3, right3, &req(2, WarmStart::Previous), &mut out3)
+            .unwrap_err();
+        assert_eq!(
+            err,
+            InferError::NoPreviousState {
+                width: w + 4,
+                height: h
+            }
+        );
     }
 }
 
@@ -763,8 +749,8 @@ fn a_chosen_iterations_encoded_costs_are_what_that_iteration_took_in() {
     }
 }
 
-#[test]
-fn a_warm_start_begins_inside_the_searched_range() {
+per_isa!(a_warm_start_begins_inside_the_searched_range);
+fn a_warm_start_begins_inside_the_searched_range(isa: Isa) {
     let cfg = ModelConfig::FAST;
     let m = model(&cfg);
     let (w, h) = (64, 32);
@@ -772,36 +758,34 @@ fn a_warm_start_begins_inside_the_searched_range() {
     fn img(b: &[u8]) -> ImageRef<'_> {
         ImageRef::new(b, 64, 32, 3 * 64, PixelFormat::Rgb8).unwrap()
     }
-    for isa in isas() {
-        let mut e = engine(&m, isa, 1);
+    let mut e = engine(&m, isa, 1);
+    let mut out = vec![0.0; w * h];
+    e.infer(img(&l), img(&r), &req(2, WarmStart::Cold), &mut out)
+        .unwrap();
+    let state = e.state().clone();
+    let dq = cfg.num_candidates() as f32;
+    let run = |e: &mut Engine, fill: &dyn Fn(usize) -> f32| {
+        let mut s = state.clone();
+        for (i, d) in s.disparity.iter_mut().enumerate() {
+            *d = fill(i);
+        }
         let mut out = vec![0.0; w * h];
-        e.infer(img(&l), img(&r), &req(2, WarmStart::Cold), &mut out)
+        e.infer(img(&l), img(&r), &req(2, WarmStart::Explicit(&s)), &mut out)
             .unwrap();
-        let state = e.state().clone();
-        let dq = cfg.num_candidates() as f32;
-        let run = |e: &mut Engine, fill: &dyn Fn(usize) -> f32| {
-            let mut s = state.clone();
-            for (i, d) in s.disparity.iter_mut().enumerate() {
-                *d = fill(i);
-            }
-            let mut out = vec![0.0; w * h];
-            e.infer(img(&l), img(&r), &req(2, WarmStart::Explicit(&s)), &mut out)
-                .unwrap();
-            out
-        };
-        // Beyond the range, below it and NaN start as the range's ends and 0.
-        let wild = run(&mut e, &|i| match i % 3 {
-            0 => 1e6,
-            1 => -50.0,
-            _ => f32::NAN,
-        });
-        let clamped = run(&mut e, &|i| match i % 3 {
-            0 => dq,
-            _ => 0.0,
-        });
-        assert_eq!(wild, clamped, "{isa}");
-        assert!(wild.iter().all(|d| d.is_finite()), "{isa}");
-    }
+        out
+    };
+    // Beyond the range, below it and NaN start as the range's ends and 0.
+    let wild = run(&mut e, &|i| match i % 3 {
+        0 => 1e6,
+        1 => -50.0,
+        _ => f32::NAN,
+    });
+    let clamped = run(&mut e, &|i| match i % 3 {
+        0 => dq,
+        _ => 0.0,
+    });
+    assert_eq!(wild, clamped, "{isa}");
+    assert!(wild.iter().all(|d| d.is_finite()), "{isa}");
 }
 
 #[test]

@@ -7,14 +7,8 @@ use scv_kernels::reproject::Reprojection;
 use scv_kernels::testing::Rng;
 use scv_kernels::{ImageRef, Isa, PixelFormat};
 
-fn isas() -> Vec<Isa> {
-    for isa in Isa::ALL {
-        if !isa.is_available() {
-            eprintln!("SKIPPED: ISA {isa} is not available on this CPU");
-        }
-    }
-    Isa::available()
-}
+mod common;
+use common::per_isa;
 
 /// OpenCV's remap of one pixel, from its rules: the position rounded (half to even) to 1/32
 /// pixel, saturated to i16, the weights `(32 − fx)(32 − fy)·32` ... summing to 2^15, taps
@@ -85,8 +79,8 @@ fn positions(rng: &mut Rng, n: usize, side: usize) -> Vec<f32> {
         .collect()
 }
 
-#[test]
-fn remap_matches_the_reference_on_every_isa_format_and_stride() {
+per_isa!(remap_matches_the_reference_on_every_format_and_stride);
+fn remap_matches_the_reference_on_every_format_and_stride(isa: Isa) {
     let mut rng = Rng::new(7);
     for (format, (sw, sh), extra_stride, (w, h)) in [
         (PixelFormat::Rgb8, (37, 23), 0, (41, 19)),
@@ -117,28 +111,26 @@ fn remap_matches_the_reference_on_every_isa_format_and_stride() {
             })
             .map(|(mx, my, c)| reference(&src, mx, my, c))
             .collect();
-        for isa in isas() {
-            let mut out = vec![0u8; w * h * bpp];
-            plan.remap(isa, &src, &mut out).unwrap();
-            let bad = out.iter().zip(&want).position(|(a, b)| a != b);
-            assert_eq!(
-                bad, None,
-                "{isa} {format:?} {sw}x{sh} -> {w}x{h}: first difference"
-            );
-            // Row bands give the same bytes as the whole image.
-            let mut band = vec![0u8; 3 * w * bpp];
-            plan.remap_rows(
-                isa,
-                &src,
-                1..4.min(h),
-                &mut band[..(4.min(h) - 1) * w * bpp],
-            )
-            .unwrap();
-            assert_eq!(
-                &band[..(4.min(h) - 1) * w * bpp],
-                &out[w * bpp..4.min(h) * w * bpp]
-            );
-        }
+        let mut out = vec![0u8; w * h * bpp];
+        plan.remap(isa, &src, &mut out).unwrap();
+        let bad = out.iter().zip(&want).position(|(a, b)| a != b);
+        assert_eq!(
+            bad, None,
+            "{isa} {format:?} {sw}x{sh} -> {w}x{h}: first difference"
+        );
+        // Row bands give the same bytes as the whole image.
+        let mut band = vec![0u8; 3 * w * bpp];
+        plan.remap_rows(
+            isa,
+            &src,
+            1..4.min(h),
+            &mut band[..(4.min(h) - 1) * w * bpp],
+        )
+        .unwrap();
+        assert_eq!(
+            &band[..(4.min(h) - 1) * w * bpp],
+            &out[w * bpp..4.min(h) * w * bpp]
+        );
     }
 }
 
@@ -161,8 +153,8 @@ fn float_reference(src: &ImageRef<'_>, mx: f32, my: f32, c: usize) -> f64 {
         + fx * fy * tap(x0 + 1.0, y0 + 1.0)
 }
 
-#[test]
-fn the_fine_remap_is_within_a_grey_level_of_float_bilinear_on_every_isa() {
+per_isa!(the_fine_remap_is_within_a_grey_level_of_float_bilinear);
+fn the_fine_remap_is_within_a_grey_level_of_float_bilinear(isa: Isa) {
     let mut rng = Rng::new(9);
     let (sw, sh, w, h) = (40, 30, 45, 33);
     for format in [PixelFormat::Rgb8, PixelFormat::Gray8] {
@@ -178,22 +170,20 @@ fn the_fine_remap_is_within_a_grey_level_of_float_bilinear_on_every_isa() {
         let map = RectifyMap::from_maps((sw, sh), (w, h), xs, ys).unwrap();
         let plan = RemapPlan::new(&map, format, stride).unwrap();
         let bpp = format.bytes_per_pixel();
-        for isa in isas() {
-            let mut out = vec![0u8; w * h * bpp];
-            plan.remap(isa, &src, &mut out).unwrap();
-            let mut worst = 0.0f64;
-            for (i, &o) in out.iter().enumerate() {
-                let (p, c) = (i / bpp, i % bpp);
-                let want = float_reference(&src, map.map_x()[p], map.map_y()[p], c);
-                worst = worst.max((f64::from(o) - want).abs());
-            }
-            // Rounding (0.5) plus 1/2048 px of position and 2^-16 of weight error at a
-            // gradient of at most 255 per pixel.
-            assert!(
-                worst < 0.8,
-                "{isa} {format:?}: {worst} grey levels from float bilinear"
-            );
+        let mut out = vec![0u8; w * h * bpp];
+        plan.remap(isa, &src, &mut out).unwrap();
+        let mut worst = 0.0f64;
+        for (i, &o) in out.iter().enumerate() {
+            let (p, c) = (i / bpp, i % bpp);
+            let want = float_reference(&src, map.map_x()[p], map.map_y()[p], c);
+            worst = worst.max((f64::from(o) - want).abs());
         }
+        // Rounding (0.5) plus 1/2048 px of position and 2^-16 of weight error at a
+        // gradient of at most 255 per pixel.
+        assert!(
+            worst < 0.8,
+            "{isa} {format:?}: {worst} grey levels from float bilinear"
+        );
     }
 }
 
@@ -216,8 +206,8 @@ fn identity() -> [[f64; 3]; 3] {
     [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 }
 
-#[test]
-fn an_undistorted_camera_with_its_own_projection_maps_each_pixel_to_itself() {
+per_isa!(an_undistorted_camera_with_its_own_projection_maps_each_pixel_to_itself);
+fn an_undistorted_camera_with_its_own_projection_maps_each_pixel_to_itself(isa: Isa) {
     let camera = CameraModel {
         fx_px: 500.0,
         fy_px: 480.0,
@@ -236,11 +226,9 @@ fn an_undistorted_camera_with_its_own_projection_maps_each_pixel_to_itself() {
     let bytes = random_image(&mut rng, 64, 40, 192);
     let src = ImageRef::new(&bytes, 64, 40, 192, PixelFormat::Rgb8).unwrap();
     let plan = RemapPlan::new(&map, PixelFormat::Rgb8, 192).unwrap();
-    for isa in isas() {
-        let mut out = vec![0u8; bytes.len()];
-        plan.remap(isa, &src, &mut out).unwrap();
-        assert_eq!(out, bytes, "{isa}");
-    }
+    let mut out = vec![0u8; bytes.len()];
+    plan.remap(isa, &src, &mut out).unwrap();
+    assert_eq!(out, bytes, "{isa}");
 }
 
 #[test]
@@ -342,8 +330,8 @@ fn bad_cameras_and_matrices_are_refused_by_name() {
     assert!(e.to_string().contains("100000x10"), "{e}");
 }
 
-#[test]
-fn reprojection_matches_q_in_f64_on_every_isa() {
+per_isa!(reprojection_matches_q_in_f64);
+fn reprojection_matches_q_in_f64(isa: Isa) {
     let (f, cx, cy, cx_r, b) = (700.0, 612.3, 180.7, 598.1, 0.54);
     let reprojection = Reprojection::from_rig(f, cx, cy, cx_r, b).unwrap();
     let q = reprojection.q();
@@ -354,96 +342,94 @@ fn reprojection_matches_q_in_f64_on_every_isa() {
     disparity[4] = f32::INFINITY;
     disparity[5] = (cx - cx_r) as f32; // W = 0: at infinity
     disparity[6] = 0.0;
-    for isa in isas() {
-        let r = reprojection.with_isa(isa);
-        let mut depth = vec![0f32; w * h];
-        let mut depth_mm = vec![0u16; w * h];
-        let mut points = vec![0f32; w * h * 3];
-        r.depth(&disparity, w, first_row, &mut depth).unwrap();
-        r.depth_u16(&disparity, w, first_row, 1000.0, &mut depth_mm)
-            .unwrap();
-        r.points(&disparity, w, first_row, &mut points).unwrap();
-        let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
-        let mut points_rgb = vec![0f32; w * h * 4];
-        r.points_rgb(
-            &disparity,
-            w,
-            first_row,
-            &rgb,
-            PixelFormat::Rgb8,
-            &mut points_rgb,
-        )
+    let r = reprojection.with_isa(isa);
+    let mut depth = vec![0f32; w * h];
+    let mut depth_mm = vec![0u16; w * h];
+    let mut points = vec![0f32; w * h * 3];
+    r.depth(&disparity, w, first_row, &mut depth).unwrap();
+    r.depth_u16(&disparity, w, first_row, 1000.0, &mut depth_mm)
         .unwrap();
-        let mut points_bgr = vec![0f32; w * h * 4];
-        let bgr: Vec<u8> = rgb.chunks(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
-        r.points_rgb(
-            &disparity,
-            w,
-            first_row,
-            &bgr,
-            PixelFormat::Bgr8,
-            &mut points_bgr,
-        )
-        .unwrap();
-        for i in 0..w * h {
-            let bits = u32::from(rgb[3 * i]) << 16
-                | u32::from(rgb[3 * i + 1]) << 8
-                | u32::from(rgb[3 * i + 2]);
-            assert_eq!(points_rgb[4 * i + 3].to_bits(), bits, "{isa} colour of {i}");
-            assert_eq!(
-                points_bgr[4 * i + 3].to_bits(),
-                bits,
-                "{isa} BGR colour of {i}"
+    r.points(&disparity, w, first_row, &mut points).unwrap();
+    let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
+    let mut points_rgb = vec![0f32; w * h * 4];
+    r.points_rgb(
+        &disparity,
+        w,
+        first_row,
+        &rgb,
+        PixelFormat::Rgb8,
+        &mut points_rgb,
+    )
+    .unwrap();
+    let mut points_bgr = vec![0f32; w * h * 4];
+    let bgr: Vec<u8> = rgb.chunks(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
+    r.points_rgb(
+        &disparity,
+        w,
+        first_row,
+        &bgr,
+        PixelFormat::Bgr8,
+        &mut points_bgr,
+    )
+    .unwrap();
+    for i in 0..w * h {
+        let bits = u32::from(rgb[3 * i]) << 16
+            | u32::from(rgb[3 * i + 1]) << 8
+            | u32::from(rgb[3 * i + 2]);
+        assert_eq!(points_rgb[4 * i + 3].to_bits(), bits, "{isa} colour of {i}");
+        assert_eq!(
+            points_bgr[4 * i + 3].to_bits(),
+            bits,
+            "{isa} BGR colour of {i}"
+        );
+        for k in 0..3 {
+            let (a, b) = (points_rgb[4 * i + k], points[3 * i + k]);
+            assert!(
+                a == b || (a.is_nan() && b.is_nan()),
+                "{isa} {i}.{k}: {a} vs {b}"
             );
-            for k in 0..3 {
-                let (a, b) = (points_rgb[4 * i + k], points[3 * i + k]);
-                assert!(
-                    a == b || (a.is_nan() && b.is_nan()),
-                    "{isa} {i}.{k}: {a} vs {b}"
-                );
-            }
         }
-        for (i, &d) in disparity.iter().enumerate() {
-            let (x, y) = ((i % w) as f64, (i / w + first_row) as f64);
-            let v = q.map(|row| row[0] * x + row[1] * y + row[2] * f64::from(d) + row[3]);
-            let valid = d.is_finite() && v[3] > 1e-9;
-            if !valid {
-                assert!(
-                    depth[i].is_nan() && depth_mm[i] == 0,
-                    "{isa} pixel {i} d={d}"
-                );
-                assert!(
-                    points[3 * i..3 * i + 3].iter().all(|p| p.is_nan()),
-                    "{isa} {i}"
-                );
-                continue;
-            }
-            let z = v[2] / v[3];
-            assert!((z - f * b / (f64::from(d) - (cx - cx_r))).abs() < 1e-9 * z.abs().max(1.0));
+    }
+    for (i, &d) in disparity.iter().enumerate() {
+        let (x, y) = ((i % w) as f64, (i / w + first_row) as f64);
+        let v = q.map(|row| row[0] * x + row[1] * y + row[2] * f64::from(d) + row[3]);
+        let valid = d.is_finite() && v[3] > 1e-9;
+        if !valid {
             assert!(
-                ((f64::from(depth[i]) - z) / z).abs() < 1e-5,
-                "{isa} {i}: {} vs {z}",
-                depth[i]
+                depth[i].is_nan() && depth_mm[i] == 0,
+                "{isa} pixel {i} d={d}"
             );
-            let mm = (z * 1000.0).round();
-            let want_mm = if (1.0..=65535.0).contains(&mm) {
-                mm as u16
-            } else {
-                0
-            };
             assert!(
-                depth_mm[i].abs_diff(want_mm) <= 1,
-                "{isa} {i}: {} vs {want_mm}",
-                depth_mm[i]
+                points[3 * i..3 * i + 3].iter().all(|p| p.is_nan()),
+                "{isa} {i}"
             );
-            for k in 0..3 {
-                let want = v[k] / v[3];
-                let got = f64::from(points[3 * i + k]);
-                assert!(
-                    (got - want).abs() <= 1e-5 * want.abs().max(1e-3),
-                    "{isa} {i}.{k}: {got} vs {want}"
-                );
-            }
+            continue;
+        }
+        let z = v[2] / v[3];
+        assert!((z - f * b / (f64::from(d) - (cx - cx_r))).abs() < 1e-9 * z.abs().max(1.0));
+        assert!(
+            ((f64::from(depth[i]) - z) / z).abs() < 1e-5,
+            "{isa} {i}: {} vs {z}",
+            depth[i]
+        );
+        let mm = (z * 1000.0).round();
+        let want_mm = if (1.0..=65535.0).contains(&mm) {
+            mm as u16
+        } else {
+            0
+        };
+        assert!(
+            depth_mm[i].abs_diff(want_mm) <= 1,
+            "{isa} {i}: {} vs {want_mm}",
+            depth_mm[i]
+        );
+        for k in 0..3 {
+            let want = v[k] / v[3];
+            let got = f64::from(points[3 * i + k]);
+            assert!(
+                (got - want).abs() <= 1e-5 * want.abs().max(1e-3),
+                "{isa} {i}.{k}: {got} vs {want}"
+            );
         }
     }
     assert!(

@@ -2,8 +2,14 @@
 //! kernel and an AVX2 one (gathers of the four taps, `vpmaddwd` of tap pairs with their i16
 //! weights), which the AVX-512 tier runs too. Both compute exactly
 //! `out = (w_tl·tl + w_tr·tr + w_bl·bl + w_br·br + 2^14) >> 15` per channel.
+#![expect(
+    unsafe_code,
+    reason = "AVX2 gathers and unaligned loads/stores of the remap"
+)]
 
-use crate::Isa;
+#[cfg(target_arch = "x86_64")]
+use crate::simd::{Avx2, Avx512};
+use crate::simd::{Portable, dispatch};
 
 /// Rows of a remap as the kernels receive them; the plan made every offset and weight.
 pub(crate) struct RemapJob<'a> {
@@ -71,43 +77,65 @@ fn remap_span<const C: usize>(job: &RemapJob<'_>, range: std::ops::Range<usize>,
     }
 }
 
-fn remap_portable(job: &RemapJob<'_>, out: &mut [u8]) {
-    let n = job.offsets.len();
-    match job.channels {
-        1 => remap_span::<1>(job, 0..n, out),
-        _ => remap_span::<3>(job, 0..n, out),
+/// A tier's remap kernel.
+trait Remap: Copy {
+    /// The remap of `job` into `out`.
+    ///
+    /// # Safety
+    /// `job.check(out)` must have passed.
+    unsafe fn remap(self, job: &RemapJob<'_>, out: &mut [u8]);
+}
+
+impl Remap for Portable {
+    #[inline(always)]
+    unsafe fn remap(self, job: &RemapJob<'_>, out: &mut [u8]) {
+        let n = job.offsets.len();
+        match job.channels {
+            1 => remap_span::<1>(job, 0..n, out),
+            _ => remap_span::<3>(job, 0..n, out),
+        }
     }
 }
 
-/// The remap of `job` into `out` with `isa`'s kernel.
-pub(crate) fn remap(isa: Isa, job: &RemapJob<'_>, out: &mut [u8]) {
-    job.check(out);
-    match isa {
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2Fma | Isa::Avx512 if Isa::Avx2Fma.is_available() => {
-            // SAFETY: AVX2 was detected on this CPU; `check` passed.
-            unsafe { x86::remap_avx2(job, out) }
+#[cfg(target_arch = "x86_64")]
+impl Remap for Avx2 {
+    #[inline(always)]
+    unsafe fn remap(self, job: &RemapJob<'_>, out: &mut [u8]) {
+        match job.channels {
+            // SAFETY: AVX2 is available (token); the caller's `check` passed.
+            1 => unsafe { x86::remap_vec::<1>(job, out) },
+            // SAFETY: as above.
+            _ => unsafe { x86::remap_vec::<3>(job, out) },
         }
-        _ => remap_portable(job, out),
     }
 }
+
+#[cfg(target_arch = "x86_64")]
+impl Remap for Avx512 {
+    #[inline(always)]
+    unsafe fn remap(self, job: &RemapJob<'_>, out: &mut [u8]) {
+        // SAFETY: forwarded caller contract.
+        unsafe { self.avx2().remap(job, out) }
+    }
+}
+
+/// Checks `job`, then remaps it into `out`.
+#[inline(always)]
+fn remap_checked<S: Remap>(s: S, job: &RemapJob<'_>, out: &mut [u8]) {
+    job.check(out);
+    // SAFETY: `check` passed.
+    unsafe { s.remap(job, out) }
+}
+
+dispatch!(
+    /// The remap entry point of `isa`.
+    pub(crate) fn remap_entry(job: &RemapJob<'_>, out: &mut [u8]) = remap_checked
+);
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{RemapJob, remap_span};
     use std::arch::x86_64::*;
-
-    /// # Safety
-    /// AVX2 must be available and `job.check(out)` must have passed.
-    #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn remap_avx2(job: &RemapJob<'_>, out: &mut [u8]) {
-        match job.channels {
-            // SAFETY: forwarded from the caller.
-            1 => unsafe { remap_vec::<1>(job, out) },
-            // SAFETY: forwarded from the caller.
-            _ => unsafe { remap_vec::<3>(job, out) },
-        }
-    }
 
     /// A `pshufb` mask that moves byte `from` of each 32-bit lane to byte `to` and zeroes the
     /// other three.
@@ -120,14 +148,14 @@ mod x86 {
             v as i32
         };
         let l = [lane(0), lane(1), lane(2), lane(3)];
-        // SAFETY: AVX is enabled in every caller (an AVX2 target-feature function).
+        // SAFETY: AVX2 is available in every caller (`remap_vec`'s contract).
         unsafe { _mm256_setr_epi32(l[0], l[1], l[2], l[3], l[0], l[1], l[2], l[3]) }
     }
 
     /// # Safety
     /// AVX2 must be available and `job.check(out)` must have passed.
     #[inline(always)]
-    unsafe fn remap_vec<const C: usize>(job: &RemapJob<'_>, out: &mut [u8]) {
+    pub(super) unsafe fn remap_vec<const C: usize>(job: &RemapJob<'_>, out: &mut [u8]) {
         let n = job.offsets.len();
         // A gather reads 4 bytes at a tap's offset (and, for 3 channels, 4 more at offset + 2):
         // the last byte read is offset + stride + (C == 3 ? 5 : 3); blocks beyond `limit` are

@@ -13,7 +13,7 @@
 //! bytes). The per-row work (colour conversion, subsampling, DCT, quantisation, Huffman
 //! coding) runs in the vector tier chosen at run time ([`Isa`]): plain fixed-width array loops
 //! that each tier's compiler target vectorises, except the block transform, which the x86 tiers
-//! write with AVX2 intrinsics (`simd::x86`; eight rows of eight lanes and a register
+//! write with AVX2 intrinsics (the `x86` child; eight rows of eight lanes and a register
 //! transpose) in the same operations and order as the portable one. The Huffman coder stores
 //! the pending bits after every code without branching on how full they are, into a scan
 //! buffer without byte stuffing; the stuffed bytes are inserted when the scan is copied out.
@@ -21,6 +21,10 @@
 //! An encoder keeps its working rows between images of the same width, so encoding a stream
 //! of equal-size frames allocates only the output.
 
+#[cfg(target_arch = "x86_64")]
+mod x86;
+
+use crate::simd::{Portable, dispatch};
 use crate::{ImageRef, Isa, PixelFormat};
 
 /// Why an image could not be encoded.
@@ -366,7 +370,7 @@ impl JpegEncoder {
         };
         for y0 in (0..height).step_by(mcu) {
             job.y0 = y0;
-            crate::simd::jpeg_strip(self.isa, &mut job);
+            encode_strip_entry(self.isa)(&mut job);
             pause();
         }
         job.bits.finish(out);
@@ -458,12 +462,9 @@ pub(crate) trait BlockTransform: Copy {
     );
 }
 
-/// The transform written as plain array loops ([`transform`]); each tier's compiler target
-/// vectorises what it can of them.
-#[derive(Clone, Copy)]
-pub(crate) struct ArrayTransform;
-
-impl BlockTransform for ArrayTransform {
+/// The portable tier's transform: plain array loops ([`transform`]) that the compiler target
+/// vectorises what it can of.
+impl BlockTransform for Portable {
     #[inline(always)]
     fn transform(
         self,
@@ -484,7 +485,7 @@ impl BlockTransform for ArrayTransform {
 /// transform `dct`. Inlined into each vector tier's entry point so that the array loops compile
 /// for that tier.
 #[inline(always)]
-pub(crate) fn encode_strip(dct: impl BlockTransform, job: &mut StripJob<'_>) {
+fn encode_strip(dct: impl BlockTransform, job: &mut StripJob<'_>) {
     let image = job.image;
     let colour = image.format() != PixelFormat::Gray8;
     let rows_per_strip = if colour { 16 } else { 8 };
@@ -547,6 +548,14 @@ pub(crate) fn encode_strip(dct: impl BlockTransform, job: &mut StripJob<'_>) {
         }
     }
 }
+
+dispatch!(
+    /// The strip encoder of `isa`. On the x86 tiers it is also compiled with BMI1, BMI2 and
+    /// LZCNT, taken where the CPU has them (every AVX2 CPU in practice; a virtual machine may
+    /// hide them): the bit packer's variable shifts become `shlx`/`shrx` and the magnitude
+    /// categories `lzcnt`.
+    fn encode_strip_entry(job: &mut StripJob<'_>) = encode_strip, also ["bmi1", "bmi2", "lzcnt"]
+);
 
 #[inline(always)]
 fn luma_from_gray(row: &[u8], y: &mut [f32]) {
@@ -653,7 +662,7 @@ fn aan_columns(rows: &mut [[f32; 8]; 8]) {
 
 /// Forward DCT, quantisation and zig-zag of one level-shifted block.
 #[inline(always)]
-pub(crate) fn transform(block: &[f32; 64], tables: &ComponentTables, zz: &mut [i32; 64]) {
+fn transform(block: &[f32; 64], tables: &ComponentTables, zz: &mut [i32; 64]) {
     let mut rows = [[0f32; 8]; 8];
     for (dst, src) in rows.iter_mut().zip(block.chunks_exact(8)) {
         dst.copy_from_slice(src);
@@ -942,9 +951,31 @@ pub fn transform_block_with(isa: Isa, block: &[f32; 64], quality: u8, luma: bool
     let base = if luma { &LUMA_QUANT } else { &CHROMA_QUANT };
     let tables = ComponentTables::new(base, quality, &DC_LUMA, &AC_LUMA);
     let mut zz = [0i32; 64];
-    crate::simd::jpeg_block(isa, block, &tables, &mut zz);
+    transform_block_entry(isa)(block, &tables, &mut zz);
     zz
 }
+
+/// One whole block through the block transform of a tier's strips.
+#[cfg(any(test, feature = "reference"))]
+#[inline(always)]
+fn transform_one(
+    dct: impl BlockTransform,
+    block: &[f32; 64],
+    tables: &ComponentTables,
+    zz: &mut [i32; 64],
+) {
+    dct.transform(block, 8, 0, 0, tables, zz);
+}
+
+dispatch!(
+    /// The block transform of `isa`'s strips.
+    #[cfg(any(test, feature = "reference"))]
+    fn transform_block_entry(
+        block: &[f32; 64],
+        tables: &ComponentTables,
+        zz: &mut [i32; 64],
+    ) = transform_one
+);
 
 #[cfg(test)]
 mod tests {
