@@ -119,17 +119,10 @@ impl Remap for Avx512 {
     }
 }
 
-/// Checks `job`, then remaps it into `out`.
-#[inline(always)]
-fn remap_checked<S: Remap>(s: S, job: &RemapJob<'_>, out: &mut [u8]) {
-    job.check(out);
-    // SAFETY: `check` passed.
-    unsafe { s.remap(job, out) }
-}
-
 dispatch!(
     /// The remap entry point of `isa`.
-    pub(crate) fn remap_entry(job: &RemapJob<'_>, out: &mut [u8]) = remap_checked
+    pub(crate) fn remap_entry(job: &RemapJob<'_>, out: &mut [u8]) = unsafe Remap::remap,
+    after job.check(out)
 );
 
 #[cfg(target_arch = "x86_64")]

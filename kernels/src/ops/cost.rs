@@ -264,15 +264,9 @@ unsafe fn dots<S: Simd, const NV: usize>(
     }
 }
 
-/// Checks `row`, then computes its costs and top-K.
-#[inline(always)]
-fn cost_row_checked<S: Simd>(s: S, row: &CostRow<'_>, top_cost: &mut [f32], top_disp: &mut [f32]) {
-    row.check(top_cost, top_disp);
-    // SAFETY: `check` passed.
-    unsafe { cost_row(s, row, top_cost, top_disp) }
-}
-
 dispatch!(
     /// The cost-row entry point of `isa`.
-    pub(super) fn cost_row_entry(row: &CostRow<'_>, top_cost: &mut [f32], top_disp: &mut [f32]) = cost_row_checked
+    pub(super) fn cost_row_entry(row: &CostRow<'_>, top_cost: &mut [f32], top_disp: &mut [f32])
+        = unsafe cost_row,
+    after row.check(top_cost, top_disp)
 );

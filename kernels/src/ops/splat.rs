@@ -171,15 +171,8 @@ unsafe fn splat_rows<S: Simd>(s: S, job: &SplatJob<'_>, out: &mut [f32]) {
     }
 }
 
-/// Checks `job`, then splats it into `out`.
-#[inline(always)]
-fn splat_checked<S: Simd>(s: S, job: &SplatJob<'_>, out: &mut [f32]) {
-    job.check(out);
-    // SAFETY: `check` passed.
-    unsafe { splat_rows(s, job, out) }
-}
-
 dispatch!(
     /// The splat entry point of `isa`.
-    pub(super) fn splat_entry(job: &SplatJob<'_>, out: &mut [f32]) = splat_checked
+    pub(super) fn splat_entry(job: &SplatJob<'_>, out: &mut [f32]) = unsafe splat_rows,
+    after job.check(out)
 );

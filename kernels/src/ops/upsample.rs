@@ -76,15 +76,8 @@ unsafe fn upsample_row<S: Simd>(s: S, row: &UpRow<'_>, out: &mut [f32]) {
     }
 }
 
-/// Checks `row`, then upsamples it into `out`.
-#[inline(always)]
-fn upsample_row_checked<S: Simd>(s: S, row: &UpRow<'_>, out: &mut [f32]) {
-    row.check(out);
-    // SAFETY: `check` passed.
-    unsafe { upsample_row(s, row, out) }
-}
-
 dispatch!(
     /// The upsampling entry point of `isa`.
-    pub(super) fn upsample_row_entry(row: &UpRow<'_>, out: &mut [f32]) = upsample_row_checked
+    pub(super) fn upsample_row_entry(row: &UpRow<'_>, out: &mut [f32]) = unsafe upsample_row,
+    after row.check(out)
 );

@@ -238,26 +238,40 @@ pub(crate) unsafe fn store_partial<S: Simd>(s: S, p: *mut f32, v: S::V, n: usize
 /// `dispatch!(vis fn name(arg: Type, ...) -> Ret = body);` defines
 /// `vis fn name(isa: Isa) -> fn(Type, ...) -> Ret`, the entry point of `isa`: a function that
 /// runs `body(token, arg, ...)` with `isa`'s token, compiled with `isa`'s target features
-/// (`avx2,fma` for [`Isa::Avx2Fma`](crate::Isa::Avx2Fma), `avx512f` for [`Isa::Avx512`](crate::Isa::Avx512)). Where this CPU lacks `isa`,
-/// and for [`Isa::Scalar`](crate::Isa::Scalar), it returns the portable entry point ([`Portable`], compiled for the
-/// baseline target). `body` is a function taking the token first (a function generic over the
-/// token, or a trait method with the token as `self`); it must be safe to call with every token
-/// and should be `#[inline(always)]`, so that it compiles into each entry point.
+/// (`avx2,fma` for [`Isa::Avx2Fma`](crate::Isa::Avx2Fma), `avx512f` for
+/// [`Isa::Avx512`](crate::Isa::Avx512)). Where this CPU lacks `isa`, and for
+/// [`Isa::Scalar`](crate::Isa::Scalar), it returns the portable entry point ([`Portable`],
+/// compiled for the baseline target). `body` is a function taking the token first (generic over
+/// the token, or a trait method with the token as `self`) and should be `#[inline(always)]`, so
+/// that it compiles into each entry point.
+///
+/// `dispatch!(... = unsafe body, after job.check(...));` is the form for an `unsafe fn` body
+/// whose contract is that the job's check passed: each entry point runs the check (an
+/// expression over the arguments that panics on a bad job), then the body.
 ///
 /// `dispatch!(... = body, also ["feature", ...]);` adds a second compilation of each x86 tier
 /// with the extra target features, returned where the CPU has all of them.
 macro_rules! dispatch {
     (
         $(#[$attr:meta])*
-        $vis:vis fn $name:ident $params:tt $(-> $ret:ty)? = $body:path $(, also $extra:tt)? $(,)?
+        $vis:vis fn $name:ident $params:tt $(-> $ret:ty)? = unsafe $body:path,
+        after $check:expr $(,)?
     ) => {
         $crate::simd::dispatch!(
-            @family [$(#[$attr])*] [$vis] $name $params [$(-> $ret)?] $body [$($extra)?]
+            @family [$(#[$attr])*] [$vis] $name $params [$(-> $ret)?] [$check] [] $body
         );
     };
     (
-        @family [$($attr:tt)*] [$vis:vis] $name:ident $params:tt $ret:tt $body:path
-        [$($extra:tt)?]
+        $(#[$attr:meta])*
+        $vis:vis fn $name:ident $params:tt $(-> $ret:ty)? = $body:path $(, also $extra:tt)? $(,)?
+    ) => {
+        $crate::simd::dispatch!(
+            @family [$(#[$attr])*] [$vis] $name $params [$(-> $ret)?] [] [$($extra)?] $body
+        );
+    };
+    (
+        @family [$($attr:tt)*] [$vis:vis] $name:ident $params:tt $ret:tt $check:tt
+        [$($extra:tt)?] $body:path
     ) => {
         $($attr)*
         $vis fn $name(isa: $crate::Isa) -> $crate::simd::dispatch!(@pointer $params $ret) {
@@ -268,12 +282,12 @@ macro_rules! dispatch {
                         match isa {
                             $crate::Isa::Avx512 => {
                                 return $crate::simd::dispatch!(
-                                    @entry Avx512 "avx512f" $extra $params $ret $body
+                                    @entry Avx512 "avx512f" $extra $params $ret $check $body
                                 );
                             }
                             $crate::Isa::Avx2Fma => {
                                 return $crate::simd::dispatch!(
-                                    @entry Avx2 "avx2,fma" $extra $params $ret $body
+                                    @entry Avx2 "avx2,fma" $extra $params $ret $check $body
                                 );
                             }
                             $crate::Isa::Scalar => {}
@@ -283,12 +297,12 @@ macro_rules! dispatch {
                 match isa {
                     $crate::Isa::Avx512 => {
                         return $crate::simd::dispatch!(
-                            @entry Avx512 "avx512f" [] $params $ret $body
+                            @entry Avx512 "avx512f" [] $params $ret $check $body
                         );
                     }
                     $crate::Isa::Avx2Fma => {
                         return $crate::simd::dispatch!(
-                            @entry Avx2 "avx2,fma" [] $params $ret $body
+                            @entry Avx2 "avx2,fma" [] $params $ret $check $body
                         );
                     }
                     $crate::Isa::Scalar => {}
@@ -296,7 +310,7 @@ macro_rules! dispatch {
             }
             #[cfg(not(target_arch = "x86_64"))]
             let _ = isa;
-            $crate::simd::dispatch!(@portable $params $ret $body)
+            $crate::simd::dispatch!(@portable $params $ret $check $body)
         }
     };
     (@pointer ($($arg:ident: $ty:ty),* $(,)?) [$($ret:tt)*]) => {
@@ -305,20 +319,32 @@ macro_rules! dispatch {
     (@detected [$($feature:tt),+ $(,)?]) => {
         $(::std::arch::is_x86_feature_detected!($feature))&&+
     };
-    (@portable ($($arg:ident: $ty:ty),* $(,)?) [$($ret:tt)*] $body:path) => {{
+    (@call $token:expr, $body:path, ($($arg:ident: $ty:ty),* $(,)?), []) => {
+        $body($token, $($arg),*)
+    };
+    (@call $token:expr, $body:path, ($($arg:ident: $ty:ty),* $(,)?), [$check:expr]) => {{
+        $check;
+        // SAFETY: the check just passed, which is the whole contract of the family's body.
+        unsafe { $body($token, $($arg),*) }
+    }};
+    (@portable ($($arg:ident: $ty:ty),* $(,)?) [$($ret:tt)*] $check:tt $body:path) => {{
         fn portable($($arg: $ty),*) $($ret)* {
-            $body($crate::simd::Portable, $($arg),*)
+            $crate::simd::dispatch!(
+                @call $crate::simd::Portable, $body, ($($arg: $ty),*), $check
+            )
         }
         portable
     }};
     (
         @entry $token:ident $feature:tt [$($extra:tt),* $(,)?]
-        ($($arg:ident: $ty:ty),* $(,)?) [$($ret:tt)*] $body:path
+        ($($arg:ident: $ty:ty),* $(,)?) [$($ret:tt)*] $check:tt $body:path
     ) => {{
         #[target_feature(enable = $feature)]
         $(#[target_feature(enable = $extra)])*
         fn compiled($($arg: $ty),*) $($ret)* {
-            $body($crate::simd::$token::new(), $($arg),*)
+            $crate::simd::dispatch!(
+                @call $crate::simd::$token::new(), $body, ($($arg: $ty),*), $check
+            )
         }
         #[expect(
             unsafe_code,

@@ -41,8 +41,8 @@ pub(crate) struct ConvJob<'a> {
     /// The same 3x3 stride-1 weights transformed for Winograd F(4, 3) along rows
     /// ([`winograd::wino_transforms`]), or empty: then the direct convolution runs.
     pub wino: &'a [f32],
-    /// The same weights for the 2-D F(4x4, 3x3) ([`winograd::wino_transforms`]), used for runs of four
-    /// output rows; empty with `wino` empty.
+    /// The same weights for the 2-D F(4x4, 3x3) ([`winograd::wino_transforms`]), used for runs
+    /// of four output rows; empty with `wino` empty.
     pub wino2: &'a [f32],
     pub bias: &'a [f32],
     pub co: usize,
@@ -232,17 +232,11 @@ impl Blocking for Avx512 {
     }
 }
 
-/// Checks `job`, then computes its output rows `oy0 ..` into `out`.
-#[inline(always)]
-fn conv_rows_checked<S: Blocking>(s: S, job: &ConvJob<'_>, oy0: usize, out: &mut [f32]) {
-    job.check(oy0, out);
-    // SAFETY: `check` passed.
-    unsafe { s.conv_rows_blocked(job, oy0, out) }
-}
-
 dispatch!(
     /// The convolution entry point of `isa`.
-    pub(super) fn conv_rows_entry(job: &ConvJob<'_>, oy0: usize, out: &mut [f32]) = conv_rows_checked
+    pub(super) fn conv_rows_entry(job: &ConvJob<'_>, oy0: usize, out: &mut [f32])
+        = unsafe Blocking::conv_rows_blocked,
+    after job.check(oy0, out)
 );
 
 /// One output channel: each pixel is a dot product over taps and input channels, vectorised
