@@ -59,7 +59,7 @@ impl std::ops::AddAssign for ErrorSums {
 }
 
 /// One map computation, as the per-ISA entry points ([`map_job_entry`]) receive it.
-pub(crate) enum MapJob<'a> {
+enum MapJob<'a> {
     Quantize {
         values: &'a [f32],
         steps_per_unit: f32,

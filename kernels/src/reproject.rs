@@ -38,7 +38,7 @@ pub struct Reprojection {
 
 /// One reprojection over whole rows, as the per-ISA entry points ([`reproject_job_entry`])
 /// receive it.
-pub(crate) enum ReprojectJob<'a> {
+enum ReprojectJob<'a> {
     DepthF32 {
         q: &'a [[f32; 4]; 4],
         disparity: &'a [f32],
