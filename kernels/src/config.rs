@@ -265,58 +265,9 @@ impl ModelConfig {
         Ok(())
     }
 
-    /// Every tensor of the network with its shape, in a fixed order.
+    /// Every tensor of the network with its shape, in a fixed order (each convolution's weight,
+    /// then its bias).
     pub fn tensor_shapes(&self) -> Vec<(String, Vec<usize>)> {
-        let c = self;
-        let mut out = Vec::new();
-        let mut conv = |name: &str, o: usize, i: usize, k: usize| {
-            out.push((format!("{name}.weight"), vec![o, i, k, k]));
-            out.push((format!("{name}.bias"), vec![o]));
-        };
-        conv("enc.stem", c.stem_channels, 3, 3);
-        conv("enc.down", c.trunk_channels, c.stem_channels, 3);
-        for i in 0..c.res_blocks {
-            conv(
-                &format!("enc.res{i}.conv1"),
-                c.trunk_channels,
-                c.trunk_channels,
-                3,
-            );
-            conv(
-                &format!("enc.res{i}.conv2"),
-                c.trunk_channels,
-                c.trunk_channels,
-                3,
-            );
-        }
-        conv("enc.head", c.feature_channels, c.trunk_channels, 1);
-        conv(
-            "ctx.conv",
-            c.hidden_channels + c.context_channels,
-            c.trunk_channels,
-            1,
-        );
-        conv("upd.corr", c.motion_channels, c.corr_channels(), 1);
-        conv(
-            "upd.motion",
-            c.motion_channels - 1,
-            c.motion_channels + 1,
-            3,
-        );
-        let gin = c.hidden_channels + c.motion_channels + c.context_channels;
-        for gate in ["z", "r", "q"] {
-            conv(
-                &format!("upd.gru.{gate}"),
-                c.hidden_channels,
-                gin,
-                c.gru_kernel,
-            );
-        }
-        conv("upd.head1", c.head_channels, c.hidden_channels, 3);
-        conv("upd.head2", 1, c.head_channels, 3);
-        conv("up.conv1", c.upsample_channels, c.hidden_channels, 3);
-        conv("up.conv2", 144, c.upsample_channels, 1);
-        out.push(("cost.log_scale".to_owned(), vec![1]));
-        out
+        crate::layers::tensor_shapes(self)
     }
 }

@@ -213,6 +213,9 @@ pub enum EngineError {
     /// The thread pool could not be built.
     #[error("cannot build the kernel thread pool: {0}")]
     ThreadPool(#[from] rayon::ThreadPoolBuildError),
+    /// The model lacks a tensor its configuration needs, or holds one at another shape.
+    #[error("cannot pack the model's weights: {0}")]
+    Weights(#[from] WeightsError),
 }
 
 /// Why one inference call failed.

@@ -39,6 +39,7 @@ mod error;
 mod image;
 mod isa;
 pub mod jpeg;
+mod layers;
 pub mod maps;
 pub mod match_check;
 pub mod rectify;

@@ -2,7 +2,8 @@
 //! no blocking, no SIMD and no sharing of code with the engine. Used by tests and as the
 //! benchmarks' baseline.
 
-use crate::{ImageRef, Model};
+use crate::layers::{Conv, Layers};
+use crate::{ImageRef, Model, WeightsError};
 
 /// A `[c, h, w]` map.
 #[derive(Debug, Clone, PartialEq)]
@@ -225,21 +226,25 @@ pub struct Trace {
     pub disp_full: Vec<f32>,
 }
 
-fn tensor<'m>(model: &'m Model, name: &str) -> &'m [f32] {
-    model
-        .tensor_data(name)
-        .unwrap_or_else(|| panic!("validated model lacks {name}"))
-}
-
-fn layer(model: &Model, name: &str, x: &Map, co: usize, k: usize, stride: usize) -> Map {
+/// The convolution `layer` over `x` with `stride`.
+fn layer(layer: &Conv<&[f32]>, x: &Map, stride: usize) -> Map {
     conv2d(
         x,
-        tensor(model, &format!("{name}.weight")),
-        tensor(model, &format!("{name}.bias")),
-        co,
-        k,
+        layer.weight,
+        layer.bias,
+        layer.out_channels,
+        layer.kernel,
         stride,
     )
+}
+
+/// The tensors of a validated model.
+///
+/// # Panics
+///
+/// If `model` lacks a tensor its configuration names, which [`Model`]'s validation rules out.
+fn layers(model: &Model) -> Layers<&[f32]> {
+    Layers::of_model(model).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// `img` resized to `dst_width x dst_height` from the definition of the engine's input scale:
@@ -335,34 +340,26 @@ pub fn input(img: &ImageRef<'_>) -> Map {
 }
 
 /// Encoder: `(trunk, normalised features)`.
+///
+/// # Panics
+///
+/// If `model` lacks a tensor its configuration names, which [`Model`]'s validation rules out.
 pub fn encode(model: &Model, img: &ImageRef<'_>) -> (Map, Map) {
-    let c = model.config();
+    encode_with(&layers(model), img)
+}
+
+fn encode_with(layers: &Layers<&[f32]>, img: &ImageRef<'_>) -> (Map, Map) {
     let x = input(img);
-    let s = layer(model, "enc.stem", &x, c.stem_channels, 3, 2).map(relu);
-    let mut t = layer(model, "enc.down", &s, c.trunk_channels, 3, 2).map(relu);
-    for i in 0..c.res_blocks {
-        let a = layer(
-            model,
-            &format!("enc.res{i}.conv1"),
-            &t,
-            c.trunk_channels,
-            3,
-            1,
-        )
-        .map(relu);
-        let b = layer(
-            model,
-            &format!("enc.res{i}.conv2"),
-            &a,
-            c.trunk_channels,
-            3,
-            1,
-        );
+    let s = layer(&layers.stem, &x, 2).map(relu);
+    let mut t = layer(&layers.down, &s, 2).map(relu);
+    for block in &layers.res {
+        let a = layer(&block.conv1, &t, 1).map(relu);
+        let b = layer(&block.conv2, &a, 1);
         for (tv, bv) in t.data.iter_mut().zip(&b.data) {
             *tv = relu(*tv + bv);
         }
     }
-    let mut f = layer(model, "enc.head", &t, c.feature_channels, 1, 1);
+    let mut f = layer(&layers.head, &t, 1);
     let n = f.h * f.w;
     for p in 0..n {
         let norm = (0..f.c)
@@ -378,6 +375,11 @@ pub fn encode(model: &Model, img: &ImageRef<'_>) -> (Map, Map) {
 }
 
 /// The whole network on one pair. `warm` supplies `(D [1,h,w], h [Hc,h,w])`; cold otherwise.
+///
+/// # Panics
+///
+/// If `model` lacks a tensor its configuration names, which [`Model`]'s validation rules out
+/// ([`try_forward`] returns that as an error).
 pub fn forward(
     model: &Model,
     left: &ImageRef<'_>,
@@ -385,14 +387,26 @@ pub fn forward(
     iters: usize,
     warm: Option<(&Map, &Map)>,
 ) -> Trace {
+    try_forward(model, left, right, iters, warm).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// [`forward`], with an error naming a tensor the model lacks or holds at another shape.
+pub fn try_forward(
+    model: &Model,
+    left: &ImageRef<'_>,
+    right: &ImageRef<'_>,
+    iters: usize,
+    warm: Option<(&Map, &Map)>,
+) -> Result<Trace, WeightsError> {
     let c = model.config();
+    let layers = Layers::of_model(model)?;
     let (hc, cc) = (c.hidden_channels, c.context_channels);
-    let (tl, fl) = encode(model, left);
-    let (_, fr) = encode(model, right);
-    let cv = layer(model, "ctx.conv", &tl, hc + cc, 1, 1);
+    let (tl, fl) = encode_with(&layers, left);
+    let (_, fr) = encode_with(&layers, right);
+    let cv = layer(&layers.context, &tl, 1);
     let hidden_init_cold = cv.channels(0, hc).map(f32::tanh);
     let ctx = cv.channels(hc, hc + cc).map(relu);
-    let scale = tensor(model, "cost.log_scale")[0].exp();
+    let scale = layers.cost_scale();
     let (tc, td) = cost_topk(&fl, &fr, c.num_candidates(), c.top_k, scale);
     let (mut d, mut h) = match warm {
         // A warm start begins inside the searched range [0, Dq] (NaN as 0), docs/model.md.
@@ -409,43 +423,34 @@ pub fn forward(
     let hidden_init = h.clone();
     let mut disp_iters = Vec::new();
     let mut corr_iter1 = None;
-    let g = c.gru_kernel;
     for _ in 0..iters {
         let corr = splat(&tc, &td, &d, c.radius, c.levels);
-        let cm = layer(model, "upd.corr", &corr, c.motion_channels, 1, 1).map(relu);
+        let cm = layer(&layers.corr, &corr, 1).map(relu);
         corr_iter1.get_or_insert(corr);
-        let m = layer(
-            model,
-            "upd.motion",
-            &Map::cat(&[&cm, &d]),
-            c.motion_channels - 1,
-            3,
-            1,
-        )
-        .map(relu);
+        let m = layer(&layers.motion, &Map::cat(&[&cm, &d]), 1).map(relu);
         let x = Map::cat(&[&m, &d, &ctx]);
         let hx = Map::cat(&[&h, &x]);
-        let z = layer(model, "upd.gru.z", &hx, hc, g, 1).map(sigmoid);
-        let r = layer(model, "upd.gru.r", &hx, hc, g, 1).map(sigmoid);
+        let z = layer(&layers.gru.z, &hx, 1).map(sigmoid);
+        let r = layer(&layers.gru.r, &hx, 1).map(sigmoid);
         let mut rh = h.clone();
         for (v, rv) in rh.data.iter_mut().zip(&r.data) {
             *v *= rv;
         }
-        let q = layer(model, "upd.gru.q", &Map::cat(&[&rh, &x]), hc, g, 1).map(f32::tanh);
+        let q = layer(&layers.gru.q, &Map::cat(&[&rh, &x]), 1).map(f32::tanh);
         for ((hv, zv), qv) in h.data.iter_mut().zip(&z.data).zip(&q.data) {
             *hv = (1.0 - zv) * *hv + zv * qv;
         }
-        let u = layer(model, "upd.head1", &h, c.head_channels, 3, 1).map(relu);
-        let dd = layer(model, "upd.head2", &u, 1, 3, 1);
+        let u = layer(&layers.head1, &h, 1).map(relu);
+        let dd = layer(&layers.head2, &u, 1);
         for (dv, ddv) in d.data.iter_mut().zip(&dd.data) {
             *dv += ddv;
         }
         disp_iters.push(d.clone());
     }
-    let v = layer(model, "up.conv1", &h, c.upsample_channels, 3, 1).map(relu);
-    let mask = layer(model, "up.conv2", &v, 144, 1, 1);
+    let v = layer(&layers.up1, &h, 1).map(relu);
+    let mask = layer(&layers.up2, &v, 1);
     let disp_full = convex_upsample(&mask, &d, left.height(), left.width());
-    Trace {
+    Ok(Trace {
         features_left: fl,
         features_right: fr,
         context: ctx,
@@ -456,5 +461,5 @@ pub fn forward(
         disp_iters,
         hidden_final: h,
         disp_full,
-    }
+    })
 }

@@ -3,12 +3,18 @@
 //! [`Model::load`] maps the file and views every tensor in place (`&[f32]` / ndarray views over
 //! the mapped bytes, no copy). [`Model::read`] and [`Model::from_bytes`] copy into an owned,
 //! aligned buffer (tests, tools, embedded weights). Both run the same validation.
+//!
+//! [`Vars`] hands out a model's tensors by scoped name at the shape the caller states
+//! (`vars.pp("enc").pp("stem").get("weight", &[c0, 3, 3, 3])`); `crate::layers` spells every
+//! tensor of the network once through it.
 #![expect(
     unsafe_code,
     reason = "mapping the weights file and viewing its aligned bytes as f32 need unsafe"
 )]
 
+use std::cell::RefCell;
 use std::collections::BTreeMap;
+use std::convert::Infallible;
 use std::path::{Path, PathBuf};
 
 use memmap2::Mmap;
@@ -78,7 +84,14 @@ pub fn parse_header(file: &[u8], path: &Path) -> Result<Header, WeightsError> {
             path: path.to_owned(),
         });
     }
-    let json = file.get(8..data_start as usize).unwrap_or_default();
+    let Some(json) = file.get(8..data_start as usize) else {
+        return Err(WeightsError::Truncated {
+            what: "the JSON header",
+            expected: data_start,
+            found: file_len,
+            path: path.to_owned(),
+        });
+    };
     let text = std::str::from_utf8(json).map_err(|e| header_err(format!("not UTF-8: {e}")))?;
     let value: serde_json::Value =
         serde_json::from_str(text.trim_end_matches(' ')).map_err(|e| header_err(e.to_string()))?;
@@ -390,7 +403,7 @@ impl Model {
             path: path.to_owned(),
         };
         for (name, slot) in &model.tensors {
-            let values = model.slot_data(slot);
+            let values = model.slot_values(name, slot)?;
             if let Some(index) = values.iter().position(|v| !v.is_finite()) {
                 return Err(WeightsError::NonFinite {
                     name: name.clone(),
@@ -416,10 +429,19 @@ impl Model {
         }
     }
 
-    fn slot_data(&self, slot: &TensorSlot) -> &[f32] {
-        self.data()
-            .get(slot.start..slot.start + slot.len)
-            .unwrap_or_default()
+    fn slot_data(&self, slot: &TensorSlot) -> Option<&[f32]> {
+        self.data().get(slot.start..slot.start + slot.len)
+    }
+
+    /// [`Self::slot_data`], or an error naming the tensor when its values lie outside the data.
+    fn slot_values(&self, name: &str, slot: &TensorSlot) -> Result<&[f32], WeightsError> {
+        self.slot_data(slot).ok_or_else(|| WeightsError::Offsets {
+            name: name.to_owned(),
+            begin: (slot.start * 4) as u64,
+            end: ((slot.start + slot.len) * 4) as u64,
+            reason: "the values lie outside the data section".to_owned(),
+            path: self.path.clone(),
+        })
     }
 
     /// The configuration from `__metadata__["config"]`.
@@ -461,12 +483,117 @@ impl Model {
     /// A tensor's values in place (row-major, PyTorch layout), or `None` if there is no such
     /// tensor.
     pub fn tensor_data(&self, name: &str) -> Option<&[f32]> {
-        self.tensors.get(name).map(|slot| self.slot_data(slot))
+        self.tensors.get(name).and_then(|slot| self.slot_data(slot))
     }
 
     /// A tensor as an ndarray view over the stored bytes (no copy).
     pub fn tensor(&self, name: &str) -> Option<ndarray::ArrayViewD<'_, f32>> {
         let slot = self.tensors.get(name)?;
-        ndarray::ArrayViewD::from_shape(slot.shape.as_slice(), self.slot_data(slot)).ok()
+        ndarray::ArrayViewD::from_shape(slot.shape.as_slice(), self.slot_data(slot)?).ok()
+    }
+}
+
+/// Where a [`Vars`] takes its tensors from.
+pub(crate) trait TensorSource<'s> {
+    /// What a tensor is handed out as.
+    type Tensor;
+    /// Why a tensor cannot be handed out.
+    type Error;
+
+    /// The tensor `name`, which must have shape `shape`.
+    fn tensor(&'s self, name: &str, shape: &[usize]) -> Result<Self::Tensor, Self::Error>;
+}
+
+/// A validated model's tensors, in place.
+impl<'m> TensorSource<'m> for Model {
+    type Tensor = &'m [f32];
+    type Error = WeightsError;
+
+    /// The values of `name`; [`WeightsError::Missing`] when the model has no such tensor,
+    /// [`WeightsError::Shape`] when it has another shape.
+    fn tensor(&'m self, name: &str, shape: &[usize]) -> Result<&'m [f32], WeightsError> {
+        let Some(slot) = self.tensors.get(name) else {
+            return Err(WeightsError::Missing {
+                name: name.to_owned(),
+                expected: shape.to_vec(),
+                path: self.path.clone(),
+            });
+        };
+        if slot.shape != shape {
+            return Err(WeightsError::Shape {
+                name: name.to_owned(),
+                expected: shape.to_vec(),
+                found: slot.shape.clone(),
+                path: self.path.clone(),
+            });
+        }
+        self.slot_values(name, slot)
+    }
+}
+
+/// A source with no values that lists every tensor asked of it, with its shape, in the order
+/// asked: what a network of some configuration needs.
+#[derive(Debug, Default)]
+pub(crate) struct ShapeList {
+    shapes: RefCell<Vec<(String, Vec<usize>)>>,
+}
+
+impl ShapeList {
+    /// The tensors asked for, in order.
+    pub(crate) fn into_shapes(self) -> Vec<(String, Vec<usize>)> {
+        self.shapes.into_inner()
+    }
+}
+
+impl<'s> TensorSource<'s> for ShapeList {
+    type Tensor = ();
+    type Error = Infallible;
+
+    fn tensor(&'s self, name: &str, shape: &[usize]) -> Result<(), Infallible> {
+        self.shapes
+            .borrow_mut()
+            .push((name.to_owned(), shape.to_vec()));
+        Ok(())
+    }
+}
+
+/// Scoped, shape-checked access to the tensors of a [`TensorSource`] (candle's `VarBuilder`):
+/// [`Vars::pp`] descends into a dotted name scope, [`Vars::get`] hands out one tensor of it at
+/// the shape stated.
+#[derive(Debug)]
+pub(crate) struct Vars<'s, S> {
+    source: &'s S,
+    /// The scope's dotted name, empty at the root.
+    prefix: String,
+}
+
+impl<'s, S: TensorSource<'s>> Vars<'s, S> {
+    /// The root scope of `source`.
+    pub(crate) fn new(source: &'s S) -> Self {
+        Self {
+            source,
+            prefix: String::new(),
+        }
+    }
+
+    /// The scope `name` inside this one (`"enc"` then `"stem"` is `enc.stem`).
+    pub(crate) fn pp(&self, name: impl std::fmt::Display) -> Self {
+        Self {
+            source: self.source,
+            prefix: self.full_name(&name.to_string()),
+        }
+    }
+
+    /// The tensor `name` of this scope, which must have shape `shape`.
+    pub(crate) fn get(&self, name: &str, shape: &[usize]) -> Result<S::Tensor, S::Error> {
+        self.source.tensor(&self.full_name(name), shape)
+    }
+
+    fn full_name(&self, name: &str) -> String {
+        if self.prefix.is_empty() {
+            name.to_owned()
+        } else {
+            format!("{}.{name}", self.prefix)
+        }
     }
 }

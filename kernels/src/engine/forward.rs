@@ -354,7 +354,7 @@ impl Forward<'_> {
         let band = band_rows(h, self.threads);
         let kern = self.k.cost_row;
         let (feat_l, right_t) = (&s.feat_l, &s.right_t);
-        let scale = p.scale;
+        let scale = p.cost_scale;
         let dq = c.num_candidates();
         s.top_cost
             .par_chunks_mut(band * w * kk)

@@ -87,7 +87,7 @@ impl Engine {
             .num_threads(threads)
             .thread_name(move |i| format!("{prefix}-{i}"))
             .build()?;
-        let runner = Runner::new(&model, kernels, threads, !options.direct_convolutions);
+        let runner = Runner::new(&model, kernels, threads, !options.direct_convolutions)?;
         Ok(Self {
             model,
             pool,

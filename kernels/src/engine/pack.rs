@@ -1,6 +1,7 @@
 //! Weight packing: every layer's PyTorch tensors laid out once for the SIMD kernels.
 
-use crate::{Model, ModelConfig, simd};
+use crate::layers::{Conv, Layers};
+use crate::{ModelConfig, simd};
 
 /// A convolution's weights packed for the kernels: `[tap][ci][co_pad]`, bias `[co_pad]`.
 pub(super) struct PackedConv {
@@ -123,30 +124,23 @@ pub(super) struct Packed {
     pub(super) head2: PackedConv,
     pub(super) up1: PackedConv,
     pub(super) up2: PackedConv,
-    pub(super) scale: f32,
-}
-
-fn tensor<'m>(model: &'m Model, name: &str) -> &'m [f32] {
-    // Model validation guarantees every tensor of the configuration exists.
-    model.tensor_data(name).unwrap_or_default()
+    /// `exp(cost.log_scale)`, the scale of the cost volume's dot products.
+    pub(super) cost_scale: f32,
 }
 
 impl Packed {
-    /// Packs every layer; `winograd` adds the Winograd transforms to the plain convolutions
-    /// that take them (the GRU's, fused with their epilogues, always run directly).
-    pub(super) fn new(model: &Model, winograd: bool) -> Self {
-        let c = *model.config();
-        let conv = |name: &str, ci: usize, k: usize, stride: usize, co: std::ops::Range<usize>| {
-            let w = tensor(model, &format!("{name}.weight"));
-            let b = tensor(model, &format!("{name}.bias"));
-            let map: Vec<usize> = (0..ci).collect();
-            PackedConv::from_torch(w, Some(b), ci, k, stride, co, &map)
+    /// Packs every layer of a `c` network; `winograd` adds the Winograd transforms to the plain
+    /// convolutions that take them (the GRU's, fused with their epilogues, always run directly).
+    pub(super) fn new(layers: &Layers<&[f32]>, c: &ModelConfig, winograd: bool) -> Self {
+        let conv = |layer: &Conv<&[f32]>, stride: usize, co: std::ops::Range<usize>| {
+            let map: Vec<usize> = (0..layer.in_channels).collect();
+            let (ci, k) = (layer.in_channels, layer.kernel);
+            PackedConv::from_torch(layer.weight, Some(layer.bias), ci, k, stride, co, &map)
         };
-        let plain = |name: &str, ci: usize, k: usize, stride: usize, co: std::ops::Range<usize>| {
-            conv(name, ci, k, stride, co).with_winograd(winograd)
+        let plain = |layer: &Conv<&[f32]>, stride: usize| {
+            conv(layer, stride, 0..layer.out_channels).with_winograd(winograd)
         };
-        let stem_w = tensor(model, "enc.stem.weight");
-        let stem_b = tensor(model, "enc.stem.bias");
+        let (stem_w, stem_b) = (layers.stem.weight, layers.stem.bias);
         let stem = PackedConv::new(
             c.stem_channels,
             27,
@@ -163,13 +157,9 @@ impl Packed {
         let gin = hc + m + cc;
         let main_map: Vec<usize> = (0..hc + m).collect();
         let ctx_map: Vec<usize> = (hc + m..gin).collect();
-        let gate = |name: &str| {
-            (
-                tensor(model, &format!("upd.gru.{name}.weight")),
-                tensor(model, &format!("upd.gru.{name}.bias")),
-            )
-        };
-        let ((zw, zb), (rw, rb), (qw, qb)) = (gate("z"), gate("r"), gate("q"));
+        let gru = &layers.gru;
+        let (zw, zb, rw, rb) = (gru.z.weight, gru.z.bias, gru.r.weight, gru.r.bias);
+        let (qw, qb) = (gru.q.weight, gru.q.bias);
         let zr_pick = |map: &[usize], with_bias: bool| {
             let idx = |o: usize, i: usize, ky: usize, kx: usize| {
                 let (w, o) = if o < hc { (zw, o) } else { (rw, o - hc) };
@@ -185,40 +175,31 @@ impl Packed {
                 }
             })
         };
-        let res = (0..c.res_blocks)
-            .map(|i| {
-                let t = c.trunk_channels;
-                (
-                    plain(&format!("enc.res{i}.conv1"), t, 3, 1, 0..t),
-                    plain(&format!("enc.res{i}.conv2"), t, 3, 1, 0..t),
-                )
-            })
+        let res = layers
+            .res
+            .iter()
+            .map(|block| (plain(&block.conv1, 1), plain(&block.conv2, 1)))
             .collect();
-        let scale = tensor(model, "cost.log_scale")
-            .first()
-            .copied()
-            .unwrap_or(0.0)
-            .exp();
         Self {
             stem,
-            down: plain("enc.down", c.stem_channels, 3, 2, 0..c.trunk_channels),
+            down: plain(&layers.down, 2),
             res,
-            head: plain("enc.head", c.trunk_channels, 1, 1, 0..c.feature_channels),
-            ctx_h: plain("ctx.conv", c.trunk_channels, 1, 1, 0..hc),
-            ctx_c: plain("ctx.conv", c.trunk_channels, 1, 1, hc..hc + cc),
-            corr: plain("upd.corr", c.corr_channels(), 1, 1, 0..m),
-            motion: conv("upd.motion", m + 1, 3, 1, 0..m - 1)
+            head: plain(&layers.head, 1),
+            ctx_h: conv(&layers.context, 1, 0..hc).with_winograd(winograd),
+            ctx_c: conv(&layers.context, 1, hc..hc + cc).with_winograd(winograd),
+            corr: plain(&layers.corr, 1),
+            motion: conv(&layers.motion, 1, 0..m - 1)
                 .with_padded_outputs()
                 .with_winograd(winograd),
             zr_ctx: zr_pick(&ctx_map, true),
             zr: zr_pick(&main_map, false),
             q_ctx: PackedConv::from_torch(qw, Some(qb), gin, g, 1, 0..hc, &ctx_map),
             q: PackedConv::from_torch(qw, None, gin, g, 1, 0..hc, &main_map),
-            head1: plain("upd.head1", hc, 3, 1, 0..c.head_channels),
-            head2: plain("upd.head2", c.head_channels, 3, 1, 0..1),
-            up1: plain("up.conv1", hc, 3, 1, 0..c.upsample_channels),
-            up2: plain("up.conv2", c.upsample_channels, 1, 1, 0..144),
-            scale,
+            head1: plain(&layers.head1, 1),
+            head2: plain(&layers.head2, 1),
+            up1: plain(&layers.up1, 1),
+            up2: plain(&layers.up2, 1),
+            cost_scale: layers.cost_scale(),
         }
     }
 }

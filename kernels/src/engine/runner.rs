@@ -6,8 +6,9 @@ use super::api::{InferReport, InferRequest, Internals, StageTimings, WarmStart, 
 use super::forward::Forward;
 use super::pack::Packed;
 use super::scratch::{Geom, Scratch};
+use crate::layers::Layers;
 use crate::simd::Kernels;
-use crate::{ImageRef, InferError, MAX_ITERS, Model, ModelConfig};
+use crate::{ImageRef, InferError, MAX_ITERS, Model, ModelConfig, WeightsError};
 
 /// Runs the forward pass for an [`Engine`](super::Engine) and keeps what persists between its
 /// frames.
@@ -27,11 +28,19 @@ pub(super) struct Runner {
 }
 
 impl Runner {
-    /// Packs `model`'s weights for `kernels` (`winograd`: see `Packed::new`).
-    pub(super) fn new(model: &Model, kernels: Kernels, threads: usize, winograd: bool) -> Self {
-        Self {
-            cfg: *model.config(),
-            packed: Packed::new(model, winograd),
+    /// Packs `model`'s weights for `kernels` (`winograd`: see `Packed::new`); an error names a
+    /// tensor the model's configuration needs that it lacks or holds at another shape.
+    pub(super) fn new(
+        model: &Model,
+        kernels: Kernels,
+        threads: usize,
+        winograd: bool,
+    ) -> Result<Self, WeightsError> {
+        let cfg = *model.config();
+        let layers = Layers::of_model(model)?;
+        Ok(Self {
+            cfg,
+            packed: Packed::new(&layers, &cfg, winograd),
             kernels,
             threads,
             scratch: Scratch::default(),
@@ -39,7 +48,7 @@ impl Runner {
             state_valid: false,
             internals: None,
             internals_valid: false,
-        }
+        })
     }
 
     /// Runs the network on `left` and `right` at their own size (the request already checked
