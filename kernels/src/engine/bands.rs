@@ -110,7 +110,7 @@ mod tests {
             }
         }
         // The quarter grids of 1863x563 and 1552x469 (x1.5 and x1.25 of 1242x375) on 2 threads:
-        // 141 rows in bands of 20 left one thread 80 rows and the other 61; in bands of 12, 72/69.
+        // 141 rows in bands of 20 give one thread 80 rows and the other 61; bands of 12, 72 and 69.
         assert_eq!(band_rows(141, 2), 12);
         assert_eq!(busiest_thread_rows(141, 12, 2), 72);
         assert_eq!(band_rows(118, 2), 12);

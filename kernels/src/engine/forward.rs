@@ -426,8 +426,8 @@ impl Forward<'_> {
         let (h, w) = (self.g.h, self.g.w);
         let kk = c.top_k;
         let nc = c.corr_channels();
-        // Splat and c = relu(conv1x1(corr)) row by row: each row's 45 encoded channels are
-        // read back by the 1x1 convolution while still in cache.
+        // Splat and c = relu(conv1x1(corr)) row by row: each row's `L * (2 dmax + 1)` encoded
+        // channels are read back by the 1x1 convolution while still in cache.
         {
             let (tc, td, disp) = (&s.top_cost, &s.top_disp, &state.disparity);
             let (splat, conv_rows) = (self.k.splat, self.k.conv_rows);
