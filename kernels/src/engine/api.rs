@@ -341,12 +341,9 @@ pub(super) fn rows_chw_to_chw_into(
     }
 }
 
+/// `[pixels][channels]` to `[channels][pixels]`.
 fn hwc_to_chw(src: &[f32], pixels: usize, channels: usize) -> Vec<f32> {
-    let mut out = vec![0.0; pixels * channels];
-    for p in 0..pixels {
-        for c in 0..channels {
-            out[c * pixels + p] = src[p * channels + c];
-        }
-    }
+    let mut out = Vec::new();
+    hwc_to_chw_into(src, pixels, channels, &mut out);
     out
 }
