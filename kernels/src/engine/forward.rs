@@ -469,12 +469,17 @@ impl Forward<'_> {
         }
     }
 
+    /// Channels of the GRU's state `Hc`, of the motion features `M`, and per pixel of the
+    /// motion features' buffer.
+    fn gru_channels(&self) -> (usize, usize, usize) {
+        let c = self.cfg;
+        (c.hidden_channels, c.motion_channels, motion_stride(c))
+    }
+
     /// One GRU update with 1x1 gates, row by row.
     fn gru_update_1x1(&self, s: &mut Scratch, state: &mut WarmState) {
-        let c = self.cfg;
         let p = self.p;
-        let (hc, m) = (c.hidden_channels, c.motion_channels);
-        let ms = motion_stride(c);
+        let (hc, m, ms) = self.gru_channels();
         let (h, w) = (self.g.h, self.g.w);
         // 1x1 GRU: motion features, z/r gates and the candidate row by row, so each
         // row's motion features and `[z, r * h]` are read back while still in cache.
@@ -557,10 +562,8 @@ impl Forward<'_> {
 
     /// One GRU update with `g x g` gates, one convolution over the whole map at a time.
     fn gru_update(&self, s: &mut Scratch, state: &mut WarmState) {
-        let c = self.cfg;
         let p = self.p;
-        let (hc, m) = (c.hidden_channels, c.motion_channels);
-        let ms = motion_stride(c);
+        let (hc, m, ms) = self.gru_channels();
         let (h, w) = (self.g.h, self.g.w);
         let dseg = seg(&state.disparity, 1);
         self.conv(
