@@ -215,7 +215,13 @@ pub enum EngineError {
     ThreadPool(#[from] rayon::ThreadPoolBuildError),
     /// The model lacks a tensor its configuration needs, or holds one at another shape.
     #[error("cannot pack the model's weights: {0}")]
-    Weights(#[from] WeightsError),
+    Weights(Box<WeightsError>),
+}
+
+impl From<WeightsError> for EngineError {
+    fn from(err: WeightsError) -> Self {
+        Self::Weights(Box::new(err))
+    }
 }
 
 /// Why one inference call failed.

@@ -1,7 +1,7 @@
 //! Weight packing: every layer's PyTorch tensors laid out once for the SIMD kernels.
 
-use crate::layers::{Conv, Layers};
 use crate::ModelConfig;
+use crate::layers::{Conv, Layers};
 use crate::ops::conv::winograd;
 
 /// A convolution's weights packed for the kernels: `[tap][ci][co_pad]`, bias `[co_pad]`.
@@ -77,8 +77,14 @@ impl PackedConv {
     fn with_winograd(mut self, enabled: bool) -> Self {
         let ci = self.weights.len() / (self.k * self.k * self.co_pad);
         if enabled
-            && let Some((wino, wino2)) =
-                winograd::wino_transforms(&self.weights, self.k, self.stride, ci, self.co, self.co_pad)
+            && let Some((wino, wino2)) = winograd::wino_transforms(
+                &self.weights,
+                self.k,
+                self.stride,
+                ci,
+                self.co,
+                self.co_pad,
+            )
         {
             (self.wino, self.wino2) = (wino, wino2);
         }
