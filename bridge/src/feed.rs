@@ -23,9 +23,9 @@ use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
 
+use crate::error::BridgeError;
 use crate::msgs::{self, Time};
-use crate::publish::{BridgeError, system_nanos};
-use crate::rmw::{self, Attachment, Endpoint, EndpointKind, NodeName, Qos};
+use crate::rmw::{self, Attachment, Endpoint, EndpointKind, NodeName, Qos, system_nanos};
 
 /// The ROS 2 topics a fed stream comes from.
 #[derive(Debug, Clone)]

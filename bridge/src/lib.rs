@@ -12,6 +12,7 @@
 
 pub mod cdr;
 pub mod compact;
+pub mod error;
 pub mod feed;
 pub mod msgs;
 pub mod publish;

@@ -3,12 +3,22 @@
 //! `ros2 node list` / `ros2 topic list`, the QoS string inside those tokens, and the attachment
 //! (sequence number, source timestamp, GID) every message carries.
 
+use std::time::{SystemTime, UNIX_EPOCH};
+
 use sha2::{Digest, Sha256};
 use thiserror::Error;
 use zenoh::bytes::ZBytes;
 use zenoh_ext::{ZDeserializer, ZSerializer};
 
 use crate::msgs::{self, TypeDef};
+
+/// Nanoseconds since the Unix epoch on the system clock.
+pub fn system_nanos() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
+}
 
 /// The liveliness admin space of rmw_zenoh_cpp.
 pub const ADMIN_SPACE: &str = "@ros2_lv";

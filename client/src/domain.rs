@@ -13,7 +13,7 @@
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::path::{Path, PathBuf};
 
-use crate::ipc::IpcError;
+use crate::ipc::error::IpcError;
 
 /// Where iceoryx2 0.10 keeps a domain's shared memory on Linux.
 pub const SHM_DIR: &str = "/dev/shm";

@@ -1,8 +1,8 @@
 //! Waiting for the next sample of a periodic stream.
 //!
 //! A process that sleeps on an event pays the host's wake-up latency on
-//! every sample (on the development VM 18 us at the median and 75 us at the
-//! 99th percentile, whatever the sample's size). Cameras and the daemon are
+//! every sample, whatever the sample's size (docs/performance.md has the figures). Cameras and
+//! the daemon are
 //! periodic, so the next arrival can be predicted: a [`Waiter`] sleeps on the
 //! event's file descriptor until shortly before the predicted arrival, then
 //! spins on a cheap readiness check for a bounded time, and falls back to
@@ -50,8 +50,8 @@ impl SpinPolicy {
 }
 
 /// Time the sleep before a spin window ends ahead of the window: the
-/// timer's own wake-up latency (the 99th percentile of a sleeping thread's
-/// wake-up on the development VM is about 75 us).
+/// timer's own wake-up latency, above the 99th percentile of a sleeping thread's wake-up on the
+/// machines measured (docs/performance.md).
 const WAKE_LEAD_NANOS: u64 = 100_000;
 /// Smallest margin around a predicted arrival.
 const MIN_MARGIN_NANOS: u64 = 30_000;

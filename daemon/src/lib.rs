@@ -6,7 +6,8 @@
 //! Modules, bottom up: `args` (flags shared by the commands), `calibration` (stereo
 //! calibration files and rectification maps), `outputs` (depth, points, confidence and the
 //! rectified left image as services), `warm` (the warm/cold policy), `stream` (one stream's
-//! receiver and worker threads), [`telemetry`] (Rerun), [`alloc_count`] (the counting
+//! receiver and worker threads), `service` (the iceoryx2 service variant), `pair` (image pairs
+//! from files), [`telemetry`] (Rerun), [`alloc_count`] (the counting
 //! allocator the binary installs). docs/architecture.md has the map.
 
 pub mod alloc_count;
@@ -15,8 +16,10 @@ mod calibration;
 pub mod demo;
 pub mod infer;
 mod outputs;
+mod pair;
 pub mod rectify;
 pub mod serve;
+mod service;
 mod stream;
 pub mod telemetry;
 mod warm;

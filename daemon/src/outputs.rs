@@ -23,7 +23,7 @@ use scv_kernels::{Engine, ImageRef, PixelFormat};
 
 use crate::calibration::{CalibrationError, Rig, StereoCalibration};
 use crate::rectify::Rectifier;
-use crate::stream::Ipc;
+use crate::service::Ipc;
 
 /// Rows per band when depth and points are split over the engine's pool.
 const BAND_ROWS: usize = 32;

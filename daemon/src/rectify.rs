@@ -216,7 +216,7 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
         .calibration
         .load()?
         .context("scvd rectify needs --calibration")?;
-    let (left, right) = crate::infer::load_pair(&args.left, &args.right)?;
+    let (left, right) = crate::pair::load_pair(&args.left, &args.right)?;
     let (w, h) = (left.width, left.height);
     let isa = match args.isa {
         Some(isa) => isa,

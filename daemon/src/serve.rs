@@ -20,7 +20,8 @@ use crate::args::{
     NetworkArgs, check_iters, check_scaled_limits, parse_min_confidence, parse_size,
 };
 use crate::calibration::StereoCalibration;
-use crate::stream::{Ipc, RunningStream, StreamConfig};
+use crate::service::Ipc;
+use crate::stream::{RunningStream, StreamConfig};
 use crate::warm::WarmConfig;
 
 /// Arguments of `scvd serve`.

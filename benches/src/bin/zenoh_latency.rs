@@ -228,7 +228,7 @@ fn main() -> anyhow::Result<()> {
     let mut answers: Vec<(u64, u64, u64, u64)> = Vec::new();
     let cpu0 = cpu_seconds(bridge_pid);
     let wall0 = Instant::now();
-    let offset = scv_bridge::publish::system_nanos() - monotonic_nanos() as i64;
+    let offset = scv_bridge::rmw::system_nanos() - monotonic_nanos() as i64;
     while wall0.elapsed().as_secs_f64() < args.seconds {
         local.wait(Duration::from_millis(100))?;
         while let Some(s) = local.receive_disparity()? {

@@ -7,13 +7,12 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::ipc as iox;
 use scv_client::clock::monotonic_nanos;
 use scv_client::ipc::{self, StreamSubscriber};
 use scv_client::protocol::{AnswerStatus, DisparityHeader, StreamName};
-use thiserror::Error;
 use zenoh::Wait;
 use zenoh::bytes::ZBytes;
 use zenoh::liveliness::LivelinessToken;
@@ -22,9 +21,10 @@ use zenoh::qos::CongestionControl;
 
 use crate::cdr::CdrWriter;
 use crate::compact::{self, Encoding, MapInfo};
+use crate::error::{BridgeError, zerr};
 use crate::feed::FeedState;
 use crate::msgs::{self, DisparityInfo, Roi, Time, TypeDef};
-use crate::rmw::{self, Attachment, Endpoint, EndpointKind, NodeName, Qos};
+use crate::rmw::{self, Attachment, Endpoint, EndpointKind, NodeName, Qos, system_nanos};
 
 mod outputs;
 
@@ -85,33 +85,6 @@ pub struct PublishOptions {
     /// Streams fed from ROS 2 topics by this process ([`crate::feed`]): their answers carry
     /// the inputs' stamps and frame ids.
     pub feeds: Vec<(StreamName, Arc<FeedState>)>,
-}
-
-/// What stops the bridge.
-#[derive(Debug, Error)]
-pub enum BridgeError {
-    /// A ROS name or topic is not valid.
-    #[error(transparent)]
-    Name(#[from] rmw::NameError),
-    /// Zenoh refused something.
-    #[error("zenoh could not {what}: {details}")]
-    Zenoh {
-        /// What was attempted.
-        what: String,
-        /// Zenoh's error.
-        details: String,
-    },
-    /// The daemon's shared memory could not be read.
-    #[error(transparent)]
-    Ipc(#[from] ipc::IpcError),
-}
-
-fn zerr(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> BridgeError {
-    let what = what.into();
-    move |e| BridgeError::Zenoh {
-        what,
-        details: e.to_string(),
-    }
 }
 
 /// Counters of one stream, shared with whoever reports them.
@@ -274,14 +247,6 @@ impl Output {
             Err(_) => counters.put_errors.fetch_add(1, Ordering::Relaxed),
         };
     }
-}
-
-/// Nanoseconds since the Unix epoch on the system clock.
-pub fn system_nanos() -> i64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_nanos() as i64)
-        .unwrap_or(0)
 }
 
 /// The system-clock time of a protocol (`CLOCK_MONOTONIC`) time of this host.

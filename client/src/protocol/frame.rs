@@ -3,9 +3,9 @@
 
 use super::*;
 
-/// The daemon's default largest frame side in pixels (`--max-width`, `--max-height`): a 2048 x
-/// 2048 frame needs about 1.2 GB of daemon memory and grows the stream's segments to about
-/// 0.3 GB, what a small robot computer can afford (docs/protocol.md, "Validation").
+/// The daemon's default largest frame side in pixels (`--max-width`, `--max-height`): the
+/// largest frame whose daemon memory and segments a small robot computer can afford
+/// (docs/protocol.md, "Validation", has the footprint).
 pub const DEFAULT_MAX_SIDE_PX: u32 = 2048;
 
 /// Limits a daemon applies to incoming frames.

@@ -54,9 +54,7 @@ mod worker;
 use receiver::Receiver;
 use worker::Worker;
 
-/// The iceoryx2 service variant of the daemon: ports and samples cross
-/// threads (receiver -> worker).
-pub type Ipc = ipc_threadsafe::Service;
+use crate::service::Ipc;
 
 /// How a stream computes and when its warm start resets.
 #[derive(Debug, Clone)]

@@ -23,11 +23,10 @@ pub enum ImageCodec {
 /// `.rrd` file of `save`, the history of `serve`, and the stream of `connect` and `spawn`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Compression {
-    /// As they are, through the daemon's own sinks: the least CPU per frame; files about 25%
-    /// larger at 640x480, and as much more on the wire to a viewer.
+    /// As they are, through the daemon's own sinks: the least CPU per frame; larger files, and
+    /// as much more on the wire to a viewer (docs/rerun.md).
     Off,
-    /// LZ4, through Rerun's own sinks (more CPU per 640x480 frame: about 2.5 ms for `save`,
-    /// 0.6-1 ms for `serve`).
+    /// LZ4, through Rerun's own sinks (more CPU per frame, docs/rerun.md).
     Lz4,
 }
 

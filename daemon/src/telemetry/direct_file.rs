@@ -2,10 +2,9 @@
 //! the page cache.
 //!
 //! A buffered write of a recording costs the writing thread a copy into the page cache, the
-//! allocation of its pages and their block mapping (about 0.25-0.7 ms of kernel time per MB
-//! here, measured with `dd`), and later the kernel's writeback threads the disk writes; all of
-//! it on the cores the engine runs on. A direct write hands the buffer to the disk (0.12 ms per
-//! MB). [`DirectFile`] gathers what is written into one block-aligned buffer and writes it in
+//! allocation of its pages and their block mapping, and later the kernel's writeback threads
+//! the disk writes; all of it on the cores the engine runs on. A direct write hands the buffer
+//! to the disk, for a fraction of that kernel time. [`DirectFile`] gathers what is written into one block-aligned buffer and writes it in
 //! whole blocks; on [`flush`](std::io::Write::flush) the last, partial block is written
 //! padded and the file cut back to its true length, and the next write rewrites that block, so
 //! the file's contents are always exactly what was written and flushed.

@@ -2,8 +2,8 @@
 //!
 //! Rerun 0.36's own `FileSink` LZ4-compresses every message and offers no way
 //! out; on the daemon's per-frame maps (a 16-bit disparity, an 8-bit error map,
-//! a depth image) that compression costs about 2 ms of CPU per 640x480 frame,
-//! taken from inference when the engine keeps every core busy. This sink writes
+//! a depth image) that compression costs CPU per frame (docs/rerun.md, "Overhead"), taken
+//! from inference when the engine keeps every core busy. This sink writes
 //! the same stream format (header, messages, end marker, and on request the footer with the
 //! chunk manifest) with compression off, which every Rerun 0.36 reader accepts; the file is
 //! larger (see `docs/rerun.md`); `rerun rrd optimize in.rrd > out.rrd` compacts and compresses
