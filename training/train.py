@@ -120,6 +120,15 @@ class StepData(torch.utils.data.Dataset):
         rng = np.random.default_rng(sdata.train_seed(index) ^ 0x3D5CE)
         return bool(rng.random() < self.args.scenes3d_frac)
 
+    def camera_rng(self, index):
+        """``--camera-frac`` of the layered stills are recorded through the camera model of
+        :func:`scv.scenes3d.camera_pipeline` instead of the layered scenes' photometric changes;
+        returns that sample's generator (its own stream), or None for the others."""
+        if self.args.camera_frac <= 0:
+            return None
+        rng = np.random.default_rng(sdata.train_seed(index) ^ 0xCA3E7A)
+        return rng if rng.random() < self.args.camera_frac else None
+
     def still(self, index, H, W, difficulty):
         a = self.args
         seed = sdata.train_seed(index)
@@ -127,10 +136,17 @@ class StepData(torch.utils.data.Dataset):
             from scv import scenes3d
             return scenes3d.make_sample3d(seed, H, W, max_disp=a.max_disp,
                                           max_yjitter_px=a.scenes3d_yjitter_px)
-        return sdata.make_sample(seed, H, W, max_disp=a.max_disp,
-                                 difficulty=difficulty, large_disp_frac=a.large_disp_frac,
-                                 max_yjitter_px=a.max_yjitter_px, supersample=a.supersample,
-                                 render_scale=self.render_scale(index))
+        cam_rng = self.camera_rng(index)
+        s = sdata.make_sample(seed, H, W, max_disp=a.max_disp, photometric=cam_rng is None,
+                              difficulty=difficulty, large_disp_frac=a.large_disp_frac,
+                              max_yjitter_px=a.max_yjitter_px, supersample=a.supersample,
+                              render_scale=self.render_scale(index))
+        if cam_rng is not None:
+            from scv import scenes3d
+            # The clean render is display-encoded; the camera model takes linear light.
+            lin = [(s[k].astype(np.float32) / 255.0) ** 2.2 for k in ("left", "right")]
+            s["left"], s["right"] = scenes3d.camera_pipeline(cam_rng, lin[0], lin[1])
+        return s
 
     def __getitem__(self, i):
         a = self.args
@@ -249,6 +265,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenes3d-frac", type=float, default=0.0,
                     help="fraction of the stills that are 3D scenes with photographic textures and a "
                          "camera model (scv.scenes3d; needs the texture library); 0 keeps every seed's scene")
+    ap.add_argument("--camera-frac", type=float, default=0.0,
+                    help="fraction of layered stills recorded through the 3D scenes' camera model "
+                         "(per-view exposure, white balance, vignetting, blur, Poisson-Gaussian "
+                         "noise, JPEG) instead of the layered photometric changes")
     ap.add_argument("--scenes3d-yjitter-px", type=float, default=0.5,
                     help="largest vertical misalignment of the right view in the 3D scenes")
     ap.add_argument("--val3d-size", type=int, default=0,
