@@ -216,6 +216,14 @@ pub enum EngineError {
     /// The model lacks a tensor its configuration needs, or holds one at another shape.
     #[error("cannot pack the model's weights: {0}")]
     Weights(Box<WeightsError>),
+    /// More sub-pixel refinement steps than the refinement allows.
+    #[error("{iters} sub-pixel refinement steps asked for; the most is {max}")]
+    RefineIters {
+        /// Steps asked for.
+        iters: usize,
+        /// The most allowed.
+        max: usize,
+    },
 }
 
 impl From<WeightsError> for EngineError {
@@ -228,6 +236,9 @@ impl From<WeightsError> for EngineError {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[non_exhaustive]
 pub enum InferError {
+    /// The sub-pixel refinement refused the frame.
+    #[error("cannot refine the disparity: {0}")]
+    Refine(#[from] crate::refine::RefineError),
     /// Left and right images differ in size.
     #[error(
         "left image is {left_width}x{left_height}, right image is {right_width}x{right_height}; they must match"

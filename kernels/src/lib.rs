@@ -45,6 +45,7 @@ pub mod maps;
 pub mod match_check;
 mod ops;
 pub mod rectify;
+pub mod refine;
 mod remap;
 pub mod reproject;
 mod simd;

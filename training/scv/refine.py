@@ -28,7 +28,7 @@ SIGMA_PX = 1.5
 RADIUS_PX = 4
 MAX_STEP_PX = 1.0
 MIN_ENERGY = 1.0
-DEFAULT_ITERS = 2
+DEFAULT_ITERS = 3
 
 
 def gaussian_taps() -> np.ndarray:
@@ -95,4 +95,5 @@ def refine(left: np.ndarray, right: np.ndarray, disp: np.ndarray, iters: int = D
         step = np.where(ok, -A / np.where(ok, B, 1), 0).astype(np.float32)
         d = d + np.clip(step, -MAX_STEP_PX, MAX_STEP_PX)
         d = np.clip(d, base - MAX_STEP_PX, base + MAX_STEP_PX).astype(np.float32)
+        d = np.where(finite, d, 0).astype(np.float32)
     return np.where(finite, d, D0).astype(np.float32)

@@ -5,7 +5,7 @@ use std::time::Duration;
 use crate::{Isa, MAX_ITERS};
 
 /// How an engine is built.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct EngineOptions {
     /// Worker threads of the engine's own rayon pool (0: one per available core).
     pub threads: usize,
@@ -18,6 +18,23 @@ pub struct EngineOptions {
     pub direct_convolutions: bool,
     /// Resolution the network runs at, relative to the input images.
     pub input_scale: InputScale,
+    /// Steps of the full-resolution sub-pixel refinement of the network's answer against the
+    /// input pair ([`crate::refine`], `0..=refine::MAX_ITERS`; 0: the network's answer as it
+    /// is). The warm state is the network's, never the refined map.
+    pub refine_iters: usize,
+}
+
+impl Default for EngineOptions {
+    fn default() -> Self {
+        Self {
+            threads: 0,
+            isa: None,
+            thread_name: String::new(),
+            direct_convolutions: false,
+            input_scale: InputScale::ONE,
+            refine_iters: crate::refine::DEFAULT_ITERS,
+        }
+    }
 }
 
 /// Resolution the network runs at, relative to the input images: a factor from 1 to 4 in
@@ -284,6 +301,8 @@ pub struct StageTimings {
     /// Resizing of the input pair and averaging of the output at an input scale above 1 (zero
     /// at [`InputScale::ONE`]).
     pub resample: Duration,
+    /// The sub-pixel refinement at the input size (zero when it is off).
+    pub refine: Duration,
     /// The whole call.
     pub total: Duration,
 }

@@ -41,6 +41,8 @@ pub struct Engine {
     input_scale: InputScale,
     runner: Runner,
     resampler: Resampler,
+    refiner: crate::refine::Refiner,
+    refine_iters: usize,
     /// The quarter-grid confidence of [`Engine::confidence`], its upsampling tables and one
     /// quarter row per band.
     confidence_quarter: Vec<f32>,
@@ -87,6 +89,12 @@ impl Engine {
             .num_threads(threads)
             .thread_name(move |i| format!("{prefix}-{i}"))
             .build()?;
+        if options.refine_iters > crate::refine::MAX_ITERS {
+            return Err(EngineError::RefineIters {
+                iters: options.refine_iters,
+                max: crate::refine::MAX_ITERS,
+            });
+        }
         let runner = Runner::new(&model, kernels, threads, !options.direct_convolutions)?;
         Ok(Self {
             model,
@@ -95,6 +103,8 @@ impl Engine {
             input_scale: options.input_scale,
             runner,
             resampler: Resampler::default(),
+            refiner: crate::refine::Refiner::new(isa),
+            refine_iters: options.refine_iters,
             confidence_quarter: Vec::new(),
             confidence_axes: Default::default(),
             confidence_rows: Vec::new(),
@@ -138,6 +148,12 @@ impl Engine {
         self.runner.scratch.capacity_bytes()
             + (state.disparity.capacity() + state.hidden.capacity()) * size_of::<f32>()
             + self.resampler.capacity_bytes()
+            + self.refiner.capacity_bytes()
+    }
+
+    /// Steps of the sub-pixel refinement each frame gets (0: none).
+    pub fn refine_iters(&self) -> usize {
+        self.refine_iters
     }
 
     /// Whether [`WarmStart::Previous`] is usable for a frame of this (input) size.
@@ -342,11 +358,21 @@ impl Engine {
             // Named in input pixels whatever grid the state lives on.
             return Err(InferError::NoPreviousState { width, height });
         }
-        if self.input_scale != InputScale::ONE {
-            return self.infer_resized(left, right, request, out, t_start);
+        let mut report = if self.input_scale != InputScale::ONE {
+            self.infer_resized(left, right, request, out, t_start)?
+        } else {
+            self.runner
+                .infer(&self.pool, left, right, request, out, t_start)?
+        };
+        if self.refine_iters > 0 {
+            let t = Instant::now();
+            let (refiner, iters, threads) = (&mut self.refiner, self.refine_iters, self.threads);
+            self.pool
+                .install(|| refiner.refine(left, right, out, iters, threads))?;
+            report.timings.refine = t.elapsed();
+            report.timings.total = t_start.elapsed();
         }
-        self.runner
-            .infer(&self.pool, left, right, request, out, t_start)
+        Ok(report)
     }
 
     /// Input scale above 1: resize the pair, run at that size, average the output back.
