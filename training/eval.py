@@ -49,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from scv import data as sdata  # noqa: E402
 from scv.config import PRESETS, ScvConfig  # noqa: E402
 from scv import confidence as scv_confidence  # noqa: E402
+from scv import refine as srefine  # noqa: E402
 from scv.sgbm import fill_scanline, sgbm, sgbm_raw  # noqa: E402,F401
 from scv.export import load_model  # noqa: E402
 from scv.metrics import accumulate, disparity_metrics, errors_by_range  # noqa: E402
@@ -101,6 +102,18 @@ def gflops(cfg: ScvConfig, H: int = 384, W: int = 1248, iters: int | None = None
 # Model evaluation
 # ---------------------------------------------------------------------------
 
+# Steps of the engine's full-resolution sub-pixel refinement (``--refine-iters``; 0: off), applied
+# to every model's answer as the engine does (scv/refine.py); ``NET_ONLY`` rows show the network
+# without it.
+REFINE_ITERS = srefine.DEFAULT_ITERS
+NET_ONLY = ", network only"
+
+
+def refined(left, right, disp):
+    """The engine's answer from the network's: ``disp`` refined against the pair."""
+    return srefine.refine(left, right, disp, REFINE_ITERS) if REFINE_ITERS > 0 else disp
+
+
 def run_model(model, left, right, iters, state=None, all_iters=False):
     kw = {} if state is None else {"init_disp": state[0], "init_hidden": state[1]}
     with torch.no_grad():
@@ -117,16 +130,19 @@ def skey(name: str, scale: float) -> str:
     return name if scale == 1 else f"{name}, input scale {scale:g}"
 
 
-def run_scaled(model, left, right, scale, iters):
+def run_scaled(model, left, right, scale, iters, refine=True):
     """The engine's ``--input-scale``: the pair resized by ``scale`` (``resize_u8``, the
     engine's bytes), the network at that size (its trained search range on that grid), the
-    result averaged back over each input pixel's footprint in input pixels."""
+    result averaged back over each input pixel's footprint in input pixels, then refined against
+    the input pair (unless ``refine`` is false)."""
     H, W = left.shape[:2]
     if scale == 1:
-        return run_model(model, left, right, iters)["disp_full"][-1][0].numpy()
-    h2, w2 = scaled_len(H, scale), scaled_len(W, scale)
-    o = run_model(model, resize_u8(left, h2, w2), resize_u8(right, h2, w2), iters)
-    return area_downsample_disparity(o["disp_full"][-1][0].numpy(), H, W)
+        d = run_model(model, left, right, iters)["disp_full"][-1][0].numpy()
+    else:
+        h2, w2 = scaled_len(H, scale), scaled_len(W, scale)
+        o = run_model(model, resize_u8(left, h2, w2), resize_u8(right, h2, w2), iters)
+        d = area_downsample_disparity(o["disp_full"][-1][0].numpy(), H, W)
+    return refined(left, right, d) if refine else d
 
 
 def eval_scaled_stills(models, stills, scales, iters=8):
@@ -228,10 +244,13 @@ def eval_stills(models, samples, iters, max_iters):
             t0 = time.perf_counter()
             out = run_model(m, s["left"], s["right"], max_iters, all_iters=True)
             times[n] += time.perf_counter() - t0
-            for i, p in enumerate(out["disp_full"]):
-                curve[n][i].append(disparity_metrics(p[0].numpy(), s["disp"]))
+            final = [refined(s["left"], s["right"], p[0].numpy()) for p in out["disp_full"]]
+            for i, p in enumerate(final):
+                curve[n][i].append(disparity_metrics(p, s["disp"]))
             res[n].append(curve[n][iters - 1][-1])
-            pairs[n].append((out["disp_full"][iters - 1][0].numpy(), s["disp"]))
+            res.setdefault(n + NET_ONLY, []).append(
+                disparity_metrics(out["disp_full"][iters - 1][0].numpy(), s["disp"]))
+            pairs[n].append((final[iters - 1], s["disp"]))
     return ({k: accumulate(v) for k, v in res.items()},
             {n: [accumulate(c) for c in cs] for n, cs in curve.items()},
             {k: v / len(samples) for k, v in times.items()},
@@ -254,10 +273,10 @@ def eval_sequences(models, seqs, cold_iters=8, warm=(1, 2, 4), scales=None):
         H, W = f["left"].shape[:2]
         if sc == 1:
             o = run_model(m, f["left"], f["right"], iters, state=state)
-            return o, o["disp_full"][-1][0].numpy()
+            return o, refined(f["left"], f["right"], o["disp_full"][-1][0].numpy())
         h2, w2 = scaled_len(H, sc), scaled_len(W, sc)
         o = run_model(m, resize_u8(f["left"], h2, w2), resize_u8(f["right"], h2, w2), iters, state=state)
-        return o, area_downsample_disparity(o["disp_full"][-1][0].numpy(), H, W)
+        return o, refined(f["left"], f["right"], area_downsample_disparity(o["disp_full"][-1][0].numpy(), H, W))
 
     for n, m in models.items():
         for sc in dict.fromkeys((1.0, *(scales or {}).get(n, ()))):
@@ -287,10 +306,12 @@ def eval_real(models, pairs_res, more_iters=(16, 32)):
     res = {"sgbm": r["sgbm"]}
     for n, m in models.items():
         res[f"{n} (8 it)"] = {k: v for k, v in r[n].items() if k != "nonocc"}
+        res[f"{n} (8 it){NET_ONLY}"] = {k: v for k, v in r[n + NET_ONLY].items() if k != "nonocc"}
         for it in more_iters:
             t0 = time.perf_counter()
             o = run_model(m, mc["left"], mc["right"], it)
-            res[f"{n} ({it} it)"] = {**disparity_metrics(o["disp_full"][-1][0].numpy(), mc["disp"]),
+            d = refined(mc["left"], mc["right"], o["disp_full"][-1][0].numpy())
+            res[f"{n} ({it} it)"] = {**disparity_metrics(d, mc["disp"]),
                                      "seconds": time.perf_counter() - t0}
     return res, mc
 
@@ -318,8 +339,13 @@ def eval_real_pairs(models, iters=8, scales=SCALES):
         for n, m in models.items():
             for sc in scales:
                 t0 = time.perf_counter()
-                d = run_scaled(m, p["left"], p["right"], sc, iters)
-                preds[skey(n, sc)] = (d, time.perf_counter() - t0)
+                d = run_scaled(m, p["left"], p["right"], sc, iters, refine=False)
+                dt = time.perf_counter() - t0
+                if sc == 1:
+                    preds[n + NET_ONLY] = (d, dt)
+                t0 = time.perf_counter()
+                d = refined(p["left"], p["right"], d)
+                preds[skey(n, sc)] = (d, dt + time.perf_counter() - t0)
         res[name] = {}
         for k, (d, dt) in preds.items():
             r = {**disparity_metrics(d, p["disp"]), "seconds": dt}
@@ -514,11 +540,15 @@ def main(argv=None):
     ap.add_argument("--max-iters", type=int, default=16)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="small sets (smoke test)")
+    ap.add_argument("--refine-iters", type=int, default=srefine.DEFAULT_ITERS,
+                    help="steps of the engine's sub-pixel refinement applied to every answer (0: off)")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "accuracy.md")
     ap.add_argument("--json", type=Path, default=None, help="also dump all numbers as JSON here")
     ap.add_argument("--rust-times", type=Path, default=ROOT / "docs" / "accuracy" / "rust_times.json",
                     help="Rust time per input scale (benches/input_scales.py --json)")
     args = ap.parse_args(argv)
+    global REFINE_ITERS
+    REFINE_ITERS = args.refine_iters
     torch.set_num_threads(args.threads)
     if args.quick:
         args.n_stills, args.n_seqs, args.seq_len, args.max_iters = 6, 2, 4, 8
@@ -587,8 +617,12 @@ def main(argv=None):
     L.append("|---|---|---|---|---|---|---|")
     L.append(fmt_row("StereoSGBM (192 disp., filled)", still_res["sgbm"], (f"{1000 * times['sgbm']:.0f} ms",)))
     for n in models:
+        L.append(fmt_row(n + NET_ONLY, still_res[n + NET_ONLY], ("",)))
         L.append(fmt_row(n, still_res[n], (f"{1000 * times[n]:.0f} ms (torch, {args.max_iters} it incl.)",)))
     L.append("")
+    L.append(f"Every model row is the engine's answer: the network, then {REFINE_ITERS} steps of the "
+             "full-resolution sub-pixel refinement (docs/model.md section 9, `scv/refine.py`; "
+             "`--refine-iters`); `network only` rows leave the refinement out.\n")
     for n in models:
         e_ratio = still_res["sgbm"]["epe"] / still_res[n]["epe"]
         b_ratio = still_res["sgbm"]["bad3"] / max(still_res[n]["bad3"], 1e-9)
@@ -687,7 +721,8 @@ def main(argv=None):
              "(`training/real/fetch.sh`, sources and licences in `training/real/SOURCES.md`). Not used in "
              "training, for validation or for choosing weights. SGBM with the same settings as above "
              "(numDisparities 64 on Cones, 112 on Aloe), filled. 8 iterations, cold.\n")
-    fig_keys = ["sgbm", *models, *(skey(n, serving[n]) for n in models if serving[n] != 1)]
+    fig_keys = ["sgbm", *(n + NET_ONLY for n in models), *models,
+                *(skey(n, serving[n]) for n in models if serving[n] != 1)]
     L.append(f"![real pairs](accuracy/{real_pairs_figure(asset_dir, pairs_res, fig_keys)})\n")
     for name in MORE_REAL:
         r, desc = pairs_res[name], REAL_PAIRS[name][2]

@@ -28,6 +28,10 @@ pub struct NetworkArgs {
     /// search range of `max_disparity_px / factor` input pixels.
     #[arg(long, value_name = "model|FACTOR", default_value = "model", value_parser = parse_input_scale)]
     pub input_scale: InputScaleArg,
+    /// Steps of the full-resolution sub-pixel refinement of the network's answer against the
+    /// pair (docs/model.md section 9; 0 turns it off, at most 8).
+    #[arg(long, default_value_t = scv_kernels::refine::DEFAULT_ITERS, value_parser = parse_refine_iters)]
+    pub refine_iters: usize,
 }
 
 /// What [`NetworkArgs::load`] resolved: the loaded model and the settings to run it with.
@@ -41,6 +45,8 @@ pub struct Network {
     pub cold_iters: usize,
     /// The input scale to run at.
     pub input_scale: InputScale,
+    /// Steps of the sub-pixel refinement (0: off).
+    pub refine_iters: usize,
 }
 
 impl NetworkArgs {
@@ -66,7 +72,19 @@ impl NetworkArgs {
             model_path,
             cold_iters,
             input_scale,
+            refine_iters: self.refine_iters,
         })
+    }
+}
+
+/// `--refine-iters`: a whole number of steps, `0..=refine::MAX_ITERS`.
+fn parse_refine_iters(value: &str) -> Result<usize, String> {
+    let max = scv_kernels::refine::MAX_ITERS;
+    match value.trim().parse::<usize>() {
+        Ok(n) if n <= max => Ok(n),
+        _ => Err(format!(
+            "{value:?} is not a number of refinement steps from 0 (off) to {max}"
+        )),
     }
 }
 

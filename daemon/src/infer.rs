@@ -257,6 +257,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             thread_name: "scv-kernel-infer".to_owned(),
             direct_convolutions: args.direct_convolutions,
             input_scale: network.input_scale,
+            refine_iters: network.refine_iters,
         },
     )
     .context("cannot start the inference engine")?;
@@ -407,13 +408,14 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     )?;
     writeln!(
         err,
-        "  last frame: resample {:.1} ms, encode {:.1} ms, context {:.1} ms, cost volume {:.1} ms, iterations {:.1} ms, upsample {:.1} ms, total {:.1} ms; final residual {:.4}",
+        "  last frame: resample {:.1} ms, encode {:.1} ms, context {:.1} ms, cost volume {:.1} ms, iterations {:.1} ms, upsample {:.1} ms, refine {:.1} ms, total {:.1} ms; final residual {:.4}",
         ms(t.resample),
         ms(t.encode),
         ms(t.context),
         ms(t.cost_volume),
         ms(t.iterations),
         ms(t.upsample),
+        ms(t.refine),
         ms(t.total),
         report.residuals().last().copied().unwrap_or(0.0)
     )?;

@@ -318,8 +318,12 @@ impl Daemon {
     ) -> anyhow::Result<Self> {
         let network = args.network.load()?;
         check_iters("--warm-iters", args.warm_iters, 1)?;
-        let (model, cold_iters, input_scale) =
-            (network.model, network.cold_iters, network.input_scale);
+        let (model, cold_iters, input_scale, refine_iters) = (
+            network.model,
+            network.cold_iters,
+            network.input_scale,
+            network.refine_iters,
+        );
         let model_name = format!("{} ({})", model.name(), network.model_path.display());
         check_scaled_limits(input_scale, args.max_width, args.max_height)?;
         eprintln!("scvd: network input scale {input_scale}");
@@ -400,6 +404,7 @@ impl Daemon {
                 qos,
                 threads,
                 input_scale,
+                refine_iters,
                 initial_pixels: initial_width as usize * initial_height as usize,
                 telemetry: telemetry.clone(),
                 spin: scv_client::wait::SpinPolicy::from_micros(args.spin_us),

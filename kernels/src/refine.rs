@@ -1,5 +1,5 @@
 //! Full-resolution sub-pixel refinement of a disparity map: the engine's last stage
-//! (docs/model.md section 7; the reference is `training/scv/refine.py`).
+//! (docs/model.md section 9; the reference is `training/scv/refine.py`).
 //!
 //! The network's disparity `D0` is refined by a few Gauss-Newton steps on the photometric
 //! residual between the left image and the right image warped by the current disparity, in a
@@ -72,7 +72,9 @@ pub enum RefineError {
         right: usize,
     },
     /// The disparity map does not hold one value per pixel.
-    #[error("the disparity map holds {found} values but the {width}x{height} pair needs {expected}")]
+    #[error(
+        "the disparity map holds {found} values but the {width}x{height} pair needs {expected}"
+    )]
     DisparityLength {
         /// Pair width.
         width: usize,
@@ -233,9 +235,19 @@ impl Refiner {
             to_plane(right, c, &mut self.right[planes.clone()], band);
             to_plane(left, c, &mut self.warped[planes.clone()], band);
             let src = &self.right[planes.clone()];
-            par_rows(&mut self.right_dx[planes.clone()], width, band, |y0, out| {
-                run(&mut Job::RowGradient { src, width, y0, out });
-            });
+            par_rows(
+                &mut self.right_dx[planes.clone()],
+                width,
+                band,
+                |y0, out| {
+                    run(&mut Job::RowGradient {
+                        src,
+                        width,
+                        y0,
+                        out,
+                    });
+                },
+            );
             blur(
                 run,
                 taps,
@@ -296,10 +308,7 @@ impl Refiner {
                 let m = &self.blurred[..];
                 par_rows(&mut self.warped[planes], width, band, |y0, out| {
                     let range = y0 * width..y0 * width + out.len();
-                    run(&mut Job::SubtractInPlace {
-                        b: &m[range],
-                        out,
-                    });
+                    run(&mut Job::SubtractInPlace { b: &m[range], out });
                 });
             }
             // a and b.
@@ -334,7 +343,14 @@ impl Refiner {
                     band,
                 );
                 blur(
-                    run, taps, b_plane, &mut self.rows, a_plane, width, height, band,
+                    run,
+                    taps,
+                    b_plane,
+                    &mut self.rows,
+                    a_plane,
+                    width,
+                    height,
+                    band,
                 );
             }
             let (big_a, big_b, d0) = (&self.blurred[..], &self.sums[..plane], &self.initial);
@@ -587,11 +603,7 @@ fn row_gradient(src: &[f32], width: usize, y0: usize, out: &mut [f32]) {
         }
         o[0] = 0.5 * (s[1] - s[0]);
         o[width - 1] = 0.5 * (s[width - 1] - s[width - 2]);
-        for ((o, &a), &b) in o[1..width - 1]
-            .iter_mut()
-            .zip(&s[2..])
-            .zip(&s[..width - 2])
-        {
+        for ((o, &a), &b) in o[1..width - 1].iter_mut().zip(&s[2..]).zip(&s[..width - 2]) {
             *o = 0.5 * (a - b);
         }
     }

@@ -197,6 +197,8 @@ fn engine_matches_golden_fixtures_cold_and_warm(isa: Isa) {
                 threads,
                 isa: Some(isa),
                 direct_convolutions,
+                // The network's answer: the refinement after it has its own fixture.
+                refine_iters: 0,
                 ..Default::default()
             },
         )
@@ -263,6 +265,8 @@ fn engine_matches_golden_fixtures_cold_and_warm(isa: Isa) {
                 threads,
                 isa: Some(isa),
                 direct_convolutions,
+                // The network's answer: the refinement after it has its own fixture.
+                refine_iters: 0,
                 ..Default::default()
             },
         )

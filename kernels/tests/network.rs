@@ -20,6 +20,8 @@ fn engine(model: &Arc<Model>, isa: Isa, threads: usize) -> Engine {
             threads,
             isa: Some(isa),
             thread_name: "scv-test".into(),
+            // The network's answer, as the reference computes it.
+            refine_iters: 0,
             ..Default::default()
         },
     )
@@ -562,6 +564,7 @@ fn input_scales_are_the_network_on_the_resized_pair(isa: Isa) {
                 threads: 2,
                 isa: Some(isa),
                 input_scale: scale,
+                refine_iters: 0,
                 ..Default::default()
             },
         )
@@ -855,4 +858,68 @@ fn a_large_frame_gives_its_memory_back_at_the_next_size() {
             "x{scale}: {after} bytes kept after a large frame, {small} fresh"
         );
     }
+}
+
+/// The refinement is the last stage: the engine's answer is `Refiner` applied to the network's,
+/// at every input scale, the warm state stays the network's, and its time is reported.
+#[test]
+fn the_engine_refines_the_networks_answer_and_keeps_the_networks_state() {
+    let model = model(&ModelConfig::FAST);
+    let (w, h) = (72, 40);
+    let (l, r) = synthetic_pair(w, h, 3, 7);
+    let left = ImageRef::new(&l, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    let right = ImageRef::new(&r, w, h, 3 * w, PixelFormat::Rgb8).unwrap();
+    for scale in [InputScale::ONE, InputScale::TWO] {
+        let build = |refine_iters| {
+            Engine::new(
+                model.clone(),
+                EngineOptions {
+                    threads: 2,
+                    input_scale: scale,
+                    refine_iters,
+                    ..Default::default()
+                },
+            )
+            .unwrap()
+        };
+        let (mut plain, mut refined) = (build(0), build(refine::DEFAULT_ITERS));
+        assert_eq!(refined.refine_iters(), refine::DEFAULT_ITERS);
+        let (mut a, mut b) = (vec![0.0; w * h], vec![0.0; w * h]);
+        for warm in [WarmStart::Cold, WarmStart::Previous] {
+            plain.infer(left, right, &req(4, warm), &mut a).unwrap();
+            let report = refined.infer(left, right, &req(4, warm), &mut b).unwrap();
+            assert!(report.timings.refine > std::time::Duration::ZERO);
+            assert_eq!(
+                plain.state(),
+                refined.state(),
+                "x{scale}: the warm state is the network's"
+            );
+            let mut expected = a.clone();
+            refine::Refiner::new(refined.isa())
+                .refine(left, right, &mut expected, refine::DEFAULT_ITERS, 1)
+                .unwrap();
+            assert_close(
+                &format!("x{scale} refined"),
+                &b,
+                &expected,
+                Tolerance::Custom {
+                    abs: 1e-5,
+                    rel: 0.0,
+                },
+            );
+            assert!(
+                a.iter().zip(&b).any(|(x, y)| x != y),
+                "x{scale}: the refinement changed nothing"
+            );
+        }
+    }
+    let err = Engine::new(
+        model,
+        EngineOptions {
+            refine_iters: refine::MAX_ITERS + 1,
+            ..Default::default()
+        },
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("refinement"), "{err}");
 }

@@ -1,5 +1,5 @@
 //! The sub-pixel refinement on every ISA against a per-pixel reference written from its
-//! equations (kernels/src/refine.rs, docs/model.md section 7), against the Python reference's
+//! equations (kernels/src/refine.rs, docs/model.md section 9), against the Python reference's
 //! fixture (tests/fixtures/refine.safetensors, made by tests/fixtures/make_refine_fixture.py),
 //! and on a pair of known sub-pixel disparity.
 
@@ -34,7 +34,9 @@ fn planes(bytes: &[u8], width: usize, height: usize, channels: usize) -> Planes 
 fn weight(k: isize) -> f64 {
     let s = f64::from(SIGMA_PX);
     let r = RADIUS_PX as isize;
-    let total: f64 = (-r..=r).map(|j| (-(j * j) as f64 / (2.0 * s * s)).exp()).sum();
+    let total: f64 = (-r..=r)
+        .map(|j| (-(j * j) as f64 / (2.0 * s * s)).exp())
+        .sum();
     (-(k * k) as f64 / (2.0 * s * s)).exp() / total
 }
 
@@ -117,7 +119,11 @@ fn reference(
         for y in 0..height {
             for x in 0..width {
                 let (aa, bb) = (blurred(&a, x, y), blurred(&b, x, y));
-                let step = if bb > f64::from(MIN_ENERGY) { -aa / bb } else { 0.0 };
+                let step = if bb > f64::from(MIN_ENERGY) {
+                    -aa / bb
+                } else {
+                    0.0
+                };
                 let i = y * width + x;
                 d[i] = if initial[i].is_finite() {
                     (d[i] + step.clamp(-max, max)).clamp(d0[i] - max, d0[i] + max)
@@ -229,7 +235,8 @@ fn the_refinement_matches_its_equations(isa: Isa) {
 
 per_isa!(the_refinement_matches_the_python_reference);
 fn the_refinement_matches_the_python_reference(isa: Isa) {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/refine.safetensors");
+    let path =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/refine.safetensors");
     let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let header = parse_header(&bytes, &path).unwrap();
     let data = &bytes[header.data_start as usize..];
@@ -260,7 +267,9 @@ fn the_refinement_matches_the_python_reference(isa: Isa) {
         let left = ImageRef::new(&l, width, height, width * channels, fmt).unwrap();
         let right = ImageRef::new(&r, width, height, width * channels, fmt).unwrap();
         let mut d = initial.clone();
-        Refiner::new(isa).refine(left, right, &mut d, iters, 2).unwrap();
+        Refiner::new(isa)
+            .refine(left, right, &mut d, iters, 2)
+            .unwrap();
         let mut worst = 0f32;
         for (i, (&got, &want)) in d.iter().zip(&expected).enumerate() {
             if want.is_nan() {
@@ -269,7 +278,10 @@ fn the_refinement_matches_the_python_reference(isa: Isa) {
             }
             worst = worst.max((got - want).abs());
         }
-        assert!(worst <= 2e-3, "{isa} {case}: {worst} px from the Python reference");
+        assert!(
+            worst <= 2e-3,
+            "{isa} {case}: {worst} px from the Python reference"
+        );
     }
 }
 
@@ -292,7 +304,9 @@ fn the_refinement_finds_a_known_sub_pixel_disparity(isa: Isa) {
     let right = ImageRef::new(&r, width, height, width * 3, PixelFormat::Rgb8).unwrap();
     let refined = |iters| {
         let mut d = initial.clone();
-        Refiner::new(isa).refine(left, right, &mut d, iters, 2).unwrap();
+        Refiner::new(isa)
+            .refine(left, right, &mut d, iters, 2)
+            .unwrap();
         d
     };
     let d = refined(DEFAULT_ITERS);
@@ -321,9 +335,8 @@ fn the_refinement_finds_a_known_sub_pixel_disparity(isa: Isa) {
 fn the_channel_order_does_not_matter() {
     let (width, height) = (40, 12);
     let (l, r) = textured_pair(width, height, 3, 9, |_, _| 4.5);
-    let swap = |v: &[u8]| -> Vec<u8> {
-        v.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect()
-    };
+    let swap =
+        |v: &[u8]| -> Vec<u8> { v.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect() };
     let (lb, rb) = (swap(&l), swap(&r));
     let initial = vec![4.0f32; width * height];
     let mut rgb = initial.clone();
@@ -331,10 +344,22 @@ fn the_channel_order_does_not_matter() {
     let mut refiner = Refiner::new(Isa::best());
     let img = |v, f| ImageRef::new(v, width, height, width * 3, f).unwrap();
     refiner
-        .refine(img(&l, PixelFormat::Rgb8), img(&r, PixelFormat::Rgb8), &mut rgb, 2, 1)
+        .refine(
+            img(&l, PixelFormat::Rgb8),
+            img(&r, PixelFormat::Rgb8),
+            &mut rgb,
+            2,
+            1,
+        )
         .unwrap();
     refiner
-        .refine(img(&lb, PixelFormat::Bgr8), img(&rb, PixelFormat::Bgr8), &mut bgr, 2, 1)
+        .refine(
+            img(&lb, PixelFormat::Bgr8),
+            img(&rb, PixelFormat::Bgr8),
+            &mut bgr,
+            2,
+            1,
+        )
         .unwrap();
     for (a, b) in rgb.iter().zip(&bgr) {
         assert!((a - b).abs() <= 1e-4, "RGB {a} vs BGR {b}");
@@ -352,7 +377,10 @@ fn bad_requests_are_refused_by_name() {
     let err = refiner.refine(left, grey, &mut d, 1, 1).unwrap_err();
     assert_eq!(err, RefineError::ChannelMismatch { left: 3, right: 1 });
     let err = refiner.refine(grey, small, &mut d, 1, 1).unwrap_err();
-    assert!(err.to_string().contains("8x4") && err.to_string().contains("4x4"), "{err}");
+    assert!(
+        err.to_string().contains("8x4") && err.to_string().contains("4x4"),
+        "{err}"
+    );
     let err = refiner.refine(left, left, &mut d[..31], 1, 1).unwrap_err();
     assert!(err.to_string().contains("31"), "{err}");
     let err = refiner

@@ -1,5 +1,5 @@
 """Full-resolution sub-pixel refinement: the reference of the engine's last stage
-(kernels/src/refine.rs, docs/model.md section 7).
+(kernels/src/refine.rs, docs/model.md section 9).
 
 The network's full-resolution disparity ``D0`` is refined by ``iters`` Gauss-Newton steps on the
 photometric residual between the left image and the right image warped by the current disparity,

@@ -75,6 +75,8 @@ pub struct StreamConfig {
     pub threads: usize,
     /// Resolution the network runs at, relative to the frames.
     pub input_scale: InputScale,
+    /// Steps of the sub-pixel refinement (0: off).
+    pub refine_iters: usize,
     /// Disparity values the disparity segment is first sized for (grows).
     pub initial_pixels: usize,
     /// Rerun logging (`--rerun`), when on.
@@ -455,6 +457,7 @@ impl RunningStream {
                 isa: None,
                 thread_name: format!("scv-kernel-{name}"),
                 input_scale: config.input_scale,
+                refine_iters: config.refine_iters,
                 ..Default::default()
             },
         )

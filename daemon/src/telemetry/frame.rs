@@ -94,6 +94,7 @@ impl FrameRecord {
             cost_volume: Some(t.cost_volume),
             iterations: Some(t.iterations),
             upsampling: Some(t.upsample),
+            refinement: (t.refine > std::time::Duration::ZERO).then_some(t.refine),
             transport: frame.transport,
             total: Some(frame.total.unwrap_or(t.total)),
         };

@@ -217,6 +217,8 @@ pub struct StageTimings {
     pub cost_volume: Option<Duration>,
     pub iterations: Option<Duration>,
     pub upsampling: Option<Duration>,
+    /// The full-resolution sub-pixel refinement.
+    pub refinement: Option<Duration>,
     /// Shared-memory receive plus publish (serve only).
     pub transport: Option<Duration>,
     /// The whole frame as the caller sees it.
@@ -225,12 +227,13 @@ pub struct StageTimings {
 
 impl StageTimings {
     /// `(series name, time)` for every stage, in a fixed order.
-    pub fn named(&self) -> [(&'static str, Option<Duration>); 6] {
+    pub fn named(&self) -> [(&'static str, Option<Duration>); 7] {
         [
             ("encoder", self.encoder),
             ("cost_volume", self.cost_volume),
             ("iterations", self.iterations),
             ("upsampling", self.upsampling),
+            ("refinement", self.refinement),
             ("transport", self.transport),
             ("total", self.total),
         ]

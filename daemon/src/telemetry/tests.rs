@@ -94,6 +94,7 @@ fn fill(record: &mut FrameRecord, sequence: u64, internals: bool) {
         cost_volume: Some(Duration::from_millis(2)),
         iterations: Some(Duration::from_millis(5)),
         upsampling: Some(Duration::from_millis(1)),
+        refinement: Some(Duration::from_millis(1)),
         transport: None,
         total: Some(Duration::from_millis(11)),
     };
@@ -1367,6 +1368,7 @@ fn test_engine() -> scv_kernels::Engine {
             thread_name: "scv-kernel-test".to_owned(),
             direct_convolutions: false,
             input_scale: scv_kernels::InputScale::ONE,
+            refine_iters: scv_kernels::refine::DEFAULT_ITERS,
         },
     )
     .unwrap()
