@@ -20,9 +20,10 @@
 //!
 //! Channels are summed, so RGB and BGR give the same result; a grey image is one channel.
 //! Pixels whose `D0` is not finite are left as they are (and sampled at disparity 0 by the
-//! warps of their neighbours' windows). Every stage is a loop over rows,
-//! compiled for each vector tier by [`dispatch!`](crate::simd::dispatch) and run in row bands on
-//! the caller's rayon pool.
+//! warps of their neighbours' windows). Every stage is a loop over rows, compiled for each
+//! vector tier by [`dispatch!`](crate::simd::dispatch) and run in row bands on the caller's
+//! rayon pool. Images are kept interleaved (`[y][x][c]`): one warp reads all channels of `R`
+//! and `Rx` at a pixel's two taps from one place, and one blur pass covers every channel.
 
 use rayon::prelude::*;
 
@@ -114,25 +115,24 @@ pub struct Refiner {
     isa: Isa,
     run: fn(&mut Job<'_>),
     taps: [f32; TAPS],
-    /// `(width, height, channels)` the planes are laid out for.
+    /// `(width, height, channels)` the buffers are laid out for.
     shape: (usize, usize, usize),
-    /// Per channel: `Lc`.
+    /// `Lc`, `[y][x][c]`.
     left_centred: Vec<f32>,
-    /// Per channel: `R` as f32.
+    /// `R` and `Rx` of each pixel side by side, `[y][x][R c.., Rx c..]`.
     right: Vec<f32>,
-    /// Per channel: `Rx`.
-    right_dx: Vec<f32>,
-    /// Per channel: `Rw`, then `Rw - G(Rw)`.
-    warped: Vec<f32>,
-    /// Per channel: `g`.
-    warped_dx: Vec<f32>,
-    /// `a` and `b`, then `A` and `B` (two planes each).
-    sums: Vec<f32>,
+    /// `L` as f32 (the frame's first stage), `[y][x][c]`.
+    staged: Vec<f32>,
+    /// `G(L)`.
     blurred: Vec<f32>,
-    /// The horizontal pass of a blur.
+    /// The horizontal pass of `G(L)`.
     rows: Vec<f32>,
+    /// Each band's row rings ([`ring_len`] values per band).
+    rings: Vec<f32>,
     /// `D0`.
     initial: Vec<f32>,
+    /// The disparity at the start of the current step.
+    previous: Vec<f32>,
 }
 
 impl Refiner {
@@ -146,13 +146,12 @@ impl Refiner {
             shape: (0, 0, 0),
             left_centred: Vec::new(),
             right: Vec::new(),
-            right_dx: Vec::new(),
-            warped: Vec::new(),
-            warped_dx: Vec::new(),
-            sums: Vec::new(),
+            staged: Vec::new(),
             blurred: Vec::new(),
             rows: Vec::new(),
+            rings: Vec::new(),
             initial: Vec::new(),
+            previous: Vec::new(),
         }
     }
 
@@ -166,13 +165,12 @@ impl Refiner {
         [
             &self.left_centred,
             &self.right,
-            &self.right_dx,
-            &self.warped,
-            &self.warped_dx,
-            &self.sums,
+            &self.staged,
             &self.blurred,
             &self.rows,
+            &self.rings,
             &self.initial,
+            &self.previous,
         ]
         .iter()
         .map(|v| v.capacity() * size_of::<f32>())
@@ -223,166 +221,103 @@ impl Refiner {
         if iters == 0 || width == 0 || height == 0 {
             return Ok(());
         }
-        self.prepare(width, height, channels);
-        let plane = width * height;
+        self.prepare(width, height, channels, threads);
         let band = band_rows(height, threads);
         let run = self.run;
         let taps = &self.taps;
+        let row_len = width * channels;
 
-        // Once per frame: R, Rx and Lc = L - G(L) (L staged in `warped`, G(L) in `blurred`).
-        for c in 0..channels {
-            let planes = c * plane..(c + 1) * plane;
-            to_plane(right, c, &mut self.right[planes.clone()], band);
-            to_plane(left, c, &mut self.warped[planes.clone()], band);
-            let src = &self.right[planes.clone()];
-            par_rows(
-                &mut self.right_dx[planes.clone()],
-                width,
-                band,
-                |y0, out| {
-                    run(&mut Job::RowGradient {
-                        src,
-                        width,
-                        y0,
-                        out,
-                    });
-                },
-            );
-            blur(
-                run,
-                taps,
-                &self.warped[planes.clone()],
-                &mut self.rows,
-                &mut self.blurred,
-                width,
-                height,
-                band,
-            );
-            let (l, m) = (&self.warped[planes.clone()], &self.blurred[..]);
-            par_rows(&mut self.left_centred[planes], width, band, |y0, out| {
-                let range = y0 * width..y0 * width + out.len();
-                run(&mut Job::Difference {
-                    a: &l[range.clone()],
-                    b: &m[range],
-                    out,
-                });
+        // Once per frame: R and Rx side by side; Lc = L - G(L) (L staged in `warped`).
+        par_rows(&mut self.right, 2 * row_len, band, |y0, out| {
+            run(&mut Job::Right {
+                img: right,
+                y0,
+                out,
             });
-        }
+        });
+        par_rows(&mut self.staged, row_len, band, |y0, out| {
+            run(&mut Job::Left { img: left, y0, out });
+        });
+        let geometry = Geometry {
+            row_len,
+            step: channels,
+            height,
+            band,
+        };
+        blur(
+            run,
+            taps,
+            &self.staged,
+            &mut self.rows,
+            &mut self.blurred,
+            geometry,
+        );
+        let (l, m) = (&self.staged[..], &self.blurred[..]);
+        par_rows(&mut self.left_centred, row_len, band, |y0, out| {
+            let range = y0 * row_len..y0 * row_len + out.len();
+            run(&mut Job::Difference {
+                a: &l[range.clone()],
+                b: &m[range],
+                out,
+            });
+        });
         self.initial.copy_from_slice(disparity);
 
+        // Each step streams down its band of rows: the warp, both blurs and the update of a row
+        // run while the rows they read are still in cache (see `step_band`), reading the step's
+        // starting disparity from `previous`.
+        let bands = threads.max(1).min(height);
+        let rows_per_band = height.div_ceil(bands);
+        let ring_len = ring_len(width, channels);
         for _ in 0..iters {
-            // Rw and g at x - d.
-            for c in 0..channels {
-                let planes = c * plane..(c + 1) * plane;
-                let (src, dx, d) = (
-                    &self.right[planes.clone()],
-                    &self.right_dx[planes.clone()],
-                    &*disparity,
-                );
-                self.warped[planes.clone()]
-                    .par_chunks_mut(band * width)
-                    .zip(self.warped_dx[planes.clone()].par_chunks_mut(band * width))
-                    .enumerate()
-                    .for_each(|(i, (out, out_dx))| {
-                        run(&mut Job::Warp {
-                            src,
-                            src_dx: dx,
-                            disparity: d,
-                            width,
-                            y0: i * band,
-                            out,
-                            out_dx,
-                        });
-                    });
-                // Rw - G(Rw).
-                blur(
-                    run,
-                    taps,
-                    &self.warped[planes.clone()],
-                    &mut self.rows,
-                    &mut self.blurred,
-                    width,
-                    height,
-                    band,
-                );
-                let m = &self.blurred[..];
-                par_rows(&mut self.warped[planes], width, band, |y0, out| {
-                    let range = y0 * width..y0 * width + out.len();
-                    run(&mut Job::SubtractInPlace { b: &m[range], out });
-                });
-            }
-            // a and b.
-            let (lc, rw, g) = (&self.left_centred, &self.warped, &self.warped_dx);
-            let (a_plane, b_plane) = self.sums.split_at_mut(plane);
-            a_plane
-                .par_chunks_mut(band * width)
-                .zip(b_plane.par_chunks_mut(band * width))
+            self.previous.copy_from_slice(disparity);
+            let (src, lc, d_old, d0) = (
+                &self.right[..],
+                &self.left_centred[..],
+                &self.previous[..],
+                &self.initial[..],
+            );
+            disparity
+                .par_chunks_mut(rows_per_band * width)
+                .zip(self.rings.par_chunks_mut(ring_len))
                 .enumerate()
-                .for_each(|(i, (a, b))| {
-                    run(&mut Job::Products {
+                .for_each(|(i, (out, ring))| {
+                    run(&mut Job::Step(StepBand {
+                        right: src,
                         left_centred: lc,
-                        warped_centred: rw,
-                        warped_dx: g,
-                        plane,
-                        start: i * band * width,
-                        a,
-                        b,
-                    });
+                        previous: d_old,
+                        initial: d0,
+                        width,
+                        height,
+                        channels,
+                        taps,
+                        y0: i * rows_per_band,
+                        out,
+                        ring,
+                    }));
                 });
-            // A = G(a) into `blurred`, B = G(b) into the `a` plane (no longer needed).
-            {
-                let (a_plane, b_plane) = self.sums.split_at_mut(plane);
-                blur(
-                    run,
-                    taps,
-                    a_plane,
-                    &mut self.rows,
-                    &mut self.blurred,
-                    width,
-                    height,
-                    band,
-                );
-                blur(
-                    run,
-                    taps,
-                    b_plane,
-                    &mut self.rows,
-                    a_plane,
-                    width,
-                    height,
-                    band,
-                );
-            }
-            let (big_a, big_b, d0) = (&self.blurred[..], &self.sums[..plane], &self.initial);
-            par_rows(disparity, width, band, |y0, out| {
-                let range = y0 * width..y0 * width + out.len();
-                run(&mut Job::Update {
-                    big_a: &big_a[range.clone()],
-                    big_b: &big_b[range.clone()],
-                    initial: &d0[range],
-                    out,
-                });
-            });
         }
         Ok(())
     }
 
-    fn prepare(&mut self, width: usize, height: usize, channels: usize) {
-        if self.shape == (width, height, channels) {
+    fn prepare(&mut self, width: usize, height: usize, channels: usize, threads: usize) {
+        let bands = threads.max(1).min(height);
+        if self.shape == (width, height, channels)
+            && self.rings.len() == bands * ring_len(width, channels)
+        {
             return;
         }
         self.shape = (width, height, channels);
-        let plane = width * height;
+        let (plane, image) = (width * height, width * height * channels);
         for (v, len) in [
-            (&mut self.left_centred, channels * plane),
-            (&mut self.right, channels * plane),
-            (&mut self.right_dx, channels * plane),
-            (&mut self.warped, channels * plane),
-            (&mut self.warped_dx, channels * plane),
-            (&mut self.sums, 2 * plane),
-            (&mut self.blurred, plane),
-            (&mut self.rows, plane),
+            (&mut self.left_centred, image),
+            (&mut self.right, 2 * image),
+            (&mut self.staged, image),
+            (&mut self.blurred, image),
+            (&mut self.rows, image),
+            (&mut self.rings, bands * ring_len(width, channels)),
             (&mut self.initial, plane),
+            (&mut self.previous, plane),
         ] {
             v.clear();
             v.resize(len, 0.0);
@@ -396,57 +331,56 @@ fn band_rows(height: usize, threads: usize) -> usize {
     height.div_ceil(4 * threads.max(1)).max(1)
 }
 
-/// Runs `f(first_row, rows)` on bands of `band` rows of `out` in parallel.
-fn par_rows(out: &mut [f32], width: usize, band: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
-    out.par_chunks_mut(band * width)
+/// Runs `f(first_row, rows)` on bands of `band` rows (of `row_len` values) of `out` in parallel.
+fn par_rows(out: &mut [f32], row_len: usize, band: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    out.par_chunks_mut(band * row_len)
         .enumerate()
         .for_each(|(i, chunk)| f(i * band, chunk));
 }
 
-/// Channel `c` of `img` as f32 into `out` (`width x height`).
-fn to_plane(img: ImageRef<'_>, c: usize, out: &mut [f32], band: usize) {
-    let (width, bpp, stride, bytes) = (
-        img.width(),
-        img.format().bytes_per_pixel(),
-        img.row_stride_bytes(),
-        img.bytes(),
-    );
-    par_rows(out, width, band, |y0, chunk| {
-        for (r, row) in chunk.chunks_exact_mut(width).enumerate() {
-            let src = &bytes[(y0 + r) * stride..];
-            for (x, o) in row.iter_mut().enumerate() {
-                *o = f32::from(src[x * bpp + c]);
-            }
-        }
-    });
+/// The layout of an interleaved image for a blur.
+#[derive(Debug, Clone, Copy)]
+struct Geometry {
+    /// Values per row.
+    row_len: usize,
+    /// Values from one pixel to the next (the channels).
+    step: usize,
+    height: usize,
+    /// Rows per parallel band.
+    band: usize,
 }
 
-/// `dst = G(src)` through `rows` (the horizontal pass), both `width x height`.
-#[expect(clippy::too_many_arguments, reason = "the planes of one blur")]
+/// `dst = G(src)` per channel through `rows` (the horizontal pass).
 fn blur(
     run: fn(&mut Job<'_>),
     taps: &[f32; TAPS],
     src: &[f32],
     rows: &mut [f32],
     dst: &mut [f32],
-    width: usize,
-    height: usize,
-    band: usize,
+    g: Geometry,
 ) {
-    par_rows(rows, width, band, |y0, out| {
-        let range = y0 * width..y0 * width + out.len();
+    let Geometry {
+        row_len,
+        step,
+        height,
+        band,
+    } = g;
+    let n = row_len * height;
+    par_rows(&mut rows[..n], row_len, band, |y0, out| {
+        let range = y0 * row_len..y0 * row_len + out.len();
         run(&mut Job::BlurRows {
             src: &src[range],
-            width,
+            row_len,
+            step,
             taps,
             out,
         });
     });
-    let rows = &*rows;
-    par_rows(dst, width, band, |y0, out| {
+    let rows = &rows[..n];
+    par_rows(&mut dst[..n], row_len, band, |y0, out| {
         run(&mut Job::BlurColumns {
             src: rows,
-            width,
+            row_len,
             height,
             y0,
             taps,
@@ -458,10 +392,15 @@ fn blur(
 /// One stage's loop over a band of rows.
 #[derive(Debug)]
 enum Job<'a> {
-    /// `out = (src(x + 1) - src(x - 1)) / 2` along rows `y0..` of the plane `src`.
-    RowGradient {
-        src: &'a [f32],
-        width: usize,
+    /// Rows `y0..` of the right image as `[x][R c.., Rx c..]`, `Rx = (R(x + 1) - R(x - 1)) / 2`.
+    Right {
+        img: ImageRef<'a>,
+        y0: usize,
+        out: &'a mut [f32],
+    },
+    /// Rows `y0..` of the left image as f32.
+    Left {
+        img: ImageRef<'a>,
         y0: usize,
         out: &'a mut [f32],
     },
@@ -471,51 +410,26 @@ enum Job<'a> {
         b: &'a [f32],
         out: &'a mut [f32],
     },
-    /// `out -= b`.
-    SubtractInPlace { b: &'a [f32], out: &'a mut [f32] },
-    /// The horizontal pass of `G` over whole rows (`src` and `out` hold the same rows).
+    /// The horizontal pass of `G` over whole interleaved rows (`src` and `out` hold the same
+    /// rows); neighbours are `step` values apart.
     BlurRows {
         src: &'a [f32],
-        width: usize,
+        row_len: usize,
+        step: usize,
         taps: &'a [f32; TAPS],
         out: &'a mut [f32],
     },
-    /// The vertical pass of `G` into rows `y0..` of the plane `src`.
+    /// The vertical pass of `G` into rows `y0..` of `src`.
     BlurColumns {
         src: &'a [f32],
-        width: usize,
+        row_len: usize,
         height: usize,
         y0: usize,
         taps: &'a [f32; TAPS],
         out: &'a mut [f32],
     },
-    /// `out = src` and `out_dx = src_dx` sampled at `x - d` along rows `y0..`.
-    Warp {
-        src: &'a [f32],
-        src_dx: &'a [f32],
-        disparity: &'a [f32],
-        width: usize,
-        y0: usize,
-        out: &'a mut [f32],
-        out_dx: &'a mut [f32],
-    },
-    /// `a = sum_c (Lc - Rwc) g`, `b = sum_c g g` for the pixels `start..` of every channel plane.
-    Products {
-        left_centred: &'a [f32],
-        warped_centred: &'a [f32],
-        warped_dx: &'a [f32],
-        plane: usize,
-        start: usize,
-        a: &'a mut [f32],
-        b: &'a mut [f32],
-    },
-    /// The bounded step.
-    Update {
-        big_a: &'a [f32],
-        big_b: &'a [f32],
-        initial: &'a [f32],
-        out: &'a mut [f32],
-    },
+    /// One step over a band of rows.
+    Step(StepBand<'a>),
 }
 
 /// Runs `job` with plain loops, compiled for the tier of `_tier` (which selects the
@@ -523,68 +437,32 @@ enum Job<'a> {
 #[inline(always)]
 fn run_job<S: Simd>(_tier: S, job: &mut Job<'_>) {
     match job {
-        Job::RowGradient {
-            src,
-            width,
-            y0,
-            out,
-        } => row_gradient(src, *width, *y0, out),
+        Job::Right { img, y0, out } => right_rows(*img, *y0, out),
+        Job::Left { img, y0, out } => left_rows(*img, *y0, out),
         Job::Difference { a, b, out } => {
             for ((o, &x), &y) in out.iter_mut().zip(a.iter()).zip(b.iter()) {
                 *o = x - y;
             }
         }
-        Job::SubtractInPlace { b, out } => {
-            for (o, &y) in out.iter_mut().zip(b.iter()) {
-                *o -= y;
-            }
-        }
         Job::BlurRows {
             src,
-            width,
+            row_len,
+            step,
             taps,
             out,
-        } => blur_rows(src, *width, taps, out),
+        } => blur_rows(src, *row_len, *step, taps, out),
         Job::BlurColumns {
             src,
-            width,
+            row_len,
             height,
             y0,
             taps,
             out,
-        } => blur_columns(src, *width, *height, *y0, taps, out),
-        Job::Warp {
-            src,
-            src_dx,
-            disparity,
-            width,
-            y0,
-            out,
-            out_dx,
-        } => warp(src, src_dx, disparity, *width, *y0, out, out_dx),
-        Job::Products {
-            left_centred,
-            warped_centred,
-            warped_dx,
-            plane,
-            start,
-            a,
-            b,
-        } => products(
-            left_centred,
-            warped_centred,
-            warped_dx,
-            *plane,
-            *start,
-            a,
-            b,
-        ),
-        Job::Update {
-            big_a,
-            big_b,
-            initial,
-            out,
-        } => update(big_a, big_b, initial, out),
+        } => blur_columns(src, *row_len, *height, *y0, taps, out),
+        Job::Step(band) => match band.channels {
+            1 => step_band::<1>(band),
+            _ => step_band::<3>(band),
+        },
     }
 }
 
@@ -594,48 +472,68 @@ dispatch!(
 );
 
 #[inline(always)]
-fn row_gradient(src: &[f32], width: usize, y0: usize, out: &mut [f32]) {
-    for (r, o) in out.chunks_exact_mut(width).enumerate() {
-        let s = &src[(y0 + r) * width..(y0 + r + 1) * width];
-        if width == 1 {
-            o[0] = 0.0;
-            continue;
-        }
-        o[0] = 0.5 * (s[1] - s[0]);
-        o[width - 1] = 0.5 * (s[width - 1] - s[width - 2]);
-        for ((o, &a), &b) in o[1..width - 1].iter_mut().zip(&s[2..]).zip(&s[..width - 2]) {
-            *o = 0.5 * (a - b);
+fn right_rows(img: ImageRef<'_>, y0: usize, out: &mut [f32]) {
+    let (width, c) = (img.width(), img.format().bytes_per_pixel());
+    let (stride, bytes) = (img.row_stride_bytes(), img.bytes());
+    for (r, o) in out.chunks_exact_mut(2 * c * width).enumerate() {
+        let row = &bytes[(y0 + r) * stride..(y0 + r) * stride + width * c];
+        for x in 0..width {
+            let (prev, next) = (x.saturating_sub(1), (x + 1).min(width - 1));
+            let px = &mut o[x * 2 * c..(x + 1) * 2 * c];
+            for ch in 0..c {
+                px[ch] = f32::from(row[x * c + ch]);
+                px[c + ch] = 0.5 * (f32::from(row[next * c + ch]) - f32::from(row[prev * c + ch]));
+            }
         }
     }
 }
 
 #[inline(always)]
-fn blur_rows(src: &[f32], width: usize, taps: &[f32; TAPS], out: &mut [f32]) {
-    let r = RADIUS_PX;
-    for (s, o) in src.chunks_exact(width).zip(out.chunks_exact_mut(width)) {
-        let clamped = |x: usize, o: &mut f32| {
+fn left_rows(img: ImageRef<'_>, y0: usize, out: &mut [f32]) {
+    let row_len = img.width() * img.format().bytes_per_pixel();
+    let (stride, bytes) = (img.row_stride_bytes(), img.bytes());
+    for (r, o) in out.chunks_exact_mut(row_len).enumerate() {
+        let row = &bytes[(y0 + r) * stride..(y0 + r) * stride + row_len];
+        for (o, &v) in o.iter_mut().zip(row) {
+            *o = f32::from(v);
+        }
+    }
+}
+
+#[inline(always)]
+fn blur_rows(src: &[f32], row_len: usize, step: usize, taps: &[f32; TAPS], out: &mut [f32]) {
+    let r = RADIUS_PX * step;
+    for (s, o) in src.chunks_exact(row_len).zip(out.chunks_exact_mut(row_len)) {
+        let clamped = |e: usize, o: &mut f32| {
+            // Element `e` is channel `e % step` of pixel `e / step`; its neighbours clamp to the
+            // row's first and last pixel of that channel.
+            let (first, last) = (e % step, row_len - step + e % step);
             let mut acc = 0.0;
             for (k, &w) in taps.iter().enumerate() {
-                let xi = (x + k).saturating_sub(r).min(width - 1);
-                acc += w * s[xi];
+                let i = (e + k * step).saturating_sub(r).max(first).min(last);
+                acc += w * s[i];
             }
             *o = acc;
         };
-        if width <= 2 * r {
-            for (x, o) in o.iter_mut().enumerate() {
-                clamped(x, o);
+        if row_len <= 2 * r {
+            for (e, o) in o.iter_mut().enumerate() {
+                clamped(e, o);
             }
             continue;
         }
-        let interior = &mut o[r..width - r];
-        interior.fill(0.0);
-        for (k, &w) in taps.iter().enumerate() {
-            for (o, &v) in interior.iter_mut().zip(&s[k..]) {
-                *o += w * v;
+        // Each output sums its nine taps in a register (the loop over outputs vectorises).
+        let interior = &mut o[r..row_len - r];
+        let n = interior.len();
+        let src: [&[f32]; TAPS] = std::array::from_fn(|k| &s[k * step..k * step + n]);
+        for (e, o) in interior.iter_mut().enumerate() {
+            let mut acc = 0.0;
+            for k in 0..TAPS {
+                acc += taps[k] * src[k][e];
             }
+            *o = acc;
         }
-        for x in (0..r).chain(width - r..width) {
-            clamped(x, &mut o[x]);
+        for e in (0..r).chain(row_len - r..row_len) {
+            clamped(e, &mut o[e]);
         }
     }
 }
@@ -643,93 +541,34 @@ fn blur_rows(src: &[f32], width: usize, taps: &[f32; TAPS], out: &mut [f32]) {
 #[inline(always)]
 fn blur_columns(
     src: &[f32],
-    width: usize,
+    row_len: usize,
     height: usize,
     y0: usize,
     taps: &[f32; TAPS],
     out: &mut [f32],
 ) {
-    for (i, o) in out.chunks_exact_mut(width).enumerate() {
+    for (i, o) in out.chunks_exact_mut(row_len).enumerate() {
         let y = y0 + i;
         o.fill(0.0);
         for (k, &w) in taps.iter().enumerate() {
             let yi = (y + k).saturating_sub(RADIUS_PX).min(height - 1);
-            for (o, &v) in o.iter_mut().zip(&src[yi * width..(yi + 1) * width]) {
+            for (o, &v) in o.iter_mut().zip(&src[yi * row_len..(yi + 1) * row_len]) {
                 *o += w * v;
             }
         }
     }
 }
 
-/// `p(x)` of a row, linear between samples, clamped to the row's ends.
+/// The left tap and the weight of the right one for sampling a row of `width` pixels at `x`,
+/// linear between samples and clamped to the row's ends: `(i, f)` with `i + 1 < width` (for
+/// `width >= 2`) and the value `(1 - f) p[i] + f p[i + 1]`.
 #[inline(always)]
-fn sample(row: &[f32], x: f32) -> f32 {
-    let last = row.len() - 1;
-    // Saturating casts: NaN gives 0, anything beyond the row clamps below.
-    let t = x as i64;
-    let x0 = t - i64::from((t as f32) > x);
-    let f = x - x0 as f32;
-    let i0 = x0.clamp(0, last as i64) as usize;
-    let i1 = (x0 + 1).clamp(0, last as i64) as usize;
-    (1.0 - f) * row[i0] + f * row[i1]
-}
-
-#[inline(always)]
-fn warp(
-    src: &[f32],
-    src_dx: &[f32],
-    disparity: &[f32],
-    width: usize,
-    y0: usize,
-    out: &mut [f32],
-    out_dx: &mut [f32],
-) {
-    for (r, (o, odx)) in out
-        .chunks_exact_mut(width)
-        .zip(out_dx.chunks_exact_mut(width))
-        .enumerate()
-    {
-        let y = y0 + r;
-        let (s, sdx) = (
-            &src[y * width..(y + 1) * width],
-            &src_dx[y * width..(y + 1) * width],
-        );
-        let d = &disparity[y * width..(y + 1) * width];
-        for x in 0..width {
-            let dx = if d[x].is_finite() { d[x] } else { 0.0 };
-            let xs = x as f32 - dx;
-            o[x] = sample(s, xs);
-            odx[x] = sample(sdx, xs);
-        }
-    }
-}
-
-#[inline(always)]
-fn products(
-    left_centred: &[f32],
-    warped_centred: &[f32],
-    warped_dx: &[f32],
-    plane: usize,
-    start: usize,
-    a: &mut [f32],
-    b: &mut [f32],
-) {
-    a.fill(0.0);
-    b.fill(0.0);
-    let channels = left_centred.len() / plane;
-    let n = a.len();
-    for c in 0..channels {
-        let range = c * plane + start..c * plane + start + n;
-        let (lc, rw, g) = (
-            &left_centred[range.clone()],
-            &warped_centred[range.clone()],
-            &warped_dx[range],
-        );
-        for i in 0..n {
-            a[i] += (lc[i] - rw[i]) * g[i];
-            b[i] += g[i] * g[i];
-        }
-    }
+fn tap(x: f32, width: usize) -> (usize, f32) {
+    let last = width as f32 - 1.0;
+    // `max`/`min` also map NaN to 0; the clamped position is exact within the row.
+    let xc = x.max(0.0).min(last);
+    let i = (xc as usize).min(width.saturating_sub(2));
+    (i, xc - i as f32)
 }
 
 #[inline(always)]
@@ -741,5 +580,195 @@ fn update(big_a: &[f32], big_b: &[f32], initial: &[f32], out: &mut [f32]) {
         let step = if b > MIN_ENERGY { -a / b } else { 0.0 };
         let d = *o + step.clamp(-MAX_STEP_PX, MAX_STEP_PX);
         *o = d.clamp(d0 - MAX_STEP_PX, d0 + MAX_STEP_PX);
+    }
+}
+
+/// Rows each ring holds: one window.
+const RING: usize = TAPS;
+
+/// Values of one band's rings: `Rw`, `g` and `G_rows(Rw)` rows of `width * channels`, the
+/// horizontal passes of `a` and `b`, and one row each of `a`, `b`, `G(Rw)`, `A` and `B`.
+fn ring_len(width: usize, channels: usize) -> usize {
+    3 * RING * width * channels + 2 * RING * width + 4 * width + width * channels
+}
+
+/// One step of the refinement over output rows `y0..` of `out` (the new disparity).
+///
+/// Streams down virtual rows `v = y0 - 2R .. y1 + 2R` (clamped to the image for reading, as the
+/// blurs' clamped edges are): row `v`'s warp `Rw`, `g` and the horizontal pass of `G(Rw)` go
+/// into rings; row `u = v - R` then has `G(Rw)` complete, hence `a`, `b` and their horizontal
+/// passes; row `t = u - R` then has `A`, `B` complete and gets its update. Rows above or below
+/// the image take the `a`, `b` passes of the nearest image row (the blur's clamped edge).
+#[derive(Debug)]
+struct StepBand<'a> {
+    /// `[y][x][R c.., Rx c..]`.
+    right: &'a [f32],
+    /// `Lc`, `[y][x][c]`.
+    left_centred: &'a [f32],
+    /// The disparity at the start of the step.
+    previous: &'a [f32],
+    /// `D0`.
+    initial: &'a [f32],
+    width: usize,
+    height: usize,
+    channels: usize,
+    taps: &'a [f32; TAPS],
+    y0: usize,
+    out: &'a mut [f32],
+    /// [`ring_len`] values.
+    ring: &'a mut [f32],
+}
+
+#[inline(always)]
+fn step_band<const C: usize>(job: &mut StepBand<'_>) {
+    let (w, h, taps) = (job.width, job.height, job.taps);
+    let row_len = w * C;
+    let r = RADIUS_PX as isize;
+    let (y0, y1) = (job.y0 as isize, (job.y0 + job.out.len() / w) as isize);
+    let (rw, rest) = job.ring.split_at_mut(RING * row_len);
+    let (g, rest) = rest.split_at_mut(RING * row_len);
+    let (hrw, rest) = rest.split_at_mut(RING * row_len);
+    let (ha, rest) = rest.split_at_mut(RING * w);
+    let (hb, rest) = rest.split_at_mut(RING * w);
+    let (a, rest) = rest.split_at_mut(w);
+    let (b, rest) = rest.split_at_mut(w);
+    let (big_a, rest) = rest.split_at_mut(w);
+    let (big_b, grw) = rest.split_at_mut(w);
+    let slot = |v: isize| v.rem_euclid(RING as isize) as usize;
+    let real = |v: isize| v.clamp(0, h as isize - 1) as usize;
+    for v in y0 - 2 * r..y1 + 2 * r {
+        // Row v: Rw and g at x - d, then the horizontal pass of G(Rw).
+        let y = real(v);
+        let sv = slot(v);
+        warp_row::<C>(
+            &job.right[y * 2 * row_len..(y + 1) * 2 * row_len],
+            &job.previous[y * w..(y + 1) * w],
+            &mut rw[sv * row_len..(sv + 1) * row_len],
+            &mut g[sv * row_len..(sv + 1) * row_len],
+        );
+        blur_rows(
+            &rw[sv * row_len..(sv + 1) * row_len],
+            row_len,
+            C,
+            taps,
+            &mut hrw[sv * row_len..(sv + 1) * row_len],
+        );
+        // Row u: a and b and their horizontal passes.
+        let u = v - r;
+        if u < y0 - r {
+            continue;
+        }
+        let su = slot(u);
+        if (0..h as isize).contains(&u) {
+            vertical(hrw, row_len, u, taps, grw);
+            let yu = u as usize;
+            products_row::<C>(
+                &job.left_centred[yu * row_len..(yu + 1) * row_len],
+                &rw[su * row_len..(su + 1) * row_len],
+                grw,
+                &g[su * row_len..(su + 1) * row_len],
+                a,
+                b,
+            );
+            blur_rows(a, w, 1, taps, &mut ha[su * w..(su + 1) * w]);
+            blur_rows(b, w, 1, taps, &mut hb[su * w..(su + 1) * w]);
+            if u == 0 {
+                // The rows above the image are row 0 (the blur's clamped edge).
+                for above in (y0 - r).max(-r)..0 {
+                    let sa = slot(above);
+                    ha.copy_within(su * w..(su + 1) * w, sa * w);
+                    hb.copy_within(su * w..(su + 1) * w, sa * w);
+                }
+            }
+        } else if u >= h as isize {
+            // Below the image: the last row's.
+            let sl = slot(h as isize - 1);
+            ha.copy_within(sl * w..(sl + 1) * w, su * w);
+            hb.copy_within(sl * w..(sl + 1) * w, su * w);
+        } else {
+            // Above the image: filled when row 0 is done.
+            continue;
+        }
+        // Row t: A and B complete; the update.
+        let t = u - r;
+        if t < y0 || t >= y1 || t < 0 {
+            continue;
+        }
+        vertical(ha, w, t, taps, big_a);
+        vertical(hb, w, t, taps, big_b);
+        let (yt, ot) = (t as usize, (t - y0) as usize);
+        job.out[ot * w..(ot + 1) * w].copy_from_slice(&job.previous[yt * w..(yt + 1) * w]);
+        update(
+            big_a,
+            big_b,
+            &job.initial[yt * w..(yt + 1) * w],
+            &mut job.out[ot * w..(ot + 1) * w],
+        );
+    }
+}
+
+/// The vertical pass of `G` for ring row `u` (its window `u - R ..= u + R` is in `ring`).
+#[inline(always)]
+fn vertical(ring: &[f32], row_len: usize, u: isize, taps: &[f32; TAPS], out: &mut [f32]) {
+    let rows: [&[f32]; TAPS] = std::array::from_fn(|k| {
+        let s = (u - RADIUS_PX as isize + k as isize).rem_euclid(RING as isize) as usize;
+        &ring[s * row_len..(s + 1) * row_len]
+    });
+    for (x, o) in out[..row_len].iter_mut().enumerate() {
+        let mut acc = 0.0;
+        for k in 0..TAPS {
+            acc += taps[k] * rows[k][x];
+        }
+        *o = acc;
+    }
+}
+
+/// One row of `Rw` and `g` at `x - d`, from the row's `[x][R c.., Rx c..]`.
+#[inline(always)]
+fn warp_row<const C: usize>(src: &[f32], d: &[f32], out: &mut [f32], out_dx: &mut [f32]) {
+    let width = d.len();
+    if width == 1 {
+        out.copy_from_slice(&src[..C]);
+        out_dx.copy_from_slice(&src[C..2 * C]);
+        return;
+    }
+    for (x, ((o, odx), &dx)) in out
+        .chunks_exact_mut(C)
+        .zip(out_dx.chunks_exact_mut(C))
+        .zip(d)
+        .enumerate()
+    {
+        let dx = if dx.is_finite() { dx } else { 0.0 };
+        let (i, f) = tap(x as f32 - dx, width);
+        // Both taps' R and Rx; `tap` keeps `i + 1` inside the row.
+        let p = &src[i * 2 * C..i * 2 * C + 4 * C];
+        for c in 0..C {
+            o[c] = (1.0 - f) * p[c] + f * p[2 * C + c];
+            odx[c] = (1.0 - f) * p[C + c] + f * p[3 * C + c];
+        }
+    }
+}
+
+/// One row of `a = sum_c (Lc - (Rw - G(Rw))) g` and `b = sum_c g g`.
+#[inline(always)]
+fn products_row<const C: usize>(
+    lc: &[f32],
+    rw: &[f32],
+    grw: &[f32],
+    g: &[f32],
+    a: &mut [f32],
+    b: &mut [f32],
+) {
+    let n = a.len();
+    let (lc, rw, grw, g) = (&lc[..n * C], &rw[..n * C], &grw[..n * C], &g[..n * C]);
+    for i in 0..n {
+        let (mut sa, mut sb) = (0.0, 0.0);
+        for c in 0..C {
+            let e = i * C + c;
+            sa += (lc[e] - (rw[e] - grw[e])) * g[e];
+            sb += g[e] * g[e];
+        }
+        a[i] = sa;
+        b[i] = sb;
     }
 }

@@ -49,28 +49,35 @@ fn main() -> anyhow::Result<()> {
         .build()?;
     let base: Vec<f32> = (0..w * h).map(|i| 20.0 + (i % 7) as f32 * 0.1).collect();
 
-    println!("\nrefinement alone, {DEFAULT_ITERS} steps:");
+    println!("\nrefinement alone, {DEFAULT_ITERS} steps, the tiers interleaved:");
     println!("| ISA | ms | vs portable |");
     println!("|---|---|---|");
-    let mut portable_ms = None;
-    for isa in [Isa::Scalar, Isa::Avx2Fma, Isa::Avx512] {
-        if !isa.is_available() {
-            println!("| {isa} | SKIPPED: not available on this CPU | |");
-            continue;
-        }
-        let mut refiner = Refiner::new(isa);
-        let mut d = base.clone();
-        let mut times = Vec::with_capacity(args.reps);
-        for _ in 0..args.reps + 1 {
+    let tiers: Vec<Isa> = [Isa::Scalar, Isa::Avx2Fma, Isa::Avx512]
+        .into_iter()
+        .filter(|isa| {
+            let ok = isa.is_available();
+            if !ok {
+                println!("| {isa} | SKIPPED: not available on this CPU | |");
+            }
+            ok
+        })
+        .collect();
+    let mut refiners: Vec<Refiner> = tiers.iter().map(|&isa| Refiner::new(isa)).collect();
+    let mut times = vec![Vec::with_capacity(args.reps); tiers.len()];
+    let mut d = base.clone();
+    for rep in 0..args.reps + 1 {
+        for (refiner, t_tier) in refiners.iter_mut().zip(&mut times) {
             d.copy_from_slice(&base);
             let t = Instant::now();
             pool.install(|| refiner.refine(left, right, &mut d, DEFAULT_ITERS, args.threads))?;
-            times.push(t.elapsed());
+            if rep > 0 {
+                t_tier.push(t.elapsed());
+            }
         }
-        times.remove(0);
-        let ms = median_ms(times);
-        let p = *portable_ms.get_or_insert(ms);
-        println!("| {isa} | {ms:.2} | {:.2}x |", p / ms);
+    }
+    let medians: Vec<f64> = times.into_iter().map(median_ms).collect();
+    for (isa, ms) in tiers.iter().zip(&medians) {
+        println!("| {isa} | {ms:.2} | {:.2}x |", medians[0] / ms);
     }
 
     let model = Arc::new(Model::load(scv_bench::shipped_fast_model())?);
