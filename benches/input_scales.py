@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Rust engine time per frame at every input scale (`scvd infer --input-scale S --repeat N`),
+"""Rust engine time per frame at every input scale (`scvd infer --input-scale S --repeat N`), the
+network alone (`--refine-iters 0`; the sub-pixel refinement's cost is the `refine` bench's),
 cold with the model's iterations and warm with `scvd serve`'s default 3 warm iterations; the
 median over interleaved rounds, so that a noisy minute on a shared machine hits every cell.
 

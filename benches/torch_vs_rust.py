@@ -84,10 +84,12 @@ def torch_times(model, left, right, threads, reps, cold_iters, warm_iters, scale
 
 
 def rust_time(scvd, model_path, lp, rp, threads, reps, iters, warm_iters, extra=("--input-scale", "1")):
-    """Median ms per frame of `scvd infer --repeat`; `iters` None: the model's; `extra`: more
-    arguments (by default the network at the input's own size, as PyTorch runs it here)."""
+    """Median ms per frame of `scvd infer --repeat`, the network alone (`--refine-iters 0`: the
+    sub-pixel refinement after it has its own bench, `refine`); `iters` None: the model's;
+    `extra`: more arguments (by default the network at the input's own size, as PyTorch runs it
+    here)."""
     cmd = [str(scvd), "infer", "--left", str(lp), "--right", str(rp), "--model", str(model_path),
-           "--threads", str(threads), "--repeat", str(reps + 1), *extra]
+           "--threads", str(threads), "--repeat", str(reps + 1), "--refine-iters", "0", *extra]
     if iters is not None:
         cmd += ["--cold-iters", str(iters)]
     if warm_iters:

@@ -678,7 +678,8 @@ def main(argv=None):
              "figures as above; Rust time per 1242x375 frame on 2 threads from "
              + (f"`{_rel(args.rust_times)}` (`{rust_meta['command']}`, {rust_meta['when']}, "
                 f"{rust_meta['machine']})" if rust_meta else "(no Rust times file)") +
-             ", cold 8 iterations / warm with `scvd serve`'s default 3.\n")
+             ", cold 8 iterations / warm with `scvd serve`'s default 3, the network alone (the sub-pixel "
+             "refinement adds its own time: docs/performance.md, \"Sub-pixel refinement\").\n")
     L.append("| model, scale | synthetic EPE | synthetic bad-3 | vs SGBM (EPE / bad-3) | motorcycle EPE / bad-2 "
              "| cones EPE / bad-2 | aloe EPE / bad-2 | Rust cold / warm 3 |")
     L.append("|---|---|---|---|---|---|---|---|")

@@ -92,6 +92,8 @@ fn main() -> anyhow::Result<()> {
                     isa: Some(isa),
                     thread_name: "scv-bench".into(),
                     direct_convolutions,
+                    // The network alone; the refinement after it has its own bench (`refine`).
+                    refine_iters: 0,
                     ..Default::default()
                 },
             )?;
