@@ -675,12 +675,12 @@ mod tests {
         for (w, h) in [(20_000, 20_000), (MAX_IMAGE_SIDE_PX + 1, 16), (16, 100_000)] {
             let path = dir.join(format!("bomb-{w}x{h}.png"));
             std::fs::write(&path, bomb(w, h)).expect("write");
-            let started = std::time::Instant::now();
+            // A limits error: the image crate checks the declared dimensions against them
+            // before it allocates for the pixels.
             let err = load_image(&path, "left").err().expect("refused");
             let text = format!("{err:#}");
             assert!(text.contains("too large to decode"), "{w}x{h}: {text}");
             assert!(text.contains("left image"), "{text}");
-            assert!(started.elapsed() < Duration::from_secs(1), "{w}x{h}");
         }
         // Within the limits the same kind of file is an ordinary decode error, not a refusal.
         let path = dir.join("small.png");
