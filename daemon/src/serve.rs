@@ -87,7 +87,8 @@ pub struct DaemonArgs {
     #[command(flatten)]
     pub keyframes: crate::warm::KeyframeArgs,
     /// Largest accepted frame width; larger frames are answered with an error. Memory grows
-    /// with the frame: 0.6 GB for 1920x1080, about 1.2 GB for 2048x2048, 4.7 GB for 4096x4096.
+    /// with the frame: about 0.7 GB for 1920x1080, 1.4 GB for 2048x2048, 5.4 GB for 4096x4096
+    /// (the network's arena, plus 44 bytes per pixel for the sub-pixel refinement).
     #[arg(long, value_name = "PX", default_value_t = scv_client::protocol::DEFAULT_MAX_SIDE_PX)]
     pub max_width: u32,
     /// Largest accepted frame height.

@@ -121,12 +121,6 @@ pub struct Refiner {
     left_centred: Vec<f32>,
     /// `R` and `Rx` of each pixel side by side, `[y][x][R c.., Rx c..]`.
     right: Vec<f32>,
-    /// `L` as f32 (the frame's first stage), `[y][x][c]`.
-    staged: Vec<f32>,
-    /// `G(L)`.
-    blurred: Vec<f32>,
-    /// The horizontal pass of `G(L)`.
-    rows: Vec<f32>,
     /// Each band's row rings ([`ring_len`] values per band).
     rings: Vec<f32>,
     /// `D0`.
@@ -146,9 +140,6 @@ impl Refiner {
             shape: (0, 0, 0),
             left_centred: Vec::new(),
             right: Vec::new(),
-            staged: Vec::new(),
-            blurred: Vec::new(),
-            rows: Vec::new(),
             rings: Vec::new(),
             initial: Vec::new(),
             previous: Vec::new(),
@@ -165,9 +156,6 @@ impl Refiner {
         [
             &self.left_centred,
             &self.right,
-            &self.staged,
-            &self.blurred,
-            &self.rows,
             &self.rings,
             &self.initial,
             &self.previous,
@@ -227,7 +215,7 @@ impl Refiner {
         let taps = &self.taps;
         let row_len = width * channels;
 
-        // Once per frame: R and Rx side by side; Lc = L - G(L) (L staged in `warped`).
+        // Once per frame: R and Rx side by side; Lc = L - G(L), streamed down each band.
         par_rows(&mut self.right, 2 * row_len, band, |y0, out| {
             run(&mut Job::Right {
                 img: right,
@@ -235,40 +223,27 @@ impl Refiner {
                 out,
             });
         });
-        par_rows(&mut self.staged, row_len, band, |y0, out| {
-            run(&mut Job::Left { img: left, y0, out });
-        });
-        let geometry = Geometry {
-            row_len,
-            step: channels,
-            height,
-            band,
-        };
-        blur(
-            run,
-            taps,
-            &self.staged,
-            &mut self.rows,
-            &mut self.blurred,
-            geometry,
-        );
-        let (l, m) = (&self.staged[..], &self.blurred[..]);
-        par_rows(&mut self.left_centred, row_len, band, |y0, out| {
-            let range = y0 * row_len..y0 * row_len + out.len();
-            run(&mut Job::Difference {
-                a: &l[range.clone()],
-                b: &m[range],
-                out,
+        let bands = threads.max(1).min(height);
+        let rows_per_band = height.div_ceil(bands);
+        let ring_len = ring_len(width, channels);
+        self.left_centred
+            .par_chunks_mut(rows_per_band * row_len)
+            .zip(self.rings.par_chunks_mut(ring_len))
+            .enumerate()
+            .for_each(|(i, (out, ring))| {
+                run(&mut Job::LeftCentred(LeftBand {
+                    img: left,
+                    taps,
+                    y0: i * rows_per_band,
+                    out,
+                    ring,
+                }));
             });
-        });
         self.initial.copy_from_slice(disparity);
 
         // Each step streams down its band of rows: the warp, both blurs and the update of a row
         // run while the rows they read are still in cache (see `step_band`), reading the step's
         // starting disparity from `previous`.
-        let bands = threads.max(1).min(height);
-        let rows_per_band = height.div_ceil(bands);
-        let ring_len = ring_len(width, channels);
         for _ in 0..iters {
             self.previous.copy_from_slice(disparity);
             let (src, lc, d_old, d0) = (
@@ -312,9 +287,6 @@ impl Refiner {
         for (v, len) in [
             (&mut self.left_centred, image),
             (&mut self.right, 2 * image),
-            (&mut self.staged, image),
-            (&mut self.blurred, image),
-            (&mut self.rows, image),
             (&mut self.rings, bands * ring_len(width, channels)),
             (&mut self.initial, plane),
             (&mut self.previous, plane),
@@ -338,57 +310,6 @@ fn par_rows(out: &mut [f32], row_len: usize, band: usize, f: impl Fn(usize, &mut
         .for_each(|(i, chunk)| f(i * band, chunk));
 }
 
-/// The layout of an interleaved image for a blur.
-#[derive(Debug, Clone, Copy)]
-struct Geometry {
-    /// Values per row.
-    row_len: usize,
-    /// Values from one pixel to the next (the channels).
-    step: usize,
-    height: usize,
-    /// Rows per parallel band.
-    band: usize,
-}
-
-/// `dst = G(src)` per channel through `rows` (the horizontal pass).
-fn blur(
-    run: fn(&mut Job<'_>),
-    taps: &[f32; TAPS],
-    src: &[f32],
-    rows: &mut [f32],
-    dst: &mut [f32],
-    g: Geometry,
-) {
-    let Geometry {
-        row_len,
-        step,
-        height,
-        band,
-    } = g;
-    let n = row_len * height;
-    par_rows(&mut rows[..n], row_len, band, |y0, out| {
-        let range = y0 * row_len..y0 * row_len + out.len();
-        run(&mut Job::BlurRows {
-            src: &src[range],
-            row_len,
-            step,
-            taps,
-            out,
-        });
-    });
-    let rows = &rows[..n];
-    par_rows(&mut dst[..n], row_len, band, |y0, out| {
-        run(&mut Job::BlurColumns {
-            src: rows,
-            row_len,
-            height,
-            y0,
-            taps,
-            out,
-        });
-    });
-}
-
 /// One stage's loop over a band of rows.
 #[derive(Debug)]
 enum Job<'a> {
@@ -398,36 +319,8 @@ enum Job<'a> {
         y0: usize,
         out: &'a mut [f32],
     },
-    /// Rows `y0..` of the left image as f32.
-    Left {
-        img: ImageRef<'a>,
-        y0: usize,
-        out: &'a mut [f32],
-    },
-    /// `out = a - b`.
-    Difference {
-        a: &'a [f32],
-        b: &'a [f32],
-        out: &'a mut [f32],
-    },
-    /// The horizontal pass of `G` over whole interleaved rows (`src` and `out` hold the same
-    /// rows); neighbours are `step` values apart.
-    BlurRows {
-        src: &'a [f32],
-        row_len: usize,
-        step: usize,
-        taps: &'a [f32; TAPS],
-        out: &'a mut [f32],
-    },
-    /// The vertical pass of `G` into rows `y0..` of `src`.
-    BlurColumns {
-        src: &'a [f32],
-        row_len: usize,
-        height: usize,
-        y0: usize,
-        taps: &'a [f32; TAPS],
-        out: &'a mut [f32],
-    },
+    /// `Lc = L - G(L)` over a band of rows.
+    LeftCentred(LeftBand<'a>),
     /// One step over a band of rows.
     Step(StepBand<'a>),
 }
@@ -438,27 +331,7 @@ enum Job<'a> {
 fn run_job<S: Simd>(_tier: S, job: &mut Job<'_>) {
     match job {
         Job::Right { img, y0, out } => right_rows(*img, *y0, out),
-        Job::Left { img, y0, out } => left_rows(*img, *y0, out),
-        Job::Difference { a, b, out } => {
-            for ((o, &x), &y) in out.iter_mut().zip(a.iter()).zip(b.iter()) {
-                *o = x - y;
-            }
-        }
-        Job::BlurRows {
-            src,
-            row_len,
-            step,
-            taps,
-            out,
-        } => blur_rows(src, *row_len, *step, taps, out),
-        Job::BlurColumns {
-            src,
-            row_len,
-            height,
-            y0,
-            taps,
-            out,
-        } => blur_columns(src, *row_len, *height, *y0, taps, out),
+        Job::LeftCentred(band) => left_centred_band(band),
         Job::Step(band) => match band.channels {
             1 => step_band::<1>(band),
             _ => step_band::<3>(band),
@@ -488,14 +361,55 @@ fn right_rows(img: ImageRef<'_>, y0: usize, out: &mut [f32]) {
     }
 }
 
+/// `Lc = L - G(L)` over output rows `y0..` of `out`: the horizontal passes of rows
+/// `y0 - R .. y1 + R` (clamped to the image) go into a ring, and row `u` is finished once the
+/// ring holds `u - R ..= u + R`.
+#[derive(Debug)]
+struct LeftBand<'a> {
+    img: ImageRef<'a>,
+    taps: &'a [f32; TAPS],
+    y0: usize,
+    out: &'a mut [f32],
+    /// At least `(RING + 1) * width * channels` values.
+    ring: &'a mut [f32],
+}
+
 #[inline(always)]
-fn left_rows(img: ImageRef<'_>, y0: usize, out: &mut [f32]) {
-    let row_len = img.width() * img.format().bytes_per_pixel();
-    let (stride, bytes) = (img.row_stride_bytes(), img.bytes());
-    for (r, o) in out.chunks_exact_mut(row_len).enumerate() {
-        let row = &bytes[(y0 + r) * stride..(y0 + r) * stride + row_len];
-        for (o, &v) in o.iter_mut().zip(row) {
+fn left_centred_band(job: &mut LeftBand<'_>) {
+    let (w, h) = (job.img.width(), job.img.height());
+    let row_len = w * job.img.format().bytes_per_pixel();
+    let (stride, bytes) = (job.img.row_stride_bytes(), job.img.bytes());
+    let r = RADIUS_PX as isize;
+    let (y0, y1) = (job.y0 as isize, (job.y0 + job.out.len() / row_len) as isize);
+    let (ring, row) = job.ring.split_at_mut(RING * row_len);
+    let row = &mut row[..row_len];
+    let slot = |v: isize| v.rem_euclid(RING as isize) as usize;
+    let real = |v: isize| v.clamp(0, h as isize - 1) as usize;
+    let read = |y: usize, out: &mut [f32]| {
+        for (o, &v) in out.iter_mut().zip(&bytes[y * stride..y * stride + row_len]) {
             *o = f32::from(v);
+        }
+    };
+    for v in y0 - r..y1 + r {
+        read(real(v), row);
+        let sv = slot(v);
+        blur_rows(
+            row,
+            row_len,
+            row_len / w,
+            job.taps,
+            &mut ring[sv * row_len..(sv + 1) * row_len],
+        );
+        let u = v - r;
+        if u < y0 {
+            continue;
+        }
+        let ou = (u - y0) as usize;
+        let out = &mut job.out[ou * row_len..(ou + 1) * row_len];
+        vertical(ring, row_len, u, job.taps, out);
+        read(u as usize, row);
+        for (o, &l) in out.iter_mut().zip(row.iter()) {
+            *o = l - *o;
         }
     }
 }
@@ -534,27 +448,6 @@ fn blur_rows(src: &[f32], row_len: usize, step: usize, taps: &[f32; TAPS], out: 
         }
         for e in (0..r).chain(row_len - r..row_len) {
             clamped(e, &mut o[e]);
-        }
-    }
-}
-
-#[inline(always)]
-fn blur_columns(
-    src: &[f32],
-    row_len: usize,
-    height: usize,
-    y0: usize,
-    taps: &[f32; TAPS],
-    out: &mut [f32],
-) {
-    for (i, o) in out.chunks_exact_mut(row_len).enumerate() {
-        let y = y0 + i;
-        o.fill(0.0);
-        for (k, &w) in taps.iter().enumerate() {
-            let yi = (y + k).saturating_sub(RADIUS_PX).min(height - 1);
-            for (o, &v) in o.iter_mut().zip(&src[yi * row_len..(yi + 1) * row_len]) {
-                *o += w * v;
-            }
         }
     }
 }

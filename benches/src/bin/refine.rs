@@ -79,6 +79,10 @@ fn main() -> anyhow::Result<()> {
     for (isa, ms) in tiers.iter().zip(&medians) {
         println!("| {isa} | {ms:.2} | {:.2}x |", medians[0] / ms);
     }
+    println!(
+        "(buffers: {:.1} MiB for this size and thread count)",
+        refiners[0].capacity_bytes() as f64 / f64::from(1u32 << 20)
+    );
 
     let model = Arc::new(Model::load(scv_bench::shipped_fast_model())?);
     let engine = |refine_iters| {
